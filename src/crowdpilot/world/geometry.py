@@ -1,0 +1,124 @@
+"""Static obstacle shapes with vectorized signed distances.
+
+Each shape answers :meth:`Shape.signed_distance` for an array of points of shape ``(..., 2)``
+(metres), negative inside the shape, positive outside, zero on the boundary. Everything else
+(containment, pushing agents out, rasterisation) is derived from it in :mod:`crowdpilot.world.map`.
+
+>>> import numpy as np
+>>> Circle(center=(0.0, 0.0), radius=1.0).signed_distance(np.array([[2.0, 0.0]]))
+array([1.])
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+
+class Shape(Protocol):
+    """A closed 2D region in metres."""
+
+    def signed_distance(self, points: FloatArray) -> FloatArray:
+        """Signed distance from ``points`` (shape ``(..., 2)``) to the boundary, metres."""
+        ...
+
+    def bounding_box(self) -> tuple[float, float, float, float]:
+        """``(xmin, ymin, xmax, ymax)`` in metres."""
+        ...
+
+
+@dataclass(frozen=True)
+class Rect:
+    """Axis-aligned rectangle from ``lo`` (lower-left) to ``hi`` (upper-right), metres."""
+
+    lo: tuple[float, float]
+    hi: tuple[float, float]
+
+    def __post_init__(self) -> None:
+        """Reject empty or inverted rectangles."""
+        if not (self.hi[0] > self.lo[0] and self.hi[1] > self.lo[1]):
+            raise ValueError(f"rectangle needs max > min on both axes, got min={self.lo} max={self.hi}")
+
+    def signed_distance(self, points: FloatArray) -> FloatArray:
+        """Signed distance to the rectangle boundary, metres."""
+        p = np.asarray(points, dtype=np.float64)
+        c = 0.5 * (np.asarray(self.lo) + np.asarray(self.hi))
+        half = 0.5 * (np.asarray(self.hi) - np.asarray(self.lo))
+        q = np.abs(p - c) - half
+        outside = np.linalg.norm(np.maximum(q, 0.0), axis=-1)
+        inside = np.minimum(np.max(q, axis=-1), 0.0)
+        return np.asarray(outside + inside, dtype=np.float64)
+
+    def bounding_box(self) -> tuple[float, float, float, float]:
+        """``(xmin, ymin, xmax, ymax)`` in metres."""
+        return (self.lo[0], self.lo[1], self.hi[0], self.hi[1])
+
+
+@dataclass(frozen=True)
+class Circle:
+    """Disc of ``radius`` metres around ``center``."""
+
+    center: tuple[float, float]
+    radius: float
+
+    def __post_init__(self) -> None:
+        """Reject non-positive radii."""
+        if not self.radius > 0:
+            raise ValueError(f"circle radius must be > 0, got {self.radius}")
+
+    def signed_distance(self, points: FloatArray) -> FloatArray:
+        """Signed distance to the circle, metres."""
+        p = np.asarray(points, dtype=np.float64)
+        return np.asarray(np.linalg.norm(p - np.asarray(self.center), axis=-1) - self.radius)
+
+    def bounding_box(self) -> tuple[float, float, float, float]:
+        """``(xmin, ymin, xmax, ymax)`` in metres."""
+        x, y = self.center
+        r = self.radius
+        return (x - r, y - r, x + r, y + r)
+
+
+@dataclass(frozen=True)
+class Polygon:
+    """Simple polygon (convex or not) given by its vertices in order, metres."""
+
+    vertices: tuple[tuple[float, float], ...]
+
+    def __post_init__(self) -> None:
+        """Reject polygons with fewer than 3 vertices or zero area."""
+        v = np.asarray(self.vertices, dtype=np.float64)
+        if v.ndim != 2 or v.shape[0] < 3 or v.shape[1] != 2:
+            raise ValueError(f"polygon needs at least 3 vertices [x, y], got {self.vertices}")
+        x, y = v[:, 0], v[:, 1]
+        area = 0.5 * abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+        if area <= 1e-12:
+            raise ValueError("polygon has zero area")
+
+    def signed_distance(self, points: FloatArray) -> FloatArray:
+        """Signed distance to the polygon boundary (even-odd rule for inside), metres."""
+        p = np.asarray(points, dtype=np.float64)
+        flat = p.reshape(-1, 1, 2)
+        a = np.asarray(self.vertices, dtype=np.float64)[None]
+        b = np.roll(a, -1, axis=1)
+        ab = b - a
+        ap = flat - a
+        t = np.clip(np.sum(ap * ab, axis=-1) / np.sum(ab * ab, axis=-1), 0.0, 1.0)
+        closest = a + t[..., None] * ab
+        dist = np.min(np.linalg.norm(flat - closest, axis=-1), axis=1)
+        px, py = flat[..., 0], flat[..., 1]
+        ay, by = a[..., 1], b[..., 1]
+        crosses = (ay > py) != (by > py)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x_at = a[..., 0] + (py - ay) * ab[..., 0] / ab[..., 1]
+        inside = np.sum(crosses & (px < x_at), axis=1) % 2 == 1
+        return np.where(inside, -dist, dist).reshape(p.shape[:-1])
+
+    def bounding_box(self) -> tuple[float, float, float, float]:
+        """``(xmin, ymin, xmax, ymax)`` in metres."""
+        v = np.asarray(self.vertices)
+        return (float(v[:, 0].min()), float(v[:, 1].min()), float(v[:, 0].max()), float(v[:, 1].max()))
