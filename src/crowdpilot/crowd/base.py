@@ -28,8 +28,9 @@ class CrowdModel(Protocol):
     name: ClassVar[str]
     supports_batch: ClassVar[bool]
 
-    def reset(self, scenario: Scenario, rng: np.random.Generator,
-              batch_size: int | None = None) -> CrowdState:
+    def reset(
+        self, scenario: Scenario, rng: np.random.Generator, batch_size: int | None = None
+    ) -> CrowdState:
         """Place the scenario's initial agents and return the state at time 0.
 
         Args:
@@ -39,8 +40,9 @@ class CrowdModel(Protocol):
         """
         ...
 
-    def step(self, state: CrowdState, dt: float,
-             external_agents: ExternalAgents | None = None) -> CrowdState:
+    def step(
+        self, state: CrowdState, dt: float, external_agents: ExternalAgents | None = None
+    ) -> CrowdState:
         """Advance by ``dt`` seconds; agents at their goal leave, inflows enter.
 
         Args:
@@ -52,7 +54,7 @@ class CrowdModel(Protocol):
 
 
 def check_step_args(state: CrowdState, dt: float, external: ExternalAgents | None) -> None:
-    """Validate ``step`` arguments shared by all models; raises ``ValueError`` naming the problem."""
+    """Validate ``step`` arguments shared by all models; raise ValueError naming the problem."""
     if not (np.isfinite(dt) and dt > 0):
         raise ValueError(f"dt must be a finite number > 0 seconds, got {dt}")
     if external is not None and external.positions.shape[:-2] != state.batch_shape:

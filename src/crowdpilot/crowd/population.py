@@ -51,7 +51,9 @@ class Population:
         starts = np.concatenate([[0], np.cumsum([g.max_agents for g in groups])])
         self.slot_ranges = [(int(starts[i]), int(starts[i + 1])) for i in range(len(groups))]
 
-    def initial_state(self, rng: np.random.Generator, batch_shape: tuple[int, ...] = ()) -> CrowdState:
+    def initial_state(
+        self, rng: np.random.Generator, batch_shape: tuple[int, ...] = ()
+    ) -> CrowdState:
         """A state with every group's initial members placed (pending ones get credit)."""
         state = CrowdState.empty(self.scenario.capacity, batch_shape)
         state.groups[...] = self.slot_groups
@@ -99,7 +101,7 @@ class Population:
                         break
                     n_worlds = todo.shape[0]
                     cand = spec.spawn.sample(rng, (n_worlds,))
-                    radius = rng.uniform(spec.radius[0], spec.radius[1], n_worlds)
+                    radius = np.asarray(rng.uniform(spec.radius[0], spec.radius[1], n_worlds))
                     gap = np.linalg.norm(flat.positions - cand[:, None, :], axis=-1)
                     clear = gap >= flat.radii + radius[:, None] + self.spawn_margin
                     ok = np.all(clear | ~flat.active, axis=1)
@@ -114,7 +116,8 @@ class Population:
                     flat.goals[worlds, slot] = goal
                     flat.radii[worlds, slot] = radius[worlds]
                     flat.preferred_speeds[worlds, slot] = rng.uniform(
-                        spec.speed[0], spec.speed[1], len(worlds))
+                        spec.speed[0], spec.speed[1], len(worlds)
+                    )
                     flat.active[worlds, slot] = True
                     flat.ids[worlds, slot] = flat.next_id[worlds]
                     flat.next_id[worlds] += 1
@@ -127,8 +130,14 @@ class Population:
         state.spawn_credit = credit.reshape(*batch, len(self.scenario.groups))
 
 
-def _sample_free(region: Region, world_map: Map, rng: np.random.Generator, n: int,
-                 radius: FloatArray, tries: int = 20) -> FloatArray:
+def _sample_free(
+    region: Region,
+    world_map: Map,
+    rng: np.random.Generator,
+    n: int,
+    radius: FloatArray,
+    tries: int = 20,
+) -> FloatArray:
     """Goal points uniform in ``region``, resampled a few times to avoid obstacles."""
     pts = region.sample(rng, (n,))
     for _ in range(tries):
@@ -167,8 +176,17 @@ def _flat_view(state: CrowdState) -> _Flat:
         next_id=state.next_id.reshape(-1),
         spawned=state.spawned.reshape(-1),
     )
-    for name in ("positions", "velocities", "goals", "radii", "preferred_speeds", "active", "ids",
-                 "next_id", "spawned"):
+    for name in (
+        "positions",
+        "velocities",
+        "goals",
+        "radii",
+        "preferred_speeds",
+        "active",
+        "ids",
+        "next_id",
+        "spawned",
+    ):
         if not np.shares_memory(getattr(views, name), getattr(state, name)):
             raise RuntimeError(f"state.{name} is not contiguous; cannot spawn in place")
     return views

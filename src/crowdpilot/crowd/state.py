@@ -150,7 +150,9 @@ class ExternalAgents:
 
     @classmethod
     def single(
-        cls, position: tuple[float, float] | FloatArray, velocity: tuple[float, float] | FloatArray,
+        cls,
+        position: tuple[float, float] | FloatArray,
+        velocity: tuple[float, float] | FloatArray,
         radius: float,
     ) -> ExternalAgents:
         """One external agent in one (unbatched) world."""

@@ -1,0 +1,1 @@
+"""Built-in scenario files (TOML), listed by ``crowdpilot scenarios``."""

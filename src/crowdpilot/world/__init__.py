@@ -14,6 +14,18 @@ from crowdpilot.world.scenario import (
 )
 
 __all__ = [
-    "Circle", "Grid", "GroupSpec", "Map", "Polygon", "Rect", "Region", "RobotSpec", "Scenario",
-    "ScenarioError", "Shape", "builtin_scenarios", "load_scenario", "parse_scenario",
+    "Circle",
+    "Grid",
+    "GroupSpec",
+    "Map",
+    "Polygon",
+    "Rect",
+    "Region",
+    "RobotSpec",
+    "Scenario",
+    "ScenarioError",
+    "Shape",
+    "builtin_scenarios",
+    "load_scenario",
+    "parse_scenario",
 ]

@@ -42,7 +42,9 @@ class Rect:
     def __post_init__(self) -> None:
         """Reject empty or inverted rectangles."""
         if not (self.hi[0] > self.lo[0] and self.hi[1] > self.lo[1]):
-            raise ValueError(f"rectangle needs max > min on both axes, got min={self.lo} max={self.hi}")
+            raise ValueError(
+                f"rectangle needs max > min on both axes, got min={self.lo} max={self.hi}"
+            )
 
     def signed_distance(self, points: FloatArray) -> FloatArray:
         """Signed distance to the rectangle boundary, metres."""
@@ -121,4 +123,9 @@ class Polygon:
     def bounding_box(self) -> tuple[float, float, float, float]:
         """``(xmin, ymin, xmax, ymax)`` in metres."""
         v = np.asarray(self.vertices)
-        return (float(v[:, 0].min()), float(v[:, 1].min()), float(v[:, 0].max()), float(v[:, 1].max()))
+        return (
+            float(v[:, 0].min()),
+            float(v[:, 1].min()),
+            float(v[:, 0].max()),
+            float(v[:, 1].max()),
+        )

@@ -51,7 +51,7 @@ class Grid:
         return np.stack([gx, gy], axis=-1)
 
     def cell_of(self, points: FloatArray) -> NDArray[np.int64]:
-        """Integer cell ``(iy, ix)`` containing each point, shape ``(..., 2)``, clipped to the grid."""
+        """Cell ``(iy, ix)`` containing each point, shape ``(..., 2)``, clipped to the grid."""
         p = np.asarray(points, dtype=np.float64)
         ny, nx = self.shape
         ix = np.clip(np.floor((p[..., 0] - self.origin[0]) / self.cell_size), 0, nx - 1)
@@ -67,7 +67,7 @@ class Map:
         width: Extent along x, metres.
         height: Extent along y, metres.
         origin: ``(xmin, ymin)`` of the lower-left corner, metres.
-        obstacles: Static shapes (:class:`~crowdpilot.world.geometry.Rect`, ``Circle``, ``Polygon``).
+        obstacles: Static shapes (``Rect``, ``Circle``, ``Polygon`` of :mod:`.geometry`).
 
     >>> from crowdpilot.world.geometry import Rect
     >>> m = Map(width=4.0, height=2.0, obstacles=(Rect((1.0, 0.0), (2.0, 1.0)),))
@@ -162,8 +162,9 @@ class Map:
                 if not np.any(bad):
                     break
                 q = p[bad]
-                gx = self.obstacle_distance(q + [eps, 0.0]) - self.obstacle_distance(q - [eps, 0.0])
-                gy = self.obstacle_distance(q + [0.0, eps]) - self.obstacle_distance(q - [0.0, eps])
+                ex, ey = np.array([eps, 0.0]), np.array([0.0, eps])
+                gx = self.obstacle_distance(q + ex) - self.obstacle_distance(q - ex)
+                gy = self.obstacle_distance(q + ey) - self.obstacle_distance(q - ey)
                 g = np.stack([gx, gy], axis=-1)
                 norm = np.linalg.norm(g, axis=-1, keepdims=True)
                 g = np.where(norm > 1e-12, g / np.maximum(norm, 1e-12), [1.0, 0.0])

@@ -73,8 +73,10 @@ class Region:
         """True where points (shape ``(..., 2)``) lie inside the region (boundary included)."""
         p = np.asarray(points)
         return np.asarray(
-            (p[..., 0] >= self.lo[0]) & (p[..., 0] <= self.hi[0])
-            & (p[..., 1] >= self.lo[1]) & (p[..., 1] <= self.hi[1])
+            (p[..., 0] >= self.lo[0])
+            & (p[..., 0] <= self.hi[0])
+            & (p[..., 1] >= self.lo[1])
+            & (p[..., 1] <= self.hi[1])
         )
 
     def sample(self, rng: np.random.Generator, shape: tuple[int, ...]) -> FloatArray:
@@ -197,7 +199,9 @@ class _Parser:
     def fail(self, field: str, problem: str) -> ScenarioError:
         return ScenarioError(f"{self.source}: {field}: {problem}")
 
-    def keys(self, table: Any, field: str, required: set[str], optional: set[str]) -> dict[str, Any]:
+    def keys(
+        self, table: Any, field: str, required: set[str], optional: set[str]
+    ) -> dict[str, Any]:
         if not isinstance(table, dict):
             raise self.fail(field, f"must be a table, got {type(table).__name__}")
         unknown = sorted(set(table) - required - optional)
@@ -209,7 +213,9 @@ class _Parser:
             raise self.fail(field, f"missing required key(s) {', '.join(missing)}")
         return table
 
-    def number(self, value: Any, field: str, *, positive: bool = False, nonneg: bool = False) -> float:
+    def number(
+        self, value: Any, field: str, *, positive: bool = False, nonneg: bool = False
+    ) -> float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise self.fail(field, f"must be a number, got {value!r}")
         x = float(value)
@@ -239,8 +245,12 @@ class _Parser:
         return (lo, hi)
 
     def scenario(self, data: dict[str, Any]) -> Scenario:
-        self.keys(data, "scenario", {"name", "map", "groups"},
-                  {"description", "time_step", "obstacles", "robot"})
+        self.keys(
+            data,
+            "scenario",
+            {"name", "map", "groups"},
+            {"description", "time_step", "obstacles", "robot"},
+        )
         name = data["name"]
         if not isinstance(name, str) or not name:
             raise self.fail("name", "must be a non-empty string")
@@ -266,8 +276,15 @@ class _Parser:
         if dup:
             raise self.fail("groups", f"duplicate group name(s) {', '.join(dup)}")
         robot = self.robot(data["robot"], world) if "robot" in data else None
-        return Scenario(name=name, map=world, groups=groups, robot=robot, description=desc,
-                        time_step=dt, source=self.source)
+        return Scenario(
+            name=name,
+            map=world,
+            groups=groups,
+            robot=robot,
+            description=desc,
+            time_step=dt,
+            source=self.source,
+        )
 
     def obstacle(self, o: Any, field: str) -> Shape:
         if not isinstance(o, dict) or "type" not in o:
@@ -276,17 +293,23 @@ class _Parser:
         try:
             if kind == "rect":
                 self.keys(o, field, {"type", "min", "max"}, set())
-                return Rect(self.point(o["min"], f"{field}.min"), self.point(o["max"], f"{field}.max"))
+                return Rect(
+                    self.point(o["min"], f"{field}.min"), self.point(o["max"], f"{field}.max")
+                )
             if kind == "circle":
                 self.keys(o, field, {"type", "center", "radius"}, set())
-                return Circle(self.point(o["center"], f"{field}.center"),
-                              self.number(o["radius"], f"{field}.radius", positive=True))
+                return Circle(
+                    self.point(o["center"], f"{field}.center"),
+                    self.number(o["radius"], f"{field}.radius", positive=True),
+                )
             if kind == "polygon":
                 self.keys(o, field, {"type", "points"}, set())
                 pts = o["points"]
                 if not isinstance(pts, list) or len(pts) < 3:
                     raise self.fail(f"{field}.points", "must list at least 3 points [x, y]")
-                return Polygon(tuple(self.point(p, f"{field}.points[{j}]") for j, p in enumerate(pts)))
+                return Polygon(
+                    tuple(self.point(p, f"{field}.points[{j}]") for j, p in enumerate(pts))
+                )
         except ValueError as exc:
             if isinstance(exc, ScenarioError):
                 raise
@@ -297,11 +320,15 @@ class _Parser:
         r = self.keys(value, field, {"min", "max"}, set())
         lo, hi = self.point(r["min"], f"{field}.min"), self.point(r["max"], f"{field}.max")
         if not (hi[0] > lo[0] and hi[1] > lo[1]):
-            raise self.fail(field, f"needs max > min on both axes, got min={list(lo)} max={list(hi)}")
+            raise self.fail(
+                field, f"needs max > min on both axes, got min={list(lo)} max={list(hi)}"
+            )
         x0, y0, x1, y1 = world.bounds
         if lo[0] < x0 or lo[1] < y0 or hi[0] > x1 or hi[1] > y1:
-            raise self.fail(field, f"region {list(lo)}-{list(hi)} lies outside the map "
-                                   f"[{x0}, {x1}] x [{y0}, {y1}]")
+            raise self.fail(
+                field,
+                f"region {list(lo)}-{list(hi)} lies outside the map [{x0}, {x1}] x [{y0}, {y1}]",
+            )
         region = Region(lo, hi)
         xs = np.linspace(lo[0], hi[0], 9)
         ys = np.linspace(lo[1], hi[1], 9)
@@ -311,8 +338,12 @@ class _Parser:
         return region
 
     def group(self, g: Any, field: str, world: Map) -> GroupSpec:
-        self.keys(g, field, {"name", "spawn", "goal", "count", "speed"},
-                  {"inflow", "max_agents", "radius"})
+        self.keys(
+            g,
+            field,
+            {"name", "spawn", "goal", "count", "speed"},
+            {"inflow", "max_agents", "radius"},
+        )
         name = g["name"]
         if not isinstance(name, str) or not name:
             raise self.fail(f"{field}.name", "must be a non-empty string")
@@ -335,7 +366,12 @@ class _Parser:
         if spawn == goal:
             raise self.fail(f"{field}.goal", "is the same region as spawn")
         return GroupSpec(
-            name=name, spawn=spawn, goal=goal, count=count, inflow=inflow, max_agents=max_agents,
+            name=name,
+            spawn=spawn,
+            goal=goal,
+            count=count,
+            inflow=inflow,
+            max_agents=max_agents,
             speed=self.range(g["speed"], f"{field}.speed"),
             radius=self.range(g.get("radius", 0.25), f"{field}.radius"),
         )
@@ -349,7 +385,9 @@ class _Parser:
             if world.boundary_distance(np.asarray(p)) < radius:
                 raise self.fail(f"robot.{key}", f"{list(p)} is outside the map (radius {radius} m)")
             if world.obstacle_distance(np.asarray(p)) < radius:
-                raise self.fail(f"robot.{key}", f"{list(p)} is inside an obstacle (radius {radius} m)")
+                raise self.fail(
+                    f"robot.{key}", f"{list(p)} is inside an obstacle (radius {radius} m)"
+                )
         if math.dist(start, goal) < 1e-9:
             raise self.fail("robot.goal", f"equals robot.start {list(start)}")
         return RobotSpec(start=start, goal=goal, radius=radius)

@@ -1,0 +1,139 @@
+"""The ``crowdpilot`` command line: one program, sub-commands.
+
+* ``crowdpilot scenarios`` lists the built-in scenarios.
+* ``crowdpilot simulate SCENARIO --model continuum|gremlins|social-force --steps N --seed S
+  --out DIR`` runs a crowd and writes ``trajectories.npz`` (see :mod:`crowdpilot.trajectories`),
+  ``simulation.gif`` and ``summary.json`` (keys in :mod:`crowdpilot.simulation`) into ``DIR``.
+
+Invalid input ends with ``crowdpilot: error: ...`` on stderr and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from crowdpilot import __version__
+
+
+class CliError(Exception):
+    """A user-facing error: printed without a traceback."""
+
+
+def write_json_atomic(path: Path, data: Any) -> None:
+    """Write ``data`` as indented JSON to ``path`` via a temp file and rename."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            json.dump(data, f, indent=2, sort_keys=False)
+            f.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _cmd_scenarios(args: argparse.Namespace) -> int:
+    from crowdpilot.world.scenario import builtin_scenarios
+
+    items = builtin_scenarios()
+    if args.json:
+        print(json.dumps(items, indent=2))
+    else:
+        width = max(len(k) for k in items)
+        for name, desc in items.items():
+            print(f"{name:<{width}}  {desc}")
+    return 0
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from crowdpilot.crowd.registry import make_model
+    from crowdpilot.render import render_gif
+    from crowdpilot.simulation import run_simulation
+    from crowdpilot.trajectories import save_trajectories
+    from crowdpilot.world.scenario import load_scenario
+
+    scenario = load_scenario(args.scenario)
+    model = make_model(args.model)
+    if args.steps < 1:
+        raise CliError(f"--steps must be >= 1, got {args.steps}")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    result = run_simulation(
+        scenario, model, steps=args.steps, seed=args.seed, dt=args.dt, progress=not args.quiet
+    )
+    save_trajectories(result.trajectories, out / "trajectories.npz")
+    files = ["trajectories.npz", "summary.json"]
+    if not args.no_gif:
+        render_gif(
+            result.trajectories,
+            scenario,
+            out / "simulation.gif",
+            max_frames=args.max_frames,
+            density=args.density,
+        )
+        files.append("simulation.gif")
+    summary = {**result.summary, "files": files}
+    write_json_atomic(out / "summary.json", summary)
+    if not args.quiet:
+        print(json.dumps(summary, indent=2))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of the ``crowdpilot`` program."""
+    from crowdpilot.crowd.registry import MODEL_NAMES
+
+    parser = argparse.ArgumentParser(prog="crowdpilot", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"crowdpilot {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("scenarios", help="list the built-in scenarios")
+    p.add_argument("--json", action="store_true", help="print a JSON object name -> description")
+    p.set_defaults(func=_cmd_scenarios)
+
+    p = sub.add_parser(
+        "simulate", help="run a crowd simulation and write trajectories, GIF, summary"
+    )
+    p.add_argument("scenario", help="built-in scenario name or path to a scenario .toml file")
+    p.add_argument("--model", choices=MODEL_NAMES, default="continuum", help="crowd model")
+    p.add_argument("--steps", type=int, default=300, help="number of steps (default 300)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument(
+        "--dt",
+        type=float,
+        default=None,
+        help="time step in seconds (default: the scenario's time_step)",
+    )
+    p.add_argument("--out", required=True, help="output directory (created if missing)")
+    p.add_argument("--no-gif", action="store_true", help="skip the animation")
+    p.add_argument("--density", action="store_true", help="shade crowd density in the GIF")
+    p.add_argument("--max-frames", type=int, default=150, help="frames in the GIF (default 150)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar, no summary on stdout")
+    p.set_defaults(func=_cmd_simulate)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``crowdpilot`` console script; returns the exit status."""
+    from crowdpilot.trajectories import TrajectoryFileError
+    from crowdpilot.world.scenario import ScenarioError
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        code: int = args.func(args)
+    except (CliError, ScenarioError, TrajectoryFileError, ValueError) as exc:
+        print(f"crowdpilot: error: {exc}", file=sys.stderr)
+        return 2
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

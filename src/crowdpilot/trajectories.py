@@ -1,0 +1,189 @@
+"""Columnar trajectory files (``.npz``): one row per active agent per recorded frame.
+
+Format (schema version 1), every array of length ``R`` (rows) unless noted:
+
+==============  =======  =====  ===============================================
+key             dtype    unit   meaning
+==============  =======  =====  ===============================================
+frame           int64    -      step index (0 = initial state)
+t               float64  s      simulated time of the frame
+agent_id        int64    -      unique id of the agent within the run
+group           int64    -      group index (see ``group_names``)
+x, y            float64  m      position in the world frame
+vx, vy          float64  m/s    velocity over the step that ended at the frame
+radius          float64  m      body radius
+group_names     str      -      (G,) group names of the scenario
+meta            str      -      () JSON: schema_version, scenario, model, seed, dt
+==============  =======  =====  ===============================================
+
+Rows are sorted by ``frame`` then slot. :func:`load_trajectories` validates all of it and
+raises :class:`TrajectoryFileError` naming the file and the problem.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from crowdpilot.crowd.state import CrowdState
+
+SCHEMA_VERSION = 1
+_COLUMNS: dict[str, type] = {
+    "frame": np.int64,
+    "t": np.float64,
+    "agent_id": np.int64,
+    "group": np.int64,
+    "x": np.float64,
+    "y": np.float64,
+    "vx": np.float64,
+    "vy": np.float64,
+    "radius": np.float64,
+}
+
+
+class TrajectoryFileError(ValueError):
+    """A trajectory file is missing, corrupt, or of an unknown schema."""
+
+
+@dataclass
+class Trajectories:
+    """Recorded agent trajectories in columnar form (see the module docstring).
+
+    Attributes:
+        columns: Column name -> array of shape ``(R,)``.
+        group_names: Group names, index = ``group`` value.
+        meta: Run metadata (``scenario``, ``model``, ``seed``, ``dt``, ...).
+    """
+
+    columns: dict[str, NDArray[Any]]
+    group_names: list[str]
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        """Number of rows."""
+        return int(self.columns["frame"].shape[0])
+
+    @property
+    def num_frames(self) -> int:
+        """Number of recorded frames (max frame index + 1)."""
+        return int(self.columns["frame"].max()) + 1 if len(self) else 0
+
+    def agent_ids(self) -> NDArray[np.int64]:
+        """Sorted unique agent ids."""
+        return np.unique(self.columns["agent_id"])
+
+    def path(self, agent_id: int) -> NDArray[np.float64]:
+        """Positions of one agent over time, shape ``(T_i, 2)``, metres."""
+        rows = self.columns["agent_id"] == agent_id
+        return np.stack([self.columns["x"][rows], self.columns["y"][rows]], axis=-1)
+
+    def frame(self, index: int) -> dict[str, NDArray[Any]]:
+        """Every column restricted to one frame."""
+        rows = self.columns["frame"] == index
+        return {k: v[rows] for k, v in self.columns.items()}
+
+
+class TrajectoryRecorder:
+    """Accumulates frames of an unbatched :class:`CrowdState` into :class:`Trajectories`."""
+
+    def __init__(self, group_names: list[str], meta: dict[str, Any]) -> None:
+        self._chunks: list[dict[str, NDArray[Any]]] = []
+        self.group_names = list(group_names)
+        self.meta = dict(meta)
+
+    def record(self, frame: int, state: CrowdState) -> None:
+        """Append the active agents of ``state`` (no batch axis) as frame ``frame``."""
+        if state.batch_shape:
+            raise ValueError("TrajectoryRecorder records one world; got a batched state")
+        a = state.active
+        n = int(a.sum())
+        self._chunks.append(
+            {
+                "frame": np.full(n, frame, np.int64),
+                "t": np.full(n, float(state.time)),
+                "agent_id": state.ids[a].astype(np.int64),
+                "group": state.groups[a].astype(np.int64),
+                "x": state.positions[a, 0].copy(),
+                "y": state.positions[a, 1].copy(),
+                "vx": state.velocities[a, 0].copy(),
+                "vy": state.velocities[a, 1].copy(),
+                "radius": state.radii[a].copy(),
+            }
+        )
+
+    def result(self) -> Trajectories:
+        """All recorded frames as one :class:`Trajectories`."""
+        cols = {
+            k: (
+                np.concatenate([c[k] for c in self._chunks]) if self._chunks else np.zeros(0, dtype)
+            )
+            for k, dtype in _COLUMNS.items()
+        }
+        return Trajectories(cols, self.group_names, {**self.meta, "schema_version": SCHEMA_VERSION})
+
+
+def save_trajectories(traj: Trajectories, path: str | Path) -> Path:
+    """Write ``traj`` to ``path`` (``.npz``) atomically (temp file + rename)."""
+    path = Path(path)
+    meta = json.dumps({**traj.meta, "schema_version": SCHEMA_VERSION})
+    arrays: dict[str, Any] = {k: np.asarray(v, _COLUMNS[k]) for k, v in traj.columns.items()}
+    arrays["group_names"] = np.asarray(traj.group_names, dtype=str)
+    arrays["meta"] = np.asarray(meta)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez_compressed(f, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def load_trajectories(path: str | Path) -> Trajectories:
+    """Read and validate a trajectory file written by :func:`save_trajectories`.
+
+    Raises:
+        TrajectoryFileError: the file is missing, not an npz archive, lacks a column, has
+            columns of different lengths or wrong dtypes, or a different schema version.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise TrajectoryFileError(f"{path}: trajectory file not found")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+        raise TrajectoryFileError(f"{path}: not a readable .npz trajectory file ({exc})") from exc
+    try:
+        meta = json.loads(str(data["meta"]))
+    except (KeyError, json.JSONDecodeError) as exc:
+        raise TrajectoryFileError(f"{path}: missing or corrupt 'meta' entry") from exc
+    if meta.get("schema_version") != SCHEMA_VERSION:
+        raise TrajectoryFileError(
+            f"{path}: schema_version {meta.get('schema_version')!r}, expected {SCHEMA_VERSION}"
+        )
+    missing = [k for k in (*_COLUMNS, "group_names") if k not in data]
+    if missing:
+        raise TrajectoryFileError(f"{path}: missing column(s) {', '.join(missing)}")
+    lengths = {k: data[k].shape for k in _COLUMNS}
+    if len(set(lengths.values())) != 1 or data["frame"].ndim != 1:
+        raise TrajectoryFileError(f"{path}: columns must be 1-D of equal length, got {lengths}")
+    for k, dtype in _COLUMNS.items():
+        if data[k].dtype != dtype:
+            raise TrajectoryFileError(
+                f"{path}: column {k} has dtype {data[k].dtype}, expected {np.dtype(dtype)}"
+            )
+    cols = {k: data[k] for k in _COLUMNS}
+    for k in ("t", "x", "y", "vx", "vy", "radius"):
+        if not np.all(np.isfinite(cols[k])):
+            raise TrajectoryFileError(f"{path}: column {k} contains NaN or inf")
+    return Trajectories(cols, [str(g) for g in data["group_names"]], meta)
