@@ -1,0 +1,82 @@
+"""Crowd-model speed: steps/s per model at 20, 80 and 500 agents (prints a JSON list).
+
+Each record: {"model", "agents", "batch", "steps_per_s", "agent_steps_per_s", "mean_active",
+"scenario", "groups", "steps", "cell_size"}. The scenario is the built-in `mall` (40 x 30 m,
+4 groups) with every group's count and capacity set to agents / 4 and an inflow that refills it,
+so the crowd stays near the requested size. Continuum Crowds runs on its default 0.5 m grid.
+The first steps (numba compilation, warm-up) are excluded from timing.
+
+Usage: python benchmarks/bench_crowd.py [--steps 200] [--agents 20 80 500] [--batch 1024]
+Targets (2-core machine): continuum 500 agents >= 50 steps/s; social force 500 >= 500 steps/s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+
+import numpy as np
+
+from crowdpilot.crowd.registry import MODEL_NAMES, make_model
+from crowdpilot.world import Scenario, load_scenario
+
+
+def scaled_mall(agents: int) -> Scenario:
+    base = load_scenario("mall")
+    per = max(1, agents // len(base.groups))
+    groups = tuple(
+        dataclasses.replace(g, count=per, max_agents=per, inflow=max(1.0, per / 20.0))
+        for g in base.groups
+    )
+    return dataclasses.replace(base, groups=groups)
+
+
+def bench(model_name: str, agents: int, steps: int, batch: int | None, warmup: int = 10) -> dict:
+    sc = scaled_mall(agents)
+    model = make_model(model_name)
+    state = model.reset(sc, np.random.default_rng(0), batch_size=batch)
+    dt = sc.time_step
+    for _ in range(warmup):
+        state = model.step(state, dt)
+    active = []
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        state = model.step(state, dt)
+        active.append(float(np.mean(state.num_active)))
+    wall = time.perf_counter() - t0
+    mean_active = float(np.mean(active))
+    worlds = batch or 1
+    return {
+        "model": model_name.replace("-", "_"),
+        "agents": agents,
+        "batch": worlds,
+        "steps_per_s": steps / wall,
+        "agent_steps_per_s": steps * mean_active * worlds / wall,
+        "mean_active": mean_active,
+        "scenario": "mall",
+        "groups": len(sc.groups),
+        "steps": steps,
+        "cell_size": getattr(getattr(model, "config", None), "cell_size", None),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--agents", type=int, nargs="+", default=[20, 80, 500])
+    ap.add_argument("--batch", type=int, default=1024, help="batch size for batched models")
+    ap.add_argument("--models", nargs="+", default=list(MODEL_NAMES))
+    args = ap.parse_args()
+    records = []
+    for name in args.models:
+        for n in args.agents:
+            records.append(bench(name, n, args.steps, None))
+        if make_model(name).supports_batch and args.batch > 1:
+            records.append(bench(name, 20, max(20, args.steps // 10), args.batch, warmup=3))
+    print(json.dumps(records, indent=2))
+
+
+if __name__ == "__main__":
+    main()

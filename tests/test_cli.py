@@ -1,0 +1,107 @@
+"""End-to-end: run the CLI as a user would (a subprocess of the installed console entry)."""
+
+import json
+import subprocess
+import sys
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+
+from crowdpilot.trajectories import TrajectoryFileError, load_trajectories
+
+
+def cli(*args, check=True):
+    proc = subprocess.run(
+        [sys.executable, "-m", "crowdpilot.cli", *args], capture_output=True, text=True, timeout=600
+    )
+    if check and proc.returncode != 0:
+        raise AssertionError(f"exit {proc.returncode}\nstdout:{proc.stdout}\nstderr:{proc.stderr}")
+    return proc
+
+
+def test_scenarios_lists_builtins():
+    out = cli("scenarios", "--json").stdout
+    names = json.loads(out)
+    assert {"open", "lanes", "crossing", "intersection", "mall"} <= set(names)
+
+
+@pytest.mark.parametrize("model", ["continuum", "gremlins", "social-force"])
+def test_simulate_writes_trajectories_gif_summary(tmp_path, model):
+    out = tmp_path / "run"
+    cli(
+        "simulate",
+        "open",
+        "--model",
+        model,
+        "--steps",
+        "30",
+        "--seed",
+        "4",
+        "--out",
+        str(out),
+        "--quiet",
+        "--max-frames",
+        "10",
+        "--density",
+    )
+    summary = json.loads((out / "summary.json").read_text())
+    for key in ("agents", "mean_speed", "throughput", "wall_time", "steps_per_s", "exited"):
+        assert key in summary
+    assert summary["steps"] == 30
+    assert summary["agents"] >= 12
+    traj = load_trajectories(out / "trajectories.npz")
+    assert traj.num_frames == 31
+    assert traj.meta["model"] == model and traj.meta["seed"] == 4
+    assert len(traj.agent_ids()) == summary["agents"]
+    frames = iio.imread(out / "simulation.gif")
+    assert frames.ndim == 4 and frames.shape[0] == 10
+    assert frames.std() > 1.0
+
+
+def test_same_seed_same_file_content(tmp_path):
+    for d in ("a", "b"):
+        cli(
+            "simulate",
+            "lanes",
+            "--model",
+            "social-force",
+            "--steps",
+            "20",
+            "--seed",
+            "9",
+            "--out",
+            str(tmp_path / d),
+            "--quiet",
+            "--no-gif",
+        )
+    a = load_trajectories(tmp_path / "a" / "trajectories.npz")
+    b = load_trajectories(tmp_path / "b" / "trajectories.npz")
+    for k in a.columns:
+        np.testing.assert_array_equal(a.columns[k], b.columns[k])
+
+
+def test_bad_inputs_give_clear_errors(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(
+        'name = "x"\n[map]\nwidth = 5\nheight = 5\n[[groups]]\nname = "g"\n'
+        "spawn = { min = [0, 0], max = [1, 1] }\ngoal = { min = [3, 3], max = [9, 4] }\n"
+        "count = 2\nspeed = 1.0\n"
+    )
+    proc = cli("simulate", str(bad), "--out", str(tmp_path / "o"), check=False)
+    assert proc.returncode == 2
+    assert "bad.toml: groups[0].goal: region" in proc.stderr and "outside the map" in proc.stderr
+    proc = cli("simulate", "atlantis", "--out", str(tmp_path / "o"), check=False)
+    assert proc.returncode == 2 and "unknown scenario 'atlantis'" in proc.stderr
+    proc = cli("simulate", "open", "--steps", "0", "--out", str(tmp_path / "o"), check=False)
+    assert proc.returncode == 2 and "--steps" in proc.stderr
+
+
+def test_corrupt_trajectory_file_is_named(tmp_path):
+    p = tmp_path / "t.npz"
+    p.write_bytes(b"not a zip file")
+    with pytest.raises(TrajectoryFileError, match=r"t\.npz: not a readable"):
+        load_trajectories(p)
+    np.savez(p, frame=np.zeros(3, np.int64))
+    with pytest.raises(TrajectoryFileError, match="meta"):
+        load_trajectories(p)
