@@ -2,8 +2,9 @@
 
 Each record: {"model", "agents", "batch", "steps_per_s", "agent_steps_per_s", "mean_active",
 "scenario", "groups", "steps", "cell_size"}. The scenario is the built-in `mall` (40 x 30 m,
-4 groups) with every group's count and capacity set to agents / 4 and an inflow that refills it,
-so the crowd stays near the requested size. Continuum Crowds runs on its default 0.5 m grid.
+4 groups) with every group's count and capacity set to agents / 4, an inflow that refills it,
+and spawn regions widened to the group's half of the hall so that 500 people fit at t = 0
+(the built-in entrance strips hold about 350). Continuum Crowds runs on its default 0.5 m grid.
 The first steps (numba compilation, warm-up) are excluded from timing.
 
 Usage: python benchmarks/bench_crowd.py [--steps 200] [--agents 20 80 500] [--batch 1024]
@@ -20,14 +21,24 @@ import time
 import numpy as np
 
 from crowdpilot.crowd.registry import MODEL_NAMES, make_model
-from crowdpilot.world import Scenario, load_scenario
+from crowdpilot.world import Region, Scenario, load_scenario
+
+#: Widened spawn regions per mall group (west half, east half, south and north halls), metres.
+_SPAWNS = {
+    "west_to_east": Region((0.3, 4.3), (17.0, 25.7)),
+    "east_to_west": Region((23.0, 4.3), (39.7, 25.7)),
+    "south_shops_to_north_shops": Region((12.2, 0.3), (28.0, 12.0)),
+    "north_shops_to_south_shops": Region((12.0, 18.0), (28.0, 29.7)),
+}
 
 
 def scaled_mall(agents: int) -> Scenario:
     base = load_scenario("mall")
     per = max(1, agents // len(base.groups))
     groups = tuple(
-        dataclasses.replace(g, count=per, max_agents=per, inflow=max(1.0, per / 20.0))
+        dataclasses.replace(
+            g, count=per, max_agents=per, inflow=max(1.0, per / 20.0), spawn=_SPAWNS[g.name]
+        )
         for g in base.groups
     )
     return dataclasses.replace(base, groups=groups)

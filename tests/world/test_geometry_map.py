@@ -90,3 +90,15 @@ def test_resolve_puts_discs_in_free_space(pts, r):
     )
     p = m.resolve(np.array(pts, dtype=float), np.full(len(pts), r))
     assert np.all(m.clearance(p) >= r - 1e-6)
+
+
+def test_resolve_escapes_the_seam_of_two_touching_obstacles():
+    # A disc wedged where two rectangles meet: pushing out of one pushes into the other.
+    m = Map(
+        width=8.0,
+        height=4.0,
+        obstacles=(Rect((1.5, 0.5), (3.5, 2.0)), Rect((2.0, 2.0), (4.0, 3.5))),
+    )
+    p = m.resolve(np.array([[2.31, 1.76], [3.9, 2.1]]), np.array([0.25, 0.25]))
+    assert np.all(m.clearance(p) >= 0.25 - 1e-6)
+    assert np.linalg.norm(p[0] - [2.31, 1.76]) < 1.5

@@ -45,8 +45,7 @@ DIRECTION_OFFSETS: tuple[tuple[int, int], ...] = ((0, 1), (1, 0), (0, -1), (-1, 
 
 
 @njit(cache=True)
-def _heap_push(keys: FloatArray, items: NDArray[np.int64], size: int, key: float,
-               item: int) -> int:
+def _heap_push(keys: FloatArray, items: NDArray[np.int64], size: int, key: float, item: int) -> int:
     """Insert ``(key, item)`` into the min-heap of ``size`` entries; returns the new size."""
     i = size
     keys[i] = key
@@ -86,8 +85,16 @@ def _heap_pop(keys: FloatArray, items: NDArray[np.int64], size: int) -> tuple[fl
 
 
 @njit(cache=True)
-def _axis_candidate(phi: FloatArray, known: BoolArray, cost: FloatArray, iy: int, ix: int,
-                    d0: int, d1: int, h: float) -> tuple[float, float, float]:
+def _axis_candidate(
+    phi: FloatArray,
+    known: BoolArray,
+    cost: FloatArray,
+    iy: int,
+    ix: int,
+    d0: int,
+    d1: int,
+    h: float,
+) -> tuple[float, float, float]:
     """Best known neighbour along one axis (directions ``d0``, ``d1``).
 
     Returns ``(phi_m, h * C_{M->m}, phi_m + h * C_{M->m})``; all ``inf`` if none is usable.
@@ -117,8 +124,9 @@ def _axis_candidate(phi: FloatArray, known: BoolArray, cost: FloatArray, iy: int
 
 
 @njit(cache=True)
-def _upwind_update(phi: FloatArray, known: BoolArray, cost: FloatArray, iy: int, ix: int,
-                   h: float) -> float:
+def _upwind_update(
+    phi: FloatArray, known: BoolArray, cost: FloatArray, iy: int, ix: int, h: float
+) -> float:
     """Tentative ``phi`` at ``[iy, ix]`` from its known neighbours (paper's quadratic)."""
     px, cx, bx = _axis_candidate(phi, known, cost, iy, ix, 0, 2, h)
     py, cy, by = _axis_candidate(phi, known, cost, iy, ix, 1, 3, h)
@@ -186,8 +194,9 @@ def _fast_march(cost: FloatArray, goal: BoolArray, blocked: BoolArray, h: float)
     return phi
 
 
-def solve_eikonal(cost: FloatArray, goal_mask: BoolArray, blocked: BoolArray,
-                  cell_size: float) -> FloatArray:
+def solve_eikonal(
+    cost: FloatArray, goal_mask: BoolArray, blocked: BoolArray, cell_size: float
+) -> FloatArray:
     """Potential ``phi`` with ``||grad phi|| = C`` (anisotropic), 0 on the goal cells.
 
     Args:

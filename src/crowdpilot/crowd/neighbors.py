@@ -67,8 +67,16 @@ def cell_index(x: float, y: float, x0: float, y0: float, h: float, nx: int, ny: 
 
 @njit(cache=True)
 def build_world_cells(
-    pos: FloatArray, active: BoolArray, x0: float, y0: float, h: float, nx: int, ny: int,
-    cell_start: IntArray, items: IntArray, cell_id: IntArray,
+    pos: FloatArray,
+    active: BoolArray,
+    x0: float,
+    y0: float,
+    h: float,
+    nx: int,
+    ny: int,
+    cell_start: IntArray,
+    items: IntArray,
+    cell_id: IntArray,
 ) -> int:
     """Fill the cell list of one world in place (counting sort); returns the active count.
 
@@ -114,12 +122,19 @@ def build_world_cells(
 
 @njit(cache=True)
 def _build_batch(
-    pos: FloatArray, active: BoolArray, x0: float, y0: float, h: float, nx: int, ny: int,
-    cell_start: IntArray, items: IntArray, cell_id: IntArray,
+    pos: FloatArray,
+    active: BoolArray,
+    x0: float,
+    y0: float,
+    h: float,
+    nx: int,
+    ny: int,
+    cell_start: IntArray,
+    items: IntArray,
+    cell_id: IntArray,
 ) -> None:
     for b in range(pos.shape[0]):
-        build_world_cells(pos[b], active[b], x0, y0, h, nx, ny, cell_start[b], items[b],
-                          cell_id[b])
+        build_world_cells(pos[b], active[b], x0, y0, h, nx, ny, cell_start[b], items[b], cell_id[b])
 
 
 def grid_shape(width: float, height: float, cutoff: float) -> tuple[float, int, int]:
@@ -137,8 +152,12 @@ def grid_shape(width: float, height: float, cutoff: float) -> tuple[float, int, 
 
 
 def build_cell_lists(
-    positions: FloatArray, active: BoolArray, origin: tuple[float, float], cell_size: float,
-    nx: int, ny: int,
+    positions: FloatArray,
+    active: BoolArray,
+    origin: tuple[float, float],
+    cell_size: float,
+    nx: int,
+    ny: int,
 ) -> tuple[IntArray, IntArray, IntArray]:
     """Per-world cell lists for a batch of worlds.
 
@@ -168,15 +187,34 @@ def build_cell_lists(
     cell_start = np.zeros((b, nx * ny + 1), dtype=np.int64)
     items = np.full((b, n), -1, dtype=np.int64)
     cell_id = np.full((b, n), -1, dtype=np.int64)
-    _build_batch(pos, act, float(origin[0]), float(origin[1]), float(cell_size), int(nx),
-                 int(ny), cell_start, items, cell_id)
+    _build_batch(
+        pos,
+        act,
+        float(origin[0]),
+        float(origin[1]),
+        float(cell_size),
+        int(nx),
+        int(ny),
+        cell_start,
+        items,
+        cell_id,
+    )
     return cell_start, items, cell_id
 
 
 @njit(cache=True)
 def _pairs_world(
-    pos: FloatArray, x0: float, y0: float, h: float, nx: int, ny: int, cutoff: float,
-    cell_start: IntArray, items: IntArray, cell_id: IntArray, out: IntArray,
+    pos: FloatArray,
+    x0: float,
+    y0: float,
+    h: float,
+    nx: int,
+    ny: int,
+    cutoff: float,
+    cell_start: IntArray,
+    items: IntArray,
+    cell_id: IntArray,
+    out: IntArray,
 ) -> int:
     """Write pairs ``i < j`` closer than ``cutoff`` into ``out`` (or count them if too small)."""
     c2 = cutoff * cutoff
@@ -246,9 +284,20 @@ def neighbor_pairs(positions: FloatArray, active: BoolArray, cutoff: float) -> I
         nx = max(1, math.ceil(width / h))
         ny = max(1, math.ceil(height / h))
     cell_start, items, cell_id = build_cell_lists(
-        pos[None], act[None], (float(lo[0]), float(lo[1])), h, nx, ny)
-    args = (pos, float(lo[0]), float(lo[1]), h, nx, ny, float(cutoff), cell_start[0],
-            items[0], cell_id[0])
+        pos[None], act[None], (float(lo[0]), float(lo[1])), h, nx, ny
+    )
+    args = (
+        pos,
+        float(lo[0]),
+        float(lo[1]),
+        h,
+        nx,
+        ny,
+        float(cutoff),
+        cell_start[0],
+        items[0],
+        cell_id[0],
+    )
     out = np.empty((8 * n_active, 2), dtype=np.int64)
     m = _pairs_world(*args, out)
     if m > out.shape[0]:

@@ -28,6 +28,7 @@ therefore samples at a non-integer ``frequency`` and a random sub-lattice offset
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -137,6 +138,8 @@ def noise_image(
     ``[0, 1/f)^2`` cells drawn per world. The random offset keeps the lattice points (where the
     noise is exactly 0) off the matrix's regular grid; each world also gets its own permutation.
     Dividing by ``sum_k a^k`` keeps values in ``[-1, 1]`` for any number of octaves.
+    The matrix is filled by a numba-compiled scalar twin of :func:`perlin2` (same arithmetic,
+    tested equal to it), about 0.3 s for 1024 matrices of 110 x 110 cells.
 
     Args:
         shape: ``(rows, cols)`` of each matrix, both >= 1.
@@ -158,7 +161,9 @@ def noise_image(
     if not (np.isfinite(frequency) and frequency > 0):
         raise ValueError(f"frequency must be > 0 lattice units per cell, got {frequency}")
     if float(frequency).is_integer():
-        raise ValueError(f"frequency must not be an integer (noise is 0 on the lattice), got {frequency}")
+        raise ValueError(
+            f"frequency must not be an integer (noise is 0 on the lattice), got {frequency}"
+        )
     if octaves < 1:
         raise ValueError(f"octaves must be >= 1, got {octaves}")
     if not (0 < persistence <= 1):
@@ -166,18 +171,78 @@ def noise_image(
     b = tuple(batch_shape)
     perm = permutation(rng, b)
     offset = rng.random((*b, 2)) / frequency  # cells
-    nb = len(b)
-    ox = offset[..., 0].reshape(*b, *([1] * 2))
-    oy = offset[..., 1].reshape(*b, *([1] * 2))
-    jj = np.arange(cols, dtype=np.float64).reshape(*([1] * nb), 1, cols)
-    ii = np.arange(rows, dtype=np.float64).reshape(*([1] * nb), rows, 1)
-    xs = np.broadcast_to(jj + ox, (*b, rows, cols))
-    ys = np.broadcast_to(ii + oy, (*b, rows, cols))
-    total = np.zeros((*b, rows, cols), dtype=dtype)
-    amp, norm = 1.0, 0.0
-    for k in range(octaves):
-        f = frequency * 2.0**k
-        total += (amp * perlin2(xs * f, ys * f, perm)).astype(dtype)
+    flat = _image_kernel(
+        perm.reshape(-1, 2 * PERIOD),
+        offset.reshape(-1, 2),
+        rows,
+        cols,
+        float(frequency),
+        int(octaves),
+        float(persistence),
+    )
+    return np.asarray(flat.reshape(*b, rows, cols), dtype=dtype)
+
+
+@numba.njit(cache=True, inline="always")
+def _grad_nb(h: int, x: float, y: float) -> float:
+    """Scalar twin of :func:`_grad` for the compiled image kernel."""
+    h &= 15
+    u = x if h < 8 else y
+    if h < 4:
+        v = y
+    elif h == 12 or h == 14:
+        v = x
+    else:
+        v = 0.0
+    return (u if (h & 1) == 0 else -u) + (v if (h & 2) == 0 else -v)
+
+
+@numba.njit(cache=True, inline="always")
+def _perlin_nb(p: IntArray, x: float, y: float) -> float:
+    """Scalar twin of :func:`perlin2` (same arithmetic, so the same values)."""
+    fx, fy = np.floor(x), np.floor(y)
+    xi, yi = int(fx) & 255, int(fy) & 255
+    xf, yf = x - fx, y - fy
+    u = xf * xf * xf * (xf * (xf * 6.0 - 15.0) + 10.0)
+    v = yf * yf * yf * (yf * (yf * 6.0 - 15.0) + 10.0)
+    a, b = p[xi] + yi, p[xi + 1] + yi
+    g_aa = _grad_nb(p[p[a]], xf, yf)
+    g_ba = _grad_nb(p[p[b]], xf - 1.0, yf)
+    g_ab = _grad_nb(p[p[a + 1]], xf, yf - 1.0)
+    g_bb = _grad_nb(p[p[b + 1]], xf - 1.0, yf - 1.0)
+    bottom = g_aa + u * (g_ba - g_aa)
+    top = g_ab + u * (g_bb - g_ab)
+    return bottom + v * (top - bottom)
+
+
+@numba.njit(cache=True)
+def _image_kernel(
+    perm: IntArray,
+    offset: FloatArray,
+    rows: int,
+    cols: int,
+    frequency: float,
+    octaves: int,
+    persistence: float,
+) -> FloatArray:
+    """Fill ``(W, rows, cols)`` noise matrices, world ``w`` with table ``perm[w]``."""
+    n_worlds = perm.shape[0]
+    out = np.zeros((n_worlds, rows, cols))
+    norm = 0.0
+    amp = 1.0
+    for _ in range(octaves):
         norm += amp
         amp *= persistence
-    return np.asarray(total / dtype(norm), dtype=dtype)
+    for w in range(n_worlds):
+        p = perm[w]
+        for i in range(rows):
+            for j in range(cols):
+                total = 0.0
+                amp = 1.0
+                f = frequency
+                for _ in range(octaves):
+                    total += amp * _perlin_nb(p, f * (j + offset[w, 0]), f * (i + offset[w, 1]))
+                    amp *= persistence
+                    f *= 2.0
+                out[w, i, j] = total / norm
+    return out

@@ -9,8 +9,10 @@ placement attempts, never over agents or worlds):
 
 * At reset each group places ``count`` members uniformly in its spawn region, rejecting
   positions that overlap an obstacle, the map edge or an earlier member (centre distance
-  < r_i + r_j + ``spawn_margin``). Members that cannot be placed after ``attempts`` tries stay
-  *pending* and enter as soon as there is room; none are dropped.
+  < r_i + r_j + ``spawn_margin``). Each placement round draws ``attempts`` candidates per
+  waiting world at once and keeps the first free one; a world whose round finds no room
+  stops placing for this step. Members not placed stay *pending* and enter as soon as there
+  is room; none are dropped.
 * Each step a group's pending credit grows by ``inflow * dt``; while credit >= 1 and the
   group has a free slot, one member is placed (same rejection rule) and credit drops by 1.
 * A member whose centre lies inside its group's goal region leaves: its slot is freed and
@@ -91,42 +93,38 @@ class Population:
             lo, hi = self.slot_ranges[g]
             while True:
                 free = ~flat.active[:, lo:hi]
-                want = (credit[:, g] >= 1.0 - 1e-9) & free.any(axis=1)
-                if not np.any(want):
+                worlds = np.flatnonzero((credit[:, g] >= 1.0 - 1e-9) & free.any(axis=1))
+                if worlds.size == 0:
                     break
-                placed_any = np.zeros(want.shape, dtype=bool)
-                for _ in range(self.attempts):
-                    todo = want & ~placed_any
-                    if not np.any(todo):
-                        break
-                    n_worlds = todo.shape[0]
-                    cand = spec.spawn.sample(rng, (n_worlds,))
-                    radius = np.asarray(rng.uniform(spec.radius[0], spec.radius[1], n_worlds))
-                    gap = np.linalg.norm(flat.positions - cand[:, None, :], axis=-1)
-                    clear = gap >= flat.radii + radius[:, None] + self.spawn_margin
-                    ok = np.all(clear | ~flat.active, axis=1)
-                    ok &= world_map.is_free(cand, radius) & todo
-                    if not np.any(ok):
-                        continue
-                    worlds = np.flatnonzero(ok)
-                    slot = lo + np.argmax(free[worlds], axis=1)
-                    goal = _sample_free(spec.goal, world_map, rng, len(worlds), radius[worlds])
-                    flat.positions[worlds, slot] = cand[worlds]
-                    flat.velocities[worlds, slot] = 0.0
-                    flat.goals[worlds, slot] = goal
-                    flat.radii[worlds, slot] = radius[worlds]
-                    flat.preferred_speeds[worlds, slot] = rng.uniform(
-                        spec.speed[0], spec.speed[1], len(worlds)
-                    )
-                    flat.active[worlds, slot] = True
-                    flat.ids[worlds, slot] = flat.next_id[worlds]
-                    flat.next_id[worlds] += 1
-                    flat.spawned[worlds] += 1
-                    credit[worlds, g] -= 1.0
-                    placed_any[worlds] = True
-                    free = ~flat.active[:, lo:hi]
-                if not np.any(placed_any):
+                # One vectorized round: `attempts` candidates per waiting world, keep the first
+                # that touches no obstacle, map edge or agent; place at most one per world.
+                cand = spec.spawn.sample(rng, (worlds.size, self.attempts))
+                radius = rng.uniform(spec.radius[0], spec.radius[1], (worlds.size, self.attempts))
+                ok = world_map.is_free(cand, radius)
+                pos, rad, act = flat.positions[worlds], flat.radii[worlds], flat.active[worlds]
+                gap = np.linalg.norm(cand[:, :, None, :] - pos[:, None, :, :], axis=-1)
+                clear = gap >= rad[:, None, :] + radius[:, :, None] + self.spawn_margin
+                ok &= np.all(clear | ~act[:, None, :], axis=-1)
+                placed = ok.any(axis=1)
+                if not np.any(placed):
                     break  # no room this step; credit stays pending
+                worlds, pick = worlds[placed], np.argmax(ok[placed], axis=1)
+                cand, radius = cand[placed, pick], radius[placed, pick]
+                slot = lo + np.argmax(free[worlds], axis=1)
+                flat.positions[worlds, slot] = cand
+                flat.velocities[worlds, slot] = 0.0
+                flat.goals[worlds, slot] = _sample_free(
+                    spec.goal, world_map, rng, worlds.size, radius
+                )
+                flat.radii[worlds, slot] = radius
+                flat.preferred_speeds[worlds, slot] = rng.uniform(
+                    spec.speed[0], spec.speed[1], worlds.size
+                )
+                flat.active[worlds, slot] = True
+                flat.ids[worlds, slot] = flat.next_id[worlds]
+                flat.next_id[worlds] += 1
+                flat.spawned[worlds] += 1
+                credit[worlds, g] -= 1.0
         state.spawn_credit = credit.reshape(*batch, len(self.scenario.groups))
 
 

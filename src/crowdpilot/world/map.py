@@ -142,36 +142,74 @@ class Map:
         return Grid(self.origin, float(cell_size), blocked)
 
     def resolve(self, points: FloatArray, radii: FloatArray, iterations: int = 4) -> FloatArray:
-        """Push discs out of obstacles and inside the map edge.
+        """Move discs to free space: out of obstacles and inside the map edge.
 
         Each disc (centre ``points[..., :]``, radius ``radii[...]``, metres) that overlaps an
-        obstacle is moved along the obstacle's outward normal (central differences of the signed
-        distance) until it just touches; finally centres are clamped so the disc lies inside
-        the map. Cost is O(points x obstacles) per iteration and only touches overlapping discs.
+        obstacle is moved along the outward normal of the nearest obstacle (central differences
+        of the signed distance) until it just touches, and clamped inside the map; this repeats
+        up to ``iterations`` times. Discs still not free after that (e.g. wedged where two
+        obstacles touch) move to the nearest free point found on rings of 32 directions around
+        them, 2 cm apart, up to the map's diagonal. Cost is O(points x obstacles) per iteration
+        and only touches overlapping discs.
 
         Returns:
             New positions, same shape as ``points``.
+
+        Raises:
+            ValueError: a disc fits nowhere near its position (no free space in the map).
         """
         p = np.array(points, dtype=np.float64, copy=True)
         r = np.broadcast_to(np.asarray(radii, dtype=np.float64), p.shape[:-1])
-        if self.obstacles:
-            eps = 1e-5
-            for _ in range(iterations):
+        eps = 1e-5
+        ex, ey = np.array([eps, 0.0]), np.array([0.0, eps])
+        for _ in range(iterations):
+            if self.obstacles:
                 d = self.obstacle_distance(p)
                 bad = d < r
-                if not np.any(bad):
-                    break
-                q = p[bad]
-                ex, ey = np.array([eps, 0.0]), np.array([0.0, eps])
-                gx = self.obstacle_distance(q + ex) - self.obstacle_distance(q - ex)
-                gy = self.obstacle_distance(q + ey) - self.obstacle_distance(q - ey)
-                g = np.stack([gx, gy], axis=-1)
-                norm = np.linalg.norm(g, axis=-1, keepdims=True)
-                g = np.where(norm > 1e-12, g / np.maximum(norm, 1e-12), [1.0, 0.0])
-                p[bad] = q + g * (r[bad] - d[bad] + 1e-6)[:, None]
+                if np.any(bad):
+                    q = p[bad]
+                    gx = self.obstacle_distance(q + ex) - self.obstacle_distance(q - ex)
+                    gy = self.obstacle_distance(q + ey) - self.obstacle_distance(q - ey)
+                    g = np.stack([gx, gy], axis=-1)
+                    norm = np.linalg.norm(g, axis=-1, keepdims=True)
+                    g = np.where(norm > 1e-12, g / np.maximum(norm, 1e-12), [1.0, 0.0])
+                    p[bad] = q + g * (r[bad] - d[bad] + 1e-6)[:, None]
+            p = self._clamp(p, r)
+            if not self.obstacles or np.all(self.obstacle_distance(p) >= r - 1e-9):
+                return p
+        stuck = self.clearance(p) < r - 1e-9
+        if np.any(stuck):
+            p[stuck] = self._nearest_free(p[stuck], r[stuck])
+        return p
+
+    def _clamp(self, p: FloatArray, r: FloatArray) -> FloatArray:
         x0, y0, x1, y1 = self.bounds
         lo_x, hi_x = x0 + r, x1 - r
         lo_y, hi_y = y0 + r, y1 - r
         p[..., 0] = np.clip(p[..., 0], lo_x, np.maximum(hi_x, lo_x))
         p[..., 1] = np.clip(p[..., 1], lo_y, np.maximum(hi_y, lo_y))
         return p
+
+    def _nearest_free(self, p: FloatArray, r: FloatArray) -> FloatArray:
+        """Nearest point with clearance >= r on rings around each point (shape ``(K, 2)``)."""
+        angles = np.linspace(0.0, 2.0 * np.pi, 32, endpoint=False)
+        dirs = np.stack([np.cos(angles), np.sin(angles)], axis=-1)
+        out = p.copy()
+        todo = np.ones(p.shape[0], dtype=bool)
+        step = 0.02
+        for k in range(1, int(math.hypot(self.width, self.height) / step) + 2):
+            idx = np.flatnonzero(todo)
+            if idx.size == 0:
+                break
+            cand = p[idx, None, :] + k * step * dirs[None]
+            ok = self.clearance(cand) >= r[idx, None] + 1e-6
+            hit = ok.any(axis=1)
+            first = np.argmax(ok, axis=1)
+            out[idx[hit]] = cand[hit, first[hit]]
+            todo[idx[hit]] = False
+        if np.any(todo):
+            raise ValueError(
+                f"no free space for a disc of radius {float(r[todo][0])} m near "
+                f"{p[todo][0].tolist()}"
+            )
+        return out

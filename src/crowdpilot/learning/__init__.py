@@ -1,0 +1,1 @@
+"""Learning algorithms: tabular Q-learning (and, in later modules, deep RL and safe RL)."""
