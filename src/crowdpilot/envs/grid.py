@@ -10,9 +10,14 @@ Description:
 
 Action Space:
     ``Discrete(4)``: 0 turn left (90 deg counter-clockwise), 1 turn right, 2 turn back,
-    3 move forward one cell along the heading. Turns never move the robot. A forward move off
-    the grid leaves it in place (a bump, no cost). A forward move into an obstacle cell is a
-    collision: the robot stays in place.
+    3 move forward one cell along the heading. With ``action_mode="turn"`` (default) turns
+    never move the robot. With ``action_mode="relative"`` every action moves: the robot turns,
+    then steps one cell along its new heading (left / right / back / forward relative to its
+    heading). This is the reading under which the seed's 400-state Q-table can solve GridGoal0:
+    a table indexed by the cell alone cannot first turn and then advance in the same cell, so
+    with turn-in-place actions it can only walk straight lines. A move off the grid leaves
+    the robot in place (a bump, no cost). A move into an obstacle cell is a collision: the
+    robot stays in place.
 
 Observation Space (``obs_mode``):
     ``"dict"`` (default), a ``Dict``:
@@ -71,8 +76,8 @@ Info keys:
 
 Arguments:
     ``size``, ``num_obstacles``, ``layout``, ``layout_seed``, ``start_placement``,
-    ``goal_placement``, ``obs_mode``, ``reward_mode``, ``lidar_range``, ``near_threshold``,
-    ``proximity_penalty``, ``step_penalty``, ``terminate_on_collision``, ``moving`` (GridGoal2),
+    ``goal_placement``, ``obs_mode``, ``action_mode``, ``reward_mode``, ``lidar_range``,
+    ``near_threshold``, ``proximity_penalty``, ``step_penalty``, ``terminate_on_collision``, ``moving`` (GridGoal2),
     ``crowd_model``, ``crowd_scenario``, ``crowd_dt``, ``render_mode``.
 
 Version History:
@@ -101,6 +106,8 @@ RAY_OFFSETS = (-1, 0, 1, 4)
 _HEADING_LIST = [(int(a), int(b)) for a, b in _HEADINGS]
 _COMPASS_LIST = [(int(a), int(b)) for a, b in _COMPASS]
 TURN_LEFT, TURN_RIGHT, TURN_BACK, FORWARD = 0, 1, 2, 3
+_TURNS = (-1, 1, 2, 0)  # heading change of each action, in 90-degree steps clockwise
+ACTION_MODES = ("turn", "relative")
 OBS_MODES = ("dict", "cell", "cell_lidar", "cell_heading_lidar")
 REWARD_MODES = ("sparse", "seed", "progress")
 
@@ -135,6 +142,7 @@ class GridNavEnv(gym.Env[Any, np.int64]):
         start_placement: str = "fixed",
         goal_placement: str = "fixed",
         obs_mode: str = "dict",
+        action_mode: str = "turn",
         reward_mode: str = "sparse",
         lidar_range: int = 5,
         near_threshold: int = 1,
@@ -162,6 +170,8 @@ class GridNavEnv(gym.Env[Any, np.int64]):
                 raise ValueError(f"{name} must be 'fixed' or 'random', got {value!r}")
         if obs_mode not in OBS_MODES:
             raise ValueError(f"obs_mode must be one of {OBS_MODES}, got {obs_mode!r}")
+        if action_mode not in ACTION_MODES:
+            raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {action_mode!r}")
         if reward_mode not in REWARD_MODES:
             raise ValueError(f"reward_mode must be one of {REWARD_MODES}, got {reward_mode!r}")
         if not isinstance(lidar_range, int) or lidar_range < 1:
@@ -183,6 +193,7 @@ class GridNavEnv(gym.Env[Any, np.int64]):
         self.start_placement = start_placement
         self.goal_placement = goal_placement
         self.obs_mode = obs_mode
+        self.action_mode = action_mode
         self.reward_mode = reward_mode
         self.lidar_range = lidar_range
         self.near_threshold = near_threshold
@@ -426,13 +437,8 @@ class GridNavEnv(gym.Env[Any, np.int64]):
             raise ValueError(f"action must be an integer in [0, 3], got {action!r}")
         before = self._distance()
         collision = False
-        if a == TURN_LEFT:
-            self.heading = (self.heading - 1) % 4
-        elif a == TURN_RIGHT:
-            self.heading = (self.heading + 1) % 4
-        elif a == TURN_BACK:
-            self.heading = (self.heading + 2) % 4
-        else:
+        self.heading = (self.heading + _TURNS[a]) % 4
+        if a == FORWARD or self.action_mode == "relative":
             dx, dy = _HEADING_LIST[self.heading]
             tx, ty = int(self.cell[0]) + dx, int(self.cell[1]) + dy
             if 0 <= tx < self.size and 0 <= ty < self.size:

@@ -1,0 +1,222 @@
+"""A* and Dijkstra on the (cell, heading) lattice with learned transition costs.
+
+Costs are ``cost[s, a] = theta . f(s, a)`` (see :mod:`crowdpilot.irl.features`), clipped below
+to a positive ``floor`` so every move costs something. The A* heuristic is
+``h(s) = heuristic_weight * octile_distance(cell(s), goal)`` in metres; it is admissible when
+``heuristic_weight * length(s, a) <= cost(s, a)`` for every move, e.g. ``heuristic_weight =
+theta_distance`` with all weights >= 0 and the ``distance`` feature present (the default
+``heuristic_weight`` of :func:`astar` is ``floor / cell_size``, always admissible). The goal is
+a cell: any heading there ends the search. Replanning (each time the robot enters a new cell)
+is the caller's job.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+from numpy.typing import NDArray
+
+from crowdpilot.irl.lattice import FloatArray, IntArray, Lattice
+
+
+class UnreachableGoalError(ValueError):
+    """No admissible path joins the start and the goal."""
+
+
+@njit(cache=True)
+def _heap_push(keys: FloatArray, vals: NDArray[np.int64], n: int, k: float, v: int) -> int:
+    i = n
+    keys[i] = k
+    vals[i] = v
+    while i > 0:
+        p = (i - 1) >> 1
+        if keys[p] <= keys[i]:
+            break
+        keys[p], keys[i] = keys[i], keys[p]
+        vals[p], vals[i] = vals[i], vals[p]
+        i = p
+    return n + 1
+
+
+@njit(cache=True)
+def _heap_pop(keys: FloatArray, vals: NDArray[np.int64], n: int) -> tuple[float, int, int]:
+    k0 = keys[0]
+    v0 = vals[0]
+    n -= 1
+    keys[0] = keys[n]
+    vals[0] = vals[n]
+    i = 0
+    while True:
+        left = 2 * i + 1
+        if left >= n:
+            break
+        c = left
+        if left + 1 < n and keys[left + 1] < keys[left]:
+            c = left + 1
+        if keys[i] <= keys[c]:
+            break
+        keys[c], keys[i] = keys[i], keys[c]
+        vals[c], vals[i] = vals[i], vals[c]
+        i = c
+    return k0, v0, n
+
+
+@njit(cache=True)
+def _search(
+    nxt: NDArray[np.int32],
+    prev: NDArray[np.int32],
+    cost: FloatArray,
+    sources: NDArray[np.int64],
+    target: NDArray[np.bool_],
+    heur: FloatArray,
+    reverse: bool,
+    stop_at_target: bool,
+) -> tuple[FloatArray, NDArray[np.int64], int]:
+    """Label-setting search; returns (dist, parent state, first target settled or -1)."""
+    n_s, n_a = nxt.shape
+    dist = np.full(n_s, np.inf)
+    parent = np.full(n_s, -1, dtype=np.int64)
+    done = np.zeros(n_s, dtype=np.bool_)
+    cap = n_s * n_a + sources.shape[0] + 1
+    keys = np.empty(cap)
+    vals = np.empty(cap, dtype=np.int64)
+    n = 0
+    for s in sources:
+        dist[s] = 0.0
+        n = _heap_push(keys, vals, n, heur[s], s)
+    while n > 0:
+        _, s, n = _heap_pop(keys, vals, n)
+        if done[s]:
+            continue
+        done[s] = True
+        if stop_at_target and target[s]:
+            return dist, parent, s
+        ds = dist[s]
+        for a in range(n_a):
+            if reverse:
+                j = prev[s, a]
+                if j < 0:
+                    continue
+                c = cost[j, a]
+            else:
+                j = nxt[s, a]
+                if j < 0:
+                    continue
+                c = cost[s, a]
+            nd = ds + c
+            if nd < dist[j]:
+                dist[j] = nd
+                parent[j] = s
+                n = _heap_push(keys, vals, n, nd + heur[j], j)
+    return dist, parent, -1
+
+
+def _check_cost(lattice: Lattice, cost: object, floor: float) -> FloatArray:
+    c = np.asarray(cost, dtype=np.float64)
+    if c.shape != lattice.nxt.shape:
+        raise ValueError(f"cost must have shape {lattice.nxt.shape}, got {c.shape}")
+    valid = lattice.nxt >= 0
+    if np.any(np.isnan(c[valid])) or np.any(c[valid] < 0):
+        raise ValueError("costs of valid moves must be >= 0 and not NaN")
+    if not floor >= 0:
+        raise ValueError(f"floor must be >= 0, got {floor}")
+    return np.ascontiguousarray(np.where(valid, np.maximum(c, floor), np.inf))
+
+
+def cost_to_go(lattice: Lattice, cost: object, goal: tuple[int, int]) -> FloatArray:
+    """Cheapest cost from every state to the goal cell (reverse Dijkstra), ``(S,)``.
+
+    ``+inf`` where the goal is unreachable. Raises ValueError if the goal is blocked.
+    """
+    c = _check_cost(lattice, cost, 0.0)
+    src = lattice.goal_states(goal)
+    zero = np.zeros(lattice.num_states)
+    dist, _, _ = _search(
+        lattice.nxt, lattice.prev, c, src, np.zeros(lattice.num_states, bool), zero, True, False
+    )
+    return dist
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A planned path.
+
+    Attributes:
+        states: ``(L+1,)`` lattice states from the start to a goal-cell state.
+        cost: Total cost (sum of floored move costs).
+        expanded: Number of states settled by the search.
+    """
+
+    states: IntArray
+    cost: float
+    expanded: int
+
+
+def _plan(
+    lattice: Lattice,
+    cost: object,
+    start: int,
+    goal: tuple[int, int],
+    heuristic_weight: float,
+    floor: float,
+) -> Plan:
+    c = _check_cost(lattice, cost, floor)
+    target = lattice.goal_mask(goal)  # raises for a blocked goal
+    start = int(start)
+    if not 0 <= start < lattice.num_states:
+        raise ValueError(f"start state {start} out of range")
+    iy, ix, _ = lattice.decode(start)
+    if lattice.blocked[int(iy), int(ix)]:
+        raise ValueError(f"start cell ({int(iy)}, {int(ix)}) is inside an obstacle")
+    if heuristic_weight < 0 or not math.isfinite(heuristic_weight):
+        raise ValueError("heuristic_weight must be finite and >= 0")
+    heur = heuristic_weight * lattice.octile_distance(goal)
+    dist, parent, hit = _search(
+        lattice.nxt, lattice.prev, c, np.array([start]), target, heur, False, True
+    )
+    if hit < 0:
+        raise UnreachableGoalError(f"goal cell {tuple(goal)} is unreachable from state {start}")
+    path = [hit]
+    while path[-1] != start:
+        path.append(int(parent[path[-1]]))
+    return Plan(
+        np.array(path[::-1], dtype=np.int64), float(dist[hit]), int(np.isfinite(dist).sum())
+    )
+
+
+def astar(
+    lattice: Lattice,
+    cost: object,
+    start: int,
+    goal: tuple[int, int],
+    heuristic_weight: float | None = None,
+    floor: float = 1e-6,
+) -> Plan:
+    """A* from a start state to a goal cell.
+
+    Args:
+        lattice: The lattice.
+        cost: ``(S, A)`` move costs (>= 0; invalid moves are ignored).
+        start: Start state index.
+        goal: Goal cell ``(iy, ix)``.
+        heuristic_weight: Cost per metre of the octile heuristic (e.g. ``theta_distance``);
+            default ``floor / cell_size`` (admissible for any costs).
+        floor: Lower bound applied to every move cost.
+
+    Raises:
+        ValueError: bad shapes, negative costs, goal or start in an obstacle.
+        UnreachableGoalError: no path exists.
+    """
+    if heuristic_weight is None:
+        heuristic_weight = floor / lattice.cell_size
+    return _plan(lattice, cost, start, goal, float(heuristic_weight), floor)
+
+
+def dijkstra(
+    lattice: Lattice, cost: object, start: int, goal: tuple[int, int], floor: float = 1e-6
+) -> Plan:
+    """Dijkstra (A* with a zero heuristic); same arguments and errors as :func:`astar`."""
+    return _plan(lattice, cost, start, goal, 0.0, floor)

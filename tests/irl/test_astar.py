@@ -1,0 +1,57 @@
+import numpy as np
+import pytest
+
+from crowdpilot.irl import Lattice, UnreachableGoalError, astar, cost_to_go, dijkstra
+
+
+def _world(seed, ny=15, nx=18):
+    rng = np.random.default_rng(seed)
+    blocked = rng.random((ny, nx)) < 0.25
+    blocked[0, 0] = blocked[-1, -1] = False
+    lat = Lattice(blocked, 0.5)
+    theta_d = 2.0
+    cost = lat.length * (theta_d + 3.0 * rng.random(lat.nxt.shape))
+    return lat, cost, theta_d
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_astar_equals_dijkstra_and_avoids_obstacles(seed):
+    lat, cost, theta_d = _world(seed)
+    start = int(lat.state_index(0, 0, 0))
+    goal = (lat.shape[0] - 1, lat.shape[1] - 1)
+    try:
+        ref = dijkstra(lat, cost, start, goal)
+    except UnreachableGoalError:
+        with pytest.raises(UnreachableGoalError):
+            astar(lat, cost, start, goal, heuristic_weight=theta_d)
+        return
+    plan = astar(lat, cost, start, goal, heuristic_weight=theta_d)
+    assert plan.cost == pytest.approx(ref.cost, rel=1e-12)
+    assert plan.expanded <= ref.expanded
+    iy, ix, _ = lat.decode(plan.states)
+    assert not lat.blocked[iy, ix].any()
+    acts = lat.actions_of(plan.states)  # consecutive states are valid moves
+    assert cost[plan.states[:-1], acts].sum() == pytest.approx(plan.cost)
+    assert (iy[-1], ix[-1]) == goal
+    # reverse cost-to-go agrees with the forward search
+    assert cost_to_go(lat, cost, goal)[start] == pytest.approx(ref.cost)
+
+
+def test_floor_and_errors():
+    blocked = np.zeros((5, 5), bool)
+    blocked[2, :] = True
+    lat = Lattice(blocked)
+    cost = np.zeros(lat.nxt.shape)
+    start = int(lat.state_index(0, 0, 0))
+    plan = astar(lat, cost, start, (1, 4), floor=0.1)
+    assert plan.cost == pytest.approx(0.1 * (len(plan.states) - 1))
+    with pytest.raises(UnreachableGoalError, match="unreachable"):
+        astar(lat, cost, start, (4, 4))
+    with pytest.raises(ValueError, match="obstacle"):
+        astar(lat, cost, start, (2, 2))
+    with pytest.raises(ValueError, match="obstacle"):
+        astar(lat, cost, int(lat.state_index(2, 0, 0)), (0, 4))
+    with pytest.raises(ValueError, match=">= 0"):
+        astar(lat, -np.ones(lat.nxt.shape), start, (1, 4))
+    with pytest.raises(ValueError, match="shape"):
+        astar(lat, np.ones((3, 3)), start, (1, 4))
