@@ -117,6 +117,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-frames", type=int, default=150, help="frames in the GIF (default 150)")
     p.add_argument("--quiet", action="store_true", help="no progress bar, no summary on stdout")
     p.set_defaults(func=_cmd_simulate)
+
+    from crowdpilot.learning.cli import add_learning_parsers
+
+    add_learning_parsers(sub)
     return parser
 
 

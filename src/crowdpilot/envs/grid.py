@@ -77,8 +77,8 @@ Info keys:
 Arguments:
     ``size``, ``num_obstacles``, ``layout``, ``layout_seed``, ``start_placement``,
     ``goal_placement``, ``obs_mode``, ``action_mode``, ``reward_mode``, ``lidar_range``,
-    ``near_threshold``, ``proximity_penalty``, ``step_penalty``, ``terminate_on_collision``, ``moving`` (GridGoal2),
-    ``crowd_model``, ``crowd_scenario``, ``crowd_dt``, ``render_mode``.
+    ``near_threshold``, ``proximity_penalty``, ``step_penalty``, ``terminate_on_collision``,
+    ``moving`` (GridGoal2), ``crowd_model``, ``crowd_scenario``, ``crowd_dt``, ``render_mode``.
 
 Version History:
     v0: initial version.

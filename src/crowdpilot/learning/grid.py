@@ -1,0 +1,385 @@
+"""Train and evaluate agents on the discrete grid tasks (GridGoal0/1/2).
+
+A run is a directory:
+
+=================  ===============================================================
+file               content
+=================  ===============================================================
+``config.json``    task id, algorithm, state encoding, reward mode, env kwargs,
+                   hyper-parameters, seed (everything needed to rebuild the env)
+``qtable.npz``     Q-table (``--algo qlearning``; see :mod:`.qlearning`)
+``model.zip``      Stable-Baselines3 DQN (``--algo dqn``)
+``curve.npz``      per-episode training return, success and length
+``metrics.json``   training summary (episodes, wall time, last-1000 success, ...)
+``checkpoint.npz`` Q-learning checkpoint, written atomically every ``checkpoint_every``
+                   episodes; ``resume=True`` continues from it
+=================  ===============================================================
+
+``evaluate_run`` plays the greedy policy for N seeded episodes and returns
+``success_rate``, ``collision_rate`` (episodes with at least one collision),
+``timeout_rate``, ``mean_steps_to_goal`` (successful episodes), ``mean_return``, ``episodes``.
+
+DQN sees the same information as the tabular state: ``cell`` as ``Discrete(W*H)`` (SB3
+one-hot encodes it) and ``cell_heading_lidar`` factored as
+``MultiDiscrete([W, H, 4, 2, 2, 2, 2])`` (x, y, heading, four near-obstacle bits), which SB3
+one-hot encodes per component (52 inputs on 20 x 20) instead of 25,600.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from numpy.typing import NDArray
+
+from crowdpilot.envs import resolve_env_id
+from crowdpilot.envs.grid import GridNavEnv, decode_state
+from crowdpilot.learning.qlearning import (
+    QLearningConfig,
+    QLearningResult,
+    greedy_action,
+    load_qtable,
+    save_qtable,
+    train_qlearning,
+)
+
+ALGOS = ("qlearning", "dqn")
+STATES = ("cell", "cell_lidar", "cell_heading_lidar")
+REWARDS = ("default", "sparse", "seed", "progress")
+
+
+def _write_json(path: Path, data: Any) -> None:
+    from crowdpilot.cli import write_json_atomic
+
+    write_json_atomic(path, data)
+
+
+class FactoredGridState(gym.ObservationWrapper[Any, Any, Any]):
+    """``cell_heading_lidar`` index -> ``MultiDiscrete([W, H, 4, 2, 2, 2, 2])`` for deep RL."""
+
+    def __init__(self, env: gym.Env[Any, Any]) -> None:
+        super().__init__(env)
+        base = env.unwrapped
+        assert isinstance(base, GridNavEnv)
+        if base.obs_mode != "cell_heading_lidar":
+            raise ValueError("FactoredGridState needs obs_mode='cell_heading_lidar'")
+        self.size = base.size
+        self.observation_space = gym.spaces.MultiDiscrete([self.size, self.size, 4, 2, 2, 2, 2])
+
+    def observation(self, observation: Any) -> NDArray[np.int64]:
+        """Split the flat index into its factors."""
+        d = decode_state(int(observation), self.size, "cell_heading_lidar")
+        near = d["near"]
+        return np.array(
+            [
+                d["x"],
+                d["y"],
+                d["heading"],
+                near & 1,
+                (near >> 1) & 1,
+                (near >> 2) & 1,
+                (near >> 3) & 1,
+            ],
+            dtype=np.int64,
+        )
+
+
+@dataclass(frozen=True)
+class GridTrainConfig:
+    """What ``crowdpilot train`` needs for a grid task."""
+
+    task: str
+    """Env id or short name (``GridGoal1``)."""
+    algo: str = "qlearning"
+    """``qlearning`` or ``dqn``."""
+    state: str = "cell"
+    """Observation encoding: ``cell`` (400 states), ``cell_lidar``, ``cell_heading_lidar``."""
+    reward: str = "default"
+    """Reward mode; ``default`` keeps the task's (sparse for GridGoal0, seed for 1 and 2)."""
+    episodes: int = 15_000
+    """Training episodes."""
+    seed: int = 0
+    """Seed of everything."""
+    lr: float = 0.9
+    """Q-learning rate (the seed's 0.9)."""
+    final_lr: float = 1e-4
+    """Q-learning rate once epsilon is 0."""
+    gamma: float = 0.9
+    """Discount (the seed's 0.9)."""
+    epsilon_decay: float = 1e-4
+    """Per-episode epsilon decrement (the seed's 1e-4)."""
+    checkpoint_every: int = 1000
+    """Episodes between Q-learning checkpoints."""
+
+    def __post_init__(self) -> None:
+        """Validate choices, raising ValueError naming the field."""
+        if self.algo not in ALGOS:
+            raise ValueError(f"algo must be one of {ALGOS} for grid tasks, got {self.algo!r}")
+        if self.state not in STATES:
+            raise ValueError(f"state must be one of {STATES}, got {self.state!r}")
+        if self.reward not in REWARDS:
+            raise ValueError(f"reward must be one of {REWARDS}, got {self.reward!r}")
+        if self.episodes < 1:
+            raise ValueError(f"episodes must be >= 1, got {self.episodes}")
+
+    def env_kwargs(self) -> dict[str, Any]:
+        """Keyword arguments for ``gym.make`` on top of the registered ones."""
+        kw: dict[str, Any] = {"obs_mode": self.state}
+        if self.reward != "default":
+            kw["reward_mode"] = self.reward
+        return kw
+
+
+def make_grid_env(env_id: str, env_kwargs: dict[str, Any], algo: str) -> gym.Env[Any, Any]:
+    """Build the training/evaluation env for ``algo`` (factored state for DQN)."""
+    env = gym.make(env_id, disable_env_checker=True, **env_kwargs)
+    if algo == "dqn" and env_kwargs.get("obs_mode") == "cell_heading_lidar":
+        env = FactoredGridState(env)
+    return env
+
+
+def train_grid(
+    config: GridTrainConfig, out: str | Path, resume: bool = False, progress: bool = True
+) -> dict[str, Any]:
+    """Train on a grid task and write the run directory; returns the training metrics."""
+    env_id = resolve_env_id(config.task)
+    if not env_id.startswith("crowdpilot/Grid"):
+        raise ValueError(f"{env_id} is not a grid task")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    env_kwargs = config.env_kwargs()
+    cfg_json = {**asdict(config), "task": env_id, "env_kwargs": env_kwargs}
+    if resume and (out / "config.json").exists():
+        old = json.loads((out / "config.json").read_text())
+        if old != cfg_json:
+            raise ValueError(f"{out}: --resume with a different config than the run's")
+    _write_json(out / "config.json", cfg_json)
+    env = make_grid_env(env_id, env_kwargs, config.algo)
+    if config.algo == "qlearning":
+        metrics = _train_q(config, env, env_id, env_kwargs, out, resume, progress)
+    else:
+        metrics = _train_dqn(config, env, out, progress)
+    _write_json(out / "metrics.json", metrics)
+    return metrics
+
+
+def _curve_metrics(res: QLearningResult, wall: float, episodes: int) -> dict[str, Any]:
+    succ = np.asarray(res.episode_success, dtype=float)
+    first: NDArray[np.int64] = np.zeros(0, dtype=np.int64)
+    if succ.size >= 100:
+        first = np.flatnonzero(np.convolve(succ, np.ones(100) / 100, mode="valid") >= 0.9)
+    return {
+        "episodes": episodes,
+        "wall_time_s": wall,
+        "train_success_last_1000": float(succ[-1000:].mean()) if succ.size else 0.0,
+        "train_return_last_1000": float(np.mean(res.episode_returns[-1000:])) if succ.size else 0.0,
+        "episodes_to_rolling_success_0.9": int(first[0] + 100) if len(first) else None,
+    }
+
+
+def _train_q(
+    config: GridTrainConfig,
+    env: gym.Env[Any, Any],
+    env_id: str,
+    env_kwargs: dict[str, Any],
+    out: Path,
+    resume: bool,
+    progress: bool,
+) -> dict[str, Any]:
+    from tqdm import tqdm
+
+    qcfg = QLearningConfig(
+        episodes=config.episodes,
+        lr=config.lr,
+        final_lr=config.final_lr,
+        gamma=config.gamma,
+        epsilon_decay=config.epsilon_decay,
+        seed=config.seed,
+    )
+    start, q0 = 0, None
+    prev = QLearningResult(q=np.zeros(0))
+    ckpt = out / "checkpoint.npz"
+    if resume and ckpt.exists():
+        q0, header = load_qtable(ckpt, env_id=env_id, env=env)
+        start = int(header["episodes_done"])
+        with np.load(out / "curve.npz") as z:
+            prev.episode_returns = z["returns"].tolist()
+            prev.episode_success = z["success"].astype(bool).tolist()
+            prev.episode_lengths = z["lengths"].tolist()
+    bar = tqdm(
+        total=config.episodes,
+        initial=start,
+        desc=f"qlearning {env_id}",
+        unit="ep",
+        disable=not progress,
+        mininterval=0.5,
+    )
+    t0 = time.perf_counter()
+
+    def on_episode(ep: int, res: QLearningResult) -> None:
+        bar.update(1)
+        done = ep + 1
+        if done % 200 == 0:
+            bar.set_postfix(success=f"{np.mean(res.episode_success[-200:]):.2f}")
+        if done % config.checkpoint_every == 0 and done < config.episodes:
+            _save_curve(out, prev, res)
+            save_qtable(ckpt, res.q, env_id, env_kwargs, qcfg, {"episodes_done": done})
+
+    res = train_qlearning(env, qcfg, on_episode=on_episode, q_init=q0, start_episode=start)
+    bar.close()
+    _save_curve(out, prev, res)
+    save_qtable(
+        out / "qtable.npz", res.q, env_id, env_kwargs, qcfg, {"episodes_done": config.episodes}
+    )
+    ckpt.unlink(missing_ok=True)
+    full = QLearningResult(
+        q=res.q,
+        episode_returns=prev.episode_returns + res.episode_returns,
+        episode_success=prev.episode_success + res.episode_success,
+        episode_lengths=prev.episode_lengths + res.episode_lengths,
+    )
+    return _curve_metrics(full, time.perf_counter() - t0, config.episodes)
+
+
+def _save_curve(out: Path, prev: QLearningResult, res: QLearningResult) -> None:
+    import os
+    import tempfile
+
+    fd, tmp = tempfile.mkstemp(dir=out, prefix="curve", suffix=".tmp")
+    with os.fdopen(fd, "wb") as f:
+        np.savez(
+            f,
+            returns=np.asarray(prev.episode_returns + res.episode_returns),
+            success=np.asarray(prev.episode_success + res.episode_success),
+            lengths=np.asarray(prev.episode_lengths + res.episode_lengths),
+        )
+    os.replace(tmp, out / "curve.npz")
+
+
+def _train_dqn(
+    config: GridTrainConfig, env: gym.Env[Any, Any], out: Path, progress: bool
+) -> dict[str, Any]:
+    from stable_baselines3 import DQN
+    from stable_baselines3.common.callbacks import BaseCallback, StopTrainingOnMaxEpisodes
+    from stable_baselines3.common.monitor import Monitor
+
+    env = Monitor(env, info_keywords=("is_success",))
+    model = DQN(
+        "MlpPolicy",
+        env,
+        learning_rate=1e-3,
+        buffer_size=100_000,
+        learning_starts=1_000,
+        batch_size=64,
+        gamma=0.95,
+        train_freq=4,
+        target_update_interval=1_000,
+        exploration_fraction=0.3,
+        exploration_final_eps=0.02,
+        policy_kwargs={"net_arch": [128, 128]},
+        seed=config.seed,
+        verbose=0,
+    )
+
+    class Curve(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__()
+            self.res = QLearningResult(q=np.zeros(0))
+
+        def _on_step(self) -> bool:
+            for info in self.locals.get("infos", []):
+                ep = info.get("episode")
+                if ep is not None:
+                    self.res.episode_returns.append(float(ep["r"]))
+                    self.res.episode_lengths.append(int(ep["l"]))
+                    self.res.episode_success.append(bool(info.get("is_success", False)))
+            return True
+
+    curve = Curve()
+    t0 = time.perf_counter()
+    model.learn(
+        total_timesteps=config.episodes * 1000,
+        progress_bar=False,
+        callback=[StopTrainingOnMaxEpisodes(config.episodes), curve],
+    )
+    wall = time.perf_counter() - t0
+    model.save(out / "model.zip")
+    _save_curve(out, QLearningResult(q=np.zeros(0)), curve.res)
+    metrics = _curve_metrics(curve.res, wall, len(curve.res.episode_success))
+    metrics["timesteps"] = int(model.num_timesteps)
+    if progress:
+        print(f"dqn: {metrics['episodes']} episodes, {model.num_timesteps} steps in {wall:.0f} s")
+    return metrics
+
+
+def evaluate_run(run: str | Path, episodes: int = 200, seed: int = 10_000) -> dict[str, Any]:
+    """Greedy evaluation of a grid run over ``episodes`` episodes seeded ``seed + i``."""
+    run = Path(run)
+    cfg_path = run / "config.json"
+    if not cfg_path.is_file():
+        raise ValueError(f"{run}: not a run directory (no config.json)")
+    try:
+        cfg = json.loads(cfg_path.read_text())
+        env_id, algo, env_kwargs = cfg["task"], cfg["algo"], cfg["env_kwargs"]
+    except (json.JSONDecodeError, KeyError) as exc:
+        raise ValueError(f"{cfg_path}: corrupt run config ({exc})") from exc
+    env = make_grid_env(env_id, env_kwargs, algo)
+    rng = np.random.default_rng(seed)
+    if algo == "qlearning":
+        q, _ = load_qtable(run / "qtable.npz", env_id=env_id, env=env)
+
+        def act(obs: Any) -> int:
+            return greedy_action(q[int(obs)], rng)
+    else:
+        from stable_baselines3 import DQN
+
+        path = run / "model.zip"
+        if not path.is_file():
+            raise ValueError(f"{path}: model file not found")
+        try:
+            model = DQN.load(path, device="cpu")
+        except Exception as exc:
+            raise ValueError(f"{path}: cannot load DQN model ({exc})") from exc
+        if model.observation_space != env.observation_space:
+            raise ValueError(
+                f"{path}: model observation space {model.observation_space} does "
+                f"not fit {env_id} ({env.observation_space})"
+            )
+
+        def act(obs: Any) -> int:
+            return int(model.predict(obs, deterministic=True)[0])
+
+    succ, coll, timeout, steps_to_goal, returns = [], [], [], [], []
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed + i)
+        total, n, hit = 0.0, 0, False
+        while True:
+            obs, r, term, trunc, info = env.step(act(obs))
+            total += float(r)
+            n += 1
+            hit |= bool(info.get("collision", False))
+            if term or trunc:
+                break
+        ok = bool(info.get("is_success", False))
+        succ.append(ok)
+        coll.append(hit)
+        timeout.append(bool(trunc and not ok))
+        if ok:
+            steps_to_goal.append(n)
+        returns.append(total)
+    return {
+        "task": env_id,
+        "algo": algo,
+        "state": env_kwargs.get("obs_mode"),
+        "episodes": episodes,
+        "success_rate": float(np.mean(succ)),
+        "collision_rate": float(np.mean(coll)),
+        "timeout_rate": float(np.mean(timeout)),
+        "mean_steps_to_goal": float(np.mean(steps_to_goal)) if steps_to_goal else None,
+        "mean_return": float(np.mean(returns)),
+    }

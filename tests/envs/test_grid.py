@@ -1,0 +1,175 @@
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+import crowdpilot  # noqa: F401  (registers the envs)
+from crowdpilot.envs import GRID_IDS, resolve_env_id
+from crowdpilot.envs.grid import FORWARD, TURN_BACK, TURN_LEFT, TURN_RIGHT, GridNavEnv, decode_state
+
+
+@pytest.mark.parametrize("env_id", GRID_IDS)
+@pytest.mark.parametrize("obs_mode", ["dict", "cell", "cell_lidar", "cell_heading_lidar"])
+def test_env_checkers_pass(env_id, obs_mode):
+    env = gym.make(env_id, obs_mode=obs_mode, render_mode="rgb_array")
+    check_env(env.unwrapped, skip_render_check=False)
+    sb3_check_env(env.unwrapped)
+
+
+def test_short_names_resolve():
+    assert resolve_env_id("GridGoal1") == "crowdpilot/GridGoal1-v0"
+    with pytest.raises(ValueError, match="unknown task 'Nope'"):
+        resolve_env_id("Nope")
+
+
+def _empty(size=7, **kw):
+    return GridNavEnv(size=size, **kw)
+
+
+def test_turns_do_not_move_and_forward_moves_along_heading():
+    env = _empty()
+    env.reset(seed=0)
+    assert env.cell.tolist() == [0, 0] and env.heading == 1  # east
+    for a, heading in ((TURN_LEFT, 0), (TURN_RIGHT, 1), (TURN_BACK, 3), (TURN_BACK, 1)):
+        env.step(a)
+        assert env.cell.tolist() == [0, 0] and env.heading == heading
+    env.step(FORWARD)
+    assert env.cell.tolist() == [1, 0]
+    env.step(TURN_RIGHT)  # south: off the grid -> bump, stays, no cost
+    _, _, _, _, info = env.step(FORWARD)
+    assert env.cell.tolist() == [1, 0] and info["cost"] == 0.0
+
+
+def test_relative_action_mode_moves_on_turns():
+    env = _empty(action_mode="relative")
+    env.reset(seed=0)
+    env.step(TURN_LEFT)  # facing east: left is north
+    assert env.cell.tolist() == [0, 1] and env.heading == 0
+
+
+def test_collision_cost_and_reward_seed_mode():
+    env = _empty(reward_mode="seed")
+    env.reset(seed=0)
+    env.obstacles[1, 0] = True
+    _obs, reward, term, _trunc, info = env.step(FORWARD)
+    assert info["collision"] and info["cost"] == 1.0 and env.cell.tolist() == [0, 0]
+    assert reward == pytest.approx(-10.0 - 0.5)  # collision and proximity penalty, no progress
+    assert not term
+
+
+def test_goal_reward_and_termination():
+    env = _empty(size=3)
+    env.reset(seed=0)
+    env.goal = np.array([2, 0])
+    env.step(FORWARD)
+    _, reward, term, _, info = env.step(FORWARD)
+    assert term and info["is_success"] and reward == 1.0
+
+
+def test_lidar_known_answers():
+    env = _empty(size=9, lidar_range=5)
+    env.reset(seed=0)
+    env.cell, env.heading = np.array([4, 4]), 0  # facing north
+    env.obstacles[:] = False
+    env.obstacles[4, 7] = True  # 3 ahead
+    env.obstacles[2, 6] = True  # 2 along the front-left diagonal (north-west)
+    env.obstacles[4, 3] = True  # right behind
+    env.goal = np.array([7, 7])  # on the front-right diagonal at 3
+    dist, goal_seen = env.lidar()
+    np.testing.assert_array_equal(dist, [2, 3, 0, 1])
+    np.testing.assert_array_equal(goal_seen, [0, 0, 1, 0])
+    env.heading = 1  # east: front-left is north-east
+    dist, goal_seen = env.lidar()
+    np.testing.assert_array_equal(dist, [0, 0, 0, 0])
+    np.testing.assert_array_equal(goal_seen, [1, 0, 0, 0])
+
+
+def test_flat_encodings_round_trip():
+    env = _empty(size=6, obs_mode="cell_heading_lidar")
+    env.reset(seed=0)
+    env.cell, env.heading = np.array([3, 2]), 2
+    env.obstacles[:] = False
+    env.obstacles[3, 3] = True  # directly behind (north) when facing south
+    d = decode_state(env._obs(), 6, "cell_heading_lidar")
+    assert d == {"x": 3, "y": 2, "heading": 2, "near": 8}
+    assert decode_state(3 + 6 * 2, 6, "cell") == {"x": 3, "y": 2}
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), actions=st.lists(st.integers(0, 3), min_size=1, max_size=60))
+def test_agent_never_leaves_grid_or_enters_obstacle(seed, actions):
+    env = gym.make("crowdpilot/GridGoal1-v0", disable_env_checker=True).unwrapped
+    env.reset(seed=seed)
+    for a in actions:
+        env.step(a)
+        x, y = env.cell
+        assert 0 <= x < env.size and 0 <= y < env.size
+        assert not env.obstacles[x, y]
+
+
+def test_layouts_random_per_reset_fixed_with_layout_fixed_and_deterministic():
+    a = gym.make("crowdpilot/GridGoal1-v0").unwrapped
+    a.reset(seed=1)
+    first = a.obstacles.copy()
+    a.reset()
+    assert not np.array_equal(first, a.obstacles)
+    b = gym.make("crowdpilot/GridGoal1-v0").unwrapped
+    b.reset(seed=1)
+    np.testing.assert_array_equal(first, b.obstacles)
+    assert first.sum() == 30
+    fixed = gym.make("crowdpilot/GridGoal1-v0", layout="fixed", layout_seed=3).unwrapped
+    fixed.reset(seed=1)
+    o1 = fixed.obstacles.copy()
+    fixed.reset(seed=2)
+    np.testing.assert_array_equal(o1, fixed.obstacles)
+
+
+def test_gridgoal2_pedestrians_move_and_see_the_robot():
+    env = gym.make("crowdpilot/GridGoal2-v0", disable_env_checker=True).unwrapped
+    env.reset(seed=0)
+    before = env._crowd_cells().copy()
+    for _ in range(5):
+        env.step(TURN_LEFT)
+    assert not np.array_equal(before, env._crowd_cells())
+    assert env._crowd_state is not None and env._crowd_state.num_active > 10
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"size": 2}, "size"),
+        ({"num_obstacles": -1}, "num_obstacles"),
+        ({"obs_mode": "pixels"}, "obs_mode"),
+        ({"reward_mode": "fun"}, "reward_mode"),
+        ({"action_mode": "teleport"}, "action_mode"),
+        ({"start_placement": "middle"}, "start_placement"),
+        ({"render_mode": "human"}, "render_mode"),
+        ({"layout": "lanes"}, "must be 20 x 20"),
+        ({"layout": "atlantis"}, "unknown scenario"),
+    ],
+)
+def test_invalid_options_fail_clearly(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        GridNavEnv(**kwargs)
+
+
+def test_bad_actions_raise():
+    env = _empty()
+    env.reset(seed=0)
+    for bad in (4, -1, 1.5, "x", None):
+        with pytest.raises(ValueError, match="action must be an integer"):
+            env.step(bad)
+
+
+def test_render_modes():
+    env = _empty(size=5, render_mode="ansi")
+    env.reset(seed=0)
+    text = env.render()
+    assert text.count("\n") == 5 and ">" in text and "G" in text
+    img = _empty(size=5, render_mode="rgb_array")
+    img.reset(seed=0)
+    frame = img.render()
+    assert frame.shape == (80, 80, 3) and frame.dtype == np.uint8

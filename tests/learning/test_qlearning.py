@@ -1,0 +1,147 @@
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from crowdpilot.envs.grid import GridNavEnv
+from crowdpilot.learning.grid import GridTrainConfig, evaluate_run, train_grid
+from crowdpilot.learning.qlearning import (
+    QLearningConfig,
+    greedy_action,
+    load_qtable,
+    save_qtable,
+    train_qlearning,
+)
+
+
+def _small_env(**kw):
+    from gymnasium.wrappers import TimeLimit
+
+    return TimeLimit(GridNavEnv(size=5, **kw), max_episode_steps=60)
+
+
+def test_short_qlearning_run_reaches_goal_on_small_grid():
+    env = _small_env(obs_mode="cell_heading_lidar", reward_mode="progress")
+    res = train_qlearning(env, QLearningConfig(episodes=400, epsilon_decay=1 / 300, seed=0))
+    rng = np.random.default_rng(0)
+    obs, _ = env.reset(seed=123)
+    for _ in range(60):
+        obs, _, term, trunc, info = env.step(greedy_action(res.q[obs], rng))
+        if term or trunc:
+            break
+    assert info["is_success"]
+    assert np.mean(res.episode_success[-50:]) > 0.9
+
+
+def test_bellman_optimality_on_deterministic_grid():
+    # Sparse reward, cell + heading state: after convergence Q(s, a) = gamma^(k-1) on the
+    # optimal path, k = remaining steps (known answer: 4 forward moves from (0, 0) east to (4, 0)).
+    env = _small_env(obs_mode="cell_heading_lidar", reward_mode="sparse")
+    env.unwrapped.goal_placement = "fixed"
+    env.unwrapped._place = lambda rng: _place_line(env.unwrapped)
+    res = train_qlearning(
+        env, QLearningConfig(episodes=3000, epsilon_decay=1 / 2500, final_lr=0.9, seed=1)
+    )
+    obs, _ = env.reset(seed=0)
+    for k in (4, 3, 2, 1):
+        assert res.q[obs, 3] == pytest.approx(0.9 ** (k - 1), rel=1e-6)
+        obs, *_ = env.step(3)
+
+
+def _place_line(env):
+    env.cell, env.heading = np.array([0, 0]), 1
+    env.goal = np.array([4, 0])
+    env.obstacles = np.zeros((5, 5), dtype=bool)
+
+
+def test_qtable_save_load_errors(tmp_path):
+    env = _small_env(obs_mode="cell")
+    q = np.zeros((25, 4))
+    path = save_qtable(
+        tmp_path / "q.npz", q, "crowdpilot/GridGoal0-v0", {"obs_mode": "cell"}, QLearningConfig()
+    )
+    q2, _header = load_qtable(path, env_id="crowdpilot/GridGoal0-v0", env=env)
+    np.testing.assert_array_equal(q, q2)
+    with pytest.raises(ValueError, match="trained on 'crowdpilot/GridGoal0-v0'"):
+        load_qtable(path, env_id="crowdpilot/GridGoal1-v0")
+    with pytest.raises(ValueError, match="does not fit"):
+        load_qtable(path, env=_small_env(obs_mode="cell_heading_lidar"))
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"garbage")
+    with pytest.raises(ValueError, match="corrupt Q-table"):
+        load_qtable(bad)
+    with pytest.raises(ValueError, match="not found"):
+        load_qtable(tmp_path / "none.npz")
+
+
+def test_train_and_evaluate_api_deterministic(tmp_path):
+    cfg = GridTrainConfig(
+        task="GridGoal1", state="cell_heading_lidar", reward="progress", episodes=60, seed=3
+    )
+    m1 = train_grid(cfg, tmp_path / "a", progress=False)
+    m2 = train_grid(cfg, tmp_path / "b", progress=False)
+    assert m1["train_return_last_1000"] == m2["train_return_last_1000"]
+    e1 = evaluate_run(tmp_path / "a", episodes=5)
+    e2 = evaluate_run(tmp_path / "b", episodes=5)
+    assert e1 == e2
+    assert set(e1) >= {"success_rate", "collision_rate", "mean_steps_to_goal", "mean_return"}
+
+
+def test_cli_train_evaluate_and_dqn(tmp_path):
+    def cli(*args):
+        return subprocess.run(
+            [sys.executable, "-m", "crowdpilot.cli", *args],
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
+
+    run = tmp_path / "q"
+    proc = cli(
+        "train",
+        "GridGoal0",
+        "--algo",
+        "qlearning",
+        "--state",
+        "cell",
+        "--episodes",
+        "30",
+        "--seed",
+        "1",
+        "--out",
+        str(run),
+        "--quiet",
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert {"config.json", "qtable.npz", "metrics.json", "curve.npz"} <= {
+        p.name for p in run.iterdir()
+    }
+    proc = cli("evaluate", str(run), "--episodes", "5", "--json")
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["episodes"] == 5
+    (run / "qtable.npz").write_bytes(b"corrupt")
+    proc = cli("evaluate", str(run), "--episodes", "5", "--json")
+    assert proc.returncode == 2 and "corrupt Q-table" in proc.stderr
+
+    dqn = tmp_path / "d"
+    proc = cli(
+        "train",
+        "GridGoal1",
+        "--algo",
+        "dqn",
+        "--state",
+        "cell_heading_lidar",
+        "--episodes",
+        "8",
+        "--seed",
+        "0",
+        "--out",
+        str(dqn),
+        "--quiet",
+    )
+    assert proc.returncode == 0, proc.stderr
+    proc = cli("evaluate", str(dqn), "--episodes", "3", "--json")
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["algo"] == "dqn"
