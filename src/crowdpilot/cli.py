@@ -4,6 +4,9 @@
 * ``crowdpilot simulate SCENARIO --model continuum|gremlins|social-force --steps N --seed S
   --out DIR`` runs a crowd and writes ``trajectories.npz`` (see :mod:`crowdpilot.trajectories`),
   ``simulation.gif`` and ``summary.json`` (keys in :mod:`crowdpilot.simulation`) into ``DIR``.
+* ``crowdpilot render --task TASK --policy random --gif OUT.gif [--seed S] [--steps N]`` runs
+  one episode of a continuous navigation task (``Goal0`` .. ``Goal3``, ``Crowd``) and writes
+  a top-down GIF (policies: :mod:`crowdpilot.navigation.policies`; trained runs later).
 
 Invalid input ends with ``crowdpilot: error: ...`` on stderr and exit status 2.
 """
@@ -121,6 +124,12 @@ def build_parser() -> argparse.ArgumentParser:
     from crowdpilot.learning.cli import add_learning_parsers
 
     add_learning_parsers(sub)
+    from crowdpilot.irl.cli import add_irl_parser
+
+    add_irl_parser(sub)
+    from crowdpilot.navigation.cli import add_render_parser
+
+    add_render_parser(sub)
     return parser
 
 

@@ -70,7 +70,7 @@ def test_goal_reward_and_termination():
 
 
 def test_lidar_known_answers():
-    env = _empty(size=9, lidar_range=5)
+    env = _empty(size=9, lidar_range=5, lidar_sees_edges=False)
     env.reset(seed=0)
     env.cell, env.heading = np.array([4, 4]), 0  # facing north
     env.obstacles[:] = False
@@ -85,6 +85,12 @@ def test_lidar_known_answers():
     dist, goal_seen = env.lidar()
     np.testing.assert_array_equal(dist, [0, 0, 0, 0])
     np.testing.assert_array_equal(goal_seen, [1, 0, 0, 0])
+    env.lidar_sees_edges = True  # the edge is 5 cells away along every ray from (4, 4)
+    dist, _ = env.lidar()
+    np.testing.assert_array_equal(dist, [5, 5, 5, 5])
+    env.cell = np.array([8, 1])  # east edge next door, south edge 2 rows down
+    dist, _ = env.lidar()
+    np.testing.assert_array_equal(dist, [1, 1, 1, 0])  # back ray: 8 cells of free row > 5
 
 
 def test_flat_encodings_round_trip():

@@ -6,7 +6,15 @@ id                                      what
 ``crowdpilot/GridGoal0-v0``             20 x 20 grid, reach the goal (sparse reward)
 ``crowdpilot/GridGoal1-v0``             + static obstacles drawn as pedestrians
 ``crowdpilot/GridGoal2-v0``             + moving pedestrians (social force crowd)
+``crowdpilot/Goal0-v0``                 continuous: two-wheeled robot + goal
+``crowdpilot/Goal1-v0``                 + 8 hazards and 1 pushable vase
+``crowdpilot/Goal2-v0``                 + circular Gremlins
+``crowdpilot/Goal3-v0``                 + Perlin-noise Gremlins
+``crowdpilot/Crowd-v0``                 intersection scenario with a reactive crowd
 ======================================  ===============================================
+
+The continuous tasks are documented in :mod:`crowdpilot.navigation.env`; they also have a
+native vector env (``gymnasium.make_vec(id, num_envs=B, vectorization_mode="vector_entry_point")``).
 
 Short names (``GridGoal1``) resolve with :func:`resolve_env_id`.
 """
@@ -16,6 +24,13 @@ from __future__ import annotations
 import gymnasium as gym
 
 GRID_IDS = ("crowdpilot/GridGoal0-v0", "crowdpilot/GridGoal1-v0", "crowdpilot/GridGoal2-v0")
+NAV_IDS = (
+    "crowdpilot/Goal0-v0",
+    "crowdpilot/Goal1-v0",
+    "crowdpilot/Goal2-v0",
+    "crowdpilot/Goal3-v0",
+    "crowdpilot/Crowd-v0",
+)
 
 
 def register_envs() -> None:
@@ -32,6 +47,16 @@ def register_envs() -> None:
                 entry_point="crowdpilot.envs.grid:GridNavEnv",
                 max_episode_steps=200,
                 kwargs=kwargs,
+            )
+    for env_id in NAV_IDS:
+        if env_id not in gym.registry:
+            task = env_id.split("/")[1].split("-")[0]
+            gym.register(
+                id=env_id,
+                entry_point="crowdpilot.navigation.env:NavigationEnv",
+                vector_entry_point="crowdpilot.navigation.env:NavigationVectorEnv",
+                max_episode_steps=2000 if task == "Crowd" else 1000,
+                kwargs={"task": task},
             )
 
 

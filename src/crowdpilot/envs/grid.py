@@ -35,11 +35,19 @@ Observation Space (``obs_mode``):
 
     Rays, in this order: front-left (the heading turned 45 deg counter-clockwise), front,
     front-right (45 deg clockwise), back. Diagonal rays step diagonally. R = ``lidar_range``
-    (default 5). The map edge is not an obstacle for the lidar.
+    (default 5). With ``lidar_sees_edges`` (default True) the map edge reads like a wall: a
+    ray that leaves the grid at step d returns d (a wall is not a pedestrian: bumping into it
+    costs nothing).
 
     ``"cell"``: ``Discrete(W*H)``, ``x + W*y`` (the seed's 400-state Q-table).
     ``"cell_lidar"``: ``Discrete(W*H*16)``, ``(x + W*y) * 16 + near``: the seed's "local
     obstacle" Q-table (cell plus nearby obstacles, no heading).
+    ``"goal_lidar_memory"``: ``Discrete(8*16*4)``, ``(bearing * 16 + near) * 4 + last``:
+    the goal's bearing relative to the heading in 8 sectors of 45 deg (0 ahead, clockwise),
+    the ``near`` bits, and the previous action (forward after a reset). No cell: a local
+    state that generalises across cells and layouts; the previous action is the one bit of
+    memory that tells a turn back from a first turn, since the rays do not see the cells
+    left and right of the robot.
     ``"cell_heading_lidar"``: ``Discrete(W*H*4*16)``,
     ``((x + W*y) * 4 + heading) * 16 + near``, where bit k of ``near`` is set when ray k sees
     an obstacle within ``near_threshold`` cells (default 1, i.e. adjacent): a local state that
@@ -78,6 +86,7 @@ Arguments:
     ``size``, ``num_obstacles``, ``layout``, ``layout_seed``, ``start_placement``,
     ``goal_placement``, ``obs_mode``, ``action_mode``, ``reward_mode``, ``lidar_range``,
     ``near_threshold``, ``proximity_penalty``, ``step_penalty``, ``terminate_on_collision``,
+    ``lidar_sees_edges``,
     ``moving`` (GridGoal2), ``crowd_model``, ``crowd_scenario``, ``crowd_dt``, ``render_mode``.
 
 Version History:
@@ -108,7 +117,7 @@ _COMPASS_LIST = [(int(a), int(b)) for a, b in _COMPASS]
 TURN_LEFT, TURN_RIGHT, TURN_BACK, FORWARD = 0, 1, 2, 3
 _TURNS = (-1, 1, 2, 0)  # heading change of each action, in 90-degree steps clockwise
 ACTION_MODES = ("turn", "relative")
-OBS_MODES = ("dict", "cell", "cell_lidar", "cell_heading_lidar")
+OBS_MODES = ("dict", "cell", "cell_lidar", "cell_heading_lidar", "goal_lidar_memory")
 REWARD_MODES = ("sparse", "seed", "progress")
 
 
@@ -118,6 +127,8 @@ def decode_state(index: int, size: int, obs_mode: str) -> dict[str, int]:
         return {"x": index % size, "y": index // size}
     if obs_mode == "cell_lidar":
         return {"x": (index // 16) % size, "y": (index // 16) // size, "near": index % 16}
+    if obs_mode == "goal_lidar_memory":
+        return {"bearing": index // 64, "near": (index // 4) % 16, "last_action": index % 4}
     if obs_mode == "cell_heading_lidar":
         near = index % 16
         rest = index // 16
@@ -149,6 +160,7 @@ class GridNavEnv(gym.Env[Any, np.int64]):
         proximity_penalty: float = 0.5,
         step_penalty: float = 0.1,
         terminate_on_collision: bool = False,
+        lidar_sees_edges: bool = True,
         moving: bool = False,
         crowd_model: str = "social-force",
         crowd_scenario: str = "crossing",
@@ -200,6 +212,7 @@ class GridNavEnv(gym.Env[Any, np.int64]):
         self.proximity_penalty = float(proximity_penalty)
         self.step_penalty = float(step_penalty)
         self.terminate_on_collision = bool(terminate_on_collision)
+        self.lidar_sees_edges = bool(lidar_sees_edges)
         self.moving = bool(moving)
         self.crowd_dt = float(crowd_dt)
         self.render_mode = render_mode
@@ -243,6 +256,8 @@ class GridNavEnv(gym.Env[Any, np.int64]):
             self.observation_space = spaces.Discrete(size * size)
         elif obs_mode == "cell_lidar":
             self.observation_space = spaces.Discrete(size * size * 16)
+        elif obs_mode == "goal_lidar_memory":
+            self.observation_space = spaces.Discrete(8 * 16 * 4)
         else:
             self.observation_space = spaces.Discrete(size * size * 4 * 16)
 
@@ -252,6 +267,7 @@ class GridNavEnv(gym.Env[Any, np.int64]):
         self.obstacles = np.zeros((size, size), dtype=bool)  # [x, y]
         self._steps = 0
         self._last_lidar = [0, 0, 0, 0]
+        self._last_action = FORWARD
 
     # ------------------------------------------------------------------ layout
     def _scenario_layout(self, name: str) -> NDArray[np.bool_]:
@@ -372,6 +388,8 @@ class GridNavEnv(gym.Env[Any, np.int64]):
                 x += sx
                 y += sy
                 if not (0 <= x < size and 0 <= y < size):
+                    if self.lidar_sees_edges:
+                        dist[k] = d
                     break
                 if blocked[x, y]:
                     dist[k] = d
@@ -397,7 +415,17 @@ class GridNavEnv(gym.Env[Any, np.int64]):
         near = sum(1 << k for k in range(4) if 0 < dist[k] <= self.near_threshold)
         if self.obs_mode == "cell_lidar":
             return cell_index * 16 + near
+        if self.obs_mode == "goal_lidar_memory":
+            return (self._goal_bearing() * 16 + near) * 4 + self._last_action
         return (cell_index * 4 + self.heading) * 16 + near
+
+    def _goal_bearing(self) -> int:
+        """Goal direction relative to the heading in 8 sectors of 45 deg (0 ahead, clockwise)."""
+        dx = int(self.goal[0]) - int(self.cell[0])
+        dy = int(self.goal[1]) - int(self.cell[1])
+        compass = math.atan2(dx, dy)  # clockwise from north, radians
+        rel = (compass - self.heading * math.pi / 2) % (2 * math.pi)
+        return round(rel / (math.pi / 4)) % 8
 
     def _distance(self) -> float:
         return math.hypot(
@@ -414,6 +442,7 @@ class GridNavEnv(gym.Env[Any, np.int64]):
             raise ValueError(f"GridNavEnv.reset takes no options, got {sorted(options)}")
         self._place(self.np_random)
         self._steps = 0
+        self._last_action = FORWARD
         if self._crowd is not None and self._crowd_scenario is not None:
             self._crowd_state = self._crowd.reset(self._crowd_scenario, self.np_random)
             st = self._crowd_state
@@ -437,6 +466,7 @@ class GridNavEnv(gym.Env[Any, np.int64]):
             raise ValueError(f"action must be an integer in [0, 3], got {action!r}")
         before = self._distance()
         collision = False
+        self._last_action = a
         self.heading = (self.heading + _TURNS[a]) % 4
         if a == FORWARD or self.action_mode == "relative":
             dx, dy = _HEADING_LIST[self.heading]

@@ -5,6 +5,10 @@
 * :mod:`.maxent`: MaxEnt IRL (Ziebart et al. 2008), fixed horizon, absorbing goal.
 * :mod:`.local`: locally observable dynamic IRL (one demo -> many local demos).
 * :mod:`.astar`: A* / Dijkstra planner with the learned costs.
+* :mod:`.traces`: pedestrian traces recorded from a crowd run, file format and loader.
+* :mod:`.crowd_planner`: the robot planning and walking inside a live crowd.
+* :mod:`.pipeline`: learn from traces, evaluate against the shortest path.
+* :mod:`.render` and :mod:`.cli`: pictures and the ``crowdpilot irl`` commands.
 """
 
 from crowdpilot.irl.astar import Plan, UnreachableGoalError, astar, cost_to_go, dijkstra

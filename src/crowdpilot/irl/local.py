@@ -32,7 +32,7 @@ Cost per update: a ``(2w+3)^2 x 8``-state problem for ``H`` steps (about 4,200 s
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -53,12 +53,16 @@ class Demonstration:
         density: ``(L+1, ny, nx)`` people per cell at each step, or ``(ny, nx)`` if static.
         velocity: ``(L+1, ny, nx, 2)`` mean crowd velocity in m/s, or ``(ny, nx, 2)``.
         goal: Goal cell ``(iy, ix)``; default: the cell of the last state (set by the learner).
+        source: Optional lazy field provider ``source(t) -> (density (ny, nx), velocity
+            (ny, nx, 2))`` for step ``t``; when given, ``density``/``velocity`` may be None
+            (used by :mod:`crowdpilot.irl.traces` to avoid storing ``L+1`` full-grid fields).
     """
 
     states: IntArray
-    density: FloatArray
-    velocity: FloatArray
+    density: FloatArray | None
+    velocity: FloatArray | None
     goal: tuple[int, int] | None = None
+    source: Callable[[int], tuple[FloatArray, FloatArray]] | None = None
 
     def __post_init__(self) -> None:
         """Validate shapes."""
@@ -66,6 +70,8 @@ class Demonstration:
         if s.ndim != 1 or s.size < 2:
             raise ValueError("a Demonstration needs at least two states (one move)")
         object.__setattr__(self, "states", s)
+        if self.source is not None and self.density is None and self.velocity is None:
+            return
         d = np.asarray(self.density)
         v = np.asarray(self.velocity)
         if d.ndim == 2:
@@ -89,6 +95,10 @@ class Demonstration:
 
     def fields_at(self, t: int) -> tuple[FloatArray, FloatArray]:
         """Density ``(ny, nx)`` and velocity ``(ny, nx, 2)`` seen at step ``t``."""
+        if self.source is not None:
+            return self.source(t)
+        assert self.density is not None
+        assert self.velocity is not None
         if self.density.ndim == 2:
             return self.density, self.velocity
         return self.density[t], self.velocity[t]

@@ -49,7 +49,7 @@ from crowdpilot.learning.qlearning import (
 )
 
 ALGOS = ("qlearning", "dqn")
-STATES = ("cell", "cell_lidar", "cell_heading_lidar")
+STATES = ("cell", "cell_lidar", "cell_heading_lidar", "goal_lidar_memory")
 REWARDS = ("default", "sparse", "seed", "progress")
 
 

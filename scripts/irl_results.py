@@ -1,0 +1,173 @@
+"""Reproduce the IRL results table: traces -> learn on mall -> evaluate on mall, lanes, crossing.
+
+Runs the public CLI (``python -m crowdpilot.cli irl ...``) step by step, then writes
+``docs/irl.md``'s results section (between the ``<!-- results -->`` markers) with the table
+and the exact commands. Training seeds: 0..E-1; held-out seeds: 1000.. (disjoint).
+
+Usage: python scripts/irl_results.py [--work DIR] [--episodes 2] [--eval-episodes 5]
+       [--pedestrians 4] [--max-traces 200]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+DOC = ROOT / "docs" / "irl.md"
+BEGIN, END = "<!-- results -->", "<!-- /results -->"
+
+
+def run(cmd: list[str], log: list[str]) -> str:
+    """Run one CLI command, log it, return its stdout."""
+    shown = "crowdpilot " + " ".join(shlex.quote(c) for c in cmd)
+    log.append(shown)
+    print("$", shown, flush=True)
+    t0 = time.perf_counter()
+    out = subprocess.run(
+        [sys.executable, "-m", "crowdpilot.cli", *cmd], check=True, capture_output=True, text=True
+    )
+    print(f"  ({time.perf_counter() - t0:.0f} s)", flush=True)
+    return out.stdout
+
+
+def main() -> int:
+    """Run the pipeline and write docs/irl.md."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--work", default="/tmp/irl_results")
+    ap.add_argument("--episodes", type=int, default=2)
+    ap.add_argument("--eval-episodes", type=int, default=5)
+    ap.add_argument("--pedestrians", type=int, default=4)
+    ap.add_argument("--max-traces", type=int, default=200)
+    ap.add_argument("--eval-seed", type=int, default=1000)
+    args = ap.parse_args()
+    work = Path(args.work)
+    traces, runs = work / "traces_mall", work / "run_mall"
+    log: list[str] = []
+    run(
+        [
+            "irl",
+            "traces",
+            "mall",
+            "--model",
+            "continuum",
+            "--episodes",
+            str(args.episodes),
+            "--seed",
+            "0",
+            "--out",
+            str(traces),
+            "--quiet",
+        ],
+        log,
+    )
+    learned = json.loads(
+        run(
+            [
+                "irl",
+                "learn",
+                "--traces",
+                str(traces),
+                "--out",
+                str(runs),
+                "--max-traces",
+                str(args.max_traces),
+            ],
+            log,
+        )
+    )
+    tables = {}
+    for sc in ("mall", "lanes", "crossing"):
+        out = run(
+            [
+                "irl",
+                "evaluate",
+                str(runs),
+                "--scenario",
+                sc,
+                "--seed",
+                str(args.eval_seed),
+                "--episodes",
+                str(args.eval_episodes),
+                "--pedestrians",
+                str(args.pedestrians),
+                "--json",
+                "--quiet",
+            ],
+            log,
+        )
+        tables[sc] = json.loads(out)
+    run(
+        [
+            "irl",
+            "render",
+            str(runs),
+            "--scenario",
+            "mall",
+            "--seed",
+            str(args.eval_seed),
+            "--index",
+            "0",
+            "--out",
+            str(work / "mall_run0.png"),
+        ],
+        log,
+    )
+    rows = [
+        "| scenario | runs | shortest mean | learned mean | shortest max | learned max | "
+        "impr. mean | impr. max | p (mean) | p (max) | reached (S/L) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for sc, t in tables.items():
+        s, lr = t["shortest"], t["learned"]
+        rows.append(
+            f"| {sc} | {t['runs']} | {s['mean_diff']:.2f} ± {s['mean_diff_se']:.2f} | "
+            f"{lr['mean_diff']:.2f} ± {lr['mean_diff_se']:.2f} | {s['max_diff']:.2f} ± "
+            f"{s['max_diff_se']:.2f} | {lr['max_diff']:.2f} ± {lr['max_diff_se']:.2f} | "
+            f"{t['improvement_mean_pct']:.1f}% | {t['improvement_max_pct']:.1f}% | "
+            f"{t['p_value_mean']:.3g} | {t['p_value_max']:.3g} | "
+            f"{s['reached']:.2f}/{lr['reached']:.2f} |"
+        )
+    weights = ", ".join(f"{k} {v:.3g}" for k, v in learned["weights"].items())
+    body = "\n".join(
+        [
+            BEGIN,
+            f"Measured by `python scripts/irl_results.py` ({time.strftime('%Y-%m-%d')}): "
+            f"{learned['n_traces']} mall traces (seeds {learned['train_seeds']}), learning "
+            f"{learned['learn_s']:.1f} s; held-out seeds {args.eval_seed}.."
+            f"{args.eval_seed + args.eval_episodes - 1}, {args.pedestrians} pedestrians per "
+            "episode. Differences in cells (mean ± s.e. over runs); p: two-sided Wilcoxon "
+            "signed-rank test over paired runs.",
+            "",
+            *rows,
+            "",
+            f"Learned weights: {weights}.",
+            "",
+            "Commands:",
+            "",
+            "```",
+            *log,
+            "```",
+            END,
+        ]
+    )
+    text = DOC.read_text() if DOC.exists() else f"# IRL\n\n{BEGIN}\n{END}\n"
+    if BEGIN in text and END in text:
+        pre, rest = text.split(BEGIN, 1)
+        post = rest.split(END, 1)[1]
+        text = pre + body + post
+    else:
+        text += "\n" + body + "\n"
+    DOC.write_text(text)
+    print("\n".join(rows))
+    (work / "tables.json").write_text(json.dumps(tables, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,154 @@
+"""``crowdpilot irl`` sub-commands: ``traces``, ``learn``, ``evaluate``, ``render``.
+
+* ``crowdpilot irl traces SCENARIO --model continuum --episodes N --seed S --out DIR``
+  records pedestrian traces (:mod:`crowdpilot.irl.traces`) into ``DIR/traces.npz``.
+* ``crowdpilot irl learn --traces DIR --out RUN`` learns weights (:func:`~crowdpilot.irl.
+  pipeline.learn`) into ``RUN/weights.json`` and ``RUN/config.json`` and prints them.
+* ``crowdpilot irl evaluate RUN --scenario S --seed S [--json]`` runs the held-out
+  comparison against the shortest path and prints/saves the table
+  (``RUN/eval_<scenario>_seed<seed>.json``; keys in :mod:`crowdpilot.irl.pipeline`).
+* ``crowdpilot irl render RUN --scenario S --seed S --index K --out FILE.png`` draws run ``K``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def _traces(args: argparse.Namespace) -> int:
+    from crowdpilot.irl.traces import record_traces, save_traces
+    from crowdpilot.world.scenario import load_scenario
+
+    scenario = load_scenario(args.scenario)
+    ts = record_traces(
+        scenario,
+        args.episodes,
+        args.seed,
+        steps=args.steps,
+        cell_size=args.cell_size,
+        model_name=args.model,
+        min_cells=args.min_cells,
+    )
+    path = save_traces(ts, args.out)
+    if not args.quiet:
+        print(json.dumps({**ts.meta, "file": str(path)}, indent=2))
+    return 0
+
+
+def _learn(args: argparse.Namespace) -> int:
+    from crowdpilot.irl.pipeline import learn
+
+    result = learn(
+        args.traces,
+        args.out,
+        method=args.method,
+        radius=args.radius,
+        horizon=args.horizon,
+        epochs=args.epochs,
+        stride=args.stride,
+        lr=args.lr,
+        max_traces=args.max_traces,
+        max_iter=args.max_iter,
+        seed=args.seed,
+    )
+    if not args.quiet:
+        print(json.dumps(result, indent=2))
+    return 0
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from crowdpilot.irl.pipeline import evaluate, format_table
+    from crowdpilot.world.scenario import load_scenario
+
+    scenario = load_scenario(args.scenario)
+
+    def progress(msg: str) -> None:
+        print(msg, file=sys.stderr)
+
+    table = evaluate(
+        args.run,
+        scenario,
+        args.seed,
+        episodes=args.episodes,
+        pedestrians=args.pedestrians,
+        steps=args.steps,
+        min_cells=args.min_cells,
+        model_name=args.model,
+        progress=None if args.quiet else progress,
+    )
+    if args.json:
+        print(json.dumps(table, indent=2))
+    else:
+        print(format_table(table))
+    return 0
+
+
+def _render(args: argparse.Namespace) -> int:
+    from crowdpilot.irl.render import render_run
+    from crowdpilot.world.scenario import load_scenario
+
+    name = load_scenario(args.scenario).name
+    src = Path(args.run) / f"eval_{name}_seed{args.seed}.npz"
+    out = render_run(src, args.index, args.out)
+    print(out)
+    return 0
+
+
+def add_irl_parser(subparsers: Any) -> None:
+    """Add the ``irl`` command with its sub-commands to an argparse sub-parser set."""
+    from crowdpilot.crowd.registry import MODEL_NAMES
+
+    irl = subparsers.add_parser("irl", help="learn to navigate like pedestrians (IRL)")
+    sub = irl.add_subparsers(dest="irl_command", required=True)
+
+    p = sub.add_parser("traces", help="record pedestrian traces on the lattice")
+    p.add_argument("scenario", help="built-in scenario name or .toml path")
+    p.add_argument("--model", choices=MODEL_NAMES, default="continuum", help="crowd model")
+    p.add_argument("--episodes", type=int, default=2, help="episodes (default 2)")
+    p.add_argument("--seed", type=int, default=0, help="first seed (episode e: seed + e)")
+    p.add_argument("--steps", type=int, default=600, help="steps per episode (default 600)")
+    p.add_argument("--cell-size", type=float, default=0.5, help="lattice cell, m (default 0.5)")
+    p.add_argument("--min-cells", type=int, default=4, help="shortest trace kept (cells)")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--quiet", action="store_true", help="print nothing")
+    p.set_defaults(func=_traces)
+
+    p = sub.add_parser("learn", help="learn cost weights from traces")
+    p.add_argument("--traces", required=True, help="trace directory (or traces.npz)")
+    p.add_argument("--out", required=True, help="run directory")
+    p.add_argument("--method", choices=("local", "maxent"), default="local")
+    p.add_argument("--radius", type=float, default=10.0, help="sensing radius, cells")
+    p.add_argument("--horizon", type=int, default=10, help="local horizon, steps")
+    p.add_argument("--epochs", type=int, default=1, help="passes over the data (local)")
+    p.add_argument("--stride", type=int, default=2, help="use every k-th step (local)")
+    p.add_argument("--lr", type=float, default=0.02, help="Adam step on log-weights (local)")
+    p.add_argument("--max-traces", type=int, default=None, help="use at most N traces")
+    p.add_argument("--max-iter", type=int, default=30, help="L-BFGS iterations (maxent)")
+    p.add_argument("--seed", type=int, default=0, help="shuffling seed")
+    p.add_argument("--quiet", action="store_true", help="print nothing")
+    p.set_defaults(func=_learn)
+
+    p = sub.add_parser("evaluate", help="learned vs shortest path on held-out pedestrians")
+    p.add_argument("run", help="run directory written by `irl learn`")
+    p.add_argument("--scenario", required=True, help="scenario name or .toml path")
+    p.add_argument("--seed", type=int, required=True, help="first held-out seed")
+    p.add_argument("--episodes", type=int, default=5, help="held-out episodes (default 5)")
+    p.add_argument("--pedestrians", type=int, default=4, help="pedestrians per episode")
+    p.add_argument("--steps", type=int, default=600, help="steps per episode (default 600)")
+    p.add_argument("--min-cells", type=int, default=20, help="shortest eligible human path")
+    p.add_argument("--model", choices=MODEL_NAMES, default="continuum", help="crowd model")
+    p.add_argument("--json", action="store_true", help="print the table as JSON")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    p.set_defaults(func=_evaluate)
+
+    p = sub.add_parser("render", help="draw human / learned / shortest paths (PNG)")
+    p.add_argument("run", help="run directory")
+    p.add_argument("--scenario", required=True, help="scenario of the evaluation")
+    p.add_argument("--seed", type=int, required=True, help="seed of the evaluation")
+    p.add_argument("--index", type=int, default=0, help="run index (default 0)")
+    p.add_argument("--out", required=True, help="output PNG")
+    p.set_defaults(func=_render)

@@ -1,0 +1,407 @@
+"""Learn from traces and evaluate in the crowd, as Henry et al. (ICRA 2010) did.
+
+**Learn** (:func:`learn`): locally observable dynamic IRL (:class:`~crowdpilot.irl.local.LocalIRL`,
+default) or full-observability MaxEnt (:class:`~crowdpilot.irl.maxent.MaxEntIRL`, one
+group per trace with the crowd fields at the trace's first cell) on a
+:class:`~crowdpilot.irl.traces.TraceSet`. Writes into ``RUN``:
+
+* ``weights.json``: ``{"labels": [...], "weights": {label: w}}`` (cost per metre, or per step
+  for ``constant``);
+* ``config.json``: ``method``, ``features``, ``radius``, ``horizon``, ``epochs``, ``stride``,
+  ``lr``, ``cell_size``, ``turns``, ``scenario``, ``train_seeds``, ``traces``, ``n_traces``,
+  ``n_updates``, ``learn_s``.
+
+**Evaluate** (:func:`evaluate`): for ``episodes`` held-out runs (seeds ``seed ..
+seed + episodes - 1``; for the training scenario they must be disjoint from the training
+seeds) the crowd is simulated once; ``pedestrians`` complete walkers with at least
+``min_cells`` cells are drawn per run (``default_rng([seed_e, 7])``). For each, the same crowd
+is re-run from the frame the walker appeared (state and random generator restored), with the
+walker removed and the robot inserted at its start with its goal cell and speed; the robot
+plans and walks with the learned costs and, separately, with the shortest-path baseline
+(same replanning). Metric per run: for every robot path cell, the Euclidean distance in
+cells to the closest cell of the human's lattice path; mean and max. Reported: averages
+over runs, the paired two-sided Wilcoxon signed-rank test (``scipy.stats.wilcoxon``) of
+learned vs shortest per-run values, and the improvement ``100 (shortest - learned) /
+shortest`` in percent.
+
+Evaluation JSON (stable keys): ``scenario``, ``seed``, ``seeds``, ``episodes``, ``runs``
+(number of paired runs), ``shortest`` and ``learned`` (each ``mean_diff``, ``max_diff``,
+``mean_diff_se``, ``max_diff_se``, ``reached`` fraction, ``path_cells`` mean),
+``improvement_mean_pct``, ``improvement_max_pct``, ``p_value_mean``, ``p_value_max``,
+``test``, ``weights`` (label -> weight), ``radius``, ``per_run`` (list of per-run records). Saved as
+``RUN/eval_<scenario>_seed<seed>.json``, with the paths (and the density at the robot's
+start) in ``RUN/eval_<scenario>_seed<seed>.npz`` for :mod:`crowdpilot.irl.render`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy import stats
+
+from crowdpilot.irl.crowd_planner import LearnedCost, ShortestCost, crowd_fields, run_robot
+from crowdpilot.irl.features import DEFAULT_FEATURES, FeatureSet
+from crowdpilot.irl.lattice import DEFAULT_TURNS, FloatArray, Lattice
+from crowdpilot.irl.local import LocalConfig, LocalIRL
+from crowdpilot.irl.traces import TraceSet, _atomic_write, cells_to_path, load_traces, walker_paths
+from crowdpilot.world.scenario import Scenario
+
+
+def write_json(path: Path, data: Any) -> None:
+    """Indented JSON, written atomically."""
+    _atomic_write(path, lambda f: f.write(json.dumps(data, indent=2) + "\n"), "w")
+
+
+def path_difference(robot_cells: object, human_cells: object) -> tuple[float, float]:
+    """Mean and max over robot cells of the distance (cells) to the closest human cell.
+
+    Args:
+        robot_cells: ``(n, 2)`` cells of the robot path (n >= 1).
+        human_cells: ``(m, 2)`` cells of the human path (m >= 1).
+    """
+    r = np.asarray(robot_cells, dtype=np.float64).reshape(-1, 2)
+    hc = np.asarray(human_cells, dtype=np.float64).reshape(-1, 2)
+    if len(r) == 0 or len(hc) == 0:
+        raise ValueError("path_difference needs two non-empty cell paths")
+    d = np.sqrt(((r[:, None, :] - hc[None, :, :]) ** 2).sum(axis=-1)).min(axis=1)
+    return float(d.mean()), float(d.max())
+
+
+# --------------------------------------------------------------------------------------------
+# Learn
+# --------------------------------------------------------------------------------------------
+
+
+def learn(
+    traces: TraceSet | str | Path,
+    out_dir: str | Path,
+    method: str = "local",
+    radius: float = 10.0,
+    horizon: int = 10,
+    epochs: int = 1,
+    stride: int = 2,
+    lr: float = 0.02,
+    max_traces: int | None = None,
+    max_iter: int = 30,
+    seed: int = 0,
+    features: tuple[str, ...] = DEFAULT_FEATURES,
+) -> dict[str, Any]:
+    """Learn weights from traces; write ``weights.json`` and ``config.json`` into ``out_dir``.
+
+    Args:
+        traces: A trace set or its directory/file.
+        out_dir: Run directory (created).
+        method: ``"local"`` (locally observable dynamic IRL) or ``"maxent"``.
+        radius: Sensing radius, cells.
+        horizon: Local horizon ``H``, steps.
+        epochs: Passes over all local demonstrations (local).
+        stride: Use every ``stride``-th step of each trace (local).
+        lr: Adam step size on log-weights (local).
+        max_traces: Use at most this many traces (the first ones), None = all.
+        max_iter: L-BFGS iterations (maxent).
+        seed: Shuffling seed.
+        features: Feature group names.
+
+    Returns:
+        The config dict (also written), with ``weights``.
+
+    Raises:
+        ValueError: no usable trace, unknown method, bad parameters.
+    """
+    src = traces if isinstance(traces, TraceSet) else load_traces(traces)
+    if method not in ("local", "maxent"):
+        raise ValueError(f"method must be 'local' or 'maxent', got {method!r}")
+    if max_traces is not None and max_traces < 1:
+        raise ValueError(f"max_traces must be >= 1, got {max_traces}")
+    demos = src.demonstrations()
+    if max_traces is not None:
+        demos = demos[:max_traces]
+    if not demos:
+        raise ValueError(
+            f"no traces to learn from in {src.meta.get('path', 'the trace set')} "
+            "(0 complete pedestrian paths; run more or longer episodes)"
+        )
+    fs = FeatureSet(features)
+    cfg = LocalConfig(radius=radius, horizon=horizon, stride=stride, lr=lr)
+    t0 = time.perf_counter()
+    n_updates = 0
+    if method == "local":
+        learner = LocalIRL(src.lattice, fs, cfg)
+        theta = learner.fit(demos, epochs=epochs, rng=np.random.default_rng(seed))
+        n_updates = epochs * sum(len(range(0, d.num_steps, stride)) for d in demos)
+    else:
+        from crowdpilot.irl.maxent import DemoGroup, MaxEntIRL
+
+        groups = []
+        for d in demos:
+            dens, vel = d.fields_at(0)
+            groups.append(DemoGroup(fs.compute(src.lattice, dens, vel), d.goal, [d.states]))  # type: ignore[arg-type]
+        theta = MaxEntIRL(groups).fit(max_iter=max_iter).theta
+    learn_s = time.perf_counter() - t0
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    weights = {lab: float(w) for lab, w in zip(fs.labels, theta, strict=True)}
+    write_json(out / "weights.json", {"labels": list(fs.labels), "weights": weights})
+    config = {
+        "method": method,
+        "features": list(features),
+        "radius": float(radius),
+        "horizon": int(horizon),
+        "epochs": int(epochs),
+        "stride": int(stride),
+        "lr": float(lr),
+        "max_iter": int(max_iter),
+        "cell_size": float(src.meta["cell_size"]),
+        "turns": list(src.meta.get("turns", DEFAULT_TURNS)),
+        "scenario": src.meta.get("scenario"),
+        "train_seeds": src.seeds,
+        "traces": str(src.meta.get("path", "")),
+        "n_traces": len(demos),
+        "n_updates": int(n_updates),
+        "learn_s": learn_s,
+        "seed": int(seed),
+    }
+    write_json(out / "config.json", config)
+    return {**config, "weights": weights}
+
+
+def load_run(run_dir: str | Path) -> tuple[dict[str, Any], FeatureSet, FloatArray]:
+    """Read ``config.json`` and ``weights.json`` of a run; returns (config, features, theta)."""
+    run = Path(run_dir)
+    try:
+        config = json.loads((run / "config.json").read_text())
+        w = json.loads((run / "weights.json").read_text())
+        fs = FeatureSet(tuple(config["features"]))
+        theta = np.array([float(w["weights"][lab]) for lab in fs.labels])
+    except FileNotFoundError as exc:
+        raise ValueError(f"{run}: not a learned run ({exc.filename} missing)") from exc
+    except (json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise ValueError(f"{run}: corrupt config.json/weights.json ({exc})") from exc
+    if not np.all(np.isfinite(theta)) or np.any(theta < 0):
+        raise ValueError(f"{run}: weights must be finite and >= 0")
+    return config, fs, theta
+
+
+# --------------------------------------------------------------------------------------------
+# Evaluate
+# --------------------------------------------------------------------------------------------
+
+
+def _paired_p(a: list[float], b: list[float]) -> float:
+    """Two-sided Wilcoxon signed-rank p-value (1.0 if all differences are 0 or n < 2)."""
+    d = np.asarray(a) - np.asarray(b)
+    if len(d) < 2 or np.all(d == 0):
+        return 1.0
+    return float(stats.wilcoxon(a, b).pvalue)
+
+
+def _se(x: list[float]) -> float:
+    return float(np.std(x, ddof=1) / math.sqrt(len(x))) if len(x) > 1 else 0.0
+
+
+def evaluate(  # noqa: C901
+    run_dir: str | Path,
+    scenario: Scenario,
+    seed: int,
+    episodes: int = 5,
+    pedestrians: int = 4,
+    steps: int = 600,
+    min_cells: int = 20,
+    model_name: str = "continuum",
+    progress: Callable[[str], None] | None = None,
+    save: bool = True,
+) -> dict[str, Any]:
+    """Evaluate a learned run against the shortest path in the crowd (module docstring).
+
+    Raises:
+        ValueError: seeds overlapping the training seeds on the training scenario, bad
+            parameters, or no eligible held-out pedestrian.
+    """
+    from crowdpilot.crowd.registry import make_model
+
+    config, fs, theta = load_run(run_dir)
+    if episodes < 1 or pedestrians < 1 or steps < 1 or min_cells < 2:
+        raise ValueError("episodes, pedestrians, steps must be >= 1 and min_cells >= 2")
+    seeds = [seed + e for e in range(episodes)]
+    if scenario.name == config.get("scenario"):
+        clash = sorted(set(seeds) & {int(s) for s in config.get("train_seeds", [])})
+        if clash:
+            raise ValueError(
+                f"evaluation seeds {clash} were used for training on {scenario.name!r}; "
+                "held-out seeds must be disjoint from the training seeds"
+            )
+    h = float(config["cell_size"])
+    grid = scenario.map.rasterize(h)
+    origin = (float(grid.origin[0]), float(grid.origin[1]))
+    lattice = Lattice(grid.blocked, h, tuple(config.get("turns", DEFAULT_TURNS)))
+    dt = float(scenario.time_step)
+    learned = LearnedCost(lattice, fs, theta, float(config["radius"]))
+    shortest = ShortestCost(lattice)
+    per_run: list[dict[str, Any]] = []
+    saved: dict[str, list[Any]] = {"human": [], "learned": [], "shortest": [], "density": []}
+    for e, s in enumerate(seeds):
+        model = make_model(model_name)
+        rng = np.random.default_rng(s)
+        state = model.reset(scenario, rng)
+        states = [state.copy()]
+        rng_states = [rng.bit_generator.state]
+        for _ in range(steps):
+            state = model.step(state, dt)
+            states.append(state)
+            rng_states.append(rng.bit_generator.state)
+        paths = walker_paths(states, origin, h, grid.shape)
+        eligible = []
+        for aid in sorted(paths):
+            rec = paths[aid]
+            if not rec["complete"]:
+                continue
+            try:
+                st, _ = cells_to_path(lattice, np.array(rec["cells"]), np.array(rec["frames"]))
+            except ValueError:
+                continue
+            if st.size >= min_cells:
+                eligible.append((aid, st))
+        if not eligible:
+            continue
+        pick_rng = np.random.default_rng([s, 7])
+        picks = sorted(
+            pick_rng.choice(len(eligible), size=min(pedestrians, len(eligible)), replace=False)
+        )
+        for j in picks:
+            aid, human_states = eligible[int(j)]
+            rec = paths[aid]
+            iy, ix, _ = lattice.decode(human_states)
+            human = np.stack([iy, ix], axis=-1)
+            goal = (int(iy[-1]), int(ix[-1]))
+            k0 = int(rec["first"])
+            trip = int(rec["last"]) - k0
+            dens0, _ = crowd_fields(states[k0], origin, h, grid.shape)
+            result: dict[str, Any] = {
+                "episode": e,
+                "seed": s,
+                "agent_id": int(aid),
+                "start_frame": k0,
+                "human_cells": len(human),
+                "human_steps": trip,
+            }
+            robot_paths = {}
+            for name, cost in (("shortest", shortest), ("learned", learned)):
+                replay = make_model(model_name)
+                r2 = np.random.default_rng(0)
+                replay.reset(scenario, r2)
+                r2.bit_generator.state = rng_states[k0]
+                crowd = states[k0].copy()
+                slot = int(rec["slot"])
+                crowd.active[slot] = False
+                crowd.ids[slot] = -1
+                crowd.velocities[slot] = 0.0
+                run = run_robot(
+                    replay,
+                    crowd,
+                    lattice,
+                    origin,
+                    rec["start_xy"],
+                    goal,
+                    rec["speed"],
+                    cost,
+                    dt,
+                    max_steps=3 * trip + 100,
+                    radius=rec["radius"],
+                    start_cell=(int(human[0, 0]), int(human[0, 1])),
+                )
+                mean_d, max_d = path_difference(run.cells, human)
+                result[name] = {
+                    "mean_diff": mean_d,
+                    "max_diff": max_d,
+                    "reached": run.reached,
+                    "steps": run.steps,
+                    "replans": run.replans,
+                    "path_cells": len(run.cells),
+                }
+                robot_paths[name] = run.cells
+            per_run.append(result)
+            saved["human"].append(human)
+            saved["learned"].append(robot_paths["learned"])
+            saved["shortest"].append(robot_paths["shortest"])
+            saved["density"].append(dens0)
+            if progress is not None:
+                progress(
+                    f"run {len(per_run)} (seed {s}, agent {aid}): shortest "
+                    f"{result['shortest']['mean_diff']:.2f}/{result['shortest']['max_diff']:.2f}"
+                    f"  learned {result['learned']['mean_diff']:.2f}/"
+                    f"{result['learned']['max_diff']:.2f}"
+                )
+    if not per_run:
+        raise ValueError(
+            f"no held-out pedestrian with >= {min_cells} cells completed its path in "
+            f"{episodes} episode(s) of {steps} steps; use more or longer episodes"
+        )
+    table: dict[str, Any] = {
+        "scenario": scenario.name,
+        "seed": int(seed),
+        "seeds": seeds,
+        "episodes": int(episodes),
+        "runs": len(per_run),
+    }
+    for name in ("shortest", "learned"):
+        mean_v = [r[name]["mean_diff"] for r in per_run]
+        max_v = [r[name]["max_diff"] for r in per_run]
+        table[name] = {
+            "mean_diff": float(np.mean(mean_v)),
+            "max_diff": float(np.mean(max_v)),
+            "mean_diff_se": _se(mean_v),
+            "max_diff_se": _se(max_v),
+            "reached": float(np.mean([r[name]["reached"] for r in per_run])),
+            "path_cells": float(np.mean([r[name]["path_cells"] for r in per_run])),
+        }
+    s_mean, l_mean = table["shortest"]["mean_diff"], table["learned"]["mean_diff"]
+    s_max, l_max = table["shortest"]["max_diff"], table["learned"]["max_diff"]
+    table["improvement_mean_pct"] = 100.0 * (s_mean - l_mean) / s_mean if s_mean > 0 else 0.0
+    table["improvement_max_pct"] = 100.0 * (s_max - l_max) / s_max if s_max > 0 else 0.0
+    table["p_value_mean"] = _paired_p(
+        [r["learned"]["mean_diff"] for r in per_run], [r["shortest"]["mean_diff"] for r in per_run]
+    )
+    table["p_value_max"] = _paired_p(
+        [r["learned"]["max_diff"] for r in per_run], [r["shortest"]["max_diff"] for r in per_run]
+    )
+    table["test"] = "scipy.stats.wilcoxon (paired signed-rank, two-sided) over runs"
+    table["weights"] = {lab: float(w) for lab, w in zip(fs.labels, theta, strict=True)}
+    table["radius"] = float(config["radius"])
+    table["min_cells"] = int(min_cells)
+    table["steps"] = int(steps)
+    table["per_run"] = per_run
+    if save:
+        run_path = Path(run_dir)
+        stem = f"eval_{scenario.name}_seed{seed}"
+        write_json(run_path / f"{stem}.json", table)
+        arrays: dict[str, Any] = {"blocked": grid.blocked, "origin": np.array(origin)}
+        for key in ("human", "learned", "shortest"):
+            lens = [len(c) for c in saved[key]]
+            arrays[f"{key}_offsets"] = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
+            arrays[f"{key}_cells"] = np.concatenate(saved[key]).astype(np.int64)
+        arrays["density"] = np.stack(saved["density"])
+        arrays["cell_size"] = np.array(h)
+        _atomic_write(run_path / f"{stem}.npz", lambda f: np.savez_compressed(f, **arrays), "wb")
+    return table
+
+
+def format_table(table: dict[str, Any]) -> str:
+    """Human-readable summary of an evaluation table."""
+    s, lrn = table["shortest"], table["learned"]
+    lines = [
+        f"scenario {table['scenario']}  seeds {table['seeds']}  runs {table['runs']}",
+        f"{'planner':<10} {'mean diff':>10} {'max diff':>10} {'reached':>8}",
+        f"{'shortest':<10} {s['mean_diff']:>10.3f} {s['max_diff']:>10.3f} {s['reached']:>8.2f}",
+        f"{'learned':<10} {lrn['mean_diff']:>10.3f} {lrn['max_diff']:>10.3f} "
+        f"{lrn['reached']:>8.2f}",
+        f"improvement mean {table['improvement_mean_pct']:.1f}% (p = {table['p_value_mean']:.3g})"
+        f", max {table['improvement_max_pct']:.1f}% (p = {table['p_value_max']:.3g}); "
+        f"{table['test']}",
+    ]
+    return "\n".join(lines)

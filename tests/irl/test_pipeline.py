@@ -1,0 +1,210 @@
+"""Planner in the crowd, the path metric, learn/evaluate and the `crowdpilot irl` CLI."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from crowdpilot.cli import main
+from crowdpilot.crowd.continuum import ContinuumCrowdsModel
+from crowdpilot.irl import FeatureSet, Lattice, UnreachableGoalError
+from crowdpilot.irl.crowd_planner import LearnedCost, ShortestCost, run_robot
+from crowdpilot.irl.pipeline import learn, path_difference
+from crowdpilot.irl.traces import record_traces
+from crowdpilot.world.scenario import parse_scenario
+
+CORRIDOR = """
+name = "corridor"
+time_step = 0.1
+[map]
+width = 8.0
+height = 3.0
+[[groups]]
+name = "west"
+spawn = { min = [6.0, 0.3], max = [7.7, 2.7] }
+goal = { min = [0.0, 0.0], max = [0.8, 3.0] }
+count = 6
+inflow = 0.0
+max_agents = 6
+speed = [1.2, 1.3]
+radius = 0.25
+"""
+
+WALLED = CORRIDOR.replace(
+    "[[groups]]",
+    '[[obstacles]]\ntype = "rect"\nmin = [3.6, 0.0]\nmax = [4.4, 3.0]\n\n[[groups]]',
+    1,
+)
+
+
+def _setup(text: str, seed: int = 0):
+    sc = parse_scenario(text)
+    grid = sc.map.rasterize(0.5)
+    lat = Lattice(grid.blocked, 0.5)
+    model = ContinuumCrowdsModel()
+    state = model.reset(sc, np.random.default_rng(seed))
+    return sc, grid, lat, model, state
+
+
+def test_path_difference_known_answers() -> None:
+    assert path_difference([(0, 0), (0, 1), (0, 2)], [(1, 0), (1, 1), (1, 2)]) == (1.0, 1.0)
+    assert path_difference([(0, 0), (3, 4)], [(0, 0)]) == (2.5, 5.0)
+    mean, mx = path_difference([(0, 0), (1, 1), (2, 2)], [(0, 0), (1, 1), (2, 2), (5, 5)])
+    assert mean == 0.0 and mx == 0.0
+    mean, mx = path_difference([(0, 0), (0, 3)], [(0, 1), (1, 3), (4, 3)])
+    assert mean == pytest.approx(1.0) and mx == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="non-empty"):
+        path_difference([], [(0, 0)])
+
+
+def test_robot_reaches_goal_replans_and_crowd_sees_it() -> None:
+    sc, grid, lat, model, state = _setup(CORRIDOR)
+    fs = FeatureSet()
+    theta = np.full(fs.num_features, 0.2)
+    theta[fs.index("distance")] = 1.0
+    cost = LearnedCost(lat, fs, theta, radius=4.0)
+    goal = (3, 15)
+    run = run_robot(
+        model, state, lat, grid.origin, (0.75, 1.75), goal, 1.2, cost, 0.1, max_steps=200
+    )
+    assert run.reached
+    assert tuple(run.cells[-1]) == goal
+    assert run.replans == len(run.cells) - 1  # one plan per entered cell (goal excluded)
+    assert np.all(np.abs(np.diff(run.cells, axis=0)).max(axis=1) == 1)
+    speed = np.linalg.norm(np.diff(run.positions, axis=0), axis=1) / 0.1
+    assert speed.max() <= 1.2 + 1e-9
+    # The same crowd without the robot evolves differently: the crowd reacts to it.
+    m1 = ContinuumCrowdsModel()
+    m1.reset(sc, np.random.default_rng(0))
+    short = run_robot(m1, state, lat, grid.origin, (0.75, 1.75), goal, 1.2, cost, 0.1, 25)
+    assert not short.reached and short.steps == 25
+    alone = state.copy()
+    m2 = ContinuumCrowdsModel()
+    m2.reset(sc, np.random.default_rng(0))
+    for _ in range(short.steps):
+        alone = m2.step(alone, 0.1)
+    both = alone.active & short.final_state.active
+    assert both.any()
+    assert np.max(np.abs(alone.positions[both] - short.final_state.positions[both])) > 1e-3
+
+
+def test_learned_cost_matches_full_feature_computation() -> None:
+    _, _, lat, _, _ = _setup(CORRIDOR)
+    fs = FeatureSet()
+    rng = np.random.default_rng(1)
+    theta = rng.random(fs.num_features) + 0.1
+    dens = rng.random(lat.shape)
+    vel = rng.normal(size=(*lat.shape, 2))
+    cost = LearnedCost(lat, fs, theta, radius=3.0)
+    c = cost((2, 7), dens, vel)
+    gy, gx = np.ogrid[0 : lat.shape[0], 0 : lat.shape[1]]
+    seen = (gy - 2) ** 2 + (gx - 7) ** 2 <= 9
+    ref = fs.compute(lat, np.where(seen, dens, 0), np.where(seen[..., None], vel, 0)).cost(theta)
+    np.testing.assert_allclose(c, ref, rtol=1e-12)
+    assert cost.heuristic_weight == theta[fs.index("distance")]
+
+
+def test_invalid_goal_and_unreachable_goal() -> None:
+    _, grid, lat, model, state = _setup(WALLED)
+    shortest = ShortestCost(lat)
+    with pytest.raises(ValueError, match="obstacle"):
+        run_robot(model, state, lat, grid.origin, (0.75, 1.75), (3, 8), 1.2, shortest, 0.1, 10)
+    with pytest.raises(UnreachableGoalError, match="unreachable"):
+        run_robot(model, state, lat, grid.origin, (0.75, 1.75), (3, 15), 1.2, shortest, 0.1, 10)
+    with pytest.raises(ValueError, match="speed"):
+        run_robot(model, state, lat, grid.origin, (0.75, 1.75), (3, 5), 0.0, shortest, 0.1, 10)
+
+
+def test_learn_rejects_empty_traces(tmp_path) -> None:
+    sc = parse_scenario(CORRIDOR)
+    empty = record_traces(sc, episodes=1, seed=0, steps=3)  # nobody arrives in 0.3 s
+    assert len(empty) == 0
+    with pytest.raises(ValueError, match="no traces"):
+        learn(empty, tmp_path / "run")
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "crowdpilot.cli", "irl", *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+
+
+def test_cli_end_to_end(tmp_path, capsys) -> None:
+    sc_file = tmp_path / "corridor.toml"
+    sc_file.write_text(
+        CORRIDOR.replace("inflow = 0.0", "inflow = 1.0").replace(
+            "max_agents = 6", "max_agents = 10"
+        )
+    )
+    tr, run = tmp_path / "tr", tmp_path / "run"
+    r = _cli(
+        "traces", str(sc_file), "--episodes", "1", "--seed", "0", "--steps", "90", "--out", str(tr)
+    )
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["walkers"] >= 3
+    r = _cli(
+        "learn",
+        "--traces",
+        str(tr),
+        "--out",
+        str(run),
+        "--stride",
+        "3",
+        "--horizon",
+        "4",
+        "--radius",
+        "4",
+    )
+    assert r.returncode == 0, r.stderr
+    weights = json.loads((run / "weights.json").read_text())["weights"]
+    assert set(weights) == set(FeatureSet().labels) and min(weights.values()) > 0
+    # Error paths in-process (same parser and error handling as the console script).
+    args = ["irl", "evaluate", str(run), "--scenario", str(sc_file), "--seed", "0"]
+    assert main(args) == 2
+    assert "disjoint" in capsys.readouterr().err
+    assert main(["irl", "learn", "--traces", str(tmp_path / "nope"), "--out", str(run)]) == 2
+    assert "not found" in capsys.readouterr().err
+    r = _cli(
+        "evaluate",
+        str(run),
+        "--scenario",
+        str(sc_file),
+        "--seed",
+        "50",
+        "--episodes",
+        "1",
+        "--pedestrians",
+        "2",
+        "--steps",
+        "90",
+        "--min-cells",
+        "6",
+        "--json",
+        "--quiet",
+    )
+    assert r.returncode == 0, r.stderr
+    table = json.loads(r.stdout)
+    for key in (
+        "runs",
+        "weights",
+        "improvement_mean_pct",
+        "improvement_max_pct",
+        "p_value_mean",
+        "p_value_max",
+    ):
+        assert key in table
+    for p in ("shortest", "learned"):
+        assert table[p]["mean_diff"] >= 0 and table[p]["max_diff"] >= table[p]["mean_diff"]
+    assert table["runs"] == len(table["per_run"]) >= 1
+    assert (run / "eval_corridor_seed50.json").is_file()
+    png = tmp_path / "p.png"
+    r = _cli("render", str(run), "--scenario", str(sc_file), "--seed", "50", "--out", str(png))
+    assert r.returncode == 0, r.stderr
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
