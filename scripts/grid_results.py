@@ -14,13 +14,68 @@ from pathlib import Path
 
 from crowdpilot.learning.grid import GridTrainConfig, evaluate_run, train_grid
 
+#: The seed's lr 0.9, gamma 0.9, decay 1e-4 are the GridTrainConfig defaults.
+SEED_HP: dict[str, float] = {}
+FIX_HP = {"lr": 0.2, "final_lr": 0.2, "gamma": 0.95}
+
+# (task, algo, state, reward, what, hyper-parameters, episodes or None for --episodes)
 ROWS = [
-    ("GridGoal0", "qlearning", "cell", "default", "seed: 400-state table"),
-    ("GridGoal1", "qlearning", "cell", "default", "seed: 400-state table"),
-    ("GridGoal1", "qlearning", "cell_lidar", "default", "seed: local-obstacle table"),
-    ("GridGoal1", "qlearning", "cell_heading_lidar", "default", "richer state, seed reward"),
-    ("GridGoal1", "qlearning", "cell_heading_lidar", "progress", "richer state, progress reward"),
-    ("GridGoal1", "dqn", "cell_heading_lidar", "progress", "DQN, richer state, progress"),
+    ("GridGoal0", "qlearning", "cell", "default", "seed: 400-state table", SEED_HP, None),
+    ("GridGoal1", "qlearning", "cell", "default", "seed: 400-state table", SEED_HP, None),
+    (
+        "GridGoal1",
+        "qlearning",
+        "cell_lidar",
+        "default",
+        "seed: local-obstacle table",
+        SEED_HP,
+        None,
+    ),
+    (
+        "GridGoal1",
+        "qlearning",
+        "goal_lidar_memory",
+        "default",
+        "local state, seed reward",
+        SEED_HP,
+        None,
+    ),
+    (
+        "GridGoal1",
+        "qlearning",
+        "goal_lidar_memory",
+        "progress",
+        "local state, progress reward",
+        SEED_HP,
+        None,
+    ),
+    (
+        "GridGoal1",
+        "qlearning",
+        "goal_lidar_memory",
+        "progress",
+        "local state, progress reward, lr 0.2, gamma 0.95",
+        FIX_HP,
+        20_000,
+    ),
+    (
+        "GridGoal1",
+        "qlearning",
+        "cell_heading_lidar",
+        "progress",
+        "cell+heading+lidar, progress reward, lr 0.2, gamma 0.95",
+        FIX_HP,
+        20_000,
+    ),
+    (
+        "GridGoal1",
+        "dqn",
+        "goal_lidar_memory",
+        "progress",
+        "DQN, local state, progress reward",
+        {},
+        -1,
+    ),
 ]
 
 
@@ -39,17 +94,17 @@ def main() -> None:
         "`crowdpilot train TASK --algo A --state S --reward R --episodes N --seed 0 --out RUN` and",
         "evaluates the frozen greedy policy with `crowdpilot evaluate RUN --episodes 200 --json`.",
         "Q-learning uses the seed's hyper-parameters (lr 0.9, gamma 0.9, epsilon 1 decaying 1e-4",
-        "per episode). `train success` is the success rate of the learning agent over its last",
-        "1000 training episodes (epsilon-greedy, still updating).",
+        "per episode) unless the row says otherwise. `train success` is the success rate of the",
+        "learning agent over its last 1000 training episodes (still updating its table).",
         "",
         "| task | algo | state | reward | what | episodes | wall s | train success | "
         "eval success | collision rate | mean steps |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
-    for task, algo, state, reward, what in ROWS:
-        eps = args.dqn_episodes if algo == "dqn" else args.episodes
-        run = Path(args.out) / f"{task}_{algo}_{state}_{reward}"
-        cfg = GridTrainConfig(task=task, algo=algo, state=state, reward=reward, episodes=eps)
+    for i, (task, algo, state, reward, what, hp, episodes) in enumerate(ROWS):
+        eps = args.dqn_episodes if episodes == -1 else (episodes or args.episodes)
+        run = Path(args.out) / f"{i}_{task}_{algo}_{state}_{reward}"
+        cfg = GridTrainConfig(task=task, algo=algo, state=state, reward=reward, episodes=eps, **hp)
         m = train_grid(cfg, run, progress=True)
         e = evaluate_run(run, episodes=200)
         steps = "-" if e["mean_steps_to_goal"] is None else f"{e['mean_steps_to_goal']:.1f}"
