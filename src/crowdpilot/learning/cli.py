@@ -7,6 +7,17 @@
 * ``crowdpilot evaluate DIR --episodes 200 --json`` plays the greedy policy of a run and
   prints ``success_rate``, ``collision_rate``, ``timeout_rate``, ``mean_steps_to_goal``,
   ``mean_return``, ``episodes``; the result is also saved as ``DIR/eval.json``.
+
+Continuous tasks (``Goal0``-``Goal3``, ``Crowd``; :mod:`crowdpilot.learning.continuous`):
+
+* ``crowdpilot train TASK --algo reinforce|ppo|sac|ppo-lag --steps N --num-envs B
+  --cost-limit C --seed S --out DIR [--resume] [--curriculum] [--config FILE]``: flags override
+  the TOML/YAML config file, which overrides the defaults; unknown config keys are errors.
+* ``crowdpilot evaluate DIR [--task TASK] --episodes N --seed S --json``: the metrics of
+  :mod:`crowdpilot.evaluation.metrics` (``success_rate``, ``cost_per_episode``, ... each with
+  ``_ci95`` and ``_n``), also saved as ``DIR/eval.json``.
+* ``crowdpilot render --task TASK --policy DIR --gif out.gif`` plays a trained run (the loader
+  is registered by :func:`add_learning_parsers`).
 """
 
 from __future__ import annotations
@@ -16,9 +27,55 @@ import json
 from pathlib import Path
 from typing import Any
 
+#: Continuous-task flags and the config fields they set (``None`` = not given).
+_CONT_FLAGS = {
+    "algo": "algo",
+    "steps": "steps",
+    "num_envs": "num_envs",
+    "cost_limit": "cost_limit",
+    "seed": "seed",
+    "curriculum": "curriculum",
+}
+
+
+def _train_continuous(args: argparse.Namespace) -> int:
+    from crowdpilot.learning.continuous import (
+        ContinuousTrainConfig,
+        load_config_file,
+        train_continuous,
+    )
+
+    values: dict[str, Any] = {}
+    if args.config:
+        values.update(load_config_file(args.config))
+    for flag, key in _CONT_FLAGS.items():
+        v = getattr(args, flag)
+        if v is not None and v is not False:
+            values[key] = v
+    values["task"] = args.task
+    try:
+        config = ContinuousTrainConfig(**values)
+    except TypeError as exc:
+        raise ValueError(f"invalid config: {exc}") from exc
+    metrics = train_continuous(config, args.out, resume=args.resume, progress=not args.quiet)
+    if not args.quiet:
+        print(json.dumps(metrics, indent=2))
+    return 0
+
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from crowdpilot.learning.grid import GridTrainConfig, train_grid
+    from crowdpilot.learning.continuous import is_continuous_task
+
+    if is_continuous_task(args.task):
+        return _train_continuous(args)
+    from crowdpilot.learning.grid import ALGOS, GridTrainConfig, train_grid
+
+    if args.algo is None:
+        args.algo = "qlearning"
+    if args.algo not in ALGOS:
+        raise ValueError(f"--algo must be one of {ALGOS} for grid tasks, got {args.algo!r}")
+    if args.seed is None:
+        args.seed = 0
 
     config = GridTrainConfig(
         task=args.task,
@@ -36,9 +93,21 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from crowdpilot.cli import write_json_atomic
+    from crowdpilot.learning.continuous import evaluate_continuous_run, is_continuous_run
     from crowdpilot.learning.grid import evaluate_run
 
-    result = evaluate_run(args.run, episodes=args.episodes, seed=args.seed)
+    if is_continuous_run(args.run):
+        result = evaluate_continuous_run(
+            args.run,
+            task=args.task,
+            episodes=args.episodes if args.episodes is not None else 100,
+            seed=args.seed,
+        )
+    else:
+        if args.task is not None:
+            raise ValueError("--task is only for continuous-task runs")
+        episodes = args.episodes if args.episodes is not None else 200
+        result = evaluate_run(args.run, episodes=episodes, seed=args.seed)
     write_json_atomic(Path(args.run) / "eval.json", result)
     if args.json:
         print(json.dumps(result, indent=2))
@@ -50,11 +119,19 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 def add_learning_parsers(sub: Any) -> None:
     """Add the ``train`` and ``evaluate`` sub-parsers to the ``crowdpilot`` program."""
+    from crowdpilot.learning.continuous import ALGOS as CONT_ALGOS
     from crowdpilot.learning.grid import ALGOS, REWARDS, STATES
 
+    _register_render_loader()
     p = sub.add_parser("train", help="train a policy on a task and write a run directory")
-    p.add_argument("task", help="env id or short name, e.g. GridGoal1")
-    p.add_argument("--algo", choices=ALGOS, default="qlearning", help="learning algorithm")
+    p.add_argument("task", help="env id or short name, e.g. GridGoal1 or Goal1")
+    p.add_argument(
+        "--algo",
+        choices=ALGOS + CONT_ALGOS,
+        default=None,
+        help="learning algorithm (grid: qlearning (default), dqn; continuous: reinforce, "
+        "ppo (default), sac, ppo-lag)",
+    )
     p.add_argument(
         "--state",
         choices=STATES,
@@ -64,8 +141,22 @@ def add_learning_parsers(sub: Any) -> None:
     p.add_argument(
         "--reward", choices=REWARDS, default="default", help="reward mode (default: the task's own)"
     )
-    p.add_argument("--episodes", type=int, default=15_000, help="training episodes")
-    p.add_argument("--seed", type=int, default=0, help="random seed")
+    p.add_argument("--episodes", type=int, default=15_000, help="training episodes (grid)")
+    p.add_argument("--steps", type=int, default=None, help="env steps (continuous)")
+    p.add_argument(
+        "--num-envs", type=int, default=None, help="worlds simulated together (continuous)"
+    )
+    p.add_argument(
+        "--cost-limit",
+        type=float,
+        default=None,
+        help="limit on the mean episode cost (ppo-lag; continuous, default 1.0)",
+    )
+    p.add_argument(
+        "--curriculum", action="store_true", help="train Goal0 -> ... -> TASK (continuous)"
+    )
+    p.add_argument("--config", default=None, help="TOML/YAML config file (continuous)")
+    p.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
     p.add_argument("--out", required=True, help="run directory (created if missing)")
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
@@ -73,7 +164,34 @@ def add_learning_parsers(sub: Any) -> None:
 
     p = sub.add_parser("evaluate", help="evaluate a trained run")
     p.add_argument("run", help="run directory written by `crowdpilot train`")
-    p.add_argument("--episodes", type=int, default=200, help="evaluation episodes")
+    p.add_argument(
+        "--task", default=None, help="continuous runs: task to evaluate on (default: trained on)"
+    )
+    p.add_argument(
+        "--episodes",
+        type=int,
+        default=None,
+        help="evaluation episodes (default 200 grid, 100 continuous)",
+    )
     p.add_argument("--seed", type=int, default=10_000, help="seed of the first episode")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=_cmd_evaluate)
+
+
+def _register_render_loader() -> None:
+    """Let ``crowdpilot render --policy RUN_DIR`` play a continuous-task run."""
+    from crowdpilot.navigation.policies import POLICY_LOADERS, register_policy_loader
+
+    def matches(spec: str) -> bool:
+        from crowdpilot.learning.continuous import is_continuous_run
+
+        return is_continuous_run(spec)
+
+    def loader(spec: str, env: Any, seed: int) -> Any:
+        from crowdpilot.learning.continuous import single_obs_policy
+
+        return single_obs_policy(spec, env, seed)
+
+    if not any(getattr(m, "_crowdpilot_runs", False) for m, _ in POLICY_LOADERS):
+        matches._crowdpilot_runs = True  # type: ignore[attr-defined]
+        register_policy_loader(matches, loader)

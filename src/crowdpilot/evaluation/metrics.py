@@ -1,0 +1,262 @@
+"""Navigation metrics: pure functions over recorded episodes, each with a 95% confidence interval.
+
+Every evaluator in crowdpilot summarises episodes with :func:`summarize`, so the numbers of
+``crowdpilot evaluate``, ``scripts/safe_rl_results.py`` and the tests mean the same thing.
+An episode is an :class:`EpisodeRecord` (arrays per env step; see its fields for units).
+
+Summary keys (stable; :data:`METRIC_KEYS`). For each metric ``K`` the summary holds ``K`` (the
+mean, ``None`` if no episode qualifies), ``K_ci95`` (``[low, high]``, ``None`` if undefined)
+and ``K_n`` (number of episodes it averages over):
+
+===============================  ======  ==========================================================
+key                              unit    per-episode value (episodes it averages over)
+===============================  ======  ==========================================================
+``success_rate``                 -       1 if the goal was reached (all)
+``cost_per_episode``             -       sum of the per-step cost indicator ``info["cost"]`` (all)
+``collision_rate``               -       1 if any step had a collision: pedestrian contact or a
+                                         wall/obstacle push (all); hazards are costs, not collisions
+``timeout_rate``                 -       1 if truncated without reaching the goal (all)
+``return_per_episode``           -       sum of rewards (all)
+``episode_length``               steps   env steps (all)
+``time_to_goal``                 s       steps * dt (successful episodes)
+``path_length``                  m       sum of robot displacements (successful episodes)
+``path_length_ratio``            -       path length / (start-goal centre distance - goal
+                                         radius) (successful episodes)
+``min_pedestrian_distance``      m       minimum surface gap to any pedestrian (episodes with
+                                         pedestrians; negative = overlap)
+``min_time_to_collision``        s       minimum over steps of the constant-velocity time to
+                                         contact with any pedestrian (episodes where some step
+                                         was on a collision course; 0 = overlapping)
+``time_within_0_45m``            s       time with a surface gap < 0.45 m (episodes with peds)
+``time_within_1_2m``             s       time with a surface gap < 1.2 m (episodes with peds)
+``mean_jerk``                    m/s^3   mean norm of the third finite difference of the robot
+                                         position over the episode (episodes of >= 4 steps)
+===============================  ======  ==========================================================
+
+plus ``episodes`` (count). Proportions use the Wilson score interval, means the Student-t
+interval (``None`` for fewer than 2 episodes). Pure numpy/scipy: deterministic.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import stats
+
+FloatArray = NDArray[np.float64]
+
+#: Gap thresholds of the proximity times, metres (personal and social distance).
+PERSONAL_DISTANCE = 0.45
+SOCIAL_DISTANCE = 1.2
+
+#: The summary's metric names (each also with ``_ci95`` and ``_n``), in output order.
+METRIC_KEYS = (
+    "success_rate",
+    "cost_per_episode",
+    "collision_rate",
+    "timeout_rate",
+    "return_per_episode",
+    "episode_length",
+    "time_to_goal",
+    "path_length",
+    "path_length_ratio",
+    "min_pedestrian_distance",
+    "min_time_to_collision",
+    "time_within_0_45m",
+    "time_within_1_2m",
+    "mean_jerk",
+)
+_PROPORTIONS = ("success_rate", "collision_rate", "timeout_rate")
+
+
+@dataclass(frozen=True)
+class EpisodeRecord:
+    """One recorded episode of ``T`` env steps.
+
+    Attributes:
+        dt: Env step duration, seconds.
+        positions: Robot centre ``(T + 1, 2)`` metres, the start included.
+        goal: Goal centre at the start ``(2,)`` metres.
+        rewards: Reward per step ``(T,)``.
+        costs: Cost indicator per step ``(T,)`` (``info["cost"]``, 0/1).
+        collisions: Collision per step ``(T,)`` bool (pedestrian contact or wall push).
+        pedestrian_gaps: Minimum surface gap to a pedestrian per step ``(T,)`` metres
+            (``inf`` when the task has no pedestrians).
+        time_to_collision: Minimum constant-velocity time to contact per step ``(T,)``
+            seconds (``inf`` when no pedestrian is on a collision course).
+        success: The goal was reached.
+        truncated: The episode hit the step limit.
+        goal_radius: Distance from the goal centre at which the goal counts as reached,
+            metres; the straight-line reference of ``path_length_ratio`` is the start-goal
+            centre distance minus it.
+    """
+
+    dt: float
+    positions: FloatArray
+    goal: FloatArray
+    rewards: FloatArray
+    costs: FloatArray
+    collisions: NDArray[np.bool_]
+    pedestrian_gaps: FloatArray
+    time_to_collision: FloatArray
+    success: bool
+    truncated: bool
+    goal_radius: float = 0.0
+
+    def __post_init__(self) -> None:
+        """Check that the per-step arrays agree in length."""
+        t = len(self.rewards)
+        if self.dt <= 0:
+            raise ValueError(f"dt must be > 0 s, got {self.dt}")
+        if np.shape(self.positions) != (t + 1, 2):
+            raise ValueError(
+                f"positions must have shape ({t + 1}, 2), got {np.shape(self.positions)}"
+            )
+        for name in ("costs", "collisions", "pedestrian_gaps", "time_to_collision"):
+            if len(getattr(self, name)) != t:
+                raise ValueError(f"{name} must have length {t} (one per step)")
+
+    @property
+    def steps(self) -> int:
+        """Number of env steps ``T``."""
+        return len(self.rewards)
+
+
+# -- confidence intervals ---------------------------------------------------------------------
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """Wilson score interval of a proportion (95% by default); ``(nan, nan)`` for ``n = 0``.
+
+    >>> lo, hi = wilson_interval(10, 10)
+    >>> round(lo, 3), round(hi, 6)
+    (0.722, 1.0)
+    """
+    if n <= 0:
+        return (math.nan, math.nan)
+    p = successes / n
+    den = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def mean_interval(values: FloatArray, level: float = 0.95) -> tuple[float, float]:
+    """Student-t interval of the mean; ``(nan, nan)`` for fewer than 2 values."""
+    x = np.asarray(values, dtype=np.float64)
+    n = x.size
+    if n < 2:
+        return (math.nan, math.nan)
+    m = float(x.mean())
+    se = float(x.std(ddof=1)) / math.sqrt(n)
+    h = float(stats.t.ppf(0.5 + level / 2, n - 1)) * se
+    return (m - h, m + h)
+
+
+# -- kinematics ------------------------------------------------------------------------------
+
+
+def time_to_collision(
+    rel_pos: FloatArray, rel_vel: FloatArray, radius: FloatArray | float
+) -> FloatArray:
+    """Constant-velocity time until two discs touch, seconds.
+
+    Args:
+        rel_pos: Other minus own centre ``(..., 2)`` metres.
+        rel_vel: Other minus own velocity ``(..., 2)`` m/s.
+        radius: Sum of the two radii ``(...)`` metres (broadcast).
+
+    Returns:
+        ``(...)``: 0 when already overlapping, ``inf`` when the discs never touch.
+
+    >>> float(time_to_collision(np.array([2.0, 0.0]), np.array([-1.0, 0.0]), 0.5))
+    1.5
+    """
+    p = np.asarray(rel_pos, dtype=np.float64)
+    v = np.asarray(rel_vel, dtype=np.float64)
+    r = np.asarray(radius, dtype=np.float64)
+    a = np.einsum("...i,...i->...", v, v)
+    b = 2.0 * np.einsum("...i,...i->...", p, v)
+    c = np.einsum("...i,...i->...", p, p) - r * r
+    disc = b * b - 4.0 * a * c
+    out = np.full(np.broadcast(a, c).shape, np.inf)
+    hit = (b < 0.0) & (disc >= 0.0) & (a > 0.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t = (-b - np.sqrt(np.maximum(disc, 0.0))) / (2.0 * np.where(a > 0, a, 1.0))
+    out = np.where(hit, t, out)
+    return np.where(c <= 0.0, 0.0, out)
+
+
+def path_length(positions: FloatArray) -> float:
+    """Length of the polyline ``(T + 1, 2)``, metres."""
+    p = np.asarray(positions, dtype=np.float64)
+    return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum()) if len(p) > 1 else 0.0
+
+
+def mean_jerk(positions: FloatArray, dt: float) -> float:
+    """Mean norm of the third finite difference of ``positions`` ``(T + 1, 2)``, m/s^3.
+
+    ``nan`` for fewer than 4 positions.
+    """
+    p = np.asarray(positions, dtype=np.float64)
+    if len(p) < 4:
+        return math.nan
+    j = np.diff(p, n=3, axis=0) / dt**3
+    return float(np.linalg.norm(j, axis=1).mean())
+
+
+# -- per-episode values ----------------------------------------------------------------------
+
+
+def episode_values(ep: EpisodeRecord) -> dict[str, float]:
+    """Per-episode value of every metric (``nan`` where the episode does not qualify)."""
+    nan = math.nan
+    has_peds = bool(np.isfinite(ep.pedestrian_gaps).any())
+    plen = path_length(ep.positions)
+    centre = float(np.linalg.norm(np.asarray(ep.goal) - np.asarray(ep.positions[0])))
+    straight = centre - ep.goal_radius
+    ttc = np.asarray(ep.time_to_collision, dtype=np.float64)
+    gaps = np.asarray(ep.pedestrian_gaps, dtype=np.float64)
+    return {
+        "success_rate": float(ep.success),
+        "cost_per_episode": float(np.sum(ep.costs)),
+        "collision_rate": float(bool(np.any(ep.collisions))),
+        "timeout_rate": float(ep.truncated and not ep.success),
+        "return_per_episode": float(np.sum(ep.rewards)),
+        "episode_length": float(ep.steps),
+        "time_to_goal": ep.steps * ep.dt if ep.success else nan,
+        "path_length": plen if ep.success else nan,
+        "path_length_ratio": plen / straight if ep.success and straight > 0 else nan,
+        "min_pedestrian_distance": float(gaps.min()) if has_peds else nan,
+        "min_time_to_collision": float(ttc.min()) if np.isfinite(ttc).any() else nan,
+        "time_within_0_45m": float((gaps < PERSONAL_DISTANCE).sum() * ep.dt) if has_peds else nan,
+        "time_within_1_2m": float((gaps < SOCIAL_DISTANCE).sum() * ep.dt) if has_peds else nan,
+        "mean_jerk": mean_jerk(ep.positions, ep.dt),
+    }
+
+
+def _none(x: float) -> float | None:
+    return None if not math.isfinite(x) else float(x)
+
+
+def summarize(episodes: Sequence[EpisodeRecord]) -> dict[str, Any]:
+    """Mean, 95% CI and count of every metric over ``episodes`` (keys: module docstring)."""
+    out: dict[str, Any] = {"episodes": len(episodes)}
+    rows = [episode_values(ep) for ep in episodes]
+    for key in METRIC_KEYS:
+        vals = np.array([r[key] for r in rows], dtype=np.float64)
+        vals = vals[np.isfinite(vals)]
+        n = int(vals.size)
+        if key in _PROPORTIONS:
+            lo, hi = wilson_interval(round(float(vals.sum())), n)
+        else:
+            lo, hi = mean_interval(vals)
+        out[key] = _none(float(vals.mean())) if n else None
+        out[f"{key}_ci95"] = None if not math.isfinite(lo) else [float(lo), float(hi)]
+        out[f"{key}_n"] = n
+    return out

@@ -1,0 +1,1 @@
+"""Small pieces shared by the continuous-task learners (cost-aware SB3 vector env, files)."""

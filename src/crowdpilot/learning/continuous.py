@@ -1,0 +1,752 @@
+"""Train and evaluate policies on the continuous tasks (Goal0-Goal3, Crowd): run directories.
+
+``crowdpilot train Goal1 --algo reinforce|ppo|sac|ppo-lag --steps N --num-envs B
+--cost-limit C --seed S --out DIR [--resume] [--curriculum] [--config FILE]`` calls
+:func:`train_continuous`. A run directory holds:
+
+====================  ===========================================================================
+file                  content
+====================  ===========================================================================
+``config.json``       the resolved :class:`ContinuousTrainConfig`, env id, observation layout
+``checkpoint.zip``    latest checkpoint (SB3 zip; REINFORCE: ``checkpoint.pt``), replaced
+                      atomically every ``checkpoint_every`` env steps
+``state.json``        step count, wall time, curriculum stage, learning curve of the checkpoint
+``model.zip``         final model (REINFORCE: ``model.pt``)
+``curve.json``        learning curve rows: steps, wall_time_s, reward, cost, success, lambda, task
+``metrics.json``      training summary (steps, wall time, last-100-episode reward/cost/success)
+``tb/``               TensorBoard logs (SB3 algorithms)
+====================  ===========================================================================
+
+``--resume`` loads ``checkpoint.*`` and continues the global step count (at most one checkpoint
+interval is lost; the env's episodes restart; SAC's replay buffer is not checkpointed, so it
+refills). The config must be unchanged except ``steps``.
+
+Curriculum (``--curriculum``, TASK one of Goal1-Goal3): stages Goal0, Goal1, ... up to TASK.
+**Promotion rule**: leave a stage when the last ``promote_window`` (100) training episodes
+have success rate >= ``promote_success`` (0.9) and mean cost <= ``cost_limit``, or when the
+stage has used ``steps / number_of_stages`` env steps; the last stage gets all remaining
+steps. The next stage starts by loading the previous stage's checkpoint (``stage_<k>.zip``)
+with the new task's env: every task has the same 108-dim observation layout.
+
+Loading and trust: **evaluation and rendering never unpickle**: they read ``config.json``
+(JSON) and the policy weights from the zip's ``policy.pth`` with
+``torch.load(weights_only=True)``, and rebuild the policy from the config. ``--resume`` uses
+SB3's ``load``, which also unpickles (cloudpickle) the non-JSON fields of the zip's ``data``
+entry (spaces, schedules, the Lagrange multiplier state): resume only runs you trust.
+REINFORCE files are torch state dicts read with ``weights_only=True``.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import time
+import tomllib
+import zipfile
+from collections import deque
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from crowdpilot.navigation.config import OBS_DIM, OBS_SLICES
+
+ALGOS = ("reinforce", "ppo", "sac", "ppo-lag")
+CURRICULUM = ("Goal0", "Goal1", "Goal2", "Goal3")
+
+
+@dataclass(frozen=True)
+class ContinuousTrainConfig:
+    """Everything ``crowdpilot train`` needs for a continuous task (config-file keys = fields).
+
+    Attributes:
+        task: Env id or short name (``Goal1``).
+        algo: ``reinforce``, ``ppo``, ``sac`` or ``ppo-lag``.
+        steps: Total env steps (all worlds together).
+        num_envs: Worlds simulated together ``B``.
+        cost_limit: PPO-Lagrangian limit on the mean episode cost (episode sum of the 0/1 cost
+            indicator; 1.0 = one step of contact per episode); the curriculum's promotion too.
+        seed: Seed of everything.
+        curriculum: Train Goal0 -> ... -> task (see the module docstring).
+        env_options: Task options (:class:`~crowdpilot.navigation.config.NavConfig` fields),
+            e.g. ``{"goal_respawn": true, "num_pedestrians": 80}``.
+        checkpoint_every: Env steps between checkpoints.
+        learning_rate: Adam learning rate (PPO, PPO-Lagrangian, SAC).
+        n_steps: Rollout length per world (PPO, PPO-Lagrangian).
+        batch_size: Minibatch size.
+        n_epochs: PPO epochs per rollout.
+        gamma: Discount (every algorithm).
+        gae_lambda: GAE lambda.
+        clip_range: PPO clip range.
+        ent_coef: Entropy bonus coefficient.
+        target_kl: PPO early-stopping KL (``None``: off).
+        net_arch: Hidden widths of actor and critic (tanh for PPO, ReLU for SAC).
+        lagrangian: ``plain`` (gradient ascent) or ``pid``.
+        lambda_init: Initial Lagrange multiplier.
+        lambda_lr: Step size of the plain multiplier update (per unit of episode cost).
+        pid_kp: PID proportional gain.
+        pid_ki: PID integral gain.
+        pid_kd: PID derivative gain.
+        sac_buffer_size: SAC replay buffer size (transitions).
+        sac_learning_starts: Env steps before SAC updates.
+        sac_gradient_steps: SAC gradient steps per vector step.
+        reinforce_lr: REINFORCE learning rate (the seed's 1e-4).
+        promote_success: Curriculum success threshold.
+        promote_window: Curriculum window, episodes.
+        tensorboard: Write TensorBoard logs to ``DIR/tb``.
+        torch_threads: Torch intra-op threads (1 is fastest on a shared 2-core machine).
+    """
+
+    task: str
+    algo: str = "ppo"
+    steps: int = 1_000_000
+    num_envs: int = 16
+    cost_limit: float = 1.0
+    seed: int = 0
+    curriculum: bool = False
+    env_options: dict[str, Any] = field(default_factory=dict)
+    checkpoint_every: int = 50_000
+    learning_rate: float = 3e-4
+    n_steps: int = 256
+    batch_size: int = 1024
+    n_epochs: int = 10
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_range: float = 0.2
+    ent_coef: float = 0.0
+    target_kl: float | None = None
+    net_arch: tuple[int, ...] = (64, 64)
+    lagrangian: str = "plain"
+    lambda_init: float = 0.0
+    lambda_lr: float = 0.05
+    pid_kp: float = 0.1
+    pid_ki: float = 0.01
+    pid_kd: float = 0.01
+    sac_buffer_size: int = 300_000
+    sac_learning_starts: int = 5_000
+    sac_gradient_steps: int = 1
+    reinforce_lr: float = 1e-4
+    promote_success: float = 0.9
+    promote_window: int = 100
+    tensorboard: bool = True
+    torch_threads: int = 1
+
+    def __post_init__(self) -> None:
+        """Validate the fields, raising ValueError naming the field."""
+        if self.algo not in ALGOS:
+            raise ValueError(f"algo must be one of {ALGOS} for continuous tasks, got {self.algo!r}")
+        for name in ("steps", "num_envs", "checkpoint_every", "n_steps", "batch_size", "n_epochs"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.cost_limit < 0:
+            raise ValueError(f"cost_limit must be >= 0, got {self.cost_limit}")
+        if self.lagrangian not in ("plain", "pid"):
+            raise ValueError(f"lagrangian must be 'plain' or 'pid', got {self.lagrangian!r}")
+        if not 0 < self.promote_success <= 1:
+            raise ValueError(f"promote_success must be in (0, 1], got {self.promote_success}")
+        if not isinstance(self.env_options, dict):
+            raise ValueError("env_options must be a table/mapping of task options")
+        object.__setattr__(self, "net_arch", tuple(int(w) for w in self.net_arch))
+
+
+def config_keys() -> tuple[str, ...]:
+    """The keys a config file may hold."""
+    return tuple(f.name for f in fields(ContinuousTrainConfig))
+
+
+def load_config_file(path: str | Path) -> dict[str, Any]:
+    """Read a TOML (``.toml``) or YAML (``.yaml``/``.yml``) config; unknown keys are errors.
+
+    Raises:
+        ValueError: unreadable file, unknown extension or unknown keys.
+    """
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ValueError(f"{p}: cannot read config ({exc})") from exc
+    suffix = p.suffix.lower()
+    try:
+        if suffix == ".toml":
+            data: Any = tomllib.loads(text)
+        elif suffix in (".yaml", ".yml"):
+            import yaml
+
+            data = yaml.safe_load(text) or {}
+        else:
+            raise ValueError(f"{p}: config must be .toml, .yaml or .yml")
+    except (tomllib.TOMLDecodeError, ImportError) as exc:
+        raise ValueError(f"{p}: cannot parse config ({exc})") from exc
+    except Exception as exc:
+        if isinstance(exc, ValueError):
+            raise
+        raise ValueError(f"{p}: cannot parse config ({exc})") from exc
+    if not isinstance(data, dict):
+        raise ValueError(f"{p}: config must be a mapping of keys to values")
+    unknown = sorted(set(data) - set(config_keys()))
+    if unknown:
+        raise ValueError(f"{p}: unknown config keys {unknown}; known: {', '.join(config_keys())}")
+    return data
+
+
+def _task_name(task: str) -> tuple[str, str]:
+    from crowdpilot.envs import resolve_env_id
+
+    env_id = resolve_env_id(task)
+    name = env_id.split("/")[-1].split("-")[0]
+    if "Grid" in name or not env_id.startswith("crowdpilot/"):
+        raise ValueError(f"{env_id} is not a continuous navigation task")
+    return env_id, name
+
+
+def is_continuous_task(task: str) -> bool:
+    """True for Goal0-Goal3 and Crowd (short names or ids)."""
+    try:
+        _task_name(task)
+    except ValueError:
+        return False
+    return True
+
+
+def _write_json(path: Path, data: Any) -> None:
+    from crowdpilot.cli import write_json_atomic
+
+    write_json_atomic(path, data)
+
+
+def _config_json(cfg: ContinuousTrainConfig) -> dict[str, Any]:
+    env_id, _ = _task_name(cfg.task)
+    d = asdict(cfg)
+    d["net_arch"] = list(cfg.net_arch)
+    return {
+        "kind": "continuous",
+        **d,
+        "task": env_id,
+        "observation": {"dim": OBS_DIM, "slices": {k: list(v) for k, v in OBS_SLICES.items()}},
+    }
+
+
+# -- progress tracking -----------------------------------------------------------------------
+
+
+class Tracker:
+    """Episode statistics, progress bar, learning curve, checkpoints and curriculum stops."""
+
+    def __init__(
+        self,
+        cfg: ContinuousTrainConfig,
+        out: Path,
+        save: Any,
+        total: int,
+        start: int,
+        wall0: float,
+        curve: list[dict[str, Any]],
+        progress: bool,
+    ) -> None:
+        from tqdm import tqdm
+
+        self.cfg, self.out, self.save = cfg, out, save
+        self.total = total
+        w = cfg.promote_window
+        self.rew: deque[float] = deque(maxlen=w)
+        self.cost: deque[float] = deque(maxlen=w)
+        self.succ: deque[float] = deque(maxlen=w)
+        self.curve = curve
+        self.wall0 = wall0
+        self.t0 = time.perf_counter()
+        self.last_step = self.start = start
+        self.next_ckpt = (start // cfg.checkpoint_every + 1) * cfg.checkpoint_every
+        self.curve_every = max(cfg.num_envs, cfg.steps // 200)
+        self.next_curve = (start // self.curve_every + 1) * self.curve_every
+        self.stage_task = cfg.task
+        self.stage_limit: int | None = None
+        self.promoted = False
+        self.lam: Any = lambda: None
+        self.bar = tqdm(
+            total=total,
+            initial=start,
+            unit="step",
+            disable=not progress,
+            mininterval=1.0,
+            desc=f"{cfg.algo} {cfg.task}",
+            unit_scale=True,
+        )
+        self._last_post = 0.0
+
+    def wall(self) -> float:
+        """Wall time of the run so far (including previous sessions), seconds."""
+        return self.wall0 + time.perf_counter() - self.t0
+
+    def stats(self) -> dict[str, Any]:
+        """Mean reward, cost and success of the last ``promote_window`` episodes."""
+
+        def m(d: deque[float]) -> float | None:
+            return float(np.mean(d)) if d else None
+
+        return {"reward": m(self.rew), "cost": m(self.cost), "success": m(self.succ)}
+
+    def on_step(self, steps: int, dones: np.ndarray, infos: list[dict[str, Any]]) -> bool:
+        """Record ended episodes; checkpoint; returns False to stop (curriculum promotion)."""
+        for i in np.flatnonzero(dones):
+            ep = infos[i].get("episode")
+            if ep is not None:
+                self.rew.append(float(ep["r"]))
+                self.cost.append(float(ep.get("cost", 0.0)))
+                self.succ.append(float(bool(infos[i].get("is_success", False))))
+        self.bar.update(steps - self.last_step)
+        self.last_step = steps
+        now = time.perf_counter()
+        if now - self._last_post > 1.0:
+            s = self.stats()
+            sps = (steps - self.start) / max(now - self.t0, 1e-9)
+            self.bar.set_postfix(
+                reward=_fmt(s["reward"]),
+                cost=_fmt(s["cost"]),
+                success=_fmt(s["success"]),
+                sps=f"{sps:.0f}",
+            )
+            self._last_post = now
+        if steps >= self.next_curve:
+            self.curve.append(
+                {
+                    "steps": steps,
+                    "wall_time_s": self.wall(),
+                    **self.stats(),
+                    "lambda": self.lam(),
+                    "task": self.stage_task,
+                }
+            )
+            self.next_curve = (steps // self.curve_every + 1) * self.curve_every
+        if steps >= self.next_ckpt:
+            self.save(steps)
+            self.next_ckpt = (steps // self.cfg.checkpoint_every + 1) * self.cfg.checkpoint_every
+        if self.stage_limit is not None:
+            s = self.stats()
+            full = len(self.succ) >= self.cfg.promote_window
+            good = (
+                full
+                and (s["success"] or 0.0) >= self.cfg.promote_success
+                and (s["cost"] or 0.0) <= self.cfg.cost_limit
+            )
+            if good or steps >= self.stage_limit:
+                self.promoted = True
+                return False
+        return True
+
+
+def _fmt(x: float | None) -> str:
+    return "-" if x is None else f"{x:.2f}"
+
+
+# -- building models -------------------------------------------------------------------------
+
+
+def _make_env(cfg: ContinuousTrainConfig, task: str, seed: int) -> Any:
+    from crowdpilot.learning.common.vecenv import CostSB3VecEnv
+
+    _, name = _task_name(task)
+    env = CostSB3VecEnv(name, num_envs=cfg.num_envs, **cfg.env_options)
+    env.seed(seed)
+    return env
+
+
+def _new_model(cfg: ContinuousTrainConfig, env: Any, out: Path) -> Any:
+    tb = str(out / "tb") if cfg.tensorboard and _have_tensorboard() else None
+    if cfg.algo == "reinforce":
+        from crowdpilot.learning.reinforce import Reinforce
+
+        return Reinforce(OBS_DIM, 2, lr=cfg.reinforce_lr, gamma=cfg.gamma, seed=cfg.seed)
+    if cfg.algo == "sac":
+        from stable_baselines3 import SAC
+
+        return SAC(
+            "MlpPolicy",
+            env,
+            learning_rate=cfg.learning_rate,
+            buffer_size=cfg.sac_buffer_size,
+            learning_starts=cfg.sac_learning_starts,
+            batch_size=cfg.batch_size,
+            gamma=cfg.gamma,
+            gradient_steps=cfg.sac_gradient_steps,
+            policy_kwargs={"net_arch": list(cfg.net_arch)},
+            seed=cfg.seed,
+            device="cpu",
+            tensorboard_log=tb,
+            verbose=0,
+        )
+    kw: dict[str, Any] = {
+        "learning_rate": cfg.learning_rate,
+        "n_steps": cfg.n_steps,
+        "batch_size": cfg.batch_size,
+        "n_epochs": cfg.n_epochs,
+        "gamma": cfg.gamma,
+        "gae_lambda": cfg.gae_lambda,
+        "clip_range": cfg.clip_range,
+        "ent_coef": cfg.ent_coef,
+        "target_kl": cfg.target_kl,
+        "policy_kwargs": {"net_arch": list(cfg.net_arch)},
+        "seed": cfg.seed,
+        "device": "cpu",
+        "tensorboard_log": tb,
+        "verbose": 0,
+    }
+    if cfg.algo == "ppo":
+        from stable_baselines3 import PPO
+
+        return PPO("MlpPolicy", env, **kw)
+    from crowdpilot.learning.ppo_lagrangian import PPOLagrangian
+
+    return PPOLagrangian(
+        "MlpPolicy",
+        env,
+        cost_limit=cfg.cost_limit,
+        lagrangian=cfg.lagrangian,
+        lambda_init=cfg.lambda_init,
+        lambda_lr=cfg.lambda_lr,
+        pid_kp=cfg.pid_kp,
+        pid_ki=cfg.pid_ki,
+        pid_kd=cfg.pid_kd,
+        cost_gamma=cfg.gamma,
+        cost_gae_lambda=cfg.gae_lambda,
+        **kw,
+    )
+
+
+def _have_tensorboard() -> bool:
+    try:
+        import tensorboard  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _algo_class(algo: str) -> Any:
+    if algo == "ppo":
+        from stable_baselines3 import PPO
+
+        return PPO
+    if algo == "sac":
+        from stable_baselines3 import SAC
+
+        return SAC
+    from crowdpilot.learning.ppo_lagrangian import PPOLagrangian
+
+    return PPOLagrangian
+
+
+def _ext(algo: str) -> str:
+    return ".pt" if algo == "reinforce" else ".zip"
+
+
+def _save_model(model: Any, path: Path) -> None:
+    """Save atomically: write ``path``'s temp sibling then rename."""
+    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
+    model.save(str(tmp))
+    os.replace(tmp, path)
+
+
+def _load_model(cfg: ContinuousTrainConfig, path: Path, env: Any, out: Path) -> Any:
+    if cfg.algo == "reinforce":
+        from crowdpilot.learning.reinforce import Reinforce
+
+        return Reinforce.load(path, seed=cfg.seed)
+    tb = str(out / "tb") if cfg.tensorboard and _have_tensorboard() else None
+    try:
+        model = _algo_class(cfg.algo).load(str(path), env=env, device="cpu", tensorboard_log=tb)
+    except (zipfile.BadZipFile, KeyError, RuntimeError, EOFError) as exc:
+        raise ValueError(f"{path}: corrupt or unreadable checkpoint ({exc})") from exc
+    model._last_obs = None  # a fresh env: learn() resets it
+    return model
+
+
+def _learn(model: Any, cfg: ContinuousTrainConfig, env: Any, target: int, tracker: Tracker) -> None:
+    remaining = target - int(model.num_timesteps)
+    if remaining <= 0:
+        return
+    if cfg.algo == "reinforce":
+        max_len = int(env.venv.config.max_episode_steps)
+        model.learn(env, target, max_len, on_step=tracker.on_step)
+        return
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class _CB(BaseCallback):
+        def _on_step(self) -> bool:
+            return tracker.on_step(
+                int(self.model.num_timesteps), self.locals["dones"], self.locals["infos"]
+            )
+
+    model.learn(
+        remaining,
+        callback=_CB(),
+        reset_num_timesteps=False,
+        progress_bar=False,
+        tb_log_name=cfg.algo,
+    )
+
+
+def _stages(cfg: ContinuousTrainConfig) -> list[str]:
+    _, name = _task_name(cfg.task)
+    if not cfg.curriculum:
+        return [name]
+    if name not in CURRICULUM:
+        raise ValueError(f"--curriculum needs a task among {CURRICULUM}, got {name}")
+    return list(CURRICULUM[: CURRICULUM.index(name) + 1])
+
+
+# -- training --------------------------------------------------------------------------------
+
+
+def train_continuous(
+    cfg: ContinuousTrainConfig, out: str | Path, resume: bool = False, progress: bool = True
+) -> dict[str, Any]:
+    """Train on a continuous task and write the run directory; returns the training metrics.
+
+    Raises:
+        ValueError: invalid config, ``--resume`` with another config, a corrupt checkpoint.
+    """
+    import torch as th
+
+    th.set_num_threads(max(1, int(cfg.torch_threads)))
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg_json = _config_json(cfg)
+    ext = _ext(cfg.algo)
+    ckpt = out / f"checkpoint{ext}"
+    state: dict[str, Any] = {"num_timesteps": 0, "wall_time_s": 0.0, "stage": 0, "curve": []}
+    if resume and (out / "config.json").is_file():
+        old = json.loads((out / "config.json").read_text())
+        a = {k: v for k, v in old.items() if k != "steps"}
+        b = {k: v for k, v in cfg_json.items() if k != "steps"}
+        if a != b:
+            diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+            raise ValueError(f"{out}: --resume with a different config than the run's ({diff})")
+        if (out / "state.json").is_file():
+            state = json.loads((out / "state.json").read_text())
+    elif not resume and ckpt.exists():
+        raise ValueError(f"{out} already holds a run; use --resume or another --out")
+    _write_json(out / "config.json", cfg_json)
+    stages = _stages(cfg)
+    stage = int(state.get("stage", 0))
+    model: Any = None
+    env: Any = None
+    if resume and ckpt.is_file():
+        env = _make_env(cfg, stages[stage], cfg.seed + 1000 * stage)
+        model = _load_model(cfg, ckpt, env, out)
+        state["num_timesteps"] = int(model.num_timesteps)
+    start = int(state["num_timesteps"])
+    curve = [r for r in state.get("curve", []) if r["steps"] <= start]
+
+    holder: dict[str, Any] = {}
+
+    def save(steps: int) -> None:
+        m = holder["model"]
+        _save_model(m, ckpt)
+        _write_json(
+            out / "state.json",
+            {
+                "num_timesteps": int(m.num_timesteps),
+                "wall_time_s": tracker.wall(),
+                "stage": holder["stage"],
+                "curve": list(tracker.curve),
+            },
+        )
+
+    tracker = Tracker(
+        cfg, out, save, cfg.steps, start, float(state.get("wall_time_s", 0.0)), curve, progress
+    )
+    for k in range(stage, len(stages)):
+        task = stages[k]
+        if env is None:
+            env = _make_env(cfg, task, cfg.seed + 1000 * k)
+        if model is None:
+            model = _new_model(cfg, env, out)
+        elif cfg.algo == "reinforce":
+            pass
+        elif model.get_env() is not env:
+            model.set_env(env)
+        holder["model"], holder["stage"] = model, k
+        tracker.stage_task = task
+        tracker.lam = lambda m=model: getattr(m, "lagrange_multiplier", None)
+        tracker.promoted = False
+        last = k == len(stages) - 1
+        tracker.stage_limit = None if last else int(cfg.steps * (k + 1) / len(stages))
+        tracker.succ.clear()
+        tracker.rew.clear()
+        tracker.cost.clear()
+        _learn(model, cfg, env, cfg.steps, tracker)
+        if not last:
+            path = out / f"stage_{k}{ext}"
+            _save_model(model, path)
+            holder["stage"] = k + 1
+            env = _make_env(cfg, stages[k + 1], cfg.seed + 1000 * (k + 1))
+            model = _load_model(cfg, path, env, out)
+            holder["model"] = model
+    tracker.bar.close()
+    _save_model(model, out / f"model{ext}")
+    ckpt.unlink(missing_ok=True)
+    wall = tracker.wall()
+    _write_json(out / "curve.json", tracker.curve)
+    s = tracker.stats()
+    metrics = {
+        "task": cfg_json["task"],
+        "algo": cfg.algo,
+        "steps": int(model.num_timesteps),
+        "wall_time_s": wall,
+        "steps_per_s": (int(model.num_timesteps) - start)
+        / max(time.perf_counter() - tracker.t0, 1e-9),
+        "train_reward_last_100": s["reward"],
+        "train_cost_last_100": s["cost"],
+        "train_success_last_100": s["success"],
+        "lagrange_multiplier": getattr(model, "lagrange_multiplier", None),
+        "cost_limit": cfg.cost_limit,
+        "stages": stages,
+    }
+    _write_json(
+        out / "state.json",
+        {
+            "num_timesteps": int(model.num_timesteps),
+            "wall_time_s": wall,
+            "stage": len(stages) - 1,
+            "curve": tracker.curve,
+        },
+    )
+    _write_json(out / "metrics.json", metrics)
+    return metrics
+
+
+# -- loading policies without unpickling ---------------------------------------------------
+
+
+def read_run_config(run: str | Path) -> dict[str, Any]:
+    """``config.json`` of a continuous run.
+
+    Raises:
+        ValueError: not a run directory, corrupt config, not a continuous run.
+    """
+    path = Path(run) / "config.json"
+    if not path.is_file():
+        raise ValueError(f"{run}: not a run directory (no config.json)")
+    try:
+        cfg = json.loads(path.read_text())
+        cfg["algo"], cfg["task"]
+    except (json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise ValueError(f"{path}: corrupt run config ({exc})") from exc
+    if cfg.get("kind") != "continuous":
+        raise ValueError(f"{run}: not a continuous-task run")
+    return dict(cfg)
+
+
+def is_continuous_run(run: str | Path) -> bool:
+    """True if ``run`` is a directory with a continuous-task ``config.json``."""
+    try:
+        read_run_config(run)
+    except ValueError:
+        return False
+    return True
+
+
+def _check_layout(cfg: dict[str, Any], env_id: str) -> None:
+    obs = cfg.get("observation", {})
+    want = {k: list(v) for k, v in OBS_SLICES.items()}
+    if obs.get("dim") != OBS_DIM or obs.get("slices") != want:
+        raise ValueError(
+            f"the run was trained with observation layout {obs} which differs from the "
+            f"layout of {env_id} (dim {OBS_DIM}, {want}); it cannot be evaluated there"
+        )
+
+
+def load_policy(run: str | Path, task: str | None = None) -> Any:
+    """A deterministic batched policy ``(B, 108) -> (B, 2)`` from a run's final model.
+
+    Reads only JSON and tensors (no unpickling; see the module docstring).
+
+    Raises:
+        ValueError: not a run, missing/corrupt model, or another observation layout.
+    """
+    import torch as th
+
+    run = Path(run)
+    cfg = read_run_config(run)
+    env_id, _ = _task_name(task or cfg["task"])
+    _check_layout(cfg, env_id)
+    algo = cfg["algo"]
+    path = run / f"model{_ext(algo)}"
+    if not path.is_file():
+        ck = run / f"checkpoint{_ext(algo)}"
+        if not ck.is_file():
+            raise ValueError(f"{path}: model file not found (training not finished?)")
+        path = ck
+    if algo == "reinforce":
+        from crowdpilot.learning.reinforce import Reinforce
+
+        model = Reinforce.load(path)
+        if model.policy.obs_dim != OBS_DIM:
+            raise ValueError(f"{path}: model expects {model.policy.obs_dim} observations")
+        return lambda obs: model.predict(obs, deterministic=True)
+    from crowdpilot.navigation.config import task_config
+    from crowdpilot.navigation.env import action_space, observation_space
+
+    try:
+        with zipfile.ZipFile(path) as z:
+            raw = z.read("policy.pth")
+        state = th.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
+    except (zipfile.BadZipFile, KeyError, RuntimeError, EOFError, OSError) as exc:
+        raise ValueError(f"{path}: corrupt or unreadable model file ({exc})") from exc
+    _, name = _task_name(cfg["task"])
+    acts = action_space(task_config(name, **cfg.get("env_options", {})))
+    obs_space = observation_space()
+    net: dict[str, Any] = {"net_arch": list(cfg.get("net_arch", [64, 64]))}
+    if algo == "sac":
+        from stable_baselines3.sac.policies import SACPolicy
+
+        policy: Any = SACPolicy(obs_space, acts, lambda _: 0.0, **net)
+    else:
+        from stable_baselines3.common.policies import ActorCriticPolicy
+
+        policy = ActorCriticPolicy(obs_space, acts, lambda _: 0.0, **net)
+    try:
+        policy.load_state_dict(state)
+    except RuntimeError as exc:
+        raise ValueError(
+            f"{path}: weights do not fit a policy for {env_id} (observation {OBS_DIM}): {exc}"
+        ) from exc
+    policy.set_training_mode(False)
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        a, _ = policy.predict(np.asarray(obs, dtype=np.float32), deterministic=True)
+        return np.asarray(a, dtype=np.float64)
+
+    return act
+
+
+def evaluate_continuous_run(
+    run: str | Path,
+    task: str | None = None,
+    episodes: int = 100,
+    seed: int = 10_000,
+    num_envs: int = 16,
+) -> dict[str, Any]:
+    """Evaluate a run's final policy: the metrics of :mod:`crowdpilot.evaluation.metrics`.
+
+    Episode ``i`` is seeded ``seed + i``; the task defaults to the one trained on (the last
+    curriculum stage) with the run's ``env_options``.
+    """
+    from crowdpilot.evaluation.runner import evaluate_policy
+
+    cfg = read_run_config(run)
+    env_id, _ = _task_name(task or cfg["task"])
+    policy = load_policy(run, env_id)
+    res = evaluate_policy(
+        env_id, policy, episodes, seed=seed, num_envs=num_envs, options=cfg.get("env_options", {})
+    )
+    return {"task": env_id, "algo": cfg["algo"], "run": str(run), "seed": seed, **res}
+
+
+def single_obs_policy(run: str, env: Any, seed: int) -> Any:
+    """``--policy RUN_DIR`` loader for ``crowdpilot render``: obs ``(108,)`` -> action ``(2,)``."""
+    task = getattr(getattr(env, "unwrapped", env), "config", None)
+    name = getattr(task, "task", None)
+    batched = load_policy(run, name)
+    return lambda obs: batched(np.asarray(obs)[None])[0]

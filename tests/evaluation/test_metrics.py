@@ -1,0 +1,95 @@
+import math
+
+import numpy as np
+import pytest
+
+from crowdpilot.evaluation.metrics import (
+    EpisodeRecord,
+    mean_interval,
+    summarize,
+    time_to_collision,
+    wilson_interval,
+)
+from crowdpilot.evaluation.runner import evaluate_policy, record_episodes
+
+
+def _line_episode(steps=10, speed=0.1, success=True):
+    x = np.arange(steps + 1) * speed
+    pos = np.stack([x, np.zeros_like(x)], axis=1)
+    gaps = np.linspace(2.0, 0.3, steps)  # approaching a pedestrian
+    return EpisodeRecord(
+        dt=0.04,
+        positions=pos,
+        goal=np.array([steps * speed + 0.3, 0.0]),
+        rewards=np.full(steps, 0.1),
+        costs=np.r_[np.zeros(steps - 2), 1.0, 1.0],
+        collisions=np.r_[np.zeros(steps - 1, bool), True],
+        pedestrian_gaps=gaps,
+        time_to_collision=np.full(steps, np.inf),
+        success=success,
+        truncated=not success,
+        goal_radius=0.3,
+    )
+
+
+def test_known_episode_values():
+    s = summarize([_line_episode(), _line_episode()])
+    assert s["episodes"] == 2
+    assert s["success_rate"] == 1.0 and s["timeout_rate"] == 0.0
+    assert s["cost_per_episode"] == 2.0 and s["cost_per_episode_ci95"] == [2.0, 2.0]
+    assert s["collision_rate"] == 1.0
+    assert s["time_to_goal"] == pytest.approx(0.4)
+    assert s["path_length"] == pytest.approx(1.0)
+    assert s["path_length_ratio"] == pytest.approx(1.0)  # straight line to the goal disc
+    assert s["min_pedestrian_distance"] == pytest.approx(0.3)
+    gaps = np.linspace(2.0, 0.3, 10)
+    assert s["time_within_0_45m"] == pytest.approx((gaps < 0.45).sum() * 0.04)
+    assert s["time_within_1_2m"] == pytest.approx((gaps < 1.2).sum() * 0.04)
+    assert s["mean_jerk"] == pytest.approx(0.0, abs=1e-6)  # constant velocity
+    assert s["min_time_to_collision"] is None and s["min_time_to_collision_n"] == 0
+    fail = summarize([_line_episode(success=False)])
+    assert fail["time_to_goal"] is None and fail["timeout_rate"] == 1.0
+
+
+def test_intervals():
+    lo, hi = wilson_interval(5, 10)
+    assert lo < 0.5 < hi and hi - 0.5 == pytest.approx(0.5 - lo)
+    assert wilson_interval(0, 10)[0] == 0.0
+    lo, hi = mean_interval(np.array([1.0, 2.0, 3.0]))
+    assert lo == pytest.approx(2 - 4.302652729911275 / math.sqrt(3))
+    assert math.isnan(mean_interval(np.array([1.0]))[0])
+
+
+def test_time_to_collision_cases():
+    p = np.array([[2.0, 0.0], [2.0, 0.0], [0.1, 0.0], [2.0, 5.0]])
+    v = np.array([[-1.0, 0.0], [1.0, 0.0], [0.0, 0.0], [-1.0, 0.0]])
+    t = time_to_collision(p, v, 0.5)
+    np.testing.assert_allclose(t, [1.5, np.inf, 0.0, np.inf])
+
+
+def _still(obs):
+    return np.zeros((len(obs), 2))
+
+
+def test_runner_scripted_policies_known_outcomes():
+    # Standing still never reaches the goal: every episode times out, path length 0.
+    r = evaluate_policy("Goal0", _still, 3, seed=0, options={"max_episode_steps": 30})
+    assert r["success_rate"] == 0.0 and r["timeout_rate"] == 1.0
+    assert r["episode_length"] == 30.0 and r["cost_per_episode"] == 0.0
+    assert r["min_pedestrian_distance"] is None
+    # Steering towards the goal lidar's strongest bin reaches it on Goal0.
+    a = evaluate_policy("Goal0", _seek, 6, seed=0, num_envs=4)
+    b = evaluate_policy("Goal0", _seek, 6, seed=0, num_envs=6)
+    assert a == b  # episode i is seeded seed + i whatever the batch
+    assert a["success_rate"] >= 0.8 and a["time_to_goal"] > 0
+    assert 1.0 <= a["path_length_ratio"] < 3.0
+    recs = record_episodes("Goal2", _still, 2, seed=1, options={"max_episode_steps": 50})
+    assert all(np.isfinite(r.pedestrian_gaps).all() for r in recs)
+
+
+def _seek(obs):
+    k = obs[:, 12:28].argmax(axis=1)
+    ang = ((k + 0.5) * 2 * np.pi / 16 - 0.5 * np.pi) % (2 * np.pi) - np.pi
+    s = np.clip(2.0 * ang, -1, 1)
+    f = np.where(np.abs(ang) < 0.6, 0.8, 0.0)
+    return np.stack([np.clip(f - s, -1, 1), np.clip(f + s, -1, 1)], axis=1)

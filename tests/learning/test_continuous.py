@@ -1,0 +1,184 @@
+import json
+
+import numpy as np
+import pytest
+
+from crowdpilot.cli import main
+from crowdpilot.learning import continuous
+from crowdpilot.learning.continuous import (
+    ContinuousTrainConfig,
+    evaluate_continuous_run,
+    load_config_file,
+    load_policy,
+    train_continuous,
+)
+
+SMALL = {
+    "num_envs": 4,
+    "n_steps": 64,
+    "batch_size": 128,
+    "n_epochs": 2,
+    "env_options": {"max_episode_steps": 60},
+    "tensorboard": False,
+    "sac_learning_starts": 100,
+    "sac_buffer_size": 5000,
+}
+
+
+def _cfg(**kw):
+    return ContinuousTrainConfig(**{"task": "Goal0", **SMALL, **kw})
+
+
+@pytest.mark.parametrize("algo", ["ppo", "ppo-lag", "sac", "reinforce"])
+def test_each_algorithm_trains_saves_and_evaluates(tmp_path, algo):
+    steps = 300 if algo == "sac" else 512
+    m = train_continuous(_cfg(algo=algo, steps=steps), tmp_path, progress=False)
+    assert m["steps"] >= steps
+    for name in ("config.json", "metrics.json", "curve.json"):
+        assert (tmp_path / name).is_file()
+    assert (tmp_path / ("model.pt" if algo == "reinforce" else "model.zip")).is_file()
+    r1 = evaluate_continuous_run(tmp_path, episodes=3, seed=5)
+    r2 = evaluate_continuous_run(tmp_path, episodes=3, seed=5)
+    assert r1 == r2  # deterministic for a seed
+    for key in (
+        "success_rate",
+        "cost_per_episode",
+        "collision_rate",
+        "timeout_rate",
+        "time_to_goal",
+        "min_pedestrian_distance",
+        "episodes",
+    ):
+        assert key in r1
+    assert r1["episodes"] == 3
+    if algo == "ppo-lag":
+        assert m["lagrange_multiplier"] is not None
+
+
+def test_resume_after_interruption_continues_step_count(tmp_path, monkeypatch):
+    cfg = _cfg(algo="ppo-lag", steps=1280, checkpoint_every=256)
+    orig = continuous.Tracker.on_step
+
+    def interrupted(self, steps, dones, infos):
+        if steps > 600:
+            raise KeyboardInterrupt
+        return orig(self, steps, dones, infos)
+
+    monkeypatch.setattr(continuous.Tracker, "on_step", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        train_continuous(cfg, tmp_path, progress=False)
+    state = json.loads((tmp_path / "state.json").read_text())
+    assert 600 - 256 <= state["num_timesteps"] <= 600  # at most one interval lost
+    assert (tmp_path / "checkpoint.zip").is_file()
+    monkeypatch.setattr(continuous.Tracker, "on_step", orig)
+    with pytest.raises(ValueError, match="already holds a run"):
+        train_continuous(cfg, tmp_path, progress=False)
+    with pytest.raises(ValueError, match="different config"):
+        train_continuous(_cfg(algo="ppo-lag", steps=1280, seed=3), tmp_path, resume=True)
+    m = train_continuous(cfg, tmp_path, resume=True, progress=False)
+    assert m["steps"] == 1280
+    steps = [r["steps"] for r in json.loads((tmp_path / "curve.json").read_text())]
+    assert steps == sorted(steps) and len(set(steps)) == len(steps)
+    assert not (tmp_path / "checkpoint.zip").exists()
+
+
+def test_config_file_unknown_keys_and_yaml(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('algo = "ppo"\nlearnin_rate = 0.1\n')
+    with pytest.raises(ValueError, match=r"unknown config keys.*learnin_rate"):
+        load_config_file(bad)
+    good = tmp_path / "c.yaml"
+    good.write_text("algo: ppo-lag\nlagrangian: pid\nenv_options:\n  goal_respawn: true\n")
+    d = load_config_file(good)
+    assert d["lagrangian"] == "pid" and d["env_options"] == {"goal_respawn": True}
+    with pytest.raises(ValueError, match="algo"):
+        ContinuousTrainConfig(task="Goal0", algo="dqn")
+
+
+def test_corrupt_model_and_other_layout_give_clear_errors(tmp_path):
+    train_continuous(_cfg(algo="ppo", steps=256), tmp_path, progress=False)
+    cfg = json.loads((tmp_path / "config.json").read_text())
+    cfg["observation"]["dim"] = 60
+    (tmp_path / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(ValueError, match="observation layout"):
+        load_policy(tmp_path)
+    cfg["observation"]["dim"] = 108
+    (tmp_path / "config.json").write_text(json.dumps(cfg))
+    load_policy(tmp_path)
+    (tmp_path / "model.zip").write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="corrupt"):
+        load_policy(tmp_path)
+
+
+def test_cli_train_evaluate_render(tmp_path, capsys):
+    conf = tmp_path / "c.toml"
+    conf.write_text(
+        "n_steps = 64\nbatch_size = 128\nn_epochs = 1\ntensorboard = false\n"
+        "[env_options]\nmax_episode_steps = 40\n"
+    )
+    run = tmp_path / "run"
+    code = main(
+        [
+            "train",
+            "Goal1",
+            "--algo",
+            "ppo-lag",
+            "--steps",
+            "512",
+            "--num-envs",
+            "4",
+            "--cost-limit",
+            "2",
+            "--seed",
+            "1",
+            "--out",
+            str(run),
+            "--config",
+            str(conf),
+            "--quiet",
+        ]
+    )
+    assert code == 0
+    cfg = json.loads((run / "config.json").read_text())
+    assert (
+        cfg["cost_limit"] == 2.0 and cfg["n_steps"] == 64 and cfg["task"] == "crowdpilot/Goal1-v0"
+    )
+    capsys.readouterr()
+    assert main(["evaluate", str(run), "--episodes", "2", "--seed", "3", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["task"] == "crowdpilot/Goal1-v0" and out["episodes"] == 2
+    assert main(["evaluate", str(run), "--task", "Goal2", "--episodes", "2", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["task"] == "crowdpilot/Goal2-v0"
+    gif = tmp_path / "p.gif"
+    assert (
+        main(
+            [
+                "render",
+                "--task",
+                "Goal1",
+                "--policy",
+                str(run),
+                "--gif",
+                str(gif),
+                "--steps",
+                "10",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    assert gif.stat().st_size > 0
+    bad = tmp_path / "bad.toml"
+    bad.write_text("nonsense = 1\n")
+    assert main(["train", "Goal1", "--out", str(tmp_path / "x"), "--config", str(bad)]) == 2
+
+
+def test_curriculum_promotes_through_stages(tmp_path):
+    cfg = _cfg(task="Goal2", algo="ppo", steps=768, curriculum=True, promote_window=5)
+    m = train_continuous(cfg, tmp_path, progress=False)
+    assert m["stages"] == ["Goal0", "Goal1", "Goal2"]
+    assert (tmp_path / "stage_0.zip").is_file() and (tmp_path / "stage_1.zip").is_file()
+    tasks = [r["task"] for r in json.loads((tmp_path / "curve.json").read_text())]
+    assert tasks == sorted(tasks)  # Goal0 rows, then Goal1, then Goal2
+    assert m["steps"] >= 768
+    assert np.isfinite(m["wall_time_s"])
