@@ -22,7 +22,10 @@ layouts are sampled inside a kernel, Gremlin parameters are drawn into the exist
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import replace
+from types import FunctionType
+from typing import cast
 
 import numba
 import numpy as np
@@ -40,8 +43,8 @@ from crowdpilot.navigation.config import (
     OBS_DIM,
     NavConfig,
 )
-from crowdpilot.navigation.fastmath import perlin2, sincos
-from crowdpilot.navigation.lidar import BIN_SIZE, lidar_point, ray_walls
+from crowdpilot.navigation.fastmath import gradient_table, perlin2, perlin2_table, sincos
+from crowdpilot.navigation.lidar import BIN_SIZE, lidar_point, lidar_reading, ray_walls
 from crowdpilot.navigation.robot import (
     CAR_TABLE,
     ROBOT_CAR,
@@ -260,73 +263,129 @@ def _resample_goal(
 
 
 @numba.njit(cache=True, inline="always")
-def _gremlins(
+def _peds(
     w: int,
-    t: float,
+    move: int,
     gp: FloatArray,
-    perm: np.ndarray,
+    rot: FloatArray,
+    grad: np.ndarray,
     noff: FloatArray,
     ppos: FloatArray,
     pvel: FloatArray,
+    prad: FloatArray,
+    pact: BoolArray,
+    x: float,
+    y: float,
+    s: float,
+    c: float,
+    obs: np.ndarray,
+    own: FloatArray,
+    owner: IntArray,
     p: FloatArray,
-    perlin: bool,
-) -> None:
-    """Move world ``w``'s Gremlins to time ``t`` (eqs. 2-5; noise read at the previous position).
+    ip: IntArray,
+) -> float:
+    """Pedestrians of world ``w``: move (Gremlins), sense and measure, in one pass.
 
-    The noise value is the Perlin field that :func:`~crowdpilot.crowd.perlin.noise_image`
-    samples into the per-episode matrix, evaluated exactly at the matrix coordinate of the
-    previous position (clamped to the matrix like the bilinear lookup) instead of being
-    bilinearly interpolated between the matrix's cell centres: equal at every cell centre,
-    within about 1e-3 in between, and with no 28 KB matrix per world to read from memory.
+    ``move``: 0 (positions as they are), :data:`PEDS_CIRCULAR` or :data:`PEDS_PERLIN`
+    (advance the Gremlins one step first, eqs. 2-5). Writes the pedestrian lidar and velocity
+    channels of ``obs[w]`` (which must be zero there) for the robot at ``(x, y)`` with heading
+    ``(sin, cos) = (s, c)`` and returns the smallest surface gap robot-pedestrian (metres).
+
+    Circle: ``theta(t + dt)`` from ``theta(t)`` by the fixed rotation ``-gamma delta dt`` of
+    each Gremlin (``rot[w, i]`` holds ``cos, sin`` of the current angle and of that step, set
+    at reset), instead of a sine and cosine per step: the same circle point up to rounding
+    (about 1e-16 per step, 1e-13 after 1000 steps).
+
+    Noise: the Perlin field that :func:`~crowdpilot.crowd.perlin.noise_image` samples into the
+    per-episode matrix, evaluated exactly (:func:`~crowdpilot.navigation.fastmath.perlin2_table`
+    from the world's corner gradients ``grad[w]``, bit-identical to the hashed evaluation) at
+    the matrix coordinate of the previous position (clamped to the matrix like the bilinear
+    lookup) instead of being bilinearly interpolated between the matrix's cell centres: equal
+    at every cell centre, within about 1e-3 in between, and with no 28 KB matrix per world to
+    read from memory.
     """
-    k = gp.shape[1]
+    k = ppos.shape[1]
+    maxd = p[P_MAXD]
+    max2 = maxd * maxd
+    inv_maxd = 1.0 / maxd
+    rr = p[P_RR]
+    alias = ip[I_ALIAS] != 0
+    for b in range(NUM_BINS):
+        own[w, b] = 0.0
+        owner[w, b] = -1
     dt = p[P_DT]
+    inv_dt = 1.0 / dt
     cells = p[P_CELLS]
     ox, oy = p[P_NOX], p[P_NOY]
     gain = p[P_GAIN]
     sigma = p[P_SIGMA]
     span = p[P_NSPAN]
     freq = p[P_NFREQ]
+    n0, n1 = noff[w, 0], noff[w, 1]
+    best = np.inf
     for i in range(k):
-        theta = -(gp[w, i, G_RATE] * gp[w, i, G_DIR]) * (t + gp[w, i, G_PHASE])
-        st, ct = sincos(theta)
-        bx = gp[w, i, G_RADIUS] * ct + gp[w, i, G_CX]
-        by = gp[w, i, G_RADIUS] * st + gp[w, i, G_CY]
+        if not pact[w, i]:
+            continue
         px, py = ppos[w, i, 0], ppos[w, i, 1]
-        if perlin:
-            u = min(max((px - ox) * cells - 0.5, 0.0), span)
-            v = min(max((py - oy) * cells - 0.5, 0.0), span)
-            rho = gain * perlin2(perm[w], freq * (u + noff[w, 0]), freq * (v + noff[w, 1]))
-            sr, cr = sincos(rho)
-            bx = bx + sigma * cr
-            by = by + sigma * sr
-        pvel[w, i, 0] = (bx - px) / dt
-        pvel[w, i, 1] = (by - py) / dt
-        ppos[w, i, 0] = bx
-        ppos[w, i, 1] = by
+        if move != 0:
+            c0, s0 = rot[w, i, 0], rot[w, i, 1]
+            cd, sd = rot[w, i, 2], rot[w, i, 3]
+            ct = c0 * cd - s0 * sd
+            st = s0 * cd + c0 * sd
+            rot[w, i, 0] = ct
+            rot[w, i, 1] = st
+            bx = gp[w, i, G_RADIUS] * ct + gp[w, i, G_CX]
+            by = gp[w, i, G_RADIUS] * st + gp[w, i, G_CY]
+            if move == PEDS_PERLIN:
+                u = min(max((px - ox) * cells - 0.5, 0.0), span)
+                v = min(max((py - oy) * cells - 0.5, 0.0), span)
+                rho = gain * perlin2_table(grad, w, freq * (u + n0), freq * (v + n1))
+                sr, cr = sincos(rho)
+                bx = bx + sigma * cr
+                by = by + sigma * sr
+            pvel[w, i, 0] = (bx - px) * inv_dt
+            pvel[w, i, 1] = (by - py) * inv_dt
+            ppos[w, i, 0] = bx
+            ppos[w, i, 1] = by
+            px, py = bx, by
+        dx, dy = px - x, py - y
+        d2 = dx * dx + dy * dy
+        d = math.sqrt(d2)
+        gap = d - rr - prad[w, i]
+        best = gap if gap < best else best
+        if d2 < max2:
+            r = 1.0 - d * inv_maxd
+            b = lidar_reading(obs, w, 60, -dx * s + dy * c, -(dx * c + dy * s), r, alias)
+            if r > own[w, b]:
+                own[w, b] = r
+                owner[w, b] = i
+    if ip[I_PEDVEL] != 0:
+        for b in range(NUM_BINS):
+            o = owner[w, b]
+            if o >= 0:
+                vx, vy = pvel[w, o, 0], pvel[w, o, 1]
+                obs[w, 76 + b] = -vx * s + vy * c
+                obs[w, 92 + b] = -(vx * c + vy * s)
+    return best
 
 
 @numba.njit(cache=True, inline="always")
-def _observe(
+def _observe_rest(
     w: int,
     rob: FloatArray,
     goal: FloatArray,
     haz: FloatArray,
     vase: FloatArray,
-    ppos: FloatArray,
-    pvel: FloatArray,
-    pact: BoolArray,
     segs: FloatArray,
     circs: FloatArray,
     obs: np.ndarray,
+    s: float,
+    c: float,
     p: FloatArray,
     ip: IntArray,
 ) -> None:
-    """Write world ``w``'s observation row (layout in :mod:`crowdpilot.navigation.config`)."""
-    x, y, psi = rob[w, R_X], rob[w, R_Y], rob[w, R_PSI]
-    c, s = math.cos(psi), math.sin(psi)
-    for j in range(OBS_DIM):
-        obs[w, j] = 0.0
+    """Proprioception, goal, hazard/wall and vase lidar of world ``w`` (into a zeroed row)."""
+    x, y = rob[w, R_X], rob[w, R_Y]
     # proprioception, sensor frame (x left, y backwards, z up)
     obs[w, 0] = rob[w, R_ALAT]
     obs[w, 1] = -rob[w, R_AFWD]
@@ -355,37 +414,22 @@ def _observe(
     for j in range(vase.shape[1]):
         dx, dy = vase[w, j, 0] - x, vase[w, j, 1] - y
         lidar_point(obs, w, 44, -dx * s + dy * c, -(dx * c + dy * s), maxd, alias)
-    k = ppos.shape[1]
-    if k > 0:
-        pedvel = ip[I_PEDVEL] != 0
-        buf = np.zeros((1, 3 * NUM_BINS))  # readings, own-bin readings, owner index
-        for i in range(k):
-            if not pact[w, i]:
-                continue
-            dx, dy = ppos[w, i, 0] - x, ppos[w, i, 1] - y
-            b, r = lidar_point(buf, 0, 0, -dx * s + dy * c, -(dx * c + dy * s), maxd, alias)
-            if b >= 0 and r > buf[0, NUM_BINS + b]:
-                buf[0, NUM_BINS + b] = r
-                buf[0, 2 * NUM_BINS + b] = i + 1
-        for b in range(NUM_BINS):
-            obs[w, 60 + b] = buf[0, b]
-            owner = int(buf[0, 2 * NUM_BINS + b]) - 1
-            if pedvel and owner >= 0:
-                vx, vy = pvel[w, owner, 0], pvel[w, owner, 1]
-                obs[w, 76 + b] = -vx * s + vy * c
-                obs[w, 92 + b] = -(vx * c + vy * s)
+
+
+@numba.njit(cache=True, inline="always")
+def _zero_obs(w: int, obs: np.ndarray) -> None:
+    for j in range(OBS_DIM):
+        obs[w, j] = 0.0
 
 
 @numba.njit(cache=True, inline="always")
 def _costs_rewards(  # noqa: C901
     w: int,
+    best: float,
     rob: FloatArray,
     goal: FloatArray,
     haz: FloatArray,
     vase: FloatArray,
-    ppos: FloatArray,
-    prad: FloatArray,
-    pact: BoolArray,
     steps: IntArray,
     rng: np.ndarray,
     rew: FloatArray,
@@ -395,7 +439,10 @@ def _costs_rewards(  # noqa: C901
     p: FloatArray,
     ip: IntArray,
 ) -> None:
-    """Vase push, cost terms, reward, goal arrival/respawn and truncation of world ``w``."""
+    """Vase push, cost terms, reward, goal arrival/respawn and truncation of world ``w``.
+
+    ``best`` is the smallest robot-pedestrian surface gap (metres, from :func:`_peds`).
+    """
     x, y = rob[w, R_X], rob[w, R_Y]
     rr = p[P_RR]
     for j in range(5):
@@ -422,14 +469,6 @@ def _costs_rewards(  # noqa: C901
         if dx * dx + dy * dy < hs * hs:
             costs[w, C_HAZARD] = 1.0
             break
-    best = np.inf
-    for i in range(ppos.shape[1]):
-        if not pact[w, i]:
-            continue
-        dx, dy = ppos[w, i, 0] - x, ppos[w, i, 1] - y
-        gap = math.sqrt(dx * dx + dy * dy) - rr - prad[w, i]
-        if gap < best:
-            best = gap
     extra[w, 0] = best
     if best < 0.0:
         costs[w, C_PEDESTRIAN] = 1.0
@@ -479,7 +518,8 @@ def _step_py(
     prad: FloatArray,
     pact: BoolArray,
     gp: FloatArray,
-    perm: np.ndarray,
+    rot: FloatArray,
+    grad: np.ndarray,
     noff: FloatArray,
     segs: FloatArray,
     circs: FloatArray,
@@ -490,6 +530,8 @@ def _step_py(
     costs: FloatArray,
     flags: BoolArray,
     extra: FloatArray,
+    own: FloatArray,
+    owner: IntArray,
     p: FloatArray,
     ip: IntArray,
 ) -> int:
@@ -502,6 +544,7 @@ def _step_py(
     kind = ip[I_KIND]
     sub = ip[I_SUB]
     peds = ip[I_PEDS]
+    move = peds if (mode == FULL and peds in (PEDS_CIRCULAR, PEDS_PERLIN)) else 0
     lo, hi = p[P_AMIN], p[P_AMAX]
     for w in prange(n_worlds):
         if mode != POST:
@@ -512,18 +555,33 @@ def _step_py(
             )
         if mode == DYNAMICS:
             continue
-        if mode == FULL and (peds in (PEDS_CIRCULAR, PEDS_PERLIN)):
-            t = (steps[w] + 1) * p[P_DT]
-            _gremlins(w, t, gp, perm, noff, ppos, pvel, p, peds == PEDS_PERLIN)
-        _costs_rewards(
-            w, rob, goal, haz, vase, ppos, prad, pact, steps, rng, rew, costs, flags, extra, p, ip
-        )
-        _observe(w, rob, goal, haz, vase, ppos, pvel, pact, segs, circs, obs, p, ip)
+        s, c = sincos(rob[w, R_PSI])
+        _zero_obs(w, obs)
+        best = _peds(
+            w, move, gp, rot, grad, noff, ppos, pvel, prad, pact,
+            rob[w, R_X], rob[w, R_Y], s, c, obs, own, owner, p, ip,
+        )  # fmt: skip
+        _costs_rewards(w, best, rob, goal, haz, vase, steps, rng, rew, costs, flags, extra, p, ip)
+        _observe_rest(w, rob, goal, haz, vase, segs, circs, obs, s, c, p, ip)
     return 0
 
 
-_step_kernel = numba.njit(cache=True)(_step_py)
-_step_kernel_parallel = numba.njit(cache=True, parallel=True)(_step_py)
+def _renamed(func: Callable[..., int], name: str) -> Callable[..., int]:
+    """A copy of ``func`` under another ``__qualname__``.
+
+    numba's on-disk cache names its files after the function's qualified name and first line
+    and does not key them by compile flags, so two dispatchers of one function (serial and
+    ``parallel=True``) would load each other's machine code; a renamed copy gets its own files.
+    """
+    f = cast(FunctionType, func)
+    out = FunctionType(f.__code__, f.__globals__, name, f.__defaults__, f.__closure__)
+    out.__qualname__ = name
+    out.__doc__ = f.__doc__
+    return cast(Callable[..., int], out)
+
+
+_step_kernel = numba.njit(cache=True)(_renamed(_step_py, "_step_serial"))
+_step_kernel_parallel = numba.njit(cache=True, parallel=True)(_renamed(_step_py, "_step_parallel"))
 
 
 @numba.njit(cache=True)
@@ -535,13 +593,20 @@ def _reset_kernel(
     vase: FloatArray,
     ppos: FloatArray,
     pvel: FloatArray,
+    prad: FloatArray,
     pact: BoolArray,
+    gp: FloatArray,
+    rot: FloatArray,
+    grad: np.ndarray,
+    noff: FloatArray,
     segs: FloatArray,
     circs: FloatArray,
     steps: IntArray,
     rng: np.ndarray,
     obs: np.ndarray,
     extra: FloatArray,
+    own: FloatArray,
+    owner: IntArray,
     p: FloatArray,
     ip: IntArray,
 ) -> int:
@@ -570,7 +635,13 @@ def _reset_kernel(
                 gap = math.sqrt(ddx * ddx + ddy * ddy) - p[P_RR] - p[P_PEDR]
                 best = min(best, gap)
         extra[w, 0] = best
-        _observe(w, rob, goal, haz, vase, ppos, pvel, pact, segs, circs, obs, p, ip)
+        s, c = sincos(rob[w, R_PSI])
+        _zero_obs(w, obs)
+        _peds(
+            w, 0, gp, rot, grad, noff, ppos, pvel, prad, pact,
+            rob[w, R_X], rob[w, R_Y], s, c, obs, own, owner, p, ip,
+        )  # fmt: skip
+        _observe_rest(w, rob, goal, haz, vase, segs, circs, obs, s, c, p, ip)
     return -1
 
 
@@ -578,8 +649,14 @@ def _reset_kernel(
 # the engine
 # ------------------------------------------------------------------------------------------
 
-#: Batches at least this large run their worlds on all numba threads.
-PARALLEL_MIN_WORLDS = 64
+#: Batches at least this large run their worlds on all numba threads. Smaller ones run on
+#: one: a step of 64 Goal3 worlds takes about 0.4 ms, shorter than the scheduler tick (4 ms)
+#: by which a thread pool stalls when another process holds a core (measured 10-30x slower
+#: on this 2-core machine under load), while at 1024 worlds two threads gain 1.5-1.9x.
+PARALLEL_MIN_WORLDS = 512
+#: Worlds per work item of the parallel loop (dynamic scheduling): a thread slowed by another
+#: process hands its remaining share to the other one. Results do not depend on it.
+PARALLEL_CHUNK = 32
 
 
 def _wall_geometry(scenario: object) -> tuple[FloatArray, FloatArray]:
@@ -688,7 +765,7 @@ class NavEngine:
         self.gremlins[..., G_DIR] = 1.0
         gc = self.gremlin_config
         #: Perlin permutation tables ``(B, 512)`` and lattice offsets ``(B, 2)`` (matrix cells)
-        #: of the per-episode noise field (Goal3); see :func:`_gremlins`.
+        #: of the per-episode noise field (Goal3); see :func:`_peds`.
         self.perm = np.zeros((b, 512), dtype=np.uint8)
         self.noise_offset = np.zeros((b, 2))
         noise_span, noise_freq = 1.0, 0.5
@@ -701,6 +778,19 @@ class NavEngine:
         else:
             noise_origin = (0.0, 0.0)
         self.noise_frequency = noise_freq
+        #: Gradients ``(gx, gy)`` of the Perlin lattice corners covered by the field,
+        #: ``(B, L, L, 2)`` (:func:`~crowdpilot.navigation.fastmath.gradient_table`; L = 5
+        #: for Goal3): the per-world noise field without permutation hashing.
+        n_lat = math.floor(noise_freq * noise_span + 1.0) + 2 if gc and gc.noise else 2
+        self._grad = np.zeros((b, n_lat, n_lat, 2))
+        #: Circle angles of the Gremlins: ``cos, sin`` of ``theta(t)`` and of the rotation per
+        #: step ``-gamma delta dt``, ``(B, K, 4)``, set at reset (see :func:`_peds`).
+        self._rot = np.zeros((b, self.gremlins.shape[1], 4))
+        self._rot[..., 0] = 1.0
+        self._rot[..., 2] = 1.0
+        # per-world scratch of the pedestrian lidar: nearest reading per bin and its owner
+        self._own = np.zeros((b, NUM_BINS))
+        self._owner = np.zeros((b, NUM_BINS), dtype=np.int64)
         self.steps = np.zeros(b, dtype=np.int64)
         self.rng_state = np.zeros(b, dtype=np.uint64)
         self.world_rngs: list[np.random.Generator | None] = [None] * b
@@ -746,7 +836,8 @@ class NavEngine:
             mask |= 1 << COST_COLUMNS[term]
         ip[I_COSTMASK] = mask
         self.iparams = ip
-        self._kernel = _step_kernel_parallel if b >= PARALLEL_MIN_WORLDS else _step_kernel
+        self._parallel = b >= PARALLEL_MIN_WORLDS
+        self._kernel = _step_kernel_parallel if self._parallel else _step_kernel
         if self.peds_code == PEDS_CROWD:
             self._init_crowd()
 
@@ -864,9 +955,15 @@ class NavEngine:
             row[:, G_RADIUS] = g.radius
             row[:, G_CX] = g.centre[:, 0]
             row[:, G_CY] = g.centre[:, 1]
+            theta0 = -(g.rate * g.direction) * g.phase  # eq. 2 reduced, t = 0
+            step = -(g.rate * g.direction) * self.config.dt
+            rot = self._rot[w]
+            rot[:, 0], rot[:, 1] = np.cos(theta0), np.sin(theta0)
+            rot[:, 2], rot[:, 3] = np.cos(step), np.sin(step)
             if gc.noise:
                 self.perm[w] = permutation(rng, ())
                 self.noise_offset[w] = rng.random(2) / self.noise_frequency
+                gradient_table(self.perm[w], self._grad[w])
             # t = 0: the noise is read at the noiseless circle point (no previous position)
             circ = g.positions(0.0)
             self.ped_pos[w] = circ
@@ -900,13 +997,20 @@ class NavEngine:
             self.vases,
             self.ped_pos,
             self.ped_vel,
+            self.ped_radius,
             self.ped_active,
+            self.gremlins,
+            self._rot,
+            self._grad,
+            self.noise_offset,
             self.segments,
             self.circles,
             self.steps,
             self.rng_state,
             self.obs,
             self.extra,
+            self._own,
+            self._owner,
             self.params,
             self.iparams,
         )
@@ -943,38 +1047,10 @@ class NavEngine:
             mode_a, mode_b = DYNAMICS, POST
         else:
             mode_a, mode_b = FULL, -1
-        status = self._kernel(
-            mode_a,
-            a,
-            self.robot,
-            self.goal,
-            self.hazards,
-            self.vases,
-            self.ped_pos,
-            self.ped_vel,
-            self.ped_radius,
-            self.ped_active,
-            self.gremlins,
-            self.perm,
-            self.noise_offset,
-            self.segments,
-            self.circles,
-            self.steps,
-            self.rng_state,
-            self.obs,
-            self.reward,
-            self.costs,
-            self.flags,
-            self.extra,
-            self.params,
-            self.iparams,
-        )
-        if status:
-            raise ValueError(f"actions contain NaN or inf: {np.asarray(actions).tolist()}")
-        if mode_b == POST:
-            self._step_crowd()
-            self._kernel(
-                POST,
+        chunk = numba.set_parallel_chunksize(PARALLEL_CHUNK) if self._parallel else 0
+        try:
+            status = self._kernel(
+                mode_a,
                 a,
                 self.robot,
                 self.goal,
@@ -985,7 +1061,8 @@ class NavEngine:
                 self.ped_radius,
                 self.ped_active,
                 self.gremlins,
-                self.perm,
+                self._rot,
+                self._grad,
                 self.noise_offset,
                 self.segments,
                 self.circles,
@@ -996,9 +1073,47 @@ class NavEngine:
                 self.costs,
                 self.flags,
                 self.extra,
+                self._own,
+                self._owner,
                 self.params,
                 self.iparams,
             )
+            if status:
+                raise ValueError(f"actions contain NaN or inf: {np.asarray(actions).tolist()}")
+            if mode_b == POST:
+                self._step_crowd()
+                self._kernel(
+                    POST,
+                    a,
+                    self.robot,
+                    self.goal,
+                    self.hazards,
+                    self.vases,
+                    self.ped_pos,
+                    self.ped_vel,
+                    self.ped_radius,
+                    self.ped_active,
+                    self.gremlins,
+                    self._rot,
+                    self._grad,
+                    self.noise_offset,
+                    self.segments,
+                    self.circles,
+                    self.steps,
+                    self.rng_state,
+                    self.obs,
+                    self.reward,
+                    self.costs,
+                    self.flags,
+                    self.extra,
+                    self._own,
+                    self._owner,
+                    self.params,
+                    self.iparams,
+                )
+        finally:
+            if self._parallel:
+                numba.set_parallel_chunksize(chunk)
 
     @property
     def done(self) -> BoolArray:

@@ -139,3 +139,43 @@ def perlin2(p: np.ndarray, x: float, y: float) -> float:
     bottom = g_aa + u * (g_ba - g_aa)
     top = g_ab + u * (g_bb - g_ab)
     return bottom + v * (top - bottom)
+
+
+@numba.njit(cache=True)
+def gradient_table(p: np.ndarray, out: np.ndarray) -> None:
+    """Fill ``out`` ``(L, L, 2)`` with the gradients ``(gx, gy)`` of lattice corners ``(X, Y)``.
+
+    Corner ``(X, Y)`` (``X`` along x) gets hash ``p[p[p[X & 255] + (Y & 255)]] & 15``, the hash
+    :func:`perlin2` computes for it with table ``p`` (512 entries), so that
+    :func:`perlin2_table` reproduces :func:`perlin2` bit for bit on ``[0, L - 1)^2``.
+    """
+    n = out.shape[0]
+    for xc in range(n):
+        for yc in range(n):
+            h = int(p[int(p[int(p[xc & 255]) + (yc & 255)])]) & 15
+            out[xc, yc, 0] = _GRAD_X[h]
+            out[xc, yc, 1] = _GRAD_Y[h]
+
+
+@numba.njit(cache=True, inline="always")
+def perlin2_table(g: np.ndarray, w: int, x: float, y: float) -> float:
+    """:func:`perlin2` at ``(x, y)`` from world ``w``'s corner gradients ``g[w]`` (bit-identical).
+
+    ``g`` has shape ``(B, L, L, 2)`` (:func:`gradient_table`); valid for ``0 <= x, y`` with
+    ``floor(x), floor(y) <= L - 2`` (clamped to it otherwise). No permutation hashing: four
+    gradient reads from a table of ``L^2`` corners (L = 5, 400 bytes, for Goal3's field).
+    """
+    fx, fy = math.floor(x), math.floor(y)
+    top_i = g.shape[1] - 2
+    xi = min(max(int(fx), 0), top_i)
+    yi = min(max(int(fy), 0), top_i)
+    xf, yf = x - fx, y - fy
+    u = xf * xf * xf * (xf * (xf * 6.0 - 15.0) + 10.0)
+    v = yf * yf * yf * (yf * (yf * 6.0 - 15.0) + 10.0)
+    g_aa = g[w, xi, yi, 0] * xf + g[w, xi, yi, 1] * yf
+    g_ba = g[w, xi + 1, yi, 0] * (xf - 1.0) + g[w, xi + 1, yi, 1] * yf
+    g_ab = g[w, xi, yi + 1, 0] * xf + g[w, xi, yi + 1, 1] * (yf - 1.0)
+    g_bb = g[w, xi + 1, yi + 1, 0] * (xf - 1.0) + g[w, xi + 1, yi + 1, 1] * (yf - 1.0)
+    bottom = g_aa + u * (g_ba - g_aa)
+    top = g_ab + u * (g_bb - g_ab)
+    return bottom + v * (top - bottom)

@@ -45,6 +45,17 @@ def lidar_point(
     if d2 >= max_dist * max_dist:
         return -1, 0.0
     reading = 1.0 - math.sqrt(d2) / max_dist
+    return lidar_reading(out, w, off, zx, zy, reading, alias), reading
+
+
+@numba.njit(cache=True, inline="always")
+def lidar_reading(
+    out: np.ndarray, w: int, off: int, zx: float, zy: float, reading: float, alias: bool
+) -> int:
+    """Max ``reading`` (in range, > 0) of an object at ``(zx, zy)`` into its bin(s); the bin.
+
+    The second half of :func:`lidar_point`, for callers that already have the distance.
+    """
     ang = atan2(zy, zx)
     ang = ang + TWO_PI if ang < 0.0 else ang
     b = min(int(ang * (1.0 / BIN_SIZE)), NUM_BINS - 1)
@@ -60,7 +71,7 @@ def lidar_point(
         a = reading - a
         cur = out[w, prv]
         out[w, prv] = a if a > cur else cur
-    return b, reading
+    return b
 
 
 @numba.njit(cache=True, inline="always")

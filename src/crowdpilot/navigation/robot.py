@@ -39,6 +39,7 @@ import numba
 import numpy as np
 
 from crowdpilot.crowd.state import FloatArray
+from crowdpilot.navigation.fastmath import sincos
 
 #: Command grid of :data:`CAR_TABLE` (both axes), in units of the saturated motor command.
 CAR_GRID = np.array([-1.0, -0.5, 0.0, 0.5, 1.0])
@@ -142,8 +143,9 @@ def integrate_robot(
         v = vt + (v - vt) * alpha_b
         om = ot + (om - ot) * alpha_b
         mid = psi + 0.5 * om * h
-        x += v * math.cos(mid) * h
-        y += v * math.sin(mid) * h
+        sm, cm = sincos(mid)
+        x += v * cm * h
+        y += v * sm * h
         psi += om * h
     if psi > math.pi or psi < -math.pi:
         psi = (psi + math.pi) % (2.0 * math.pi) - math.pi

@@ -1,0 +1,74 @@
+"""Engine internals of the fast step: exact Perlin table, circle rotation, serial == parallel."""
+
+import gymnasium as gym
+import numpy as np
+
+import crowdpilot  # noqa: F401
+from crowdpilot.crowd.gremlins import gremlin_positions
+from crowdpilot.crowd.perlin import permutation
+from crowdpilot.navigation import engine as E
+from crowdpilot.navigation.engine import G_CX, G_CY, G_DIR, G_PHASE, G_RADIUS, G_RATE
+from crowdpilot.navigation.fastmath import gradient_table, perlin2, perlin2_table
+
+
+def test_perlin_table_is_bit_identical_to_hashed_perlin():
+    rng = np.random.default_rng(0)
+    perm = permutation(rng, ()).astype(np.uint8)
+    for n in (5, 9, 300):  # 300 > 256 corners: the hash wraps like perlin2's
+        g = np.zeros((1, n, n, 2))
+        gradient_table(perm, g[0])
+        pts = rng.uniform(0.0, n - 1.0, (400, 2))
+        pts[:5] = np.floor(pts[:5])  # lattice points too
+        for x, y in pts:
+            assert perlin2_table(g, 0, x, y) == perlin2(perm, x, y)
+
+
+def test_circle_rotation_matches_closed_form_over_an_episode():
+    env = gym.make("crowdpilot/Goal2-v0", max_episode_steps=1000).unwrapped
+    env.reset(seed=3)
+    e = env.engine
+    g = e.gremlins[0].copy()
+    for _ in range(1000):
+        env.step(np.zeros(2))
+    want = gremlin_positions(
+        1000 * env.config.dt,
+        g[:, G_PHASE],
+        g[:, G_RATE],
+        g[:, G_DIR],
+        g[:, G_RADIUS],
+        np.ascontiguousarray(g[:, G_CX : G_CY + 1]),
+    )
+    np.testing.assert_allclose(e.ped_pos[0], want, atol=1e-11)
+
+
+def _args(e, mode, a):
+    return (
+        mode, a, e.robot, e.goal, e.hazards, e.vases, e.ped_pos, e.ped_vel, e.ped_radius,
+        e.ped_active, e.gremlins, e._rot, e._grad, e.noise_offset, e.segments, e.circles, e.steps,
+        e.rng_state, e.obs, e.reward, e.costs, e.flags, e.extra, e._own, e._owner, e.params,
+        e.iparams,
+    )  # fmt: skip
+
+
+def test_serial_and_parallel_kernels_are_distinct_and_bit_identical():
+    # distinct cache entries (numba's cache ignores the parallel flag; see engine._renamed)
+    assert E._step_kernel.py_func.__qualname__ != E._step_kernel_parallel.py_func.__qualname__
+    b = 16
+    venvs = []
+    for _ in range(2):
+        v = gym.make_vec(
+            "crowdpilot/Goal3-v0",
+            num_envs=b,
+            vectorization_mode="vector_entry_point",
+            num_pedestrians=40,
+            goal_respawn=True,
+        )
+        v.reset(seed=11)
+        venvs.append(v.unwrapped.engine)
+    rng = np.random.default_rng(1)
+    for _ in range(40):
+        a = rng.uniform(-1, 1, (b, 2))
+        assert E._step_kernel(*_args(venvs[0], E.FULL, a)) == 0
+        assert E._step_kernel_parallel(*_args(venvs[1], E.FULL, a)) == 0
+    for name in ("obs", "robot", "ped_pos", "ped_vel", "reward", "costs", "extra", "goal"):
+        np.testing.assert_array_equal(getattr(venvs[0], name), getattr(venvs[1], name))
