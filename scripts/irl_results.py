@@ -5,7 +5,14 @@ Runs the public CLI (``python -m crowdpilot.cli irl ...``) step by step, then wr
 and the exact commands. Training seeds: 0..E-1; held-out seeds: 1000.. (disjoint).
 
 Usage: python scripts/irl_results.py [--work DIR] [--episodes 2] [--eval-episodes 5]
-       [--pedestrians 4] [--max-traces 200]
+       [--pedestrians 4] [--max-traces 200] [--features LIST] [--reuse-traces]
+
+The default feature groups leave out ``turn``: a full MaxEnt fit on the mall traces drives both
+turn weights to their lower bound (the pedestrians turn at least as often as the MaxEnt model
+predicts without any turn cost), while the local learner leaves them small but positive, and
+any positive turn weight makes A* pick the octile path with the fewest turns (an L-shape far
+from the straight line the pedestrians walk). The choice was made on validation seeds 500-504,
+not on the held-out seeds.
 """
 
 from __future__ import annotations
@@ -21,6 +28,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "irl.md"
 BEGIN, END = "<!-- results -->", "<!-- /results -->"
+FEATURES = "distance,density,flow,density_direction,obstacle,constant"
 
 
 def run(cmd: list[str], log: list[str]) -> str:
@@ -45,27 +53,33 @@ def main() -> int:
     ap.add_argument("--pedestrians", type=int, default=4)
     ap.add_argument("--max-traces", type=int, default=200)
     ap.add_argument("--eval-seed", type=int, default=1000)
+    ap.add_argument("--features", default=FEATURES, help="feature groups for `irl learn`")
+    ap.add_argument(
+        "--reuse-traces", action="store_true", help="keep WORK/traces_mall if it exists"
+    )
     args = ap.parse_args()
     work = Path(args.work)
     traces, runs = work / "traces_mall", work / "run_mall"
     log: list[str] = []
-    run(
-        [
-            "irl",
-            "traces",
-            "mall",
-            "--model",
-            "continuum",
-            "--episodes",
-            str(args.episodes),
-            "--seed",
-            "0",
-            "--out",
-            str(traces),
-            "--quiet",
-        ],
-        log,
-    )
+    trace_cmd = [
+        "irl",
+        "traces",
+        "mall",
+        "--model",
+        "continuum",
+        "--episodes",
+        str(args.episodes),
+        "--seed",
+        "0",
+        "--out",
+        str(traces),
+        "--quiet",
+    ]
+    if args.reuse_traces and (traces / "traces.npz").exists():
+        log.append("crowdpilot " + " ".join(shlex.quote(c) for c in trace_cmd))
+        print("reusing", traces, flush=True)
+    else:
+        run(trace_cmd, log)
     learned = json.loads(
         run(
             [
@@ -77,6 +91,8 @@ def main() -> int:
                 str(runs),
                 "--max-traces",
                 str(args.max_traces),
+                "--features",
+                args.features,
             ],
             log,
         )

@@ -208,3 +208,12 @@ def test_cli_end_to_end(tmp_path, capsys) -> None:
     r = _cli("render", str(run), "--scenario", str(sc_file), "--seed", "50", "--out", str(png))
     assert r.returncode == 0, r.stderr
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # --features selects the feature groups of the learned run.
+    run2 = tmp_path / "run2"
+    learn_args = ["irl", "learn", "--traces", str(tr), "--out", str(run2), "--quiet"]
+    small = ["--stride", "3", "--horizon", "4", "--radius", "4"]
+    assert main([*learn_args, *small, "--features", "distance, density,constant"]) == 0
+    weights2 = json.loads((run2 / "weights.json").read_text())["weights"]
+    assert set(weights2) == set(FeatureSet(("distance", "density", "constant")).labels)
+    assert "turn_45" not in weights2
+    assert main([*learn_args, "--features", "distance,bogus"]) == 2

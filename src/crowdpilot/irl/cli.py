@@ -40,8 +40,14 @@ def _traces(args: argparse.Namespace) -> int:
 
 
 def _learn(args: argparse.Namespace) -> int:
+    from crowdpilot.irl.features import DEFAULT_FEATURES
     from crowdpilot.irl.pipeline import learn
 
+    feats = (
+        DEFAULT_FEATURES
+        if args.features is None
+        else tuple(f.strip() for f in args.features.split(",") if f.strip())
+    )
     result = learn(
         args.traces,
         args.out,
@@ -54,6 +60,7 @@ def _learn(args: argparse.Namespace) -> int:
         max_traces=args.max_traces,
         max_iter=args.max_iter,
         seed=args.seed,
+        features=feats,
     )
     if not args.quiet:
         print(json.dumps(result, indent=2))
@@ -129,6 +136,11 @@ def add_irl_parser(subparsers: Any) -> None:
     p.add_argument("--max-traces", type=int, default=None, help="use at most N traces")
     p.add_argument("--max-iter", type=int, default=30, help="L-BFGS iterations (maxent)")
     p.add_argument("--seed", type=int, default=0, help="shuffling seed")
+    p.add_argument(
+        "--features",
+        default=None,
+        help="comma-separated feature groups (default: crowdpilot.irl.features.DEFAULT_FEATURES)",
+    )
     p.add_argument("--quiet", action="store_true", help="print nothing")
     p.set_defaults(func=_learn)
 

@@ -16,6 +16,11 @@ step is carried on). Costs come from a :class:`CostModel`:
   cell's own fields only); feature sets with ``"edge"`` features are recomputed in full.
   The A* heuristic is ``theta_distance * octile`` (admissible, all features >= 0).
 * :class:`ShortestCost`: the distance feature only (metres), the baseline.
+
+Both planners use the same A* with its default straight-line tie-break
+(:func:`~crowdpilot.irl.astar.astar`, ``tie_break=1e-6``): among (nearly) equal-cost lattice
+paths the one closest to the segment from the robot's current cell to the goal wins, so the
+robot does not pick an arbitrary octile path far from the straight line.
 """
 
 from __future__ import annotations
