@@ -79,6 +79,41 @@ ROWS = [
 ]
 
 
+EXPLANATION = """
+## Reading the table
+
+* **The 400-state table cannot solve GridGoal0 with turn-in-place actions.** A table indexed
+  by the cell alone gives one greedy action per cell. Turning leaves the robot in the same
+  cell, so the same action repeats and the robot spins there; the only paths it can follow
+  are straight lines along its start heading, and the goal (the far corner) is not on one.
+  Exploration does not help either: with a sparse reward a random walk of 200 steps from
+  (0, 0) never reached (19, 19) in 2,000 tries, so the table never sees a reward (train
+  success 0). The seed's claim that this table solves Goal_0 is not reproducible under the
+  action semantics of the issue (turns do not move). `action_mode="relative"` (every action
+  moves: turn, then step) is the other reading of the seed's text; the cell-only table is
+  not Markov there either, because what "left" does depends on the unobserved heading.
+* **GridGoal1 with the seed's reward has a stay-put trap.** The proximity penalty (-0.5 per
+  step whenever a ray sees an obstacle or wall within one cell) and -10 per collision make
+  the cells near the start, where the walls are, cost the same whether the robot advances
+  or spins, and with gamma 0.9 the +50 goal bonus 38 moves away is worth 0.9^38 * 50 = 0.9.
+  Every table trained on it ends with success 0-1 %, even the local state below, which
+  reached rolling success 0.9 while it still explored.
+* **The fix.** A local state, `goal_lidar_memory`: the goal's bearing relative to the
+  heading (8 sectors), the four near-obstacle bits of the lidar, and the previous action
+  (the one bit of memory that tells a turn back from a first turn, since the rays do not
+  see the cells left and right of the robot); the `progress` reward (distance reduction,
+  +50 at the goal, -10 per collision, -0.1 per step, no proximity penalty, so spinning always
+  costs); and a learning rate that averages over random layouts (0.2 instead of 0.9, which
+  tracks the last sample), gamma 0.95.
+* **The cell + heading + lidar table** (25,600 states) learns a good *online* behaviour
+  (train success 0.74) but its frozen greedy policy loops (0.29): the same state stands for
+  layouts that need different actions (perceptual aliasing), and only the online updates
+  broke the loops during training.
+* **DQN** (SB3, one-hot local state, 128-128 MLP) gets there more slowly than the table on
+  these 512 states.
+"""
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--episodes", type=int, default=15_000)
@@ -114,6 +149,7 @@ def main() -> None:
             f"{e['success_rate']:.2f} | {e['collision_rate']:.2f} | {steps} |"
         )
         print(json.dumps({"row": what, **m, **e}))
+    lines += ["", *EXPLANATION.strip("\n").splitlines()]
     Path(args.doc).write_text("\n".join(lines) + "\n", encoding="utf-8")
     print("\n".join(lines))
 
