@@ -145,3 +145,49 @@ def test_cli_train_evaluate_and_dqn(tmp_path):
     proc = cli("evaluate", str(dqn), "--episodes", "3", "--json")
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout)["algo"] == "dqn"
+
+
+def test_cli_tabular_hyperparameters_reach_the_run_config(tmp_path):
+    from crowdpilot.cli import main
+
+    run = tmp_path / "h"
+    args = [
+        "train",
+        "GridGoal1",
+        "--state",
+        "goal_lidar_memory",
+        "--reward",
+        "progress",
+        "--episodes",
+        "5",
+        "--lr",
+        "0.2",
+        "--final-lr",
+        "0.2",
+        "--gamma",
+        "0.95",
+        "--out",
+        str(run),
+        "--quiet",
+    ]
+    assert main(args) == 0
+    cfg = json.loads((run / "config.json").read_text())
+    assert (cfg["lr"], cfg["final_lr"], cfg["gamma"]) == (0.2, 0.2, 0.95)
+    assert (
+        main(
+            [
+                "train",
+                "GridGoal1",
+                "--algo",
+                "dqn",
+                "--lr",
+                "0.2",
+                "--episodes",
+                "2",
+                "--out",
+                str(tmp_path / "d"),
+                "--quiet",
+            ]
+        )
+        == 2
+    )

@@ -77,6 +77,13 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if args.seed is None:
         args.seed = 0
 
+    tabular = {
+        k: v
+        for k, v in (("lr", args.lr), ("final_lr", args.final_lr), ("gamma", args.gamma))
+        if v is not None
+    }
+    if tabular and args.algo != "qlearning":
+        raise ValueError("--lr/--final-lr/--gamma apply to --algo qlearning only")
     config = GridTrainConfig(
         task=args.task,
         algo=args.algo,
@@ -84,6 +91,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         reward=args.reward,
         episodes=args.episodes,
         seed=args.seed,
+        **tabular,
     )
     metrics = train_grid(config, args.out, resume=args.resume, progress=not args.quiet)
     if not args.quiet:
@@ -142,6 +150,18 @@ def add_learning_parsers(sub: Any) -> None:
         "--reward", choices=REWARDS, default="default", help="reward mode (default: the task's own)"
     )
     p.add_argument("--episodes", type=int, default=15_000, help="training episodes (grid)")
+    p.add_argument(
+        "--lr", type=float, default=None, help="Q-learning rate (grid; default the seed's 0.9)"
+    )
+    p.add_argument(
+        "--final-lr",
+        type=float,
+        default=None,
+        help="Q-learning rate once epsilon is 0 (grid; default 1e-4)",
+    )
+    p.add_argument(
+        "--gamma", type=float, default=None, help="Q-learning discount (grid; default 0.9)"
+    )
     p.add_argument("--steps", type=int, default=None, help="env steps (continuous)")
     p.add_argument(
         "--num-envs", type=int, default=None, help="worlds simulated together (continuous)"
