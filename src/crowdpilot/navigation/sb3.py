@@ -39,6 +39,7 @@ class NavigationSB3VecEnv(VecEnv):
         self._ep_ret = np.zeros(env.num_envs)
         self._ep_cost = np.zeros(env.num_envs)
         self._ep_len = np.zeros(env.num_envs, dtype=np.int64)
+        self.step_costs = np.zeros(env.num_envs)
         self._t0 = time.time()
         self.render_mode = env.render_mode
 
@@ -62,7 +63,12 @@ class NavigationSB3VecEnv(VecEnv):
         self._actions = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, -1)
 
     def step_wait(self) -> VecEnvStepReturn:
-        """Step every world; SB3 conventions for ended episodes."""
+        """Step every world; SB3 conventions for ended episodes.
+
+        ``self.step_costs`` ``(num_envs,)`` holds the cost indicator of the last step of every
+        world, read before ended worlds are reset (safe-RL learners read it after each step).
+        ``is_success`` is False in ``goal_respawn`` mode, where an episode never ends on arrival.
+        """
         venv = self.venv
         e = venv.engine
         e.step(self._actions)
@@ -70,18 +76,20 @@ class NavigationSB3VecEnv(VecEnv):
         term = e.flags[:, F_TERM].copy()
         trunc = e.flags[:, F_TRUNC].copy()
         done = term | trunc
+        self.step_costs = e.costs[:, C_COST].copy()
         self._ep_ret += e.reward
-        self._ep_cost += e.costs[:, C_COST]
+        self._ep_cost += self.step_costs
         self._ep_len += 1
         infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
         if done.any():
             idx = np.flatnonzero(done)
             now = round(time.time() - self._t0, 6)
+            respawn = bool(venv.config.goal_respawn)
             for i in idx:
                 infos[i] = {
                     "terminal_observation": e.obs[i].copy(),
                     "TimeLimit.truncated": bool(trunc[i] and not term[i]),
-                    "is_success": bool(e.flags[i, F_GOAL]),
+                    "is_success": bool(e.flags[i, F_GOAL]) and not respawn,
                     "episode": {
                         "r": float(self._ep_ret[i]),
                         "l": int(self._ep_len[i]),
