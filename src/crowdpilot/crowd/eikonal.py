@@ -35,6 +35,8 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
+from crowdpilot.heap import heap_pop, heap_push
+
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
@@ -42,46 +44,6 @@ BoolArray = NDArray[np.bool_]
 E, N, W, S = 0, 1, 2, 3
 #: Neighbour offsets ``(dy, dx)`` per direction ``E, N, W, S``.
 DIRECTION_OFFSETS: tuple[tuple[int, int], ...] = ((0, 1), (1, 0), (0, -1), (-1, 0))
-
-
-@njit(cache=True)
-def _heap_push(keys: FloatArray, items: NDArray[np.int64], size: int, key: float, item: int) -> int:
-    """Insert ``(key, item)`` into the min-heap of ``size`` entries; returns the new size."""
-    i = size
-    keys[i] = key
-    items[i] = item
-    while i > 0:
-        parent = (i - 1) // 2
-        if keys[parent] <= keys[i]:
-            break
-        keys[parent], keys[i] = keys[i], keys[parent]
-        items[parent], items[i] = items[i], items[parent]
-        i = parent
-    return size + 1
-
-
-@njit(cache=True)
-def _heap_pop(keys: FloatArray, items: NDArray[np.int64], size: int) -> tuple[float, int, int]:
-    """Remove the smallest entry; returns ``(key, item, new_size)``."""
-    key = keys[0]
-    item = items[0]
-    size -= 1
-    keys[0] = keys[size]
-    items[0] = items[size]
-    i = 0
-    while True:
-        left = 2 * i + 1
-        if left >= size:
-            break
-        child = left
-        if left + 1 < size and keys[left + 1] < keys[left]:
-            child = left + 1
-        if keys[i] <= keys[child]:
-            break
-        keys[child], keys[i] = keys[i], keys[child]
-        items[child], items[i] = items[i], items[child]
-        i = child
-    return key, item, size
 
 
 @njit(cache=True)
@@ -166,9 +128,9 @@ def _fast_march(cost: FloatArray, goal: BoolArray, blocked: BoolArray, h: float)
         for ix in range(nx):
             if goal[iy, ix] and not blocked[iy, ix]:
                 phi[iy, ix] = 0.0
-                size = _heap_push(keys, items, size, 0.0, iy * nx + ix)
+                size = heap_push(keys, items, size, 0.0, iy * nx + ix)
     while size > 0:
-        key, item, size = _heap_pop(keys, items, size)
+        key, item, size = heap_pop(keys, items, size)
         iy = item // nx
         ix = item - iy * nx
         if known[iy, ix] or key > phi[iy, ix]:
@@ -190,7 +152,7 @@ def _fast_march(cost: FloatArray, goal: BoolArray, blocked: BoolArray, h: float)
             v = _upwind_update(phi, known, cost, jy, jx, h)
             if v < phi[jy, jx]:
                 phi[jy, jx] = v
-                size = _heap_push(keys, items, size, v, jy * nx + jx)
+                size = heap_push(keys, items, size, v, jy * nx + jx)
     return phi
 
 

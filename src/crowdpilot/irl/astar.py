@@ -30,49 +30,12 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
+from crowdpilot.heap import heap_pop, heap_push
 from crowdpilot.irl.lattice import FloatArray, IntArray, Lattice
 
 
 class UnreachableGoalError(ValueError):
     """No admissible path joins the start and the goal."""
-
-
-@njit(cache=True)
-def _heap_push(keys: FloatArray, vals: NDArray[np.int64], n: int, k: float, v: int) -> int:
-    i = n
-    keys[i] = k
-    vals[i] = v
-    while i > 0:
-        p = (i - 1) >> 1
-        if keys[p] <= keys[i]:
-            break
-        keys[p], keys[i] = keys[i], keys[p]
-        vals[p], vals[i] = vals[i], vals[p]
-        i = p
-    return n + 1
-
-
-@njit(cache=True)
-def _heap_pop(keys: FloatArray, vals: NDArray[np.int64], n: int) -> tuple[float, int, int]:
-    k0 = keys[0]
-    v0 = vals[0]
-    n -= 1
-    keys[0] = keys[n]
-    vals[0] = vals[n]
-    i = 0
-    while True:
-        left = 2 * i + 1
-        if left >= n:
-            break
-        c = left
-        if left + 1 < n and keys[left + 1] < keys[left]:
-            c = left + 1
-        if keys[i] <= keys[c]:
-            break
-        keys[c], keys[i] = keys[i], keys[c]
-        vals[c], vals[i] = vals[i], vals[c]
-        i = c
-    return k0, v0, n
 
 
 @njit(cache=True)
@@ -97,9 +60,9 @@ def _search(
     n = 0
     for s in sources:
         dist[s] = 0.0
-        n = _heap_push(keys, vals, n, heur[s], s)
+        n = heap_push(keys, vals, n, heur[s], s)
     while n > 0:
-        _, s, n = _heap_pop(keys, vals, n)
+        _, s, n = heap_pop(keys, vals, n)
         if done[s]:
             continue
         done[s] = True
@@ -121,7 +84,7 @@ def _search(
             if nd < dist[j]:
                 dist[j] = nd
                 parent[j] = s
-                n = _heap_push(keys, vals, n, nd + heur[j], j)
+                n = heap_push(keys, vals, n, nd + heur[j], j)
     return dist, parent, -1
 
 
