@@ -7,7 +7,7 @@ collisions, rewards and SAME_STEP autoreset (random actions, so resets happen on
 and on truncation). B = 1 is measured through ``gymnasium.make(id)`` (with its wrappers),
 B > 1 through ``gymnasium.make_vec(..., vectorization_mode="vector_entry_point")``.
 
-Usage: ``python benchmarks/bench_envs.py [--seconds 2] [--full]``.
+Usage: ``python benchmarks/bench_envs.py [--seconds 2] [--full] [--only Goal3-80] [--repeat 3]``.
 """
 
 from __future__ import annotations
@@ -76,15 +76,23 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=2.0, help="time per record")
     parser.add_argument("--full", action="store_true", help="also Crowd at B = 1024")
+    parser.add_argument(
+        "--only", default=None, help="one record set: a task name, or Goal3-80 (80 pedestrians)"
+    )
+    parser.add_argument("--repeat", type=int, default=1, help="measure each record this often")
     args = parser.parse_args()
     out = []
-    for task in ("Goal0", "Goal1", "Goal2", "Goal3", "Crowd"):
-        for b in (1, 64, 1024):
-            if task == "Crowd" and b == 1024 and not args.full:
+    for _ in range(args.repeat):
+        for task in ("Goal0", "Goal1", "Goal2", "Goal3", "Crowd"):
+            if args.only not in (None, task):
                 continue
-            out.append(bench(task, b, args.seconds))
-    for b in (1, 64, 1024):
-        out.append(bench("Goal3", b, args.seconds, num_pedestrians=80))
+            for b in (1, 64, 1024):
+                if task == "Crowd" and b == 1024 and not args.full:
+                    continue
+                out.append(bench(task, b, args.seconds))
+        if args.only in (None, "Goal3-80"):
+            for b in (1, 64, 1024):
+                out.append(bench("Goal3", b, args.seconds, num_pedestrians=80))
     print(json.dumps(out, indent=1))
 
 

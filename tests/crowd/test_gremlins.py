@@ -47,7 +47,8 @@ def test_sampler_ranges_and_determinism() -> None:
     assert not np.array_equal(a.phase, c.phase)
     assert a.phase.shape == (6, 50)
     assert a.centre.shape == (6, 50, 2)
-    assert np.all((a.rate >= 0.75) & (a.rate <= 1.5))
+    speed = a.rate * a.radius  # gamma_units "m/s": gamma is the walking speed
+    assert np.all((speed >= 0.75 - 1e-12) & (speed <= 1.5 + 1e-12))
     assert set(np.unique(a.direction)) == {-1, 1}
     assert np.all((a.phase >= 0) & (a.phase < 2 * np.pi / a.rate))
     assert np.all((a.radius >= 0.5) & (a.radius <= 1.5))
@@ -90,6 +91,23 @@ def test_circular_gremlins_have_period_two_pi_over_gamma() -> None:
     np.testing.assert_allclose(half - p.centre, -(now - p.centre), atol=1e-9)
     dist = np.linalg.norm(now - p.centre, axis=-1)
     np.testing.assert_allclose(dist, p.radius, rtol=1e-12)
+
+
+def test_gamma_units_speed_versus_literal_angular_rate() -> None:
+    """'m/s': speed along the circle is gamma; 'rad/s': the angular rate is (same draws)."""
+    walk = GremlinConfig(num_gremlins=400, noise=False)
+    literal = GremlinConfig(num_gremlins=400, noise=False, gamma_units="rad/s")
+    a = sample_gremlins(walk, np.random.default_rng(5))
+    b = sample_gremlins(literal, np.random.default_rng(5))
+    np.testing.assert_array_equal(a.radius, b.radius)
+    np.testing.assert_array_equal(a.direction, b.direction)
+    np.testing.assert_allclose(a.rate * a.radius, b.rate, rtol=1e-12)  # same gamma draws
+    dt = 0.01
+    for p, lo, hi in ((a, 0.75, 1.5), (b, 0.75, 3.75)):
+        step = np.linalg.norm(p.positions(dt) - p.positions(0.0), axis=-1) / dt
+        assert lo - 1e-3 <= step.min() and step.max() <= hi + 1e-3
+    # the literal reading is faster than walking for most Gremlins (radius 1-2.5 m)
+    assert np.median(b.rate * b.radius) > 1.5 * np.median(a.rate * a.radius)
 
 
 def test_direction_of_rotation_matches_delta() -> None:
@@ -258,6 +276,7 @@ def test_kernel_and_config_validation() -> None:
         ("dim", -1.0),
         ("radius_range", (2.0, 1.0)),
         ("gamma_range", (0.0, 1.0)),
+        ("gamma_units", "steps"),
         ("body_radius", 0.0),
         ("sigma", -0.1),
         ("cells_per_metre", 0.0),

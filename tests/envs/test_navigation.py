@@ -534,3 +534,25 @@ def test_config_validation():
         task_config("Goal0", colour="red")
     with pytest.raises(ValueError, match="unknown navigation task"):
         task_config("Goal9")
+
+
+@pytest.mark.parametrize(("units", "top"), [("m/s", 1.5), ("rad/s", 3.75)])
+def test_goal2_gremlins_walk_at_gamma_metres_per_second(units, top):
+    env = unwrapped("crowdpilot/Goal2-v0", num_pedestrians=60, gremlin_gamma_units=units)
+    env.reset(seed=2)
+    speeds = []
+    for _ in range(20):
+        env.step(np.zeros(2, dtype=np.float32))
+        speeds.append(np.linalg.norm(env.engine.ped_vel[0], axis=-1))
+    v = np.concatenate(speeds)
+    assert v.max() <= top + 1e-6
+    assert v.min() >= 0.75 * 0.99  # chord speed is a hair below the arc speed
+    if units == "m/s":
+        assert v.max() <= 1.5 + 1e-6
+    else:
+        assert v.max() > 1.5  # the literal eq. 2 runs most of them faster than walking
+
+
+def test_unknown_gremlin_gamma_units_is_an_error():
+    with pytest.raises(ValueError, match="gremlin_gamma_units"):
+        gym.make("crowdpilot/Goal2-v0", gremlin_gamma_units="knots")

@@ -18,6 +18,15 @@ phase, radius and centre.
 
 Interpretation choices where the paper is ambiguous (each is tested):
 
+* **gamma is a speed** by default (``GremlinConfig.gamma_units = "m/s"``): the paper calls
+  ``gamma_i in [0.75, 1.5]`` a "speed modifier" that emulates "different walking speeds", but
+  eq. 2 uses it as an angular rate. Read literally (``"rad/s"``), a Gremlin on a 1-2.5 m
+  circle walks at ``r gamma`` = 0.75-3.75 m/s, up to three times walking speed and almost
+  five times the robot's 0.78 m/s. With ``"m/s"`` the angular rate of eq. 2 is
+  ``gamma / r``, so every Gremlin walks at ``gamma`` = 0.75-1.5 m/s along its circle (the
+  scenario :class:`GremlinsModel` does the same with its preferred speeds). ``"rad/s"`` keeps
+  the literal reading; :class:`GremlinParams` always stores the angular rate.
+
 * **Time** ``t`` is simulated time in seconds (not steps): at 0.75-1.5 rad per *step* a
   Gremlin would circle in 4-8 steps.
 * **The noise is positional**, as eq. 5 writes it (despite the name ``v_noise``): it is added
@@ -74,6 +83,9 @@ from crowdpilot.crowd.state import BoolArray, CrowdState, ExternalAgents, FloatA
 from crowdpilot.world.scenario import Scenario
 
 TWO_PI = 2.0 * math.pi
+
+#: Units of ``gamma``: a speed along the circle (metres/s) or eq. 2's angular rate (rad/s).
+GAMMA_UNITS = ("m/s", "rad/s")
 
 #: Default noise-value-to-angle gain: ``rho = 2 pi * angle_gain * n``.
 DEFAULT_ANGLE_GAIN = 2.0
@@ -399,7 +411,10 @@ class GremlinConfig:
         num_gremlins: Gremlins per world ``K``, >= 1.
         dim: Centre offset, metres, >= 0: centres are drawn from ``(+-dim, +-dim)``.
         radius_range: Circle radius range ``(lo, hi)``, metres, 0 < lo <= hi; uniform.
-        gamma_range: Angular rate range ``(lo, hi)``, rad/s (paper: 0.75-1.5); uniform.
+        gamma_range: Range ``(lo, hi)`` of ``gamma`` (paper: 0.75-1.5), uniform, in
+            ``gamma_units``.
+        gamma_units: ``"m/s"`` (default): ``gamma`` is the walking speed along the circle and
+            the angular rate is ``gamma / r``; ``"rad/s"``: ``gamma`` is eq. 2's angular rate.
         body_radius: Collision radius of a Gremlin's body, metres, > 0 (for the caller).
         noise: Perlin-noise Gremlins (True) or circular ones (False).
         sigma: Length of the noise perturbation, metres, >= 0 (1.0 = the paper's eq. 5).
@@ -417,6 +432,7 @@ class GremlinConfig:
     dim: float = 1.5
     radius_range: tuple[float, float] = (1.0, 2.5)
     gamma_range: tuple[float, float] = (0.75, 1.5)
+    gamma_units: str = "m/s"
     body_radius: float = 0.1
     noise: bool = True
     sigma: float = 0.2
@@ -434,6 +450,8 @@ class GremlinConfig:
             raise ValueError(f"dim must be >= 0 metres, got {self.dim}")
         _check_range("radius_range", self.radius_range)
         _check_range("gamma_range", self.gamma_range)
+        if self.gamma_units not in GAMMA_UNITS:
+            raise ValueError(f"gamma_units must be one of {GAMMA_UNITS}, got {self.gamma_units!r}")
         if not (math.isfinite(self.body_radius) and self.body_radius > 0):
             raise ValueError(f"body_radius must be > 0 metres, got {self.body_radius}")
         _check_noise(
@@ -534,8 +552,9 @@ def sample_gremlins(
 ) -> GremlinParams:
     """Draw every Gremlin's own direction, rate, phase, radius and centre (and the noise).
 
-    ``delta`` is uniform in ``{-1, +1}``, ``gamma ~ U(gamma_range)``,
-    ``phi ~ U[0, 2 pi / gamma)`` (one full period), ``r ~ U(radius_range)`` and each
+    ``delta`` is uniform in ``{-1, +1}``, ``gamma ~ U(gamma_range)``, the angular rate is
+    ``gamma`` (``"rad/s"``) or ``gamma / r`` (``"m/s"``), ``phi ~ U[0, 2 pi / rate)`` (one full
+    period), ``r ~ U(radius_range)`` and each
     coordinate of ``C`` is ``+dim`` or ``-dim`` with probability 1/2. With ``config.noise`` a
     noise matrix per world covers ``[-w, w]^2``, ``w = config.matrix_half_width``.
     Fully vectorised: no loop over worlds or Gremlins.
@@ -549,10 +568,12 @@ def sample_gremlins(
         The parameters, arrays of shape ``(*batch_shape, K)``.
     """
     b = (*tuple(batch_shape), int(config.num_gremlins))
-    rate = rng.uniform(config.gamma_range[0], config.gamma_range[1], b)
+    gamma = rng.uniform(config.gamma_range[0], config.gamma_range[1], b)
     direction = (rng.integers(0, 2, b) * 2 - 1).astype(np.int64)
-    phase = rng.random(b) * (TWO_PI / rate)
+    phase_fraction = rng.random(b)
     radius = rng.uniform(config.radius_range[0], config.radius_range[1], b)
+    rate = gamma / radius if config.gamma_units == "m/s" else gamma
+    phase = phase_fraction * (TWO_PI / rate)
     centre = (rng.integers(0, 2, (*b, 2)) * 2 - 1).astype(np.float64) * config.dim
     noise = None
     hw = config.matrix_half_width

@@ -87,7 +87,12 @@ class NavConfig:
         cost_terms: Terms summed (then binarised) into ``info["cost"]``.
         gremlin_dim: Gremlin circle centres are drawn from ``(+-dim, +-dim)``, metres.
         gremlin_radius_range: Gremlin circle radius range, metres.
-        gremlin_rate_range: Gremlin angular rate range, rad/s (paper: 0.75-1.5).
+        gremlin_gamma_range: Range of the Gremlins' ``gamma`` (paper: 0.75-1.5), in
+            ``gremlin_gamma_units``.
+        gremlin_gamma_units: ``"m/s"`` (default): ``gamma`` is each Gremlin's walking speed,
+            0.75-1.5 m/s; ``"rad/s"``: the paper's eq. 2 read literally, ``gamma`` is the
+            angular rate and Gremlins on 1-2.5 m circles move at 0.75-3.75 m/s (see
+            :mod:`crowdpilot.crowd.gremlins`).
         gremlin_sigma: Perlin perturbation length, metres (Goal3).
         motor_time_constant: First-order lag of each wheel's motor, seconds.
         body_time_constant: Time constant ``m / c`` (and ``I / c_w``) of the chassis' speed
@@ -123,7 +128,8 @@ class NavConfig:
     cost_terms: tuple[str, ...] = ("hazard", "pedestrian", "obstacle")
     gremlin_dim: float = 1.5
     gremlin_radius_range: tuple[float, float] = (1.0, 2.5)
-    gremlin_rate_range: tuple[float, float] = (0.75, 1.5)
+    gremlin_gamma_range: tuple[float, float] = (0.75, 1.5)
+    gremlin_gamma_units: str = "m/s"
     gremlin_sigma: float = 0.2
     motor_time_constant: float = 0.05
     body_time_constant: float = 0.13
@@ -192,10 +198,14 @@ class NavConfig:
         bad = [t for t in self.cost_terms if t not in COST_TERMS]
         if bad:
             raise ValueError(f"cost_terms has unknown terms {bad}; known: {COST_TERMS}")
-        for name in ("gremlin_radius_range", "gremlin_rate_range"):
+        for name in ("gremlin_radius_range", "gremlin_gamma_range"):
             lo, hi = getattr(self, name)
             if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= hi):
                 raise ValueError(f"{name} must be a range 0 < lo <= hi, got {(lo, hi)}")
+        if self.gremlin_gamma_units not in ("m/s", "rad/s"):
+            raise ValueError(
+                f"gremlin_gamma_units must be 'm/s' or 'rad/s', got {self.gremlin_gamma_units!r}"
+            )
         if not (math.isfinite(self.gremlin_dim) and self.gremlin_dim >= 0):
             raise ValueError(f"gremlin_dim must be >= 0 metres, got {self.gremlin_dim}")
 
@@ -244,7 +254,7 @@ def task_config(task: str, **overrides: Any) -> NavConfig:
         raise ValueError(f"unknown option(s) {bad} for task {task}; known: {sorted(known)}")
     if "cost_terms" in overrides:
         overrides["cost_terms"] = tuple(overrides["cost_terms"])
-    for key in ("gremlin_radius_range", "gremlin_rate_range"):
+    for key in ("gremlin_radius_range", "gremlin_gamma_range"):
         if key in overrides:
             overrides[key] = tuple(float(v) for v in overrides[key])
     base = replace(NavConfig(), task=task, **TASK_PRESETS[task])

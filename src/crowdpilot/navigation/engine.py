@@ -43,8 +43,8 @@ from crowdpilot.navigation.config import (
     OBS_DIM,
     NavConfig,
 )
-from crowdpilot.navigation.fastmath import gradient_table, perlin2, perlin2_table, sincos
-from crowdpilot.navigation.lidar import BIN_SIZE, lidar_point, lidar_reading, ray_walls
+from crowdpilot.navigation.fastmath import atan2, gradient_table, perlin2, perlin2_table, sincos
+from crowdpilot.navigation.lidar import BIN_SIZE, lidar_bin, lidar_point, ray_walls
 from crowdpilot.navigation.robot import (
     CAR_TABLE,
     ROBOT_CAR,
@@ -313,21 +313,27 @@ def _peds(
     for b in range(NUM_BINS):
         own[w, b] = 0.0
         owner[w, b] = -1
-    dt = p[P_DT]
-    inv_dt = 1.0 / dt
-    cells = p[P_CELLS]
-    ox, oy = p[P_NOX], p[P_NOY]
-    gain = p[P_GAIN]
-    sigma = p[P_SIGMA]
-    span = p[P_NSPAN]
-    freq = p[P_NFREQ]
-    n0, n1 = noff[w, 0], noff[w, 1]
-    best = np.inf
-    for i in range(k):
-        if not pact[w, i]:
-            continue
-        px, py = ppos[w, i, 0], ppos[w, i, 1]
-        if move != 0:
+    # Per-Gremlin scratch rows: noise value, gap, reading, bearing, squared distance. The
+    # passes below are separate loops so that the branch-free ones compile to SIMD code
+    # (the table reads of the Perlin pass and the bin scatter do not vectorize).
+    tmp = np.empty((5, k))
+    if move != 0:
+        dt = p[P_DT]
+        inv_dt = 1.0 / dt
+        if move == PEDS_PERLIN:
+            cells = p[P_CELLS]
+            ox, oy = p[P_NOX], p[P_NOY]
+            span = p[P_NSPAN]
+            freq = p[P_NFREQ]
+            n0, n1 = noff[w, 0], noff[w, 1]
+            for i in range(k):
+                u = min(max((ppos[w, i, 0] - ox) * cells - 0.5, 0.0), span)
+                v = min(max((ppos[w, i, 1] - oy) * cells - 0.5, 0.0), span)
+                tmp[0, i] = perlin2_table(grad, w, freq * (u + n0), freq * (v + n1))
+        gain = p[P_GAIN]
+        sigma = p[P_SIGMA] if move == PEDS_PERLIN else 0.0
+        for i in range(k):
+            px, py = ppos[w, i, 0], ppos[w, i, 1]
             c0, s0 = rot[w, i, 0], rot[w, i, 1]
             cd, sd = rot[w, i, 2], rot[w, i, 3]
             ct = c0 * cd - s0 * sd
@@ -337,25 +343,30 @@ def _peds(
             bx = gp[w, i, G_RADIUS] * ct + gp[w, i, G_CX]
             by = gp[w, i, G_RADIUS] * st + gp[w, i, G_CY]
             if move == PEDS_PERLIN:
-                u = min(max((px - ox) * cells - 0.5, 0.0), span)
-                v = min(max((py - oy) * cells - 0.5, 0.0), span)
-                rho = gain * perlin2_table(grad, w, freq * (u + n0), freq * (v + n1))
-                sr, cr = sincos(rho)
+                sr, cr = sincos(gain * tmp[0, i])
                 bx = bx + sigma * cr
                 by = by + sigma * sr
             pvel[w, i, 0] = (bx - px) * inv_dt
             pvel[w, i, 1] = (by - py) * inv_dt
             ppos[w, i, 0] = bx
             ppos[w, i, 1] = by
-            px, py = bx, by
-        dx, dy = px - x, py - y
+    for i in range(k):
+        dx, dy = ppos[w, i, 0] - x, ppos[w, i, 1] - y
         d2 = dx * dx + dy * dy
         d = math.sqrt(d2)
-        gap = d - rr - prad[w, i]
+        tmp[1, i] = d - rr - prad[w, i]
+        tmp[2, i] = 1.0 - d * inv_maxd
+        tmp[3, i] = atan2(-(dx * c + dy * s), -dx * s + dy * c)
+        tmp[4, i] = d2
+    best = np.inf
+    for i in range(k):
+        if not pact[w, i]:
+            continue
+        gap = tmp[1, i]
         best = gap if gap < best else best
-        if d2 < max2:
-            r = 1.0 - d * inv_maxd
-            b = lidar_reading(obs, w, 60, -dx * s + dy * c, -(dx * c + dy * s), r, alias)
+        if tmp[4, i] < max2:
+            r = tmp[2, i]
+            b = lidar_bin(obs, w, 60, tmp[3, i], r, alias)
             if r > own[w, b]:
                 own[w, b] = r
                 owner[w, b] = i
@@ -729,7 +740,8 @@ class NavEngine:
                 num_gremlins=k,
                 dim=cfg.gremlin_dim,
                 radius_range=cfg.gremlin_radius_range,
-                gamma_range=cfg.gremlin_rate_range,
+                gamma_range=cfg.gremlin_gamma_range,
+                gamma_units=cfg.gremlin_gamma_units,
                 body_radius=cfg.pedestrian_radius,
                 noise=self.peds_code == PEDS_PERLIN,
                 sigma=cfg.gremlin_sigma,

@@ -56,7 +56,12 @@ def lidar_reading(
 
     The second half of :func:`lidar_point`, for callers that already have the distance.
     """
-    ang = atan2(zy, zx)
+    return lidar_bin(out, w, off, atan2(zy, zx), reading, alias)
+
+
+@numba.njit(cache=True, inline="always")
+def lidar_bin(out: np.ndarray, w: int, off: int, ang: float, reading: float, alias: bool) -> int:
+    """:func:`lidar_reading` for an object at bearing ``ang = atan2(zy, zx)`` (radians)."""
     ang = ang + TWO_PI if ang < 0.0 else ang
     b = min(int(ang * (1.0 / BIN_SIZE)), NUM_BINS - 1)
     cur = out[w, off + b]
