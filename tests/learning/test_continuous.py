@@ -182,3 +182,14 @@ def test_curriculum_promotes_through_stages(tmp_path):
     assert tasks == sorted(tasks)  # Goal0 rows, then Goal1, then Goal2
     assert m["steps"] >= 768
     assert np.isfinite(m["wall_time_s"])
+
+
+@pytest.mark.parametrize("algo", ["ppo", "reinforce"])
+def test_wall_time_budget_stops_training_before_the_step_budget(tmp_path, algo):
+    m = train_continuous(_cfg(algo=algo, steps=10**9, max_wall_s=2.0), tmp_path, progress=False)
+    assert m["stopped_by"] == "wall_time"
+    assert 0 < m["steps"] < 10**9
+    assert m["wall_time_s"] >= 2.0
+    assert (tmp_path / ("model.pt" if algo == "reinforce" else "model.zip")).is_file()
+    with pytest.raises(ValueError, match="max_wall_s"):
+        _cfg(max_wall_s=0.0)

@@ -35,6 +35,7 @@ _CONT_FLAGS = {
     "cost_limit": "cost_limit",
     "seed": "seed",
     "curriculum": "curriculum",
+    "max_wall_s": "max_wall_s",
 }
 
 
@@ -174,6 +175,12 @@ def add_learning_parsers(sub: Any) -> None:
     )
     p.add_argument(
         "--curriculum", action="store_true", help="train Goal0 -> ... -> TASK (continuous)"
+    )
+    p.add_argument(
+        "--max-wall-s",
+        type=float,
+        default=None,
+        help="wall-time budget in seconds: stop at --steps or this, whichever first (continuous)",
     )
     p.add_argument("--config", default=None, help="TOML/YAML config file (continuous)")
     p.add_argument("--seed", type=int, default=None, help="random seed (default 0)")

@@ -97,6 +97,9 @@ class ContinuousTrainConfig:
         promote_window: Curriculum window, episodes.
         tensorboard: Write TensorBoard logs to ``DIR/tb``.
         torch_threads: Torch intra-op threads (1 is fastest on a shared 2-core machine).
+        max_wall_s: Wall-time budget of the whole run, seconds (``None``: none): training
+            stops at ``steps`` or when the run's wall time (all sessions) reaches it,
+            whichever comes first; equal budgets compare algorithms at equal wall time.
     """
 
     task: str
@@ -132,6 +135,7 @@ class ContinuousTrainConfig:
     promote_window: int = 100
     tensorboard: bool = True
     torch_threads: int = 1
+    max_wall_s: float | None = None
 
     def __post_init__(self) -> None:
         """Validate the fields, raising ValueError naming the field."""
@@ -142,6 +146,8 @@ class ContinuousTrainConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.cost_limit < 0:
             raise ValueError(f"cost_limit must be >= 0, got {self.cost_limit}")
+        if self.max_wall_s is not None and not self.max_wall_s > 0:
+            raise ValueError(f"max_wall_s must be > 0 seconds, got {self.max_wall_s}")
         if self.lagrangian not in ("plain", "pid"):
             raise ValueError(f"lagrangian must be 'plain' or 'pid', got {self.lagrangian!r}")
         if not 0 < self.promote_success <= 1:
@@ -263,6 +269,7 @@ class Tracker:
         self.stage_task = cfg.task
         self.stage_limit: int | None = None
         self.promoted = False
+        self.time_up = False
         self.lam: Any = lambda: None
         self.bar = tqdm(
             total=total,
@@ -322,6 +329,9 @@ class Tracker:
         if steps >= self.next_ckpt:
             self.save(steps)
             self.next_ckpt = (steps // self.cfg.checkpoint_every + 1) * self.cfg.checkpoint_every
+        if self.cfg.max_wall_s is not None and self.wall() >= self.cfg.max_wall_s:
+            self.time_up = True
+            return False
         if self.stage_limit is not None:
             s = self.stats()
             full = len(self.succ) >= self.cfg.promote_window
@@ -576,6 +586,8 @@ def train_continuous(
         tracker.rew.clear()
         tracker.cost.clear()
         _learn(model, cfg, env, cfg.steps, tracker)
+        if tracker.time_up:
+            break
         if not last:
             path = out / f"stage_{k}{ext}"
             _save_model(model, path)
@@ -594,6 +606,7 @@ def train_continuous(
         "algo": cfg.algo,
         "steps": int(model.num_timesteps),
         "wall_time_s": wall,
+        "stopped_by": "wall_time" if tracker.time_up else "steps",
         "steps_per_s": (int(model.num_timesteps) - start)
         / max(time.perf_counter() - tracker.t0, 1e-9),
         "train_reward_last_100": s["reward"],
