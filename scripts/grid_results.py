@@ -1,16 +1,21 @@
 """Regenerate docs/grid_results.md: the discrete-stage table (seed reproduction and the fix).
 
-Usage: .venv/bin/python scripts/grid_results.py [--episodes 15000] [--out runs/grid]
+Usage: .venv/bin/python scripts/grid_results.py [--episodes 15000] [--out runs/grid] [--fresh]
 
 Every row is `crowdpilot train ... && crowdpilot evaluate RUN --episodes 200 --json`
-(frozen greedy policy, evaluation seeds 10000-10199, disjoint from training resets).
+(frozen greedy policy, evaluation seeds 10000-10199, disjoint from training resets). A row
+whose run directory already holds a finished run with the same configuration is evaluated
+again but not retrained (``--fresh`` retrains everything), so an interrupted job continues.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import shutil
+from dataclasses import asdict
 from pathlib import Path
+from typing import Any
 
 from crowdpilot.learning.grid import GridTrainConfig, evaluate_run, train_grid
 
@@ -76,7 +81,43 @@ ROWS = [
         {},
         -1,
     ),
+    (
+        "GridGoal2",
+        "qlearning",
+        "cell",
+        "default",
+        "seed: 400-state table, moving pedestrians",
+        SEED_HP,
+        None,
+    ),
+    (
+        "GridGoal2",
+        "qlearning",
+        "goal_lidar_memory",
+        "progress",
+        "local state, progress reward, lr 0.2, gamma 0.95, moving pedestrians",
+        FIX_HP,
+        20_000,
+    ),
 ]
+
+#: Config keys added after a run was stored that do not change that algorithm's result.
+IRRELEVANT = {"qlearning": {"dqn_exploration_steps"}, "dqn": set()}
+
+
+def _finished(run: Path, cfg: GridTrainConfig) -> dict[str, Any] | None:
+    """The stored training metrics if ``run`` holds a finished run of ``cfg``, else None."""
+    try:
+        old = json.loads((run / "config.json").read_text())
+        metrics = json.loads((run / "metrics.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    new = {**asdict(cfg), "env_kwargs": cfg.env_kwargs()}
+    new["task"] = old.get("task")  # stored as the full env id
+    same = all(old.get(k) == v for k, v in new.items() if k in old)
+    missing = set(new) - set(old)
+    ok = same and missing <= IRRELEVANT.get(cfg.algo, set())
+    return dict(metrics) if ok else None
 
 
 EXPLANATION = """
@@ -120,6 +161,7 @@ def main() -> None:
     ap.add_argument("--dqn-episodes", type=int, default=3_000)
     ap.add_argument("--out", default="runs/grid")
     ap.add_argument("--doc", default="docs/grid_results.md")
+    ap.add_argument("--fresh", action="store_true", help="retrain rows that already finished")
     args = ap.parse_args()
     lines = [
         "# Discrete grid navigation: the seed's Q-tables and the fix",
@@ -141,7 +183,11 @@ def main() -> None:
         eps = args.dqn_episodes if episodes == -1 else (episodes or args.episodes)
         run = Path(args.out) / f"{i}_{task}_{algo}_{state}_{reward}"
         cfg = GridTrainConfig(task=task, algo=algo, state=state, reward=reward, episodes=eps, **hp)
-        m = train_grid(cfg, run, progress=True)
+        m = None if args.fresh else _finished(run, cfg)
+        if m is None:
+            if run.exists():
+                shutil.rmtree(run)
+            m = train_grid(cfg, run, progress=True)
         e = evaluate_run(run, episodes=200)
         steps = "-" if e["mean_steps_to_goal"] is None else f"{e['mean_steps_to_goal']:.1f}"
         lines.append(

@@ -47,13 +47,14 @@ def run(cmd: list[str], log: list[str]) -> str:
 def main() -> int:
     """Run the pipeline and write docs/irl.md."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--work", default="/tmp/irl_results")
+    ap.add_argument("--work", default="runs/irl")
     ap.add_argument("--episodes", type=int, default=2)
     ap.add_argument("--eval-episodes", type=int, default=5)
     ap.add_argument("--pedestrians", type=int, default=4)
     ap.add_argument("--max-traces", type=int, default=200)
     ap.add_argument("--eval-seed", type=int, default=1000)
     ap.add_argument("--features", default=FEATURES, help="feature groups for `irl learn`")
+    ap.add_argument("--method", default="local", choices=("local", "maxent"), help="`irl learn`")
     ap.add_argument(
         "--reuse-traces", action="store_true", help="keep WORK/traces_mall if it exists"
     )
@@ -93,6 +94,8 @@ def main() -> int:
                 str(args.max_traces),
                 "--features",
                 args.features,
+                "--method",
+                args.method,
             ],
             log,
         )

@@ -191,3 +191,22 @@ def test_cli_tabular_hyperparameters_reach_the_run_config(tmp_path):
         )
         == 2
     )
+
+
+def test_dqn_epsilon_decays_over_the_configured_steps_not_the_upper_bound(tmp_path):
+    from stable_baselines3 import DQN
+
+    cfg = GridTrainConfig(
+        task="GridGoal1",
+        algo="dqn",
+        state="goal_lidar_memory",
+        reward="progress",
+        episodes=3,
+        dqn_exploration_steps=30,
+    )
+    m = train_grid(cfg, tmp_path, progress=False)
+    assert m["timesteps"] > 30
+    model = DQN.load(tmp_path / "model.zip", device="cpu")
+    assert model.exploration_rate == pytest.approx(0.02)  # decayed within the run
+    with pytest.raises(ValueError, match="dqn_exploration_steps"):
+        GridTrainConfig(task="GridGoal1", dqn_exploration_steps=0)

@@ -740,20 +740,21 @@ def evaluate_continuous_run(
     episodes: int = 100,
     seed: int = 10_000,
     num_envs: int = 16,
+    env_options: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Evaluate a run's final policy: the metrics of :mod:`crowdpilot.evaluation.metrics`.
 
     Episode ``i`` is seeded ``seed + i``; the task defaults to the one trained on (the last
-    curriculum stage) with the run's ``env_options``.
+    curriculum stage) with the run's ``env_options``, updated by ``env_options`` (e.g.
+    ``{"cost_terms": ["hazard", "pedestrian"]}`` to score a run trained with a wider cost).
     """
     from crowdpilot.evaluation.runner import evaluate_policy
 
     cfg = read_run_config(run)
     env_id, _ = _task_name(task or cfg["task"])
     policy = load_policy(run, env_id)
-    res = evaluate_policy(
-        env_id, policy, episodes, seed=seed, num_envs=num_envs, options=cfg.get("env_options", {})
-    )
+    options = {**cfg.get("env_options", {}), **(env_options or {})}
+    res = evaluate_policy(env_id, policy, episodes, seed=seed, num_envs=num_envs, options=options)
     return {"task": env_id, "algo": cfg["algo"], "run": str(run), "seed": seed, **res}
 
 

@@ -115,6 +115,8 @@ class GridTrainConfig:
     """Per-episode epsilon decrement (the seed's 1e-4)."""
     checkpoint_every: int = 1000
     """Episodes between Q-learning checkpoints."""
+    dqn_exploration_steps: int = 50_000
+    """DQN: env steps over which epsilon decays linearly from 1 to 0.02 (then stays)."""
 
     def __post_init__(self) -> None:
         """Validate choices, raising ValueError naming the field."""
@@ -126,6 +128,10 @@ class GridTrainConfig:
             raise ValueError(f"reward must be one of {REWARDS}, got {self.reward!r}")
         if self.episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {self.episodes}")
+        if self.dqn_exploration_steps < 1:
+            raise ValueError(
+                f"dqn_exploration_steps must be >= 1, got {self.dqn_exploration_steps}"
+            )
 
     def env_kwargs(self) -> dict[str, Any]:
         """Keyword arguments for ``gym.make`` on top of the registered ones."""
@@ -264,11 +270,16 @@ def _save_curve(out: Path, prev: QLearningResult, res: QLearningResult) -> None:
 def _train_dqn(
     config: GridTrainConfig, env: gym.Env[Any, Any], out: Path, progress: bool
 ) -> dict[str, Any]:
+    import torch as th
     from stable_baselines3 import DQN
     from stable_baselines3.common.callbacks import BaseCallback, StopTrainingOnMaxEpisodes
     from stable_baselines3.common.monitor import Monitor
 
+    th.set_num_threads(1)
     env = Monitor(env, info_keywords=("is_success",))
+    # SB3 schedules epsilon over a fraction of ``total_timesteps``, which here is only an upper
+    # bound (training stops after ``episodes`` episodes): fix the decay length in env steps.
+    total = config.episodes * 1000
     model = DQN(
         "MlpPolicy",
         env,
@@ -279,7 +290,7 @@ def _train_dqn(
         gamma=0.95,
         train_freq=4,
         target_update_interval=1_000,
-        exploration_fraction=0.3,
+        exploration_fraction=min(1.0, config.dqn_exploration_steps / total),
         exploration_final_eps=0.02,
         policy_kwargs={"net_arch": [128, 128]},
         seed=config.seed,
@@ -303,7 +314,7 @@ def _train_dqn(
     curve = Curve()
     t0 = time.perf_counter()
     model.learn(
-        total_timesteps=config.episodes * 1000,
+        total_timesteps=total,
         progress_bar=False,
         callback=[StopTrainingOnMaxEpisodes(config.episodes), curve],
     )
