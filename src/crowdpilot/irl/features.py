@@ -47,10 +47,11 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 from scipy import ndimage
 
-from crowdpilot.irl.lattice import HEADING_UNIT, FloatArray, Lattice
+from crowdpilot.irl.lattice import HEADING_UNIT, FloatArray, IntArray, Lattice
 
 FeatureKind = Literal["cell", "action", "edge"]
 
@@ -132,20 +133,91 @@ def feature_names() -> list[str]:
 
 def _bins(x: FloatArray, edges: Sequence[float]) -> FloatArray:
     """One-hot ``(..., len(edges))``: column i is ``edges[i] <= x < edges[i+1]``."""
-    e = np.asarray([*list(edges), np.inf])
-    return ((x[..., None] >= e[:-1]) & (x[..., None] < e[1:])).astype(np.float64)
+    xf = np.ascontiguousarray(x, dtype=np.float64)
+    e = np.asarray([*list(edges), np.inf], dtype=np.float64)
+    return _one_hot(xf.ravel(), e).reshape(*xf.shape, len(e) - 1)
+
+
+@njit(cache=True)
+def _one_hot(x: FloatArray, e: FloatArray) -> FloatArray:
+    """``(n, m)`` one-hot of ``x (n,)`` in bins ``[e[k], e[k+1])``, ``e (m + 1,)``."""
+    n, m = x.shape[0], e.shape[0] - 1
+    out = np.zeros((n, m))
+    for i in range(n):
+        for k in range(m):
+            if x[i] >= e[k] and x[i] < e[k + 1]:
+                out[i, k] = 1.0
+    return out
+
+
+@njit(cache=True)
+def _directions(vx: float, vy: float, unit: FloatArray, min_speed: float, out: IntArray) -> bool:
+    """Flow direction vs each heading into ``out (8,)``: 0 with, 1 across, 2 against.
+
+    Returns False (``out`` untouched) when the speed is below ``min_speed`` (no direction).
+    """
+    speed = math.sqrt(vx * vx + vy * vy)
+    if not speed >= min_speed:
+        return False
+    c45 = math.cos(math.pi / 4) - 1e-9
+    den = max(speed, 1e-12)
+    for o in range(8):
+        cos = (vx * unit[o, 0] + vy * unit[o, 1]) / den
+        out[o] = 0 if cos > c45 else (2 if cos < -c45 else 1)
+    return True
+
+
+@njit(cache=True)
+def _direction_one_hot(v: FloatArray, unit: FloatArray, min_speed: float) -> FloatArray:
+    """``(n, 8, 3)`` with / across / against one-hot of velocities ``v (n, 2)`` per heading."""
+    n = v.shape[0]
+    out = np.zeros((n, 8, 3))
+    dirs = np.empty(8, dtype=np.int64)
+    for i in range(n):
+        if _directions(v[i, 0], v[i, 1], unit, min_speed, dirs):
+            for o in range(8):
+                out[i, o, dirs[o]] = 1.0
+    return out
 
 
 def _direction_bins(velocity: FloatArray, min_speed: float) -> FloatArray:
     """``(h, w, 8, 3)`` one-hot with / across / against of the flow relative to each heading."""
-    speed = np.linalg.norm(velocity, axis=-1)
-    cos = velocity @ HEADING_UNIT.T / np.maximum(speed, 1e-12)[..., None]  # (h, w, 8)
-    c45 = math.cos(math.pi / 4) - 1e-9
-    on = (speed >= min_speed)[..., None]
-    with_ = (cos > c45) & on
-    against = (cos < -c45) & on
-    across = on & ~with_ & ~against
-    return np.stack([with_, across, against], axis=-1).astype(np.float64)
+    v = np.ascontiguousarray(velocity, dtype=np.float64)
+    out = _direction_one_hot(v.reshape(-1, 2), HEADING_UNIT, float(min_speed))
+    return out.reshape(*v.shape[:-1], 8, 3)
+
+
+@njit(cache=True)
+def _binned_directions(
+    x: FloatArray,
+    v: FloatArray,
+    e: FloatArray,
+    gate: FloatArray,
+    gate_min: float,
+    min_speed: float,
+    unit: FloatArray,
+    first_dir: int,
+) -> FloatArray:
+    """``(n, 8, m * nd)`` indicators ``bin_k(x) * dir_d(v, o)`` where ``gate >= gate_min``.
+
+    ``bin_k(x)`` is ``e[k] <= x < e[k + 1]`` (``e (m + 1,)``) and ``dir_d`` the one-hot flow
+    direction (:func:`_directions`) restricted to ``d >= first_dir`` (``nd = 3 - first_dir``).
+    """
+    n, m = x.shape[0], e.shape[0] - 1
+    nd = 3 - first_dir
+    out = np.zeros((n, 8, m * nd))
+    dirs = np.empty(8, dtype=np.int64)
+    for i in range(n):
+        if not gate[i] >= gate_min:
+            continue
+        if not _directions(v[i, 0], v[i, 1], unit, min_speed, dirs):
+            continue
+        for k in range(m):
+            if x[i] >= e[k] and x[i] < e[k + 1]:
+                for o in range(8):
+                    if dirs[o] >= first_dir:
+                        out[i, o, k * nd + dirs[o] - first_dir] = 1.0
+    return out
 
 
 def distance_feature() -> FeatureDef:
@@ -182,11 +254,14 @@ def flow_feature(
         raise ValueError(f"speed edges must be 3 increasing positive numbers, got {speed_edges}")
 
     def fn(ctx: FieldContext) -> FloatArray:
-        speed = np.linalg.norm(ctx.velocity, axis=-1)
-        sb = _bins(speed, e) * (ctx.density >= min_density)[..., None]  # (h, w, 3)
-        db = _direction_bins(ctx.velocity, e[0])  # (h, w, 8, 3)
-        out = sb[:, :, None, :, None] * db[:, :, :, None, :]  # (h, w, 8, speed, dir)
-        return out.reshape(*out.shape[:3], 9)
+        h, w = ctx.density.shape
+        v = np.ascontiguousarray(ctx.velocity, dtype=np.float64).reshape(h * w, 2)
+        speed = np.linalg.norm(v, axis=-1)
+        rho = np.ascontiguousarray(ctx.density, dtype=np.float64).ravel()
+        out = _binned_directions(speed, v, bin_e, rho, min_density, e[0], HEADING_UNIT, 0)
+        return out.reshape(h, w, 8, 9)  # (speed bin, direction)
+
+    bin_e = np.array([*e, np.inf])
 
     labels = tuple(f"flow_{s}_{d}" for s in ("slow", "medium", "fast") for d in _DIRS)
     return FeatureDef(
@@ -208,10 +283,13 @@ def density_direction_feature(
     e = tuple(float(x) for x in edges)
 
     def fn(ctx: FieldContext) -> FloatArray:
-        dens = _bins(ctx.density, e)  # (h, w, 3)
-        db = _direction_bins(ctx.velocity, min_speed)[..., 1:]  # (h, w, 8, 2)
-        out = dens[:, :, None, :, None] * db[:, :, :, None, :]
-        return out.reshape(*out.shape[:3], 6)
+        h, w = ctx.density.shape
+        v = np.ascontiguousarray(ctx.velocity, dtype=np.float64).reshape(h * w, 2)
+        rho = np.ascontiguousarray(ctx.density, dtype=np.float64).ravel()
+        out = _binned_directions(rho, v, bin_e, rho, -np.inf, min_speed, HEADING_UNIT, 1)
+        return out.reshape(h, w, 8, 2 * len(e))  # (density bin, across / against)
+
+    bin_e = np.array([*e, np.inf])
 
     labels = tuple(
         f"density_{b}_{d}" for b in ("low", "medium", "high") for d in ("across", "against")
@@ -343,16 +421,32 @@ class LatticeFeatures:
         v = self.phi @ (th * ~m)
         p = self.psi @ (th * m)
         q = self.psi @ (th * ~m)
+        if self.edge is None:
+            return _edge_cost(lat.nxt, lat.length, u, v, p, q)
         t = np.maximum(lat.nxt, 0)
         c = lat.length * (u[t] + p[None, :]) + v[t] + q[None, :]
-        if self.edge is not None:
-            c = c + lat.length * (self.edge @ (th * m)) + self.edge @ (th * ~m)
+        c = c + lat.length * (self.edge @ (th * m)) + self.edge @ (th * ~m)
         return np.where(lat.nxt >= 0, c, np.inf)
 
     def edge_features(self, states: object, actions: object) -> FloatArray:
         """Feature vectors of transitions ``(states[i], actions[i])``, shape ``(n, K)``."""
         s = np.asarray(states, dtype=np.int64)
         a = np.asarray(actions, dtype=np.int64)
+        lat = self.lattice
+        if (
+            self.edge is None
+            and s.ndim == 1
+            and a.shape == s.shape
+            and s.size > 0
+            and s.min() >= 0
+            and s.max() < lat.num_states
+            and a.min() >= 0
+            and a.max() < lat.num_actions
+        ):
+            out, ok = _edge_features(lat.nxt, lat.length, self.phi, self.psi, self.per_metre, s, a)
+            if not ok:
+                raise ValueError("edge_features: invalid transition")
+            return out
         t = self.lattice.nxt[s, a]
         if np.any(t < 0):
             raise ValueError("edge_features: invalid transition")
@@ -373,19 +467,112 @@ class LatticeFeatures:
     def expected_counts(self, edge_counts: FloatArray) -> FloatArray:
         """``sum_{s,a} D[s, a] f(s, a)`` for expected edge visitation counts ``D (S, A)``."""
         lat = self.lattice
-        d = np.where(lat.nxt >= 0, edge_counts, 0.0)
-        dl = d * lat.length
-        t = np.maximum(lat.nxt, 0).ravel()
-        n = lat.num_states
-        tgt_l = np.bincount(t, weights=dl.ravel(), minlength=n)
-        tgt_1 = np.bincount(t, weights=d.ravel(), minlength=n)
+        d = np.ascontiguousarray(edge_counts, dtype=np.float64)
+        tgt_l, tgt_1, sum_l, sum_1 = _target_sums(lat.nxt, lat.length, d)
         m = self.per_metre
-        e_l = self.phi.T @ tgt_l + self.psi.T @ dl.sum(axis=0)
-        e_1 = self.phi.T @ tgt_1 + self.psi.T @ d.sum(axis=0)
+        e_l = self.phi.T @ tgt_l + self.psi.T @ sum_l
+        e_1 = self.phi.T @ tgt_1 + self.psi.T @ sum_1
         if self.edge is not None:
+            d = np.where(lat.nxt >= 0, d, 0.0)
+            dl = d * lat.length
             e_l = e_l + np.tensordot(dl, self.edge, axes=([0, 1], [0, 1]))
             e_1 = e_1 + np.tensordot(d, self.edge, axes=([0, 1], [0, 1]))
         return np.asarray(np.where(m, e_l, e_1))
+
+
+@njit(cache=True)
+def _edge_cost(
+    nxt: NDArray[np.int32],
+    length: FloatArray,
+    u: FloatArray,
+    v: FloatArray,
+    p: FloatArray,
+    q: FloatArray,
+) -> FloatArray:
+    """``length * (u[s'] + p[a]) + v[s'] + q[a]`` per move ``(S, A)``, ``+inf`` if invalid."""
+    n_s, n_a = nxt.shape
+    c = np.empty((n_s, n_a))
+    for s in range(n_s):
+        for a in range(n_a):
+            j = nxt[s, a]
+            if j < 0:
+                c[s, a] = np.inf
+            else:
+                c[s, a] = length[s, a] * (u[j] + p[a]) + v[j] + q[a]
+    return c
+
+
+@njit(cache=True)
+def _edge_features(
+    nxt: NDArray[np.int32],
+    length: FloatArray,
+    phi: FloatArray,
+    psi: FloatArray,
+    per_metre: NDArray[np.bool_],
+    s: NDArray[np.int64],
+    a: NDArray[np.int64],
+) -> tuple[FloatArray, bool]:
+    """``(n, K)`` features ``(phi[s'] + psi[a]) * scale`` of moves ``(s[i], a[i])``; ok flag."""
+    n, k_all = s.shape[0], phi.shape[1]
+    out = np.empty((n, k_all))
+    for i in range(n):
+        j = nxt[s[i], a[i]]
+        if j < 0:
+            return out, False
+        ln = length[s[i], a[i]]
+        for k in range(k_all):
+            out[i, k] = (phi[j, k] + psi[a[i], k]) * (ln if per_metre[k] else 1.0)
+    return out, True
+
+
+@njit(cache=True)
+def _target_sums(
+    nxt: NDArray[np.int32], length: FloatArray, d: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Edge counts ``d (S, A)`` summed per entered state and per action.
+
+    Returns ``(sum of d * length into s', sum of d into s', sum of d * length per action,
+    sum of d per action)``; invalid moves are ignored.
+    """
+    n_s, n_a = nxt.shape
+    tgt_l = np.zeros(n_s)
+    tgt_1 = np.zeros(n_s)
+    sum_l = np.zeros(n_a)
+    sum_1 = np.zeros(n_a)
+    for s in range(n_s):
+        for a in range(n_a):
+            j = nxt[s, a]
+            if j < 0:
+                continue
+            x = d[s, a]
+            xl = x * length[s, a]
+            tgt_l[j] += xl
+            tgt_1[j] += x
+            sum_l[a] += xl
+            sum_1[a] += x
+    return tgt_l, tgt_1, sum_l, sum_1
+
+
+@njit(cache=True)
+def _put_cells(phi: FloatArray, cell: FloatArray, cols: IntArray) -> None:
+    """``phi[c * 8 + o, cols[j]] = cell[c, j]`` for every heading ``o`` (``phi (C * 8, K)``)."""
+    for c in range(cell.shape[0]):
+        for j in range(cols.shape[0]):
+            v = cell[c, j]
+            k = cols[j]
+            for o in range(8):
+                phi[c * 8 + o, k] = v
+
+
+@njit(cache=True)
+def _put_states(phi: FloatArray, out: FloatArray, col: int) -> None:
+    """``phi[:, col:col + n] = out`` for ``out (C * 8, n)``."""
+    n = out.shape[1]
+    for r in range(out.shape[0]):
+        dst = phi[r, col : col + n]
+        src = out[r]
+        for k in range(n):
+            dst[k] = src[k]
 
 
 class FeatureSet:
@@ -445,7 +632,10 @@ class FeatureSet:
             clearance = clearance_map(lattice.blocked, lattice.cell_size)
         ctx = FieldContext(rho, vel, lattice.blocked, clearance, lattice.cell_size, lattice)
         n_s, n_a, k_all = lattice.num_states, lattice.num_actions, self.num_features
-        phi = np.zeros((ny, nx, 8, k_all))
+        n_c = ny * nx
+        phi = np.zeros((n_s, k_all))
+        cells: list[FloatArray] = []
+        cell_cols: list[int] = []
         psi = np.zeros((n_a, k_all))
         edge: FloatArray | None = None
         col = 0
@@ -454,10 +644,12 @@ class FeatureSet:
             out = np.asarray(d.fn(ctx), dtype=np.float64)
             if d.kind == "cell":
                 if out.shape == (ny, nx, n):
-                    out = np.broadcast_to(out[:, :, None, :], (ny, nx, 8, n))
-                if out.shape != (ny, nx, 8, n):
+                    cells.append(out.reshape(n_c, n))
+                    cell_cols += range(col, col + n)
+                elif out.shape == (ny, nx, 8, n):
+                    _put_states(phi, np.ascontiguousarray(out).reshape(n_s, n), col)
+                else:
                     raise ValueError(f"feature {d.name!r} returned shape {out.shape}")
-                phi[..., col : col + n] = out
             elif d.kind == "action":
                 if out.shape != (n_a, n):
                     raise ValueError(f"feature {d.name!r} returned shape {out.shape}")
@@ -469,6 +661,6 @@ class FeatureSet:
                     edge = np.zeros((n_s, n_a, k_all))
                 edge[..., col : col + n] = out
             col += n
-        return LatticeFeatures(
-            lattice, phi.reshape(n_s, k_all), psi, edge, self.per_metre.copy(), self.labels
-        )
+        if cells:
+            _put_cells(phi, np.concatenate(cells, axis=1), np.array(cell_cols, dtype=np.int64))
+        return LatticeFeatures(lattice, phi, psi, edge, self.per_metre.copy(), self.labels)

@@ -73,6 +73,23 @@ def _build_tables(
     return nxt, prev
 
 
+@njit(cache=True)
+def _path_actions(nxt: NDArray[np.int32], s: NDArray[np.int64]) -> tuple[NDArray[np.int64], int]:
+    """First action joining each pair of consecutive states; (actions, first bad step or -1)."""
+    n = s.shape[0] - 1
+    acts = np.zeros(max(n, 0), dtype=np.int64)
+    for k in range(n):
+        found = False
+        for a in range(nxt.shape[1]):
+            if nxt[s[k], a] == s[k + 1]:
+                acts[k] = a
+                found = True
+                break
+        if not found:
+            return acts, k
+    return acts, -1
+
+
 @dataclass(frozen=True, eq=False)
 class Lattice:
     """Deterministic (cell, heading) lattice built from a blocked mask.
@@ -176,17 +193,15 @@ class Lattice:
         s = np.asarray(states, dtype=np.int64)
         if s.ndim != 1 or s.size < 1:
             raise ValueError("a path needs at least one state")
-        if np.any((s < 0) | (s >= self.num_states)):
+        if s.min() < 0 or s.max() >= self.num_states:
             raise ValueError("path state index out of range")
-        hit = self.nxt[s[:-1]] == s[1:, None]
-        ok = hit.any(axis=1)
-        if not np.all(ok):
-            k = int(np.flatnonzero(~ok)[0])
+        acts, k = _path_actions(self.nxt, np.ascontiguousarray(s))
+        if k >= 0:
             raise ValueError(
                 f"path step {k} -> {k + 1} (states {s[k]} -> {s[k + 1]}) is not a valid move "
                 f"(non-adjacent cells, blocked cell, or a turn outside {self.turns})"
             )
-        return np.asarray(np.argmax(hit, axis=1), dtype=np.int64)
+        return acts
 
     def path_from_cells(self, cells: object, initial_heading: int | None = None) -> IntArray:
         """Convert a cell sequence ``(L+1, 2)`` of 8-adjacent ``(iy, ix)`` into states.

@@ -37,11 +37,13 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
+from numba import njit
+from numpy.typing import NDArray
 
 from crowdpilot.irl.astar import cost_to_go
 from crowdpilot.irl.features import FeatureSet, FloatArray, clearance_map
 from crowdpilot.irl.lattice import IntArray, Lattice
-from crowdpilot.irl.maxent import solve_soft
+from crowdpilot.irl.maxent import solve_lattice
 
 
 @dataclass(frozen=True, eq=False)
@@ -188,12 +190,14 @@ class LocalIRL:
         ny, nx = self.lattice.shape
         self._clear = clearance_map(self.lattice.blocked, self.lattice.cell_size)
         self._pd = (
-            np.zeros((ny, nx)) if self.prior_density is None else np.asarray(self.prior_density)
+            np.zeros((ny, nx))
+            if self.prior_density is None
+            else np.asarray(self.prior_density, dtype=np.float64)
         )
         self._pv = (
             np.zeros((ny, nx, 2))
             if self.prior_velocity is None
-            else np.asarray(self.prior_velocity)
+            else np.asarray(self.prior_velocity, dtype=np.float64)
         )
         if self._pd.shape != (ny, nx) or self._pv.shape != (ny, nx, 2):
             raise ValueError("prior fields must be (ny, nx) and (ny, nx, 2)")
@@ -243,68 +247,61 @@ class LocalIRL:
         if not 0 <= t < demo.num_steps:
             raise ValueError(f"t must be in [0, {demo.num_steps}), got {t}")
         w = cfg.half_width
-        cy, cx, _ = (int(v) for v in lat.decode(int(demo.states[t])))
+        s_t = int(demo.states[t])
+        cy, cx = divmod(s_t // 8, nx)
         y0, y1 = max(0, cy - w - 1), min(ny, cy + w + 2)
         x0, x1 = max(0, cx - w - 1), min(nx, cx + w + 2)
         sub = self._sub_lattice(y0, y1, x0, x1)
-        hy, hx = y1 - y0, x1 - x0
+        hx = x1 - x0
         # World estimate W_t on the window.
         dens_t, vel_t = demo.fields_at(t)
-        gy, gx = np.ogrid[y0:y1, x0:x1]
-        seen = (gy - cy) ** 2 + (gx - cx) ** 2 <= cfg.radius**2
-        dens = np.where(seen, dens_t[y0:y1, x0:x1], self._pd[y0:y1, x0:x1])
-        vel = np.where(seen[..., None], vel_t[y0:y1, x0:x1], self._pv[y0:y1, x0:x1])
+        d_win = np.asarray(dens_t)[y0:y1, x0:x1].astype(np.float64, copy=False)
+        v_win = np.asarray(vel_t)[y0:y1, x0:x1].astype(np.float64, copy=False)
+        if d_win.shape != (y1 - y0, hx) or v_win.shape != (y1 - y0, hx, 2):
+            raise ValueError(f"crowd fields at step {t} do not cover the {ny}x{nx} grid")
+        dens, vel = _window_fields(
+            d_win, v_win, self._pd, self._pv, y0, x0, cy, cx, float(cfg.radius) ** 2
+        )
         feats = self.features.compute(sub, dens, vel, self._clear[y0:y1, x0:x1])
         cost = feats.cost(th)
         # Absorbing states: ring at Chebyshev distance w+1, and the goal cell.
-        ring = np.maximum(np.abs(gy - cy), np.abs(gx - cx)) > w
-        in_goal = (gy == goal[0]) & (gx == goal[1])
-        absorb_c = ring | in_goal
-        absorb = np.repeat(absorb_c.ravel(), 8)
-        goal_s = np.repeat(in_goal.ravel(), 8)
-        n_sub = sub.num_states
-        if cfg.terminal == "none":
-            if not in_goal.any():
-                raise ValueError("terminal='none' needs the goal inside the local window")
-            dist_c = np.zeros((hy, hx))
-            term = np.full(n_sub, -np.inf)
-            absorb = goal_s
-            gl = (goal[0] - y0, goal[1] - x0)
-            potential = -cost_to_go(sub, cost, gl)
+        none = cfg.terminal == "none"
+        if none:
+            dist_c = np.zeros((0, 0))
             th_d = 0.0
         else:
             dist_c = self._goal_distance(goal)[y0:y1, x0:x1]
             th_d = float(th[self._dcol])
-            term = np.repeat(-th_d * dist_c.ravel(), 8)
-            term[goal_s] = 0.0
+        absorb, goal_s, term, absorb_val, dist_s = _window_states(
+            y1 - y0, hx, cy - y0, cx - x0, w, goal[0] - y0, goal[1] - x0, dist_c, th_d, none
+        )
+        if none:
+            if not goal_s.any():
+                raise ValueError("terminal='none' needs the goal inside the local window")
+            potential = -cost_to_go(sub, cost, (goal[0] - y0, goal[1] - x0))
+        else:
             potential = term
-        absorb_val = np.where(goal_s, 0.0, term)
-        start = ((cy - y0) * hx + (cx - x0)) * 8 + int(lat.decode(int(demo.states[t]))[2])
-        p0 = np.zeros(n_sub)
+        start = ((cy - y0) * hx + (cx - x0)) * 8 + s_t % 8
+        p0 = np.zeros(sub.num_states)
         p0[start] = 1.0
-        res = solve_soft(
-            sub.nxt, sub.prev, cost, potential, absorb, absorb_val, term, int(cfg.horizon), p0, 0.0
+        res = solve_lattice(
+            sub, cost, potential, absorb, absorb_val, term, int(cfg.horizon), p0, 0.0
         )
         expected = feats.expected_counts(res.edge_counts)
-        # Empirical local prefix in W_t.
-        iy, ix, o = lat.decode(demo.states[t : t + cfg.horizon + 1])
-        ss = ((iy - y0) * hx + (ix - x0)) * 8 + o
-        inside = (iy >= y0) & (iy < y1) & (ix >= x0) & (ix < x1)
-        n = len(ss)
-        stop = n - 1
-        for k in range(1, n):
-            if not inside[k] or absorb[ss[k]]:
-                stop = k
+        # Empirical local prefix in W_t, cut where it leaves the window or is absorbed.
+        ss = [start]
+        for s in demo.states[t + 1 : t + cfg.horizon + 1].tolist():
+            iy, ix = divmod(s // 8, nx)
+            inside = y0 <= iy < y1 and x0 <= ix < x1
+            ss.append(((iy - y0) * hx + (ix - x0)) * 8 + s % 8)
+            if not inside or absorb[ss[-1]]:
                 break
-        ss = ss[: stop + 1]
         acts = sub.actions_of(ss)
         emp = feats.edge_features(ss[:-1], acts).sum(axis=0)
-        end = int(ss[-1])
-        dist_s = np.repeat(dist_c.ravel(), 8)
-        dist_s[goal_s] = 0.0
+        end = ss[-1]
         end_term = 0.0 if goal_s[end] else float(term[end])
         loss = float(th @ emp) - end_term + float(res.value[start])
-        if cfg.terminal != "none" and cfg.terminal_gradient:
+        if not none and cfg.terminal_gradient:
             emp = emp.copy()
             emp[self._dcol] += 0.0 if goal_s[end] else dist_s[end]
             expected = expected.copy()
@@ -354,6 +351,88 @@ class LocalIRL:
                 logt -= cfg.lr * (m / (1 - 0.9**it)) / (np.sqrt(v / (1 - 0.999**it)) + 1e-12)
                 logt = np.maximum(logt, math.log(cfg.min_weight))
         return np.exp(logt)
+
+
+@njit(cache=True)
+def _window_fields(
+    dens_w: FloatArray,
+    vel_w: FloatArray,
+    prior_d: FloatArray,
+    prior_v: FloatArray,
+    y0: int,
+    x0: int,
+    cy: int,
+    cx: int,
+    r2: float,
+) -> tuple[FloatArray, FloatArray]:
+    """Fields of ``W_t`` on a window whose first cell is ``(y0, x0)`` (grid indices).
+
+    ``dens_w (h, w)`` / ``vel_w (h, w, 2)`` are the sensed fields on the window, used within
+    ``sqrt(r2)`` cells of ``(cy, cx)`` (cell centres); the full-grid prior fields elsewhere.
+    Returns the ``(h, w)`` density and the ``(h, w, 2)`` velocity (m/s).
+    """
+    hy, hx = dens_w.shape
+    dens = np.empty((hy, hx))
+    vel = np.empty((hy, hx, 2))
+    for i in range(hy):
+        gy = y0 + i
+        for j in range(hx):
+            gx = x0 + j
+            if (gy - cy) ** 2 + (gx - cx) ** 2 <= r2:
+                dens[i, j] = dens_w[i, j]
+                vel[i, j, 0] = vel_w[i, j, 0]
+                vel[i, j, 1] = vel_w[i, j, 1]
+            else:
+                dens[i, j] = prior_d[gy, gx]
+                vel[i, j, 0] = prior_v[gy, gx, 0]
+                vel[i, j, 1] = prior_v[gy, gx, 1]
+    return dens, vel
+
+
+@njit(cache=True)
+def _window_states(
+    hy: int,
+    hx: int,
+    cy: int,
+    cx: int,
+    w: int,
+    gy: int,
+    gx: int,
+    dist: FloatArray,
+    th_d: float,
+    none: bool,
+) -> tuple[NDArray[np.bool_], NDArray[np.bool_], FloatArray, FloatArray, FloatArray]:
+    """Per-state arrays of the local problem (window coordinates, ``(S_sub,)`` each).
+
+    Returns ``(absorb, goal, term, absorb_value, dist)``: absorbing states (the goal cell, and
+    the ring at Chebyshev distance > ``w`` from ``(cy, cx)`` unless ``none``), goal-cell states,
+    terminal log value ``-th_d * dist`` (0 on the goal; ``-inf`` everywhere if ``none``), the
+    absorbing log value (0 on the goal, else ``term``) and the distance to the goal in metres
+    (0 on the goal and if ``none``).
+    """
+    n = hy * hx * 8
+    absorb = np.zeros(n, dtype=np.bool_)
+    goal = np.zeros(n, dtype=np.bool_)
+    term = np.empty(n)
+    a_val = np.empty(n)
+    dist_s = np.zeros(n)
+    for i in range(hy):
+        for j in range(hx):
+            in_goal = i == gy and j == gx
+            ring = max(abs(i - cy), abs(j - cx)) > w
+            for o in range(8):
+                s = (i * hx + j) * 8 + o
+                goal[s] = in_goal
+                absorb[s] = in_goal or (ring and not none)
+                if none:
+                    term[s] = -np.inf
+                elif in_goal:
+                    term[s] = 0.0
+                else:
+                    term[s] = -th_d * dist[i, j]
+                    dist_s[s] = dist[i, j]
+                a_val[s] = 0.0 if in_goal else term[s]
+    return absorb, goal, term, a_val, dist_s
 
 
 def _cell(lat: Lattice, s: int) -> tuple[int, int]:

@@ -22,6 +22,10 @@ Implementation (exact, not an approximation of the recursion):
   runs with that stationary policy until all but ``tol_mass`` of the probability has been
   absorbed; only if mass survives to ``t_conv`` is the backward pass re-run storing the
   time-dependent values ``t >= t_conv``. With ``tol = 0`` the result is exactly variant (a).
+* :func:`maxent_pass` (and the local learner) run the passes with :func:`solve_lattice`, which
+  uses the vectorised stencil kernels of :mod:`crowdpilot.irl.kernels` (same values bit for
+  bit; the forward pass's sums in another order). :func:`solve_soft` is the generic version
+  for any sparse ``nxt``/``prev`` tables.
 
 Forward pass: expected edge visitation counts ``D[s, a] = sum_t D_t(s) pi_t(a|s)`` from the
 start distribution; expected feature counts ``E = sum D f``; gradient of the average negative
@@ -41,6 +45,7 @@ from numba import njit
 from numpy.typing import NDArray
 from scipy import optimize
 
+from crowdpilot.irl import kernels
 from crowdpilot.irl.astar import cost_to_go
 from crowdpilot.irl.features import LatticeFeatures
 from crowdpilot.irl.lattice import FloatArray, IntArray, Lattice
@@ -372,11 +377,117 @@ def solve_soft(
     return PassResult(value, edge, end, t_conv, steps)
 
 
+def solve_lattice(
+    lattice: Lattice,
+    cost: FloatArray,
+    potential: FloatArray,
+    absorb: NDArray[np.bool_],
+    absorb_value: FloatArray,
+    terminal_value: FloatArray,
+    horizon: int,
+    start_dist: FloatArray | None,
+    tol: float = 1e-12,
+    tol_mass: float = 1e-12,
+) -> PassResult:
+    """:func:`solve_soft` on the moves of ``lattice`` with the vectorised stencil kernels.
+
+    Same result and errors as :func:`solve_soft` (values and stationary policy bit for bit,
+    forward-pass counts up to float rounding; see :mod:`crowdpilot.irl.kernels`).
+
+    Args:
+        lattice: The lattice; its ``nxt`` table defines the moves.
+        cost: ``(S, A)`` move costs (finite on valid moves).
+        potential: ``(S,)`` log-space offset ``phi`` (see :func:`solve_soft`).
+        absorb: ``(S,)`` absorbing states.
+        absorb_value: ``(S,)`` log value of absorbing states.
+        terminal_value: ``(S,)`` log value ``V_T`` of non-absorbing states.
+        horizon: ``T >= 1``.
+        start_dist: ``(S,)`` start distribution, or None for a backward pass only.
+        tol: Relative tolerance of the stationarity test (0 = exact, < 0 = never stationary).
+        tol_mass: Forward pass stops when the alive mass is below this.
+    """
+    n_s, n_a = lattice.nxt.shape
+    lay = kernels.layout_of(lattice)
+    cells, size = lay.cells, lay.size
+    ab = np.ascontiguousarray(absorb, dtype=np.bool_)
+    w, phi, fin, keep, fixed, z0, ok = kernels.setup(
+        lattice.nxt,
+        np.ascontiguousarray(cost, dtype=np.float64),
+        np.ascontiguousarray(potential, dtype=np.float64),
+        ab,
+        np.ascontiguousarray(absorb_value, dtype=np.float64),
+        np.ascontiguousarray(terminal_value, dtype=np.float64),
+        cells,
+        size,
+    )
+    with np.errstate(over="ignore"):
+        np.exp(w, out=w)
+    if not (ok and w.max() < np.inf):
+        raise FloatingPointError("weights overflow relative to the potential")
+    rows = min(horizon + 1, max(1, _MAX_HISTORY_BYTES // (64 * size)))
+    n_hist = rows if start_dist is not None else 0
+    hist = _history_buffer(n_hist, 8 * size).reshape(n_hist, 8, size)
+    zc_h, t_conv, over = kernels.backward(
+        w, lay.heads, lay.offs, lay.ny, keep, fixed, z0, int(horizon), tol, hist
+    )
+    if over:
+        raise FloatingPointError(
+            f"partition function overflow: costs too small for horizon {horizon}; "
+            "use a shorter horizon or larger weights"
+        )
+    zc = kernels.to_states(zc_h, cells)
+    with np.errstate(divide="ignore"):
+        value = np.where(fin & (zc > 0), phi + np.log(np.maximum(zc, 1e-300)), -np.inf)
+    if start_dist is None:
+        return PassResult(value, np.zeros((n_s, n_a)), np.zeros(n_s), t_conv, 0)
+    p0 = np.ascontiguousarray(start_dist, dtype=np.float64)
+    if np.any(p0[~np.isfinite(value)] > 0):
+        raise ValueError("a start state cannot reach the goal within the horizon")
+    d0 = kernels.from_states(np.where(ab, 0.0, p0), cells, size)
+    edge, end, alive, steps = kernels.forward_stationary(
+        w,
+        lay.heads,
+        lay.offs,
+        lay.src_heads,
+        lay.src_offs,
+        lay.ny,
+        keep,
+        zc_h,
+        d0,
+        t_conv,
+        tol_mass,
+    )
+    if alive.sum() > tol_mass and steps < horizon:
+        if horizon - steps >= rows:
+            raise MemoryError(
+                f"time-dependent values need {horizon - steps + 1} x {n_s} floats; "
+                "lower the horizon or raise tol"
+            )
+        alive, steps = kernels.forward_varying(
+            w,
+            lay.heads,
+            lay.offs,
+            lay.ny,
+            keep,
+            hist,
+            int(horizon),
+            steps,
+            alive,
+            edge,
+            end,
+            tol_mass,
+        )
+    end_s = kernels.end_mass(end, alive, ab, p0, cells)
+    return PassResult(value, kernels.edges_to_states(edge, cells), end_s, t_conv, steps)
+
+
 _HIST: list[FloatArray] = []
 
 
 def _history_buffer(rows: int, n_s: int) -> FloatArray:
     """A reusable ``(rows, n_s)`` scratch buffer (avoids page faults on every pass).
+
+    Its contents are garbage: callers overwrite every entry they read.
 
     Not thread-safe: the buffer is shared by all passes in the process.
     """
@@ -431,7 +542,7 @@ def maxent_pass(
     args = (absorb, zero, term, int(horizon), start_dist, tol, tol_mass)
     try:
         pot = _octile_potential(lattice, c, goal)
-        res = solve_soft(lattice.nxt, lattice.prev, c, pot, *args)
+        res = solve_lattice(lattice, c, pot, *args)
         if start_dist is None:
             return res
         on = np.asarray(start_dist) > 0
@@ -440,7 +551,7 @@ def maxent_pass(
     except ValueError:
         pass
     j = cost_to_go(lattice, c, goal)
-    return solve_soft(lattice.nxt, lattice.prev, c, -j, *args)
+    return solve_lattice(lattice, c, -j, *args)
 
 
 @njit(cache=True)
