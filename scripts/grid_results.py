@@ -86,18 +86,19 @@ ROWS = [
         "qlearning",
         "cell",
         "default",
-        "seed: 400-state table, moving pedestrians",
-        SEED_HP,
-        None,
+        "seed: 400-state table, moving pedestrians, epsilon decay 2.5e-4",
+        {"epsilon_decay": 2.5e-4},
+        5_000,
     ),
     (
         "GridGoal2",
         "qlearning",
         "goal_lidar_memory",
         "progress",
-        "local state, progress reward, lr 0.2, gamma 0.95, moving pedestrians",
-        FIX_HP,
-        20_000,
+        "local state, progress reward, lr 0.2, gamma 0.95, moving pedestrians, "
+        "epsilon decay 2.5e-4",
+        {**FIX_HP, "epsilon_decay": 2.5e-4},
+        5_000,
     ),
 ]
 
@@ -150,8 +151,14 @@ EXPLANATION = """
   (train success 0.74) but its frozen greedy policy loops (0.29): the same state stands for
   layouts that need different actions (perceptual aliasing), and only the online updates
   broke the loops during training.
-* **DQN** (SB3, one-hot local state, 128-128 MLP) gets there more slowly than the table on
-  these 512 states.
+* **DQN** (SB3, one-hot local state, 128-128 MLP, epsilon decaying linearly over the first
+  50,000 env steps) reaches the same success with fewer episodes than the table, but each
+  episode costs more wall time (a gradient step every 4 env steps).
+* **GridGoal2** (the same grid with the `crossing` crowd walking through it, social force,
+  the robot seen by the crowd; a crowd step per env step makes it about 10x slower per step,
+  so these rows use 5,000 episodes and an epsilon decay of 2.5e-4 per episode, greedy for
+  the last 1,000): the seed's table fails as on GridGoal1; the local state with the progress
+  reward carries over to moving pedestrians.
 """
 
 
