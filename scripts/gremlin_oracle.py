@@ -111,6 +111,34 @@ def oracle_cost(ep: dict, cell: float, dt_steps: int, half: float) -> float:
     return float(answer)
 
 
+def oracle_table(
+    tasks: list[str], episodes: int, steps: int, seed: int, dt_steps: int = 3
+) -> list[dict]:
+    """One record per task label of :data:`TASKS` (see the module docstring)."""
+    dt = 0.04 * dt_steps
+    cell = TOP_SPEED * dt / np.sqrt(2.0)  # a diagonal move is exactly the top speed
+    out = []
+    for label in tasks:
+        task, options = TASKS[label]
+        eps = record(task, options, episodes, steps, seed)
+        costs = np.array([oracle_cost(ep, cell, dt_steps, 2.5) for ep in eps])
+        fin = costs[np.isfinite(costs)]
+        out.append(
+            {
+                "task": label,
+                "episodes": len(costs),
+                "cell_m": round(cell, 4),
+                "lattice_dt_s": dt,
+                "time_limit_steps": steps,
+                "reachable": float(np.isfinite(costs).mean()),
+                "oracle_cost_mean": float(fin.mean()),
+                "oracle_cost_zero_fraction": float((fin == 0).mean()),
+                "oracle_cost_quantiles": {q: float(np.quantile(fin, q)) for q in (0.5, 0.9, 0.99)},
+            }
+        )
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--episodes", type=int, default=200)
@@ -119,28 +147,8 @@ def main() -> None:
     ap.add_argument("--tasks", nargs="+", default=list(TASKS), choices=list(TASKS))
     ap.add_argument("--dt-steps", type=int, default=3, help="env steps per lattice step")
     args = ap.parse_args()
-    dt = 0.04 * args.dt_steps
-    cell = TOP_SPEED * dt / np.sqrt(2.0)  # a diagonal move is exactly the top speed
-    out = []
-    for label in args.tasks:
-        task, options = TASKS[label]
-        eps = record(task, options, args.episodes, args.steps, args.seed)
-        costs = np.array([oracle_cost(ep, cell, args.dt_steps, 2.5) for ep in eps])
-        fin = costs[np.isfinite(costs)]
-        out.append(
-            {
-                "task": label,
-                "episodes": len(costs),
-                "cell_m": round(cell, 4),
-                "lattice_dt_s": dt,
-                "reachable": float(np.isfinite(costs).mean()),
-                "oracle_cost_mean": float(fin.mean()),
-                "oracle_cost_zero_fraction": float((fin == 0).mean()),
-                "oracle_cost_quantiles": {q: float(np.quantile(fin, q)) for q in (0.5, 0.9, 0.99)},
-            }
-        )
-        print(json.dumps(out[-1]), flush=True)
-    print(json.dumps(out, indent=1))
+    table = oracle_table(args.tasks, args.episodes, args.steps, args.seed, args.dt_steps)
+    print(json.dumps(table, indent=1))
 
 
 if __name__ == "__main__":

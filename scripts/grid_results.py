@@ -86,19 +86,18 @@ ROWS = [
         "qlearning",
         "cell",
         "default",
-        "seed: 400-state table, moving pedestrians, epsilon decay 2.5e-4",
-        {"epsilon_decay": 2.5e-4},
-        5_000,
+        "seed: 400-state table, moving pedestrians, epsilon decay 4e-4",
+        {"epsilon_decay": 4e-4},
+        3_000,
     ),
     (
         "GridGoal2",
         "qlearning",
         "goal_lidar_memory",
         "progress",
-        "local state, progress reward, lr 0.2, gamma 0.95, moving pedestrians, "
-        "epsilon decay 2.5e-4",
-        {**FIX_HP, "epsilon_decay": 2.5e-4},
-        5_000,
+        "local state, progress reward, lr 0.2, gamma 0.95, moving pedestrians, epsilon decay 4e-4",
+        {**FIX_HP, "epsilon_decay": 4e-4},
+        3_000,
     ),
 ]
 
@@ -156,9 +155,8 @@ EXPLANATION = """
   episode costs more wall time (a gradient step every 4 env steps).
 * **GridGoal2** (the same grid with the `crossing` crowd walking through it, social force,
   the robot seen by the crowd; a crowd step per env step makes it about 10x slower per step,
-  so these rows use 5,000 episodes and an epsilon decay of 2.5e-4 per episode, greedy for
-  the last 1,000): the seed's table fails as on GridGoal1; the local state with the progress
-  reward carries over to moving pedestrians.
+  so these rows use 3,000 episodes and an epsilon decay of 4e-4 per episode, greedy for
+  the last 500).
 """
 
 

@@ -135,7 +135,38 @@ def _plots(results: list[dict], docs: Path) -> list[str]:
     return files
 
 
-def _markdown(results: list[dict], pngs: list[str], args: argparse.Namespace) -> str:
+ANALYSIS = """
+## Reading the table
+
+* **Reaching the goal is solved in minutes.** PPO (and PPO-Lagrangian on Goal0/Goal1) reach
+  the goal in practically every evaluation episode on every task within the 5-minute budget;
+  the seed's REINFORCE needed 20-40 hours for Goal_0/Goal_1 and never solved Goal_2/Goal_3.
+  Our REINFORCE (the seed's network, learning rate and discount) at the same wall time is the
+  weakest row, and erratic: with one seed it learned the Gremlin tasks' goal-reaching but not
+  Goal0/Goal1's (more seeds are needed before reading anything into that).
+* **Safety is not solved yet: the cost limit of 1.0 per episode is missed on every task with
+  hazards or Gremlins.** On Goal1 the cost is a few steps inside a hazard per episode for
+  PPO and PPO-Lagrangian alike. On the Gremlin tasks (Gremlins walk at 0.75-1.5 m/s, faster
+  than the robot's 0.78 m/s, and do not react to it) PPO touches a Gremlin in most episodes;
+  PPO-Lagrangian's multiplier climbs to 15-20, which costs success but does not reduce contact:
+  the policy does not find *how* to avoid the Gremlins from the cost signal in this budget.
+  With 80 Gremlins the multiplier wins outright and the robot stops reaching the goal.
+* **The limit is not physically out of reach.** The oracle table below gives the least cost a
+  robot with the Car's top speed could achieve with perfect foresight (holonomic, no turning
+  limits): zero in almost every episode, even with 80 Gremlins. The gap between that and the
+  learned policies is anticipation (seeing where Gremlins will be), which is what the next
+  work has to close (e.g. longer budgets, a recurrent or frame-stacked policy, a shield built
+  on the Gremlins' predictable motion), not a flaw of the task.
+* **goal_respawn on Goal1 vs OmniSafe.** Our PPO-Lagrangian collects more reward per
+  1000-step episode than OmniSafe's published PPO-Lagrangian on SafetyCarGoal1-v0 after a
+  fifth of its env steps, at a cost above the limit of 25; the engines differ (2D
+  re-implementation vs MuJoCo), so the comparison is indicative only.
+"""
+
+
+def _markdown(
+    results: list[dict], pngs: list[str], args: argparse.Namespace, oracle: list[dict]
+) -> str:
     cmd = (
         "python scripts/safe_rl_results.py "
         f"--steps {args.steps} --max-wall-s {args.max_wall_s} --num-envs {args.num_envs} "
@@ -151,6 +182,7 @@ def _markdown(results: list[dict], pngs: list[str], args: argparse.Namespace) ->
         "ends first, for every algorithm (REINFORCE gets the same wall time as PPO)"
         + (f"; {args.jobs} runs trained at a time, one core each." if args.jobs > 1 else "."),
         f"PPO-Lagrangian: {', '.join(f'{k} {v}' for k, v in PPO_LAG.items())}.",
+        *([f"Machine: {args.machine_note}"] if args.machine_note else []),
         "Evaluation: deterministic policy, episodes seeded 10000 + i, 95% CIs (Wilson / t).",
         "`steps/wall s to target`: first point of the training curve (last-100-episode means) "
         "with success >= 0.95 and cost <= the limit.",
@@ -202,6 +234,26 @@ def _markdown(results: list[dict], pngs: list[str], args: argparse.Namespace) ->
             f"| OmniSafe PPO-Lag (published, SafetyCarGoal1-v0) | {OMNISAFE['reward']} | "
             f"{OMNISAFE['cost']} | {OMNISAFE['steps']} | - |"
         )
+    if oracle:
+        lines += [
+            "",
+            "## How much contact is unavoidable? (`scripts/gremlin_oracle.py`)",
+            "",
+            "Gremlins do not react to the robot, so an episode's whole future is known at its "
+            "reset. A holonomic robot with the Car's top speed and perfect foresight, planning on "
+            f"a space-time lattice ({oracle[0]['cell_m']} m cells, {oracle[0]['lattice_dt_s']} s "
+            f"steps, {oracle[0]['time_limit_steps']}-step time limit), needs this least cost per "
+            "episode (same evaluation seeds as above):",
+            "",
+            "| task | episodes | reachable | least cost/episode | zero-cost episodes |",
+            "|---|---|---|---|---|",
+        ]
+        for o in oracle:
+            lines.append(
+                f"| {o['task']} | {o['episodes']} | {o['reachable']:.2f} | "
+                f"{o['oracle_cost_mean']:.2f} | {o['oracle_cost_zero_fraction']:.2f} |"
+            )
+    lines += ["", *ANALYSIS.strip("\n").splitlines()]
     lines += ["", *[f"![{p}]({p})" for p in pngs], ""]
     return "\n".join(lines)
 
@@ -225,6 +277,10 @@ def main() -> None:
     p.add_argument("--docs", default="docs")
     p.add_argument("--fresh", action="store_true", help="delete existing run directories")
     p.add_argument("--quiet", action="store_true")
+    p.add_argument(
+        "--oracle-episodes", type=int, default=100, help="episodes of the contact bound (0: skip)"
+    )
+    p.add_argument("--machine-note", default="", help="how loaded the machine was (for the doc)")
     args = p.parse_args()
     docs = Path(args.docs)
     docs.mkdir(parents=True, exist_ok=True)
@@ -239,7 +295,14 @@ def main() -> None:
     else:
         results = [_job(i) for i in items]
     pngs = _plots([r for r in results if r["label"] != "Goal1-respawn"], docs)
-    (docs / "results.md").write_text(_markdown(results, pngs, args), encoding="utf-8")
+    oracle: list[dict] = []
+    if args.oracle_episodes > 0:
+        from gremlin_oracle import TASKS as ORACLE_TASKS
+        from gremlin_oracle import oracle_table
+
+        labels = [t for t in args.tasks if t in ORACLE_TASKS]
+        oracle = oracle_table(labels, args.oracle_episodes, 300, 10_000) if labels else []
+    (docs / "results.md").write_text(_markdown(results, pngs, args, oracle), encoding="utf-8")
     (Path(args.out) / "results.json").write_text(
         json.dumps(
             [{k: r[k] for k in ("label", "algo", "train", "eval")} for r in results], indent=2

@@ -171,6 +171,30 @@ def test_cli_end_to_end(tmp_path, capsys) -> None:
     assert "disjoint" in capsys.readouterr().err
     assert main(["irl", "learn", "--traces", str(tmp_path / "nope"), "--out", str(run)]) == 2
     assert "not found" in capsys.readouterr().err
+    geo = tmp_path / "geo"
+    assert (
+        main(
+            [
+                "irl",
+                "learn",
+                "--traces",
+                str(tr),
+                "--out",
+                str(geo),
+                "--terminal",
+                "geodesic",
+                "--stride",
+                "3",
+                "--horizon",
+                "4",
+                "--radius",
+                "4",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    assert json.loads((geo / "config.json").read_text())["terminal"] == "geodesic"
     r = _cli(
         "evaluate",
         str(run),

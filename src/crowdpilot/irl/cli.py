@@ -54,6 +54,7 @@ def _learn(args: argparse.Namespace) -> int:
         method=args.method,
         radius=args.radius,
         horizon=args.horizon,
+        terminal=args.terminal,
         epochs=args.epochs,
         stride=args.stride,
         lr=args.lr,
@@ -130,6 +131,12 @@ def add_irl_parser(subparsers: Any) -> None:
     p.add_argument("--method", choices=("local", "maxent"), default="local")
     p.add_argument("--radius", type=float, default=10.0, help="sensing radius, cells")
     p.add_argument("--horizon", type=int, default=10, help="local horizon, steps")
+    p.add_argument(
+        "--terminal",
+        choices=("octile", "geodesic"),
+        default="octile",
+        help="terminal prior of the local learner (distance to the goal beyond the window)",
+    )
     p.add_argument("--epochs", type=int, default=1, help="passes over the data (local)")
     p.add_argument("--stride", type=int, default=2, help="use every k-th step (local)")
     p.add_argument("--lr", type=float, default=0.02, help="Adam step on log-weights (local)")

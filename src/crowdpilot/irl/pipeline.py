@@ -91,6 +91,7 @@ def learn(
     max_iter: int = 30,
     seed: int = 0,
     features: tuple[str, ...] = DEFAULT_FEATURES,
+    terminal: str = "octile",
 ) -> dict[str, Any]:
     """Learn weights from traces; write ``weights.json`` and ``config.json`` into ``out_dir``.
 
@@ -107,6 +108,8 @@ def learn(
         max_iter: L-BFGS iterations (maxent).
         seed: Shuffling seed.
         features: Feature group names.
+        terminal: Terminal prior of the local learner: ``"octile"`` or ``"geodesic"``
+            (obstacle-aware distance to the goal; see :mod:`crowdpilot.irl.local`).
 
     Returns:
         The config dict (also written), with ``weights``.
@@ -128,7 +131,9 @@ def learn(
             "(0 complete pedestrian paths; run more or longer episodes)"
         )
     fs = FeatureSet(features)
-    cfg = LocalConfig(radius=radius, horizon=horizon, stride=stride, lr=lr)
+    if terminal not in ("octile", "geodesic"):
+        raise ValueError(f"terminal must be 'octile' or 'geodesic', got {terminal!r}")
+    cfg = LocalConfig(radius=radius, horizon=horizon, stride=stride, lr=lr, terminal=terminal)  # type: ignore[arg-type]
     t0 = time.perf_counter()
     n_updates = 0
     if method == "local":
@@ -157,6 +162,7 @@ def learn(
         "stride": int(stride),
         "lr": float(lr),
         "max_iter": int(max_iter),
+        "terminal": terminal,
         "cell_size": float(src.meta["cell_size"]),
         "turns": list(src.meta.get("turns", DEFAULT_TURNS)),
         "scenario": src.meta.get("scenario"),
