@@ -151,12 +151,19 @@ EXPLANATION = """
   layouts that need different actions (perceptual aliasing), and only the online updates
   broke the loops during training.
 * **DQN** (SB3, one-hot local state, 128-128 MLP, epsilon decaying linearly over the first
-  50,000 env steps) reaches the same success with fewer episodes than the table, but each
-  episode costs more wall time (a gradient step every 4 env steps).
+  50,000 env steps) learns in far fewer episodes than the table (rolling training success 0.9
+  after about 200 episodes) but its frozen greedy policy fluctuates between evaluations and
+  stays below the table's (0.84 here; a separate 1,500-episode run,
+  `crowdpilot train GridGoal1 --algo dqn --state goal_lidar_memory --reward progress
+  --episodes 1500`, gave 0.90), and each episode costs more wall time (a gradient step every
+  4 env steps; the wall times here were measured on a machine shared with other jobs).
 * **GridGoal2** (the same grid with the `crossing` crowd walking through it, social force,
   the robot seen by the crowd; a crowd step per env step makes it about 10x slower per step,
   so these rows use 3,000 episodes and an epsilon decay of 4e-4 per episode, greedy for
-  the last 500).
+  the last 500): the seed's table fails as on GridGoal1, while the local state with the
+  progress reward reaches the goal in every evaluation episode. Its collision rate is not 0
+  (episodes with at least one contact with a moving pedestrian), which the static GridGoal1
+  cannot show: its state says where obstacles are now, not where pedestrians are going.
 """
 
 
