@@ -1,0 +1,51 @@
+"""Known answers of the space-time contact bound of scripts/gremlin_oracle.py."""
+
+import importlib.util
+import math
+from pathlib import Path
+
+import numpy as np
+
+_PATH = Path(__file__).resolve().parents[2] / "scripts" / "gremlin_oracle.py"
+_spec = importlib.util.spec_from_file_location("gremlin_oracle", _PATH)
+assert _spec is not None and _spec.loader is not None
+oracle = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(oracle)
+
+CELL, DT_STEPS = 0.0666, 3
+
+
+def _episode(peds: np.ndarray, start=(-1.0, 0.0), goal=(1.0, 0.0)) -> dict:
+    return {
+        "start": np.array(start),
+        "goal": np.array(goal),
+        "hazards": np.zeros((0, 2)),
+        "peds": peds,
+        "contact": 0.25,
+        "hazard_size": 0.2,
+        "goal_size": 0.3,
+    }
+
+
+def test_empty_world_costs_nothing_and_time_limit_makes_it_unreachable():
+    far = np.full((301, 1, 2), 40.0)  # one Gremlin far away for 300 steps
+    assert oracle.oracle_cost(_episode(far), CELL, DT_STEPS, 2.5) == 0.0
+    # 1.4 m to the goal's edge at 0.785 m/s needs ~1.8 s = 45 steps: 30 steps is too short
+    assert math.isinf(oracle.oracle_cost(_episode(far[:31]), CELL, DT_STEPS, 2.5))
+
+
+def test_gremlin_sitting_on_the_start_costs_the_first_lattice_step():
+    peds = np.full((301, 1, 2), 40.0)
+    peds[:DT_STEPS] = (-1.0, 0.0)  # on the robot's start for the first lattice step only
+    assert oracle.oracle_cost(_episode(peds), CELL, DT_STEPS, 2.5) == DT_STEPS
+
+
+def test_wall_of_gremlins_forces_waiting_not_contact():
+    # a line of Gremlins across the corridor x = 0 for the first 100 steps, then gone
+    ys = np.arange(-2.5, 2.51, 0.2)
+    wall = np.stack([np.zeros_like(ys), ys], axis=-1)
+    peds = np.full((301, len(ys), 2), 40.0)
+    peds[:100] = wall
+    assert oracle.oracle_cost(_episode(peds), CELL, DT_STEPS, 2.5) == 0.0
+    peds[:] = wall  # never gone: every path crosses it
+    assert oracle.oracle_cost(_episode(peds), CELL, DT_STEPS, 2.5) > 0.0
