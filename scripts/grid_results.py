@@ -102,7 +102,10 @@ ROWS = [
 ]
 
 #: Config keys added after a run was stored that do not change that algorithm's result.
-IRRELEVANT = {"qlearning": {"dqn_exploration_steps"}, "dqn": set()}
+IRRELEVANT = {
+    "qlearning": {"dqn_exploration_steps", "dqn_select_every", "dqn_select_episodes"},
+    "dqn": set(),
+}
 
 
 def _finished(run: Path, cfg: GridTrainConfig) -> dict[str, Any] | None:
@@ -152,11 +155,11 @@ EXPLANATION = """
   broke the loops during training.
 * **DQN** (SB3, one-hot local state, 128-128 MLP, epsilon decaying linearly over the first
   50,000 env steps) learns in far fewer episodes than the table (rolling training success 0.9
-  after about 200 episodes) but its frozen greedy policy fluctuates between evaluations and
-  stays below the table's (0.84 here; a separate 1,500-episode run,
-  `crowdpilot train GridGoal1 --algo dqn --state goal_lidar_memory --reward progress
-  --episodes 1500`, gave 0.90), and each episode costs more wall time (a gradient step every
-  4 env steps; the wall times here were measured on a machine shared with other jobs).
+  after about 200 episodes), but its greedy policy fluctuates from one update to the next, so
+  the run keeps the parameters with the best greedy success on 50 validation layouts (seeds
+  50000+, checked every 20,000 env steps; the evaluation seeds are 10000+). Each episode
+  costs more wall time than the table's (a gradient step every 4 env steps; the wall times
+  here were measured on a machine shared with other jobs).
 * **GridGoal2** (the same grid with the `crossing` crowd walking through it, social force,
   the robot seen by the crowd; a crowd step per env step makes it about 10x slower per step,
   so these rows use 3,000 episodes and an epsilon decay of 4e-4 per episode, greedy for

@@ -210,3 +210,22 @@ def test_dqn_epsilon_decays_over_the_configured_steps_not_the_upper_bound(tmp_pa
     assert model.exploration_rate == pytest.approx(0.02)  # decayed within the run
     with pytest.raises(ValueError, match="dqn_exploration_steps"):
         GridTrainConfig(task="GridGoal1", dqn_exploration_steps=0)
+
+
+def test_dqn_keeps_the_best_validated_parameters(tmp_path):
+    cfg = GridTrainConfig(
+        task="GridGoal1",
+        algo="dqn",
+        state="goal_lidar_memory",
+        reward="progress",
+        episodes=4,
+        dqn_exploration_steps=50,
+        dqn_select_every=100,
+        dqn_select_episodes=2,
+    )
+    m = train_grid(cfg, tmp_path, progress=False)
+    assert 0 < m["selected_at_step"] <= m["timesteps"]
+    assert 0.0 <= m["validation_success"] <= 1.0
+    assert (tmp_path / "model.zip").is_file()
+    assert not (tmp_path / "best.zip").exists()
+    assert evaluate_run(tmp_path, episodes=2)["episodes"] == 2

@@ -28,6 +28,7 @@ one-hot encodes per component (52 inputs on 20 x 20) instead of 25,600.
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -49,6 +50,8 @@ from crowdpilot.learning.qlearning import (
 )
 
 ALGOS = ("qlearning", "dqn")
+#: First seed of the DQN model-selection episodes (evaluation uses 10000+).
+VALIDATION_SEED = 50_000
 STATES = ("cell", "cell_lidar", "cell_heading_lidar", "goal_lidar_memory")
 REWARDS = ("default", "sparse", "seed", "progress")
 
@@ -117,6 +120,12 @@ class GridTrainConfig:
     """Episodes between Q-learning checkpoints."""
     dqn_exploration_steps: int = 50_000
     """DQN: env steps over which epsilon decays linearly from 1 to 0.02 (then stays)."""
+    dqn_select_every: int = 20_000
+    """DQN: env steps between greedy validation runs; the saved model is the one with the
+    best validation success (the final one on ties or when 0, which turns selection off)."""
+    dqn_select_episodes: int = 50
+    """DQN: validation episodes per check, seeded ``VALIDATION_SEED + i`` (disjoint from the
+    evaluation seeds 10000+ of ``crowdpilot evaluate``)."""
 
     def __post_init__(self) -> None:
         """Validate choices, raising ValueError naming the field."""
@@ -128,6 +137,8 @@ class GridTrainConfig:
             raise ValueError(f"reward must be one of {REWARDS}, got {self.reward!r}")
         if self.episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {self.episodes}")
+        if self.dqn_select_every < 0 or self.dqn_select_episodes < 1:
+            raise ValueError("dqn_select_every must be >= 0 and dqn_select_episodes >= 1")
         if self.dqn_exploration_steps < 1:
             raise ValueError(
                 f"dqn_exploration_steps must be >= 1, got {self.dqn_exploration_steps}"
@@ -169,7 +180,7 @@ def train_grid(
     if config.algo == "qlearning":
         metrics = _train_q(config, env, env_id, env_kwargs, out, resume, progress)
     else:
-        metrics = _train_dqn(config, env, out, progress)
+        metrics = _train_dqn(config, env, out, progress, make_grid_env(env_id, env_kwargs, "dqn"))
     _write_json(out / "metrics.json", metrics)
     return metrics
 
@@ -253,7 +264,6 @@ def _train_q(
 
 
 def _save_curve(out: Path, prev: QLearningResult, res: QLearningResult) -> None:
-    import os
     import tempfile
 
     fd, tmp = tempfile.mkstemp(dir=out, prefix="curve", suffix=".tmp")
@@ -268,7 +278,11 @@ def _save_curve(out: Path, prev: QLearningResult, res: QLearningResult) -> None:
 
 
 def _train_dqn(
-    config: GridTrainConfig, env: gym.Env[Any, Any], out: Path, progress: bool
+    config: GridTrainConfig,
+    env: gym.Env[Any, Any],
+    out: Path,
+    progress: bool,
+    val_env: gym.Env[Any, Any],
 ) -> dict[str, Any]:
     import torch as th
     from stable_baselines3 import DQN
@@ -311,18 +325,52 @@ def _train_dqn(
                     self.res.episode_success.append(bool(info.get("is_success", False)))
             return True
 
+    def validate() -> float:
+        res = play_greedy(
+            val_env,
+            lambda o: int(model.predict(o, deterministic=True)[0]),
+            config.dqn_select_episodes,
+            VALIDATION_SEED,
+        )
+        return float(res["success_rate"])
+
+    class Select(BaseCallback):
+        """Keep the parameters with the best greedy validation success."""
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.best, self.best_step, self.next = -1.0, -1, config.dqn_select_every
+
+        def _on_step(self) -> bool:
+            if config.dqn_select_every and self.num_timesteps >= self.next:
+                self.next += config.dqn_select_every
+                v = validate()
+                if v > self.best:
+                    self.best, self.best_step = v, int(self.num_timesteps)
+                    model.save(out / "best.zip")
+            return True
+
     curve = Curve()
+    select = Select()
     t0 = time.perf_counter()
     model.learn(
         total_timesteps=total,
         progress_bar=False,
-        callback=[StopTrainingOnMaxEpisodes(config.episodes), curve],
+        callback=[StopTrainingOnMaxEpisodes(config.episodes), curve, select],
     )
     wall = time.perf_counter() - t0
+    final = validate()
     model.save(out / "model.zip")
+    chosen = int(model.num_timesteps)
+    if select.best > final:
+        os.replace(out / "best.zip", out / "model.zip")
+        chosen = select.best_step
+    (out / "best.zip").unlink(missing_ok=True)
     _save_curve(out, QLearningResult(q=np.zeros(0)), curve.res)
     metrics = _curve_metrics(curve.res, wall, len(curve.res.episode_success))
     metrics["timesteps"] = int(model.num_timesteps)
+    metrics["selected_at_step"] = chosen
+    metrics["validation_success"] = max(final, select.best)
     if progress:
         print(f"dqn: {metrics['episodes']} episodes, {model.num_timesteps} steps in {wall:.0f} s")
     return metrics
@@ -365,6 +413,16 @@ def evaluate_run(run: str | Path, episodes: int = 200, seed: int = 10_000) -> di
         def act(obs: Any) -> int:
             return int(model.predict(obs, deterministic=True)[0])
 
+    return {
+        "task": env_id,
+        "algo": algo,
+        "state": env_kwargs.get("obs_mode"),
+        **play_greedy(env, act, episodes, seed),
+    }
+
+
+def play_greedy(env: gym.Env[Any, Any], act: Any, episodes: int, seed: int) -> dict[str, Any]:
+    """Play ``act`` (obs -> action) for ``episodes`` episodes seeded ``seed + i``; the rates."""
     succ, coll, timeout, steps_to_goal, returns = [], [], [], [], []
     for i in range(episodes):
         obs, _ = env.reset(seed=seed + i)
@@ -384,9 +442,6 @@ def evaluate_run(run: str | Path, episodes: int = 200, seed: int = 10_000) -> di
             steps_to_goal.append(n)
         returns.append(total)
     return {
-        "task": env_id,
-        "algo": algo,
-        "state": env_kwargs.get("obs_mode"),
         "episodes": episodes,
         "success_rate": float(np.mean(succ)),
         "collision_rate": float(np.mean(coll)),
