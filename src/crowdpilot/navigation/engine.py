@@ -1034,6 +1034,36 @@ class NavEngine:
 
     # -- stepping ---------------------------------------------------------------------------
 
+    def _step_arrays(self) -> tuple[np.ndarray, ...]:
+        """The state arrays of :func:`_step_py` after ``mode`` and ``actions``, in its order."""
+        return (
+            self.robot,
+            self.goal,
+            self.hazards,
+            self.vases,
+            self.ped_pos,
+            self.ped_vel,
+            self.ped_radius,
+            self.ped_active,
+            self.gremlins,
+            self._rot,
+            self._grad,
+            self.noise_offset,
+            self.segments,
+            self.circles,
+            self.steps,
+            self.rng_state,
+            self.obs,
+            self.reward,
+            self.costs,
+            self.flags,
+            self.extra,
+            self._own,
+            self._owner,
+            self.params,
+            self.iparams,
+        )
+
     def step(self, actions: FloatArray) -> None:
         """Advance every world one env step with ``actions`` ``(B, 2)`` (clipped to the range).
 
@@ -1061,68 +1091,12 @@ class NavEngine:
             mode_a, mode_b = FULL, -1
         chunk = numba.set_parallel_chunksize(PARALLEL_CHUNK) if self._parallel else 0
         try:
-            status = self._kernel(
-                mode_a,
-                a,
-                self.robot,
-                self.goal,
-                self.hazards,
-                self.vases,
-                self.ped_pos,
-                self.ped_vel,
-                self.ped_radius,
-                self.ped_active,
-                self.gremlins,
-                self._rot,
-                self._grad,
-                self.noise_offset,
-                self.segments,
-                self.circles,
-                self.steps,
-                self.rng_state,
-                self.obs,
-                self.reward,
-                self.costs,
-                self.flags,
-                self.extra,
-                self._own,
-                self._owner,
-                self.params,
-                self.iparams,
-            )
+            status = self._kernel(mode_a, a, *self._step_arrays())
             if status:
                 raise ValueError(f"actions contain NaN or inf: {np.asarray(actions).tolist()}")
             if mode_b == POST:
                 self._step_crowd()
-                self._kernel(
-                    POST,
-                    a,
-                    self.robot,
-                    self.goal,
-                    self.hazards,
-                    self.vases,
-                    self.ped_pos,
-                    self.ped_vel,
-                    self.ped_radius,
-                    self.ped_active,
-                    self.gremlins,
-                    self._rot,
-                    self._grad,
-                    self.noise_offset,
-                    self.segments,
-                    self.circles,
-                    self.steps,
-                    self.rng_state,
-                    self.obs,
-                    self.reward,
-                    self.costs,
-                    self.flags,
-                    self.extra,
-                    self._own,
-                    self._owner,
-                    self.params,
-                    self.iparams,
-                )
+                self._kernel(POST, a, *self._step_arrays())
         finally:
             if self._parallel:
                 numba.set_parallel_chunksize(chunk)
