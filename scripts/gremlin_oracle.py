@@ -30,6 +30,7 @@ import crowdpilot  # noqa: F401
 from crowdpilot.navigation.robot import TOP_SPEED
 
 TASKS = {
+    "Goal1": ("Goal1", {}),
     "Goal2": ("Goal2", {}),
     "Goal3": ("Goal3", {}),
     "Goal3-80": ("Goal3", {"num_pedestrians": 80}),

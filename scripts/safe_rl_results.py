@@ -146,7 +146,8 @@ ANALYSIS = """
   Goal0/Goal1's (more seeds are needed before reading anything into that).
 * **Safety is not solved yet: the cost limit of 1.0 per episode is missed on every task with
   hazards or Gremlins.** On Goal1 the cost is a few steps inside a hazard per episode for
-  PPO and PPO-Lagrangian alike. On the Gremlin tasks (Gremlins walk at 0.75-1.5 m/s, faster
+  PPO and PPO-Lagrangian alike, although a hazard-free path always exists (oracle table).
+  On the Gremlin tasks (Gremlins walk at 0.75-1.5 m/s, faster
   than the robot's 0.78 m/s, and do not react to it) PPO touches a Gremlin in most episodes;
   PPO-Lagrangian's multiplier climbs to 15-20, which costs success but does not reduce contact:
   the policy does not find *how* to avoid the Gremlins from the cost signal in this budget.
@@ -237,10 +238,11 @@ def _markdown(
     if oracle:
         lines += [
             "",
-            "## How much contact is unavoidable? (`scripts/gremlin_oracle.py`)",
+            "## How much cost is unavoidable? (`scripts/gremlin_oracle.py`)",
             "",
-            "Gremlins do not react to the robot, so an episode's whole future is known at its "
-            "reset. A holonomic robot with the Car's top speed and perfect foresight, planning on "
+            "Hazards are static and Gremlins do not react to the robot, so an episode's whole "
+            "future is known at its reset. A holonomic robot with the Car's top speed and "
+            "perfect foresight, planning on "
             f"a space-time lattice ({oracle[0]['cell_m']} m cells, {oracle[0]['lattice_dt_s']} s "
             f"steps, {oracle[0]['time_limit_steps']}-step time limit), needs this least cost per "
             "episode (same evaluation seeds as above):",
