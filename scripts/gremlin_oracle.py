@@ -53,10 +53,10 @@ def record(task: str, options: dict, episodes: int, steps: int, seed: int) -> li
     haz = e.hazards.copy()
     peds = np.empty((steps + 1, episodes, e.ped_pos.shape[1], 2))
     peds[0] = e.ped_pos
-    far = np.full((episodes, 2), 0.0)
+    still = np.zeros((episodes, 2))
     for t in range(steps):
         e.robot[:, 0], e.robot[:, 1] = 50.0, 50.0  # park the robot far away: no arrivals
-        e.step(far)
+        e.step(still)
         peds[t + 1] = e.ped_pos
     cfg = e.config
     rr = e.params[4]

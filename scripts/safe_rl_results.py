@@ -95,6 +95,12 @@ def _run(label: str, algo: str, args: argparse.Namespace) -> dict:
     }
 
 
+def _ci(e: dict, key: str) -> str:
+    """``value [lo, hi]`` of metric ``key`` of an evaluation (``-`` when undefined)."""
+    v, c = e[key], e[f"{key}_ci95"]
+    return "-" if v is None else (f"{v:.2f}" + (f" [{c[0]:.2f}, {c[1]:.2f}]" if c else ""))
+
+
 def _limit(label: str, args: argparse.Namespace) -> float:
     return RESPAWN_COST_LIMIT if label == "Goal1-respawn" else float(args.cost_limit)
 
@@ -198,13 +204,9 @@ def _markdown(
             continue
         e = r["eval"]
         s, w = _reach(r["curve"], args.cost_limit)
-
-        def ci(k: str, e: dict = e) -> str:
-            v, c = e[k], e[f"{k}_ci95"]
-            return "-" if v is None else (f"{v:.2f}" + (f" [{c[0]:.2f}, {c[1]:.2f}]" if c else ""))
-
         lines.append(
-            f"| {r['label']} | {r['algo']} | {ci('success_rate')} | {ci('cost_per_episode')} | "
+            f"| {r['label']} | {r['algo']} | {_ci(e, 'success_rate')} | "
+            f"{_ci(e, 'cost_per_episode')} | "
             f"{s if s is not None else 'not reached'} | {f'{w:.0f}' if w else '-'} | "
             f"{r['train']['steps']} | {r['train']['wall_time_s']:.0f} | {SEED[r['label']]} |"
         )
@@ -221,14 +223,9 @@ def _markdown(
         ]
         for r in respawn:
             e = r["eval"]
-
-            def ci2(k: str, e: dict = e) -> str:
-                v, c = e[k], e[f"{k}_ci95"]
-                return f"{v:.2f}" + (f" [{c[0]:.2f}, {c[1]:.2f}]" if c else "")
-
             lines.append(
-                f"| crowdpilot {r['algo']} | {ci2('return_per_episode')} | "
-                f"{ci2('cost_per_episode')} | {r['train']['steps']} | "
+                f"| crowdpilot {r['algo']} | {_ci(e, 'return_per_episode')} | "
+                f"{_ci(e, 'cost_per_episode')} | {r['train']['steps']} | "
                 f"{r['train']['wall_time_s']:.0f} |"
             )
         lines.append(
