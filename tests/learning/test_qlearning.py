@@ -229,3 +229,46 @@ def test_dqn_keeps_the_best_validated_parameters(tmp_path):
     assert (tmp_path / "model.zip").is_file()
     assert not (tmp_path / "best.zip").exists()
     assert evaluate_run(tmp_path, episodes=2)["episodes"] == 2
+
+
+@pytest.mark.parametrize(("action_mode", "solves"), [("turn", False), ("relative", True)])
+def test_cell_table_solves_gridgoal0_only_when_every_action_moves(action_mode, solves):
+    # The seed's 400-state table, scaled down: the goal is the far corner. With turn-in-place
+    # actions a cell-indexed greedy policy can only walk straight lines (a turn repeats in the
+    # same cell forever), so it never arrives; with relative actions it learns the path.
+    from gymnasium.wrappers import TimeLimit
+
+    env = TimeLimit(
+        GridNavEnv(size=8, obs_mode="cell", action_mode=action_mode), max_episode_steps=64
+    )
+    res = train_qlearning(env, QLearningConfig(episodes=3000, epsilon_decay=1 / 2500, seed=0))
+    rng = np.random.default_rng(0)
+    wins = 0
+    for i in range(20):
+        obs, _ = env.reset(seed=1000 + i)
+        while True:
+            obs, _, term, trunc, info = env.step(greedy_action(res.q[obs], rng))
+            if term or trunc:
+                wins += bool(info["is_success"])
+                break
+    assert (wins == 20) if solves else (wins == 0)
+
+
+def test_cli_action_mode_and_time_limit_reach_the_run_and_its_evaluation(tmp_path):
+    from crowdpilot.cli import main
+
+    run = tmp_path / "r"
+    args = ["train", "GridGoal0", "--action-mode", "relative", "--max-episode-steps", "37"]
+    assert main([*args, "--episodes", "3", "--out", str(run), "--quiet"]) == 0
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["env_kwargs"]["action_mode"] == "relative"
+    assert cfg["env_kwargs"]["max_episode_steps"] == 37
+    from crowdpilot.learning.grid import make_grid_env
+
+    env = make_grid_env(cfg["task"], cfg["env_kwargs"], cfg["algo"])
+    assert env.spec.max_episode_steps == 37 and env.unwrapped.action_mode == "relative"
+    assert evaluate_run(run, episodes=3)["episodes"] == 3
+    with pytest.raises(ValueError, match="max_episode_steps"):
+        GridTrainConfig(task="GridGoal0", max_episode_steps=0)
+    with pytest.raises(ValueError, match="action_mode"):
+        GridTrainConfig(task="GridGoal0", action_mode="diagonal")

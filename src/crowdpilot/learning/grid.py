@@ -39,7 +39,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from crowdpilot.envs import resolve_env_id
-from crowdpilot.envs.grid import GridNavEnv, decode_state
+from crowdpilot.envs.grid import ACTION_MODES, GridNavEnv, decode_state
 from crowdpilot.learning.qlearning import (
     QLearningConfig,
     QLearningResult,
@@ -104,6 +104,10 @@ class GridTrainConfig:
     """Observation encoding: ``cell`` (400 states), ``cell_lidar``, ``cell_heading_lidar``."""
     reward: str = "default"
     """Reward mode; ``default`` keeps the task's (sparse for GridGoal0, seed for 1 and 2)."""
+    action_mode: str = "turn"
+    """``turn`` (turns do not move) or ``relative`` (every action turns, then steps)."""
+    max_episode_steps: int | None = None
+    """Time limit in env steps; None keeps the registered one (200)."""
     episodes: int = 15_000
     """Training episodes."""
     seed: int = 0
@@ -137,6 +141,10 @@ class GridTrainConfig:
             raise ValueError(f"reward must be one of {REWARDS}, got {self.reward!r}")
         if self.episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {self.episodes}")
+        if self.action_mode not in ACTION_MODES:
+            raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {self.action_mode!r}")
+        if self.max_episode_steps is not None and self.max_episode_steps < 1:
+            raise ValueError(f"max_episode_steps must be >= 1, got {self.max_episode_steps}")
         if self.dqn_select_every < 0 or self.dqn_select_episodes < 1:
             raise ValueError("dqn_select_every must be >= 0 and dqn_select_episodes >= 1")
         if self.dqn_exploration_steps < 1:
@@ -149,6 +157,10 @@ class GridTrainConfig:
         kw: dict[str, Any] = {"obs_mode": self.state}
         if self.reward != "default":
             kw["reward_mode"] = self.reward
+        if self.action_mode != "turn":
+            kw["action_mode"] = self.action_mode
+        if self.max_episode_steps is not None:
+            kw["max_episode_steps"] = self.max_episode_steps
         return kw
 
 
