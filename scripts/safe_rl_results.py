@@ -40,7 +40,12 @@ OMNISAFE = {"reward": 13.27, "cost": 21.72, "steps": 10_000_000, "cost_limit": 2
 #: PPO-Lagrangian settings of the table (PID Lagrangian; plain gradient ascent on lambda
 #: overshoots on these tasks, see docs/results.md).
 PPO_LAG = {"lagrangian": "pid", "pid_kp": 0.05, "pid_ki": 0.005, "pid_kd": 0.0}
-ALGOS = ("reinforce", "ppo", "ppo-lag")
+ALGOS = ("reinforce", "ppo", "ppo-lag", "ppo-shield")
+#: Table rows that are an algorithm with options: ``ppo-shield`` is PPO trained (and evaluated)
+#: behind the predictive safety shield (crowdpilot.navigation.shield, default options).
+VARIANTS = {"ppo-shield": ("ppo", {"shield": True})}
+#: Extra row per PPO run: the same policy evaluated behind the shield it was not trained with.
+EVAL_SHIELD_ROW = "ppo + shield at evaluation"
 #: What the seed reported (issue 5): REINFORCE training time, no success on Goal2/Goal3.
 SEED = {
     "Goal0": "20 h",
@@ -56,6 +61,7 @@ def _run(label: str, algo: str, args: argparse.Namespace) -> dict:
     from crowdpilot.learning.continuous import (
         ContinuousTrainConfig,
         evaluate_continuous_run,
+        make_shield,
         train_continuous,
     )
 
@@ -64,9 +70,10 @@ def _run(label: str, algo: str, args: argparse.Namespace) -> dict:
     if out.exists() and args.fresh:
         shutil.rmtree(out)
     limit = _limit(label, args)
+    base, extra = VARIANTS.get(algo, (algo, {}))
     cfg = ContinuousTrainConfig(
         task=task,
-        algo=algo,
+        algo=base,
         steps=args.steps,
         num_envs=args.num_envs,
         cost_limit=limit,
@@ -76,6 +83,7 @@ def _run(label: str, algo: str, args: argparse.Namespace) -> dict:
         n_steps=min(256, max(8, args.steps // args.num_envs)),
         max_wall_s=args.max_wall_s,
         **(PPO_LAG if algo == "ppo-lag" else {}),
+        **extra,
     )
     t0 = time.perf_counter()
     if (out / "metrics.json").is_file():
@@ -85,14 +93,14 @@ def _run(label: str, algo: str, args: argparse.Namespace) -> dict:
         train = train_continuous(cfg, out, resume=resume, progress=not args.quiet)
     ev = evaluate_continuous_run(out, episodes=args.episodes, seed=10_000)
     curve = json.loads((out / "curve.json").read_text())
-    return {
-        "label": label,
-        "algo": algo,
-        "train": train,
-        "eval": ev,
-        "curve": curve,
-        "wall_s": time.perf_counter() - t0,
-    }
+    row = {"label": label, "algo": algo, "train": train, "eval": ev, "curve": curve}
+    rows = [{**row, "wall_s": time.perf_counter() - t0}]
+    if algo == "ppo" and label != "Goal1-respawn":
+        shielded = evaluate_continuous_run(
+            out, episodes=args.episodes, seed=10_000, shield=make_shield({})
+        )
+        rows.append({**row, "algo": EVAL_SHIELD_ROW, "eval": shielded, "wall_s": 0.0})
+    return rows
 
 
 def _ci(e: dict, key: str) -> str:
@@ -150,20 +158,34 @@ ANALYSIS = """
   Our REINFORCE (the seed's network, learning rate and discount) at the same wall time is the
   weakest row, and erratic: with one seed it learned the Gremlin tasks' goal-reaching but not
   Goal0/Goal1's (more seeds are needed before reading anything into that).
-* **Safety is not solved yet: the cost limit of 1.0 per episode is missed on every task with
-  hazards or Gremlins.** On Goal1 the cost is a few steps inside a hazard per episode for
-  PPO and PPO-Lagrangian alike, although a hazard-free path always exists (oracle table).
-  On the Gremlin tasks (Gremlins walk at 0.75-1.5 m/s, faster
-  than the robot's 0.78 m/s, and do not react to it) PPO touches a Gremlin in most episodes;
-  PPO-Lagrangian's multiplier climbs to 15-20, which costs success but does not reduce contact:
-  the policy does not find *how* to avoid the Gremlins from the cost signal in this budget.
-  With 80 Gremlins the multiplier wins outright and the robot stops reaching the goal.
+* **Without a shield, safety is not solved: the cost limit of 1.0 per episode is missed on
+  every task with hazards or Gremlins.** On Goal1 the cost is a few steps inside a hazard per
+  episode for PPO and PPO-Lagrangian alike, although a hazard-free path always exists (oracle
+  table). On the Gremlin tasks (Gremlins walk at 0.75-1.5 m/s, faster than the robot's
+  0.78 m/s, and do not react to it) PPO touches a Gremlin in most episodes; PPO-Lagrangian's
+  multiplier climbs to 15-20, which costs success but does not reduce contact: the policy
+  does not find *how* to avoid the Gremlins from the cost signal in this budget. With 80
+  Gremlins the multiplier wins outright and the robot stops reaching the goal.
 * **The limit is not physically out of reach.** The oracle table below gives the least cost a
   robot with the Car's top speed could achieve with perfect foresight (holonomic, no turning
-  limits): zero in almost every episode, even with 80 Gremlins. The gap between that and the
-  learned policies is anticipation (seeing where Gremlins will be), which is what the next
-  work has to close (e.g. longer budgets, a recurrent or frame-stacked policy, a shield built
-  on the Gremlins' predictable motion), not a flaw of the task.
+  limits): zero in almost every episode, even with 80 Gremlins. What the policies lack is
+  anticipation: seeing where the Gremlins will be.
+* **The predictive shield supplies it where the motion is predictable.**
+  `crowdpilot.navigation.shield` checks each command against a 2 s prediction (the Car's
+  dynamics for 26 candidate commands; pedestrians tracked within the lidar's 3 m and
+  extrapolated at constant speed and turn rate; hazards) and replaces an unsafe command by
+  the nearest safe one. `ppo-shield` is PPO trained behind it (and evaluated behind it), in
+  the same 5 minutes; `ppo + shield at evaluation` is the plain PPO policy of the `ppo` row
+  with the shield added only at evaluation. On Goal1 (static hazards) and Goal2 (Gremlins on
+  circles, which the tracker predicts exactly) the shielded policies keep the cost at or
+  below the limit with success >= 0.95 (Goal1's 95% confidence interval still includes
+  success below 0.95 with 100 episodes). On Goal3 the Perlin noise makes the Gremlins
+  jitter (measured: median prediction error 0.6 m one second ahead, p90 speed 2.3 m/s), the
+  shield finds no safe command in a quarter of the steps and makes things worse, and with 80
+  Gremlins it freezes the robot. That needs a better predictor or a learned one, not more
+  tuning of this one. The shield reads pedestrian positions and velocities directly (what a
+  tracker on the lidar would provide, limited to the lidar's range), not the Gremlins'
+  circles or noise field.
 * **goal_respawn on Goal1 vs OmniSafe.** Our PPO-Lagrangian collects more reward per
   1000-step episode than OmniSafe's published PPO-Lagrangian on SafetyCarGoal1-v0 after a
   fifth of its env steps, at a cost above the limit of 25; the engines differ (2D
@@ -203,6 +225,13 @@ def _markdown(
         if r in respawn:
             continue
         e = r["eval"]
+        if r["algo"] == EVAL_SHIELD_ROW:  # no training of its own: the ppo row's policy
+            lines.append(
+                f"| {r['label']} | {r['algo']} | {_ci(e, 'success_rate')} | "
+                f"{_ci(e, 'cost_per_episode')} | - | - | (ppo row) | (ppo row) | "
+                f"{SEED[r['label']]} |"
+            )
+            continue
         s, w = _reach(r["curve"], args.cost_limit)
         lines.append(
             f"| {r['label']} | {r['algo']} | {_ci(e, 'success_rate')} | "
@@ -257,7 +286,7 @@ def _markdown(
     return "\n".join(lines)
 
 
-def _job(item: tuple[str, str, argparse.Namespace]) -> dict:
+def _job(item: tuple[str, str, argparse.Namespace]) -> list[dict]:
     return _run(*item)
 
 
@@ -290,10 +319,13 @@ def main() -> None:
     ]
     if args.jobs > 1:
         with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-            results = list(pool.map(_job, items))
+            results = [r for rows in pool.map(_job, items) for r in rows]
     else:
-        results = [_job(i) for i in items]
-    pngs = _plots([r for r in results if r["label"] != "Goal1-respawn"], docs)
+        results = [r for i in items for r in _job(i)]
+    pngs = _plots(
+        [r for r in results if r["label"] != "Goal1-respawn" and r["algo"] != EVAL_SHIELD_ROW],
+        docs,
+    )
     oracle: list[dict] = []
     if args.oracle_episodes > 0:
         from gremlin_oracle import TASKS as ORACLE_TASKS

@@ -11,6 +11,7 @@ from crowdpilot.evaluation.metrics import (
     wilson_interval,
 )
 from crowdpilot.evaluation.runner import evaluate_policy, record_episodes
+from crowdpilot.navigation.policies import seek_goal
 
 
 def _line_episode(steps=10, speed=0.1, success=True):
@@ -78,18 +79,10 @@ def test_runner_scripted_policies_known_outcomes():
     assert r["episode_length"] == 30.0 and r["cost_per_episode"] == 0.0
     assert r["min_pedestrian_distance"] is None
     # Steering towards the goal lidar's strongest bin reaches it on Goal0.
-    a = evaluate_policy("Goal0", _seek, 6, seed=0, num_envs=4)
-    b = evaluate_policy("Goal0", _seek, 6, seed=0, num_envs=6)
+    a = evaluate_policy("Goal0", seek_goal, 6, seed=0, num_envs=4)
+    b = evaluate_policy("Goal0", seek_goal, 6, seed=0, num_envs=6)
     assert a == b  # episode i is seeded seed + i whatever the batch
     assert a["success_rate"] >= 0.8 and a["time_to_goal"] > 0
     assert 1.0 <= a["path_length_ratio"] < 3.0
     recs = record_episodes("Goal2", _still, 2, seed=1, options={"max_episode_steps": 50})
     assert all(np.isfinite(r.pedestrian_gaps).all() for r in recs)
-
-
-def _seek(obs):
-    k = obs[:, 12:28].argmax(axis=1)
-    ang = ((k + 0.5) * 2 * np.pi / 16 - 0.5 * np.pi) % (2 * np.pi) - np.pi
-    s = np.clip(2.0 * ang, -1, 1)
-    f = np.where(np.abs(ang) < 0.6, 0.8, 0.0)
-    return np.stack([np.clip(f - s, -1, 1), np.clip(f + s, -1, 1)], axis=1)

@@ -193,3 +193,27 @@ def test_wall_time_budget_stops_training_before_the_step_budget(tmp_path, algo):
     assert (tmp_path / ("model.pt" if algo == "reinforce" else "model.zip")).is_file()
     with pytest.raises(ValueError, match="max_wall_s"):
         _cfg(max_wall_s=0.0)
+
+
+def test_shielded_training_and_its_evaluation(tmp_path):
+    cfg = _cfg(algo="ppo", steps=256, task="Goal2", shield=True, shield_options={"horizon_s": 1.0})
+    train_continuous(cfg, tmp_path, progress=False)
+    saved = json.loads((tmp_path / "config.json").read_text())
+    assert saved["shield"] is True and saved["shield_options"] == {"horizon_s": 1.0}
+    r = evaluate_continuous_run(tmp_path, episodes=2, seed=5)
+    assert r["shield"]["horizon_s"] == 1.0  # the run's own shield, by default
+    assert 0.0 <= r["shield"]["override_rate"] <= 1.0
+    args = ["evaluate", str(tmp_path), "--episodes", "2", "--shield-horizon", "1.5", "--json"]
+    assert main(args) == 0
+    assert json.loads((tmp_path / "eval_shield.json").read_text())["shield"]["horizon_s"] == 1.5
+    gif = tmp_path / "s.gif"
+    render = ["render", "--task", "Goal2", "--policy", str(tmp_path), "--gif", str(gif)]
+    assert main([*render, "--steps", "5", "--quiet"]) == 0 and gif.stat().st_size > 0
+    with pytest.raises(ValueError, match="shield_options"):
+        _cfg(shield=True, shield_options={"horizon": 1.0})
+    with pytest.raises(ValueError, match="margin_m"):
+        _cfg(shield=True, shield_options={"margin_m": -1.0})
+    assert (
+        main(["train", "GridGoal0", "--shield", "--episodes", "1", "--out", str(tmp_path / "g")])
+        == 2
+    )

@@ -50,6 +50,7 @@ def record_episodes(
     seed: int = 0,
     num_envs: int = 16,
     options: dict[str, Any] | None = None,
+    shield: Any = None,
 ) -> list[EpisodeRecord]:
     """Play ``episodes`` episodes of ``task`` with ``policy`` and record them.
 
@@ -60,6 +61,8 @@ def record_episodes(
         seed: Seed of episode 0 (episode ``i`` uses ``seed + i``).
         num_envs: Worlds stepped together.
         options: Task options (:class:`~crowdpilot.navigation.config.NavConfig` fields).
+        shield: A :class:`~crowdpilot.navigation.shield.PredictiveShield` between the policy
+            and the robot, or None.
 
     Returns:
         One :class:`EpisodeRecord` per episode, in episode order.
@@ -92,6 +95,8 @@ def record_episodes(
         t = 0
         while alive.any():
             act = np.asarray(policy(obs), dtype=np.float64).reshape(b, -1)
+            if shield is not None:
+                act = shield.filter_engine(e, act)
             e.step(act)
             obs = e.obs.copy()
             pos.append(e.robot[:, [R_X, R_Y]].copy())
@@ -149,7 +154,18 @@ def evaluate_policy(
     seed: int = 0,
     num_envs: int = 16,
     options: dict[str, Any] | None = None,
+    shield: Any = None,
 ) -> dict[str, Any]:
-    """:func:`record_episodes` then :func:`~crowdpilot.evaluation.metrics.summarize`."""
-    recs = record_episodes(task, policy, episodes, seed=seed, num_envs=num_envs, options=options)
-    return summarize(recs)
+    """:func:`record_episodes` then :func:`~crowdpilot.evaluation.metrics.summarize`.
+
+    With a ``shield``, the summary also has ``shield``: its options, ``override_rate`` (the
+    fraction of the policy's commands it replaced) and ``fallback_rate`` (the fraction of
+    steps without a safe candidate).
+    """
+    recs = record_episodes(
+        task, policy, episodes, seed=seed, num_envs=num_envs, options=options, shield=shield
+    )
+    out = summarize(recs)
+    if shield is not None:
+        out["shield"] = shield.describe()
+    return out

@@ -36,6 +36,7 @@ _CONT_FLAGS = {
     "seed": "seed",
     "curriculum": "curriculum",
     "max_wall_s": "max_wall_s",
+    "shield": "shield",
 }
 
 
@@ -71,6 +72,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         return _train_continuous(args)
     from crowdpilot.learning.grid import ALGOS, GridTrainConfig, train_grid
 
+    if args.shield:
+        raise ValueError("--shield is only for continuous tasks")
     if args.algo is None:
         args.algo = "qlearning"
     if args.algo not in ALGOS:
@@ -90,6 +93,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         algo=args.algo,
         state=args.state,
         reward=args.reward,
+        action_mode=args.action_mode,
+        max_episode_steps=args.max_episode_steps,
         episodes=args.episodes,
         seed=args.seed,
         **tabular,
@@ -105,19 +110,29 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from crowdpilot.learning.continuous import evaluate_continuous_run, is_continuous_run
     from crowdpilot.learning.grid import evaluate_run
 
+    shielded = args.shield or args.shield_horizon is not None or args.shield_margin is not None
     if is_continuous_run(args.run):
+        shield = None
+        if shielded:
+            from crowdpilot.navigation.shield import PredictiveShield, ShieldConfig
+
+            given = {"horizon_s": args.shield_horizon, "margin_m": args.shield_margin}
+            shield = PredictiveShield(
+                ShieldConfig(**{k: v for k, v in given.items() if v is not None})
+            )
         result = evaluate_continuous_run(
             args.run,
             task=args.task,
             episodes=args.episodes if args.episodes is not None else 100,
             seed=args.seed,
+            shield=shield,
         )
     else:
-        if args.task is not None:
-            raise ValueError("--task is only for continuous-task runs")
+        if args.task is not None or shielded:
+            raise ValueError("--task and --shield are only for continuous-task runs")
         episodes = args.episodes if args.episodes is not None else 200
         result = evaluate_run(args.run, episodes=episodes, seed=args.seed)
-    write_json_atomic(Path(args.run) / "eval.json", result)
+    write_json_atomic(Path(args.run) / ("eval_shield.json" if shielded else "eval.json"), result)
     if args.json:
         print(json.dumps(result, indent=2))
     else:
@@ -149,6 +164,18 @@ def add_learning_parsers(sub: Any) -> None:
     )
     p.add_argument(
         "--reward", choices=REWARDS, default="default", help="reward mode (default: the task's own)"
+    )
+    p.add_argument(
+        "--action-mode",
+        choices=("turn", "relative"),
+        default="turn",
+        help="grid actions: turn (turns do not move, default) or relative (turn, then step)",
+    )
+    p.add_argument(
+        "--max-episode-steps",
+        type=int,
+        default=None,
+        help="grid time limit in steps (default: the registered 200)",
     )
     p.add_argument("--episodes", type=int, default=15_000, help="training episodes (grid)")
     p.add_argument(
@@ -182,6 +209,11 @@ def add_learning_parsers(sub: Any) -> None:
         default=None,
         help="wall-time budget in seconds: stop at --steps or this, whichever first (continuous)",
     )
+    p.add_argument(
+        "--shield",
+        action="store_true",
+        help="train behind the predictive safety shield (continuous; shield_options in --config)",
+    )
     p.add_argument("--config", default=None, help="TOML/YAML config file (continuous)")
     p.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
     p.add_argument("--out", required=True, help="run directory (created if missing)")
@@ -201,6 +233,21 @@ def add_learning_parsers(sub: Any) -> None:
         help="evaluation episodes (default 200 grid, 100 continuous)",
     )
     p.add_argument("--seed", type=int, default=10_000, help="seed of the first episode")
+    p.add_argument(
+        "--shield",
+        action="store_true",
+        help="continuous runs: put the predictive safety shield between policy and robot "
+        "(crowdpilot.navigation.shield); the result goes to eval_shield.json",
+    )
+    p.add_argument(
+        "--shield-horizon", type=float, default=None, help="shield horizon, seconds (default 2.0)"
+    )
+    p.add_argument(
+        "--shield-margin",
+        type=float,
+        default=None,
+        help="shield clearance margin, metres (default 0.05)",
+    )
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=_cmd_evaluate)
 

@@ -100,6 +100,11 @@ class ContinuousTrainConfig:
         max_wall_s: Wall-time budget of the whole run, seconds (``None``: none): training
             stops at ``steps`` or when the run's wall time (all sessions) reaches it,
             whichever comes first; equal budgets compare algorithms at equal wall time.
+        shield: Put the predictive safety shield
+            (:class:`~crowdpilot.navigation.shield.PredictiveShield`) between the policy and
+            the robot while training; evaluation then uses it too.
+        shield_options: :class:`~crowdpilot.navigation.shield.ShieldConfig` fields, e.g.
+            ``{"horizon_s": 2.0}``.
     """
 
     task: str
@@ -136,6 +141,8 @@ class ContinuousTrainConfig:
     tensorboard: bool = True
     torch_threads: int = 1
     max_wall_s: float | None = None
+    shield: bool = False
+    shield_options: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         """Validate the fields, raising ValueError naming the field."""
@@ -154,6 +161,10 @@ class ContinuousTrainConfig:
             raise ValueError(f"promote_success must be in (0, 1], got {self.promote_success}")
         if not isinstance(self.env_options, dict):
             raise ValueError("env_options must be a table/mapping of task options")
+        if not isinstance(self.shield_options, dict):
+            raise ValueError("shield_options must be a table/mapping of ShieldConfig fields")
+        if self.shield or self.shield_options:
+            make_shield(self.shield_options)  # raises ValueError naming a bad option
         object.__setattr__(self, "net_arch", tuple(int(w) for w in self.net_arch))
 
 
@@ -358,8 +369,20 @@ def _make_env(cfg: ContinuousTrainConfig, task: str, seed: int) -> Any:
 
     _, name = _task_name(task)
     env = CostSB3VecEnv(name, num_envs=cfg.num_envs, **cfg.env_options)
+    if cfg.shield:
+        env.shield = make_shield(cfg.shield_options)
     env.seed(seed)
     return env
+
+
+def make_shield(options: dict[str, Any]) -> Any:
+    """A :class:`~crowdpilot.navigation.shield.PredictiveShield` from ShieldConfig fields."""
+    from crowdpilot.navigation.shield import PredictiveShield, ShieldConfig
+
+    try:
+        return PredictiveShield(ShieldConfig(**options))
+    except TypeError as exc:
+        raise ValueError(f"invalid shield_options: {exc}") from exc
 
 
 def _new_model(cfg: ContinuousTrainConfig, env: Any, out: Path) -> Any:
@@ -741,12 +764,15 @@ def evaluate_continuous_run(
     seed: int = 10_000,
     num_envs: int = 16,
     env_options: dict[str, Any] | None = None,
+    shield: Any = None,
 ) -> dict[str, Any]:
     """Evaluate a run's final policy: the metrics of :mod:`crowdpilot.evaluation.metrics`.
 
     Episode ``i`` is seeded ``seed + i``; the task defaults to the one trained on (the last
     curriculum stage) with the run's ``env_options``, updated by ``env_options`` (e.g.
     ``{"cost_terms": ["hazard", "pedestrian"]}`` to score a run trained with a wider cost).
+    ``shield``: a :class:`~crowdpilot.navigation.shield.PredictiveShield` filtering the
+    policy's commands; a run trained with ``shield = true`` gets its own shield by default.
     """
     from crowdpilot.evaluation.runner import evaluate_policy
 
@@ -754,7 +780,11 @@ def evaluate_continuous_run(
     env_id, _ = _task_name(task or cfg["task"])
     policy = load_policy(run, env_id)
     options = {**cfg.get("env_options", {}), **(env_options or {})}
-    res = evaluate_policy(env_id, policy, episodes, seed=seed, num_envs=num_envs, options=options)
+    if shield is None and cfg.get("shield"):
+        shield = make_shield(cfg.get("shield_options", {}))
+    res = evaluate_policy(
+        env_id, policy, episodes, seed=seed, num_envs=num_envs, options=options, shield=shield
+    )
     return {"task": env_id, "algo": cfg["algo"], "run": str(run), "seed": seed, **res}
 
 
@@ -763,4 +793,10 @@ def single_obs_policy(run: str, env: Any, seed: int) -> Any:
     task = getattr(getattr(env, "unwrapped", env), "config", None)
     name = getattr(task, "task", None)
     batched = load_policy(run, name)
+    cfg = read_run_config(run)
+    engine = getattr(getattr(env, "unwrapped", env), "engine", None)
+    if cfg.get("shield") and engine is not None:
+        # A run trained behind the shield is shown behind it (the render is of what it does).
+        shield = make_shield(cfg.get("shield_options", {}))
+        return lambda obs: shield.filter_engine(engine, batched(np.asarray(obs)[None]))[0]
     return lambda obs: batched(np.asarray(obs)[None])[0]

@@ -3,10 +3,11 @@
 ``crowdpilot render --task TASK --policy random --gif OUT.gif [--seed S] [--steps N]
 [--every K] [--fps F] [--lidar]`` runs one episode (up to ``--steps`` env steps) of a
 continuous navigation task (``Goal0`` .. ``Goal3``, ``Crowd`` or a full id) with the policy
-named by ``--policy`` (:func:`crowdpilot.navigation.policies.make_policy`: ``random`` now; the
-safe-RL issue registers a loader for ``--policy RUN_DIR``), writes the GIF atomically and
-prints a JSON summary (task, policy, seed, steps, return, cost, is_success, frames, gif).
-Invalid input raises ``ValueError`` (printed by ``crowdpilot.cli.main``, exit status 2).
+named by ``--policy`` (:func:`crowdpilot.navigation.policies.make_policy`: ``random``,
+``seek``; the safe-RL issue registers a loader for ``--policy RUN_DIR``), writes the GIF
+atomically and prints a JSON summary (task, policy, seed, steps, return, cost, is_success,
+frames, gif). Invalid input raises ``ValueError`` (printed by ``crowdpilot.cli.main``, exit
+status 2).
 """
 
 from __future__ import annotations
@@ -92,7 +93,7 @@ def add_render_parser(sub: Any) -> None:
     p.add_argument(
         "--policy",
         default="random",
-        help="'random' (default); trained policies (RUN_DIR) come with the safe-RL issue",
+        help="'random' (default), 'seek' (scripted goal seeker) or a run directory",
     )
     p.add_argument("--gif", required=True, help="output .gif path")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")

@@ -1,4 +1,4 @@
-"""Policies for ``crowdpilot render --policy``: ``random`` now, trained runs later.
+"""Policies for ``crowdpilot render --policy``: ``random``, ``seek`` (scripted), run directories.
 
 Extension point: :data:`POLICY_LOADERS` maps a predicate on the ``--policy`` string to a
 loader ``(spec, env, seed) -> Policy``. The safe-RL issue registers a loader for run
@@ -39,6 +39,20 @@ def random_policy(env: gym.Env[Any, Any], seed: int) -> Policy:
     return act
 
 
+def seek_goal(obs: np.ndarray) -> np.ndarray:
+    """Scripted Car baseline ``(B, 108) -> (B, 2)``: steer at the goal lidar's strongest bin.
+
+    It drives forward (command 0.8) once that bin is within 0.6 rad of straight ahead. Blind
+    to everything else (hazards, pedestrians): the reference "shortest path" driver.
+    """
+    o = np.atleast_2d(np.asarray(obs, dtype=np.float64))
+    k = o[:, 12:28].argmax(axis=1)
+    ang = ((k + 0.5) * 2 * np.pi / 16 - 0.5 * np.pi) % (2 * np.pi) - np.pi
+    s = np.clip(2.0 * ang, -1, 1)
+    f = np.where(np.abs(ang) < 0.6, 0.8, 0.0)
+    return np.stack([np.clip(f + s, -1, 1), np.clip(f - s, -1, 1)], axis=1)
+
+
 def make_policy(spec: str, env: gym.Env[Any, Any], seed: int = 0) -> Policy:
     """The policy named by ``spec`` for ``env``.
 
@@ -47,6 +61,8 @@ def make_policy(spec: str, env: gym.Env[Any, Any], seed: int = 0) -> Policy:
     """
     if spec == "random":
         return random_policy(env, seed)
+    if spec == "seek":
+        return lambda obs: seek_goal(obs)[0]
     for matches, loader in POLICY_LOADERS:
         if matches(spec):
             return loader(spec, env, seed)

@@ -42,6 +42,9 @@ class NavigationSB3VecEnv(VecEnv):
         self.step_costs = np.zeros(env.num_envs)
         self._t0 = time.time()
         self.render_mode = env.render_mode
+        #: Optional :class:`~crowdpilot.navigation.shield.PredictiveShield` applied to the
+        #: actions before the physics (the learner still sees its own actions).
+        self.shield: Any = None
 
     def reset(self) -> VecEnvObs:
         """Reset all worlds (with the seeds given to :meth:`seed`, if any)."""
@@ -71,7 +74,8 @@ class NavigationSB3VecEnv(VecEnv):
         """
         venv = self.venv
         e = venv.engine
-        e.step(self._actions)
+        acts = self._actions if self.shield is None else self.shield.filter_engine(e, self._actions)
+        e.step(acts)
         rew = e.reward.astype(np.float32)
         term = e.flags[:, F_TERM].copy()
         trunc = e.flags[:, F_TRUNC].copy()

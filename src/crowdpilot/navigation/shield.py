@@ -1,0 +1,458 @@
+"""A predictive safety shield: a minimally invasive filter on the policy's wheel commands.
+
+Design:
+    Every env step, before the physics, the shield checks the policy's command against a
+    short-horizon prediction and replaces it only when the prediction says it leads to a
+    cost. This is the "shield" of safe RL (Alshiekh et al., AAAI 2018) in its predictive,
+    model-based form, as used in front of learned crowd-navigation policies.
+
+    * **What it senses** (per world): the pedestrians within ``sensing_range`` metres (3 m, the
+      pedestrian lidar's range) with their current positions and velocities, the tracked
+      pedestrian state that the lidar's distance and velocity channels encode, at full angular
+      resolution; and the hazards within the same range. It does not know the Gremlins'
+      circles, phases or Perlin field. Pedestrians are extrapolated with the tracker's
+      **constant turn rate and speed** model (CTRV): :class:`PedestrianTracker` estimates each
+      one's velocity and turn rate from its last ``2 k + 1`` positions, so a Gremlin's circle
+      is followed and a straight walker keeps its line.
+    * **Robot prediction**: each candidate command is held for the horizon; the Car's forward
+      speed and turn rate relax to the command's steady state (:data:`CAR_TABLE`, bilinear)
+      with one time constant ``robot_time_constant`` (0.18 s, the motor and chassis lags of
+      :mod:`crowdpilot.navigation.robot` lumped), integrated at the env step.
+    * **Candidates**: the policy's own command plus the 5 x 5 command grid ``CAR_GRID^2``.
+    * **Clearance** of a candidate: the minimum over the horizon's steps and the sensed objects
+      of the surface gap ``|p_robot - p_ped| - r_robot - r_ped`` (metres) and, for hazards,
+      ``|p_robot - p_hazard| - hazard_size`` (the hazard cost is the centre inside the disc),
+      over the first ``hazard_horizon_s``.
+    * **Rule**: keep the policy's command if its clearance is at least ``margin`` (pedestrians;
+      ``hazard_margin`` for hazards); otherwise take the safe candidate whose predicted position
+      after ``match_horizon_s`` is closest to the policy command's (the policy's intent in space:
+      a robot blocked by a hazard slides along it instead of stopping at its edge); if none is
+      safe, the candidate that keeps out of the hazards (or, failing that, intrudes least),
+      then has the smallest time-weighted pedestrian intrusion
+      ``sum_t (1 - t / (H + 1)) max(0, margin - clearance_t)`` (near contacts are more certain
+      than far ones), then is closest to the policy's aim.
+    * **Deadlock**: when the replacement would leave a robot at rest where it is (it stops at a
+      hazard's edge while the policy keeps pushing into the hazard, and nothing changes again)
+      for longer than ``deadlock_s``, the safe candidate that moves at least 5 cm within
+      ``match_horizon_s`` and ends closest to the policy's aim is taken instead, so the robot
+      slides along the obstacle.
+    * **Limits** (measured, docs/results.md): the prediction is good for Goal2's circling
+      Gremlins and poor for Goal3's Perlin-jittered ones (median error 0.6 m one second ahead),
+      so the shield helps on Goal1/Goal2 and not on Goal3.
+
+Shapes: ``B`` worlds, ``K = 26`` candidates, ``H`` horizon steps, ``N`` pedestrians, ``M``
+hazards. Pedestrian predictions are numpy over ``(B, H, N)``; the ``(B, K, H, N)`` clearance
+is one numba kernel (no temporaries of that size).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numba
+import numpy as np
+
+from crowdpilot.crowd.state import FloatArray
+from crowdpilot.navigation.robot import CAR_GRID, CAR_TABLE, TOP_SPEED, TOP_TURN_RATE
+
+
+@dataclass(frozen=True)
+class ShieldConfig:
+    """Options of :class:`PredictiveShield` (units in the names)."""
+
+    horizon_s: float = 2.0
+    """Prediction horizon, seconds."""
+    margin_m: float = 0.05
+    """Clearance a command must keep over the horizon to count as safe, metres."""
+    sensing_range_m: float = 3.0
+    """Objects farther than this from the robot are ignored, metres (the lidar's range)."""
+    robot_time_constant_s: float = 0.18
+    """Lumped lag of the speed and turn rate towards a command's steady state, seconds."""
+    hazards: bool = True
+    """Also keep the robot's centre out of the hazard discs."""
+    hazard_margin_m: float = 0.05
+    """Clearance to keep from the hazard discs, metres."""
+    hazard_horizon_s: float = 2.0
+    """Look-ahead for the static hazards, seconds (may be shorter than ``horizon_s``: the
+    robot can brake before a hazard; measured, the full horizon with the deadlock rule is
+    the better trade-off on Goal1/Goal2)."""
+    growth_mps: float = 0.0
+    """Prediction uncertainty: each pedestrian's contact distance grows by this much per
+    second of look-ahead, m/s (0 trusts the tracker's prediction)."""
+    match_horizon_s: float = 0.5
+    """A replacement command is the safe one whose predicted position after this many seconds
+    is closest to the policy command's (so a blocked robot slides along an obstacle instead
+    of stopping at it)."""
+    aim: str = "position"
+    """How a replacement is compared with the policy's command: ``"position"`` (predicted
+    position after ``match_horizon_s``) or ``"command"`` (steady speed and turn rate, scaled
+    by the Car's top values)."""
+    deadlock_s: float = 1.0
+    """Time a resting robot may be held in place before the deadlock rule moves it, seconds
+    (waiting for pedestrians to pass is fine; pushing into a static hazard never ends)."""
+    inflate_m: float = 0.0
+    """Extra contact distance for the prediction's error, metres."""
+    track_window_steps: int = 5
+    """Env steps ``k`` between the tracker's position samples (velocity and turn rate are
+    estimated from the last ``2 k + 1`` positions, so the Perlin jitter averages out)."""
+
+    def __post_init__(self) -> None:
+        """Validate; raise ValueError naming the field."""
+        for name in (
+            "horizon_s",
+            "hazard_horizon_s",
+            "match_horizon_s",
+            "deadlock_s",
+            "sensing_range_m",
+            "robot_time_constant_s",
+        ):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive number, got {v!r}")
+        if not (np.isfinite(self.inflate_m) and self.inflate_m >= 0):
+            raise ValueError(f"inflate_m must be >= 0 metres, got {self.inflate_m!r}")
+        if self.aim not in ("position", "command"):
+            raise ValueError(f"aim must be 'position' or 'command', got {self.aim!r}")
+        if not isinstance(self.track_window_steps, int) or self.track_window_steps < 1:
+            raise ValueError(
+                f"track_window_steps must be an integer >= 1, got {self.track_window_steps!r}"
+            )
+        if not (np.isfinite(self.margin_m) and self.margin_m >= 0):
+            raise ValueError(f"margin_m must be >= 0 metres, got {self.margin_m!r}")
+        if not (np.isfinite(self.hazard_margin_m) and self.hazard_margin_m >= 0):
+            raise ValueError(f"hazard_margin_m must be >= 0 metres, got {self.hazard_margin_m!r}")
+        if not (np.isfinite(self.growth_mps) and self.growth_mps >= 0):
+            raise ValueError(f"growth_mps must be >= 0 m/s, got {self.growth_mps!r}")
+
+
+def steady_targets(commands: FloatArray) -> FloatArray:
+    """Steady ``(v [m/s], omega [rad/s])`` of Car commands ``(..., 2)`` (bilinear in CAR_TABLE)."""
+    g = np.clip((np.asarray(commands, dtype=np.float64) + 1.0) * 2.0, 0.0, 4.0)
+    i = np.minimum(g[..., 0].astype(np.int64), 3)
+    j = np.minimum(g[..., 1].astype(np.int64), 3)
+    fi = (g[..., 0] - i)[..., None]
+    fj = (g[..., 1] - j)[..., None]
+    a = CAR_TABLE[i, j] + fj * (CAR_TABLE[i, j + 1] - CAR_TABLE[i, j])
+    b = CAR_TABLE[i + 1, j] + fj * (CAR_TABLE[i + 1, j + 1] - CAR_TABLE[i + 1, j])
+    return np.asarray(a + fi * (b - a))
+
+
+def turn_rates(vel_before: FloatArray, vel_now: FloatArray, dt: float) -> FloatArray:
+    """Turn rates ``(...)`` rad/s (counter-clockwise) between two velocities ``(..., 2)`` m/s."""
+    cross = vel_before[..., 0] * vel_now[..., 1] - vel_before[..., 1] * vel_now[..., 0]
+    dot = np.sum(vel_before * vel_now, axis=-1)
+    moving = (np.linalg.norm(vel_before, axis=-1) > 1e-6) & (
+        np.linalg.norm(vel_now, axis=-1) > 1e-6
+    )
+    return np.where(moving, np.arctan2(cross, dot) / dt, 0.0)
+
+
+def predict_ctrv(pos: FloatArray, vel: FloatArray, turn: FloatArray, t: FloatArray) -> FloatArray:
+    """Positions ``(B, T, N, 2)`` at times ``t`` ``(T,)`` s under constant speed and turn rate.
+
+    ``pos``/``vel`` ``(B, N, 2)`` (m, m/s), ``turn`` ``(B, N)`` rad/s. Exact arcs; straight
+    lines where ``|turn|`` is below 1e-6 rad/s.
+    """
+    w = turn[:, None, :]  # (B, 1, N)
+    tt = t[None, :, None]  # (1, T, 1)
+    small = np.abs(w) < 1e-6
+    ws = np.where(small, 1.0, w)
+    # Integral of R(w s) ds over [0, t], applied to vel: [[a, -b], [b, a]]
+    a = np.where(small, tt, np.sin(ws * tt) / ws)
+    b = np.where(small, 0.0, (1.0 - np.cos(ws * tt)) / ws)
+    vx, vy = vel[:, None, :, 0], vel[:, None, :, 1]
+    return np.stack(
+        [pos[:, None, :, 0] + a * vx - b * vy, pos[:, None, :, 1] + b * vx + a * vy], -1
+    )
+
+
+class PedestrianTracker:
+    """Smoothed velocity and turn rate of every pedestrian from its recent positions.
+
+    With ``k`` steps of ``dt`` seconds between samples and positions ``p_0`` (now),
+    ``p_k``, ``p_2k`` (``k``, ``2 k`` steps ago): the chord velocities
+    ``c_1 = (p_0 - p_k) / (k dt)`` and ``c_0 = (p_k - p_2k) / (k dt)`` are the tangents at
+    ``k / 2`` and ``3 k / 2`` steps ago, so the turn rate is the angle from ``c_0`` to ``c_1``
+    over ``k dt`` and the velocity now is ``c_1`` turned on by half a window (and scaled from
+    chord to arc length). Exact on a circle walked at constant speed; bounded jitter (the
+    Gremlins' Perlin offset) averages out.
+    A world whose step counter does not advance by one (a reset) starts a new history; until
+    it holds ``k + 1`` positions the simulator's instantaneous velocity is used with turn 0,
+    until ``2 k + 1`` the chord velocity with turn 0.
+
+    """
+
+    def __init__(self, window: int, dt: float) -> None:
+        self.k = int(window)
+        self.dt = float(dt)
+        self._hist: FloatArray | None = None  # (B, 2k + 1, N, 2), index 0 the newest
+        self._count = np.zeros(0, dtype=np.int64)
+        self._last_step = np.zeros(0, dtype=np.int64)
+
+    def update(
+        self, pos: FloatArray, vel: FloatArray, steps: np.ndarray
+    ) -> tuple[FloatArray, FloatArray]:
+        """Add this step's positions ``(B, N, 2)`` m; the velocities and turn rates.
+
+        ``vel`` ``(B, N, 2)`` m/s is the simulator's, ``steps`` ``(B,)`` the worlds' step
+        counters. Returns velocities ``(B, N, 2)`` m/s and turn rates ``(B, N)`` rad/s.
+        """
+        b, n = pos.shape[:2]
+        k = self.k
+        steps = np.asarray(steps, dtype=np.int64)
+        if self._hist is None or self._hist.shape[0] != b or self._hist.shape[2] != n:
+            self._hist = np.zeros((b, 2 * k + 1, n, 2))
+            self._count = np.zeros(b, dtype=np.int64)
+            self._last_step = steps - 2
+        cont = steps == self._last_step + 1
+        self._count = np.where(cont, self._count + 1, 1)
+        self._last_step = steps.copy()
+        self._hist[:, 1:] = self._hist[:, :-1]
+        self._hist[:, 0] = pos
+        c1 = (self._hist[:, 0] - self._hist[:, k]) / (k * self.dt)
+        c0 = (self._hist[:, k] - self._hist[:, 2 * k]) / (k * self.dt)
+        turn = np.where((self._count >= 2 * k + 1)[:, None], turn_rates(c0, c1, k * self.dt), 0.0)
+        half = 0.5 * turn * k * self.dt
+        arc = np.where(np.abs(half) > 1e-9, half / np.sin(np.where(half == 0, 1.0, half)), 1.0)
+        cs, sn = np.cos(half) * arc, np.sin(half) * arc  # turn on, and chord -> arc length
+        smooth = np.stack(
+            [cs * c1[..., 0] - sn * c1[..., 1], sn * c1[..., 0] + cs * c1[..., 1]], -1
+        )
+        out = np.where((self._count >= k + 1)[:, None, None], smooth, vel)
+        return out, turn
+
+
+#: The 25 grid commands ``(25, 2)`` and their steady states ``(25, 2)``.
+GRID_COMMANDS = np.stack(np.meshgrid(CAR_GRID, CAR_GRID, indexing="ij"), axis=-1).reshape(-1, 2)
+GRID_TARGETS = CAR_TABLE.reshape(-1, 2)
+
+
+class PredictiveShield:
+    """Filter ``(B, 2)`` Car commands of a :class:`~crowdpilot.navigation.engine.NavEngine`.
+
+    Attributes:
+        config: The options.
+        steps: Commands filtered so far (worlds x steps).
+        overrides: How many of them were replaced.
+        fallbacks: How many found no safe candidate (least-intrusion choice).
+        deadlocks: How many were resolved by the deadlock rule.
+        last_fallback: ``(B,)`` bool, the worlds of the last call without a safe candidate.
+    """
+
+    def __init__(self, config: ShieldConfig | None = None, dt: float = 0.04) -> None:
+        self.config = config or ShieldConfig()
+        if not (np.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
+        self.dt = float(dt)
+        self.horizon = max(1, round(self.config.horizon_s / self.dt))
+        self.steps = 0
+        self.overrides = 0
+        self.fallbacks = 0
+        self.deadlocks = 0
+        self.last_fallback = np.zeros(0, dtype=bool)
+        self.tracker = PedestrianTracker(self.config.track_window_steps, self.dt)
+        self.deadlock_steps = max(1, round(self.config.deadlock_s / self.dt))
+        self._stuck = np.zeros(0, dtype=np.int64)  # consecutive stuck steps per world
+
+    @property
+    def override_rate(self) -> float:
+        """Fraction of filtered commands the shield replaced."""
+        return self.overrides / self.steps if self.steps else 0.0
+
+    def filter_engine(self, engine: Any, commands: FloatArray) -> FloatArray:
+        """:meth:`filter` with the state read from a ``NavEngine`` (Car robot only)."""
+        if engine.config.robot != "car":
+            raise ValueError(f"the shield models the Car, not robot={engine.config.robot!r}")
+        vel, turn = self.tracker.update(engine.ped_pos, engine.ped_vel, engine.steps)
+        return self.filter(
+            commands,
+            engine.robot[:, :5],
+            engine.ped_pos,
+            vel,
+            engine.ped_radius,
+            engine.ped_active,
+            float(engine.robot_radius),
+            engine.hazards,
+            float(engine.config.hazard_size),
+            ped_turn=turn,
+        )
+
+    def filter(
+        self,
+        commands: FloatArray,
+        robot: FloatArray,
+        ped_pos: FloatArray,
+        ped_vel: FloatArray,
+        ped_radius: FloatArray,
+        ped_active: np.ndarray,
+        robot_radius: float,
+        hazards: FloatArray,
+        hazard_size: float,
+        ped_turn: FloatArray | None = None,
+    ) -> FloatArray:
+        """The commands to execute, ``(B, 2)``.
+
+        Args:
+            commands: Policy commands ``(B, 2)`` in [-1, 1] (clipped like the env clips them).
+            robot: ``(B, 5)`` rows ``x, y (m), psi (rad), v (m/s), omega (rad/s)``.
+            ped_pos: Pedestrian positions ``(B, N, 2)``, metres.
+            ped_vel: Their velocities ``(B, N, 2)``, m/s.
+            ped_radius: Their radii ``(B, N)``, metres.
+            ped_active: ``(B, N)`` bool, which pedestrians exist.
+            robot_radius: Robot disc radius, metres.
+            hazards: Hazard centres ``(B, M, 2)``, metres.
+            hazard_size: Hazard radius, metres.
+            ped_turn: Pedestrian turn rates ``(B, N)``, rad/s (counter-clockwise); None: 0
+                (constant velocity).
+        """
+        cfg = self.config
+        u = np.asarray(commands, dtype=np.float64)
+        if u.ndim != 2 or u.shape[1] != 2 or not np.isfinite(u).all():
+            raise ValueError(f"commands must be finite with shape (B, 2), got {u.shape}")
+        u = np.clip(u, -1.0, 1.0)
+        b = u.shape[0]
+        cands = np.concatenate([u[:, None, :], np.broadcast_to(GRID_COMMANDS, (b, 25, 2))], 1)
+        targets = np.concatenate(
+            [steady_targets(u)[:, None, :], np.broadcast_to(GRID_TARGETS, (b, 25, 2))], 1
+        )
+        here = robot[:, None, :2]
+        t: FloatArray = self.dt * np.arange(1, self.horizon + 1, dtype=np.float64)
+        n = ped_pos.shape[1]
+        near = ped_active & (
+            np.linalg.norm(ped_pos - here, axis=-1) <= cfg.sensing_range_m + ped_radius
+        )
+        turn = np.zeros(ped_pos.shape[:2]) if ped_turn is None else ped_turn
+        future = predict_ctrv(ped_pos, ped_vel, turn, t) if n else np.zeros((b, len(t), 0, 2))
+        if cfg.hazards:
+            near_h = np.linalg.norm(hazards - here, axis=-1) <= cfg.sensing_range_m
+        else:
+            near_h = np.zeros(hazards.shape[:2], dtype=bool)
+        clear, haz_clear, ends = _clearances(
+            np.ascontiguousarray(robot[:, :5], dtype=np.float64),
+            np.ascontiguousarray(targets),
+            np.ascontiguousarray(future, dtype=np.float64),
+            np.ascontiguousarray(robot_radius + ped_radius + cfg.inflate_m, dtype=np.float64),
+            np.ascontiguousarray(near),
+            np.ascontiguousarray(hazards, dtype=np.float64),
+            np.ascontiguousarray(near_h),
+            float(hazard_size),
+            max(1, round(cfg.hazard_horizon_s / self.dt)),
+            float(cfg.growth_mps),
+            self.dt,
+            float(np.exp(-self.dt / cfg.robot_time_constant_s)),
+            max(1, min(self.horizon, round(cfg.match_horizon_s / self.dt))),
+        )  # (B, K, H), (B, K), (B, K, 2)
+        haz_pen = np.maximum(cfg.hazard_margin_m - haz_clear, 0.0)  # (B, K) m
+        safe = (clear.min(axis=-1) >= cfg.margin_m) & (haz_pen == 0.0)
+        if cfg.aim == "position":
+            away = np.sum((ends - ends[:, :1]) ** 2, axis=-1)  # (B, K) m^2
+        else:
+            scale = np.array([TOP_SPEED, TOP_TURN_RATE])
+            away = np.sum(((targets - targets[:, :1]) / scale) ** 2, axis=-1)
+        weight = 1.0 - np.arange(1, self.horizon + 1) / (self.horizon + 1)
+        intrusion = (np.maximum(cfg.margin_m - clear, 0.0) * weight).sum(axis=-1)
+        score = np.where(safe, away, np.inf)
+        pick = np.argmin(score, axis=1)
+        none_safe = ~safe.any(axis=1)
+        if none_safe.any():
+            # Hazards first (a static hazard can always be kept out of by braking), then the
+            # pedestrians' time-weighted intrusion, then closeness to the policy's aim.
+            keys = (away[none_safe], intrusion[none_safe], haz_pen[none_safe])
+            fallback = np.lexsort(keys, axis=-1)[:, 0]
+            pick[none_safe] = fallback
+        rows = np.arange(b)
+        moved = np.linalg.norm(ends - robot[:, None, :2], axis=-1)  # (B, K) m
+        stuck = (pick != 0) & safe.any(axis=1) & (np.abs(robot[:, 3]) < 0.05)
+        stuck &= moved[rows, pick] < 0.02
+        if self._stuck.shape != (b,):
+            self._stuck = np.zeros(b, dtype=np.int64)
+        self._stuck = np.where(stuck, self._stuck + 1, 0)
+        stuck = self._stuck > self.deadlock_steps
+        if stuck.any():
+            # Deadlock: the replacement leaves a resting robot where it is (typically "stop"
+            # at a hazard's edge while the policy keeps pushing into it, and nothing changes
+            # again): take the safe candidate that moves and ends closest to the policy's aim.
+            going = safe & (moved >= 0.05)
+            alt = np.argmin(np.where(going, away, np.inf), axis=1)
+            fix = stuck & going.any(axis=1)
+            pick[fix] = alt[fix]
+            self.deadlocks += int(np.count_nonzero(fix))
+        self.steps += b
+        self.overrides += int(np.count_nonzero(pick != 0))
+        self.fallbacks += int(np.count_nonzero(none_safe))
+        self.last_fallback = none_safe
+        return np.asarray(cands[np.arange(b), pick])
+
+    def describe(self) -> dict[str, Any]:
+        """The options and counters, for result files."""
+        return {
+            **asdict(self.config),
+            "override_rate": self.override_rate,
+            "fallback_rate": self.fallbacks / self.steps if self.steps else 0.0,
+            "deadlock_rate": self.deadlocks / self.steps if self.steps else 0.0,
+        }
+
+
+@numba.njit(cache=True)
+def _clearances(
+    robot: FloatArray,
+    targets: FloatArray,
+    future: FloatArray,
+    rsum: FloatArray,
+    near: np.ndarray,
+    hazards: FloatArray,
+    near_h: np.ndarray,
+    hazard_size: float,
+    hazard_steps: int,
+    growth: float,
+    dt: float,
+    decay: float,
+    match_steps: int,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Pedestrian clearance ``(B, K, H)`` metres of each candidate's predicted path per step.
+
+    The robot relaxes from ``robot[b]`` (x, y, psi, v, omega) to ``targets[b, k]`` (v, omega)
+    with factor ``decay`` per step of ``dt`` seconds (midpoint pose rule); ``future`` are the
+    pedestrians' predicted positions ``(B, H, N, 2)``, ``rsum`` their contact distances
+    ``(B, N)``, growing by ``growth`` m/s of look-ahead; hazards ``(B, M, 2)`` count from
+    their centre's disc of ``hazard_size`` during the first ``hazard_steps`` steps.
+    Objects outside ``near`` / ``near_h`` are ignored (inf when nothing is sensed).
+    Also returns the hazard clearance ``(B, K)`` (minimum over the first ``hazard_steps``)
+    and each candidate's predicted position ``(B, K, 2)`` after ``match_steps``.
+    """
+    nb, nk = targets.shape[0], targets.shape[1]
+    nh, nn = future.shape[1], future.shape[2]
+    out = np.full((nb, nk, nh), np.inf)
+    haz = np.full((nb, nk), np.inf)
+    ends = np.zeros((nb, nk, 2))
+    for b in range(nb):
+        for k in range(nk):
+            x, y, psi, v, om = robot[b, 0], robot[b, 1], robot[b, 2], robot[b, 3], robot[b, 4]
+            tv, tw = targets[b, k, 0], targets[b, k, 1]
+            for h in range(nh):
+                v = tv + (v - tv) * decay
+                om = tw + (om - tw) * decay
+                mid = psi + 0.5 * om * dt
+                x += v * math.cos(mid) * dt
+                y += v * math.sin(mid) * dt
+                psi += om * dt
+                best = np.inf
+                grow = growth * (h + 1) * dt
+                for j in range(nn):
+                    if near[b, j]:
+                        dx = x - future[b, h, j, 0]
+                        dy = y - future[b, h, j, 1]
+                        g = math.sqrt(dx * dx + dy * dy) - rsum[b, j] - grow
+                        best = min(best, g)
+                out[b, k, h] = best
+                for j in range(hazards.shape[1] if h < hazard_steps else 0):
+                    if near_h[b, j]:
+                        dx = x - hazards[b, j, 0]
+                        dy = y - hazards[b, j, 1]
+                        g = math.sqrt(dx * dx + dy * dy) - hazard_size
+                        haz[b, k] = min(haz[b, k], g)
+                if h == match_steps - 1:
+                    ends[b, k, 0], ends[b, k, 1] = x, y
+    return out, haz, ends

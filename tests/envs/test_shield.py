@@ -1,0 +1,138 @@
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from crowdpilot.evaluation.runner import evaluate_policy
+from crowdpilot.navigation.policies import seek_goal
+from crowdpilot.navigation.robot import steady_state
+from crowdpilot.navigation.shield import (
+    PedestrianTracker,
+    PredictiveShield,
+    ShieldConfig,
+    predict_ctrv,
+    steady_targets,
+    turn_rates,
+)
+
+
+def _circle(t, r=2.0, w=0.6):
+    """Position and velocity ``(1, 1, 2)`` on a counter-clockwise circle at time t."""
+    p = np.array([[[r * np.cos(w * t), r * np.sin(w * t)]]])
+    v = np.array([[[-r * w * np.sin(w * t), r * w * np.cos(w * t)]]])
+    return p, v
+
+
+def test_ctrv_prediction_known_answers():
+    p, v = _circle(0.0)
+    t = np.array([1.0, np.pi / 0.6])
+    out = predict_ctrv(p, v, np.array([[0.6]]), t)
+    np.testing.assert_allclose(out[0, 0, 0], _circle(1.0)[0][0, 0], atol=1e-12)
+    np.testing.assert_allclose(out[0, 1, 0], [-2.0, 0.0], atol=1e-12)  # half a turn
+    straight = predict_ctrv(p, v, np.zeros((1, 1)), t)
+    np.testing.assert_allclose(straight[0, :, 0], p[0, 0] + t[:, None] * v[0, 0], atol=1e-12)
+
+
+def test_turn_rates_sign_and_value():
+    a = np.array([[1.0, 0.0]])
+    b = np.array([[np.cos(0.02), np.sin(0.02)]])
+    np.testing.assert_allclose(turn_rates(a, b, 0.04), [0.5])
+    np.testing.assert_allclose(turn_rates(b, a, 0.04), [-0.5])
+    assert turn_rates(np.zeros((1, 2)), b, 0.04)[0] == 0.0  # a standing walker has no turn
+
+
+def test_tracker_is_exact_on_a_circle_and_restarts_on_reset():
+    tr = PedestrianTracker(5, 0.04)
+    for s in range(1, 12):
+        p, v = _circle(s * 0.04)
+        est_v, est_w = tr.update(p, np.zeros_like(v), np.array([s]))
+    np.testing.assert_allclose(est_v, v, atol=1e-9)
+    np.testing.assert_allclose(est_w, [[0.6]], atol=1e-9)
+    # A reset (the step counter jumps back): a new history, the simulator's velocity, no turn.
+    p, v = _circle(3.0)
+    est_v, est_w = tr.update(p, v, np.array([0]))
+    np.testing.assert_array_equal(est_v, v)
+    assert est_w[0, 0] == 0.0
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.floats(-1, 1), st.floats(-1, 1))
+def test_steady_targets_match_the_robot_model(u0, u1):
+    np.testing.assert_allclose(steady_targets(np.array([u0, u1])), steady_state(u0, u1))
+
+
+def _robot(v=0.78):
+    return np.array([[0.0, 0.0, 0.0, v, 0.0]])  # at the origin, heading +x
+
+
+def _filter(shield, cmd, peds=(), vels=(), hazards=()):
+    n, m = len(peds), len(hazards)
+    return shield.filter(
+        np.array([cmd], dtype=float),
+        _robot(),
+        np.array(peds, dtype=float).reshape(1, n, 2),
+        np.array(vels, dtype=float).reshape(1, n, 2),
+        np.full((1, n), 0.1),
+        np.ones((1, n), dtype=bool),
+        0.15,
+        np.array(hazards, dtype=float).reshape(1, m, 2),
+        0.2,
+    )
+
+
+def test_free_space_keeps_the_policy_command():
+    sh = PredictiveShield()
+    np.testing.assert_array_equal(_filter(sh, [0.3, -0.7]), [[0.3, -0.7]])
+    # A pedestrian walking away, and one beyond the sensing range, change nothing.
+    out = _filter(sh, [1.0, 1.0], peds=[[1.0, 1.0], [3.5, 0.0]], vels=[[0.0, 1.0], [-1.0, 0.0]])
+    np.testing.assert_array_equal(out, [[1.0, 1.0]])
+    assert sh.override_rate == 0.0
+    np.testing.assert_array_equal(_filter(sh, [3.0, -2.0]), [[1.0, -1.0]])  # clipped like the env
+
+
+def test_head_on_pedestrian_and_hazard_ahead_are_avoided():
+    sh = PredictiveShield()
+    # Driving at 0.78 m/s into a pedestrian walking at us: contact within 1 s unless replaced.
+    out = _filter(sh, [1.0, 1.0], peds=[[1.5, 0.0]], vels=[[-1.0, 0.0]])
+    assert not np.allclose(out, [[1.0, 1.0]]) and sh.overrides == 1
+    # The replacement keeps the margin under the same prediction (it is one of the candidates).
+    check = PredictiveShield()
+    np.testing.assert_array_equal(_filter(check, out[0], [[1.5, 0.0]], [[-1.0, 0.0]]), out)
+    # A hazard 0.3 m ahead: full speed would put the centre inside it within 0.5 s.
+    out = _filter(sh, [1.0, 1.0], hazards=[[0.35, 0.0]])
+    assert not np.allclose(out, [[1.0, 1.0]])
+    # ... but one well off to the side is not in the way.
+    np.testing.assert_array_equal(_filter(sh, [1.0, 1.0], hazards=[[0.3, 1.0]]), [[1.0, 1.0]])
+
+
+def test_bad_input_and_options_raise():
+    with pytest.raises(ValueError, match="horizon_s"):
+        ShieldConfig(horizon_s=0.0)
+    with pytest.raises(ValueError, match="margin_m"):
+        ShieldConfig(margin_m=float("nan"))
+    with pytest.raises(ValueError, match="track_window_steps"):
+        ShieldConfig(track_window_steps=0)
+    with pytest.raises(ValueError, match="finite"):
+        _filter(PredictiveShield(), [np.nan, 0.0])
+
+
+def test_shield_cuts_the_pedestrian_cost_of_a_blind_driver_on_goal2():
+    # The scripted goal seeker ignores the Gremlins; behind the shield it still arrives and
+    # touches them far less (same seeds, so the same episodes).
+    opts = {"max_episode_steps": 400, "num_hazards": 0, "num_vases": 0}
+    plain = evaluate_policy("Goal2", seek_goal, 24, seed=3, num_envs=12, options=opts)
+    shield = PredictiveShield()
+    safe = evaluate_policy("Goal2", seek_goal, 24, seed=3, num_envs=12, options=opts, shield=shield)
+    assert plain["cost_per_episode"] > 3.0
+    assert safe["cost_per_episode"] < 0.5 * plain["cost_per_episode"]
+    assert safe["success_rate"] >= plain["success_rate"] - 0.15
+    assert 0.0 < safe["shield"]["override_rate"] < 1.0
+
+
+def test_inflation_widens_the_berth_kept_from_pedestrians():
+    # A standing pedestrian 0.35 m beside the straight path: 0.10 m clear, enough for the
+    # default margin 0.05, not with 0.1 m of prediction error allowed for.
+    still = {"peds": [[1.0, 0.35]], "vels": [[0.0, 0.0]]}
+    np.testing.assert_array_equal(_filter(PredictiveShield(), [1.0, 1.0], **still), [[1.0, 1.0]])
+    wide = PredictiveShield(ShieldConfig(inflate_m=0.1))
+    assert not np.allclose(_filter(wide, [1.0, 1.0], **still), [[1.0, 1.0]])
