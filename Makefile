@@ -45,6 +45,9 @@ check: test
 ## bench: speed benchmarks (JSON on stdout)
 bench: $(VENV)/.installed
 	$(BIN)/python benchmarks/bench_crowd.py
+	$(BIN)/python benchmarks/bench_envs.py
+	$(BIN)/python benchmarks/bench_irl.py
+	$(BIN)/python benchmarks/bench_shield.py
 
 clean:
 	rm -rf $(VENV) out .pytest_cache .mypy_cache .ruff_cache
