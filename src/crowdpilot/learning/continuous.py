@@ -1,8 +1,10 @@
 """Train and evaluate policies on the continuous tasks (Goal0-Goal3, Crowd): run directories.
 
 ``crowdpilot train Goal1 --algo reinforce|ppo|sac|ppo-lag --steps N --num-envs B
---cost-limit C --seed S --out DIR [--resume] [--curriculum] [--config FILE]`` calls
-:func:`train_continuous`. A run directory holds:
+--cost-limit C --seed S --out DIR [--resume] [--curriculum] [--shield] [--config FILE]`` calls
+:func:`train_continuous`. With ``--shield`` the predictive safety shield
+(:mod:`crowdpilot.navigation.shield`) filters every action before the physics, in training
+and (by default) in evaluation and rendering of the run. A run directory holds:
 
 ====================  ===========================================================================
 file                  content
