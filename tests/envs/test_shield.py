@@ -136,3 +136,16 @@ def test_inflation_widens_the_berth_kept_from_pedestrians():
     np.testing.assert_array_equal(_filter(PredictiveShield(), [1.0, 1.0], **still), [[1.0, 1.0]])
     wide = PredictiveShield(ShieldConfig(inflate_m=0.1))
     assert not np.allclose(_filter(wide, [1.0, 1.0], **still), [[1.0, 1.0]])
+
+
+def test_seek_goal_turns_towards_the_goal():
+    # Goal lidar bin 12 starts straight ahead and bins turn counter-clockwise (left): a goal
+    # in bin 15 (about 70 deg left) must turn the Car left, i.e. wheel 0 above wheel 1.
+    obs = np.zeros((2, 108))
+    obs[0, 12 + 15] = 0.8  # left
+    obs[1, 12 + 8] = 0.8  # right (about 80 deg)
+    act = seek_goal(obs)
+    assert act[0, 0] > act[0, 1] and act[1, 0] < act[1, 1]
+    obs = np.zeros((1, 108))
+    obs[0, 12 + 12] = 0.8  # (just left of) ahead: drive forward
+    assert seek_goal(obs)[0].min() > 0
