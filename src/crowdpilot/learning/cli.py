@@ -114,12 +114,10 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     if is_continuous_run(args.run):
         shield = None
         if shielded:
-            from crowdpilot.navigation.shield import PredictiveShield, ShieldConfig
+            from crowdpilot.learning.continuous import make_shield
 
             given = {"horizon_s": args.shield_horizon, "margin_m": args.shield_margin}
-            shield = PredictiveShield(
-                ShieldConfig(**{k: v for k, v in given.items() if v is not None})
-            )
+            shield = make_shield({k: v for k, v in given.items() if v is not None})
         result = evaluate_continuous_run(
             args.run,
             task=args.task,

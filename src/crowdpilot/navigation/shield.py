@@ -55,7 +55,13 @@ import numba
 import numpy as np
 
 from crowdpilot.crowd.state import FloatArray
-from crowdpilot.navigation.robot import CAR_GRID, CAR_TABLE, TOP_SPEED, TOP_TURN_RATE
+from crowdpilot.navigation.robot import (
+    CAR_GRID,
+    CAR_TABLE,
+    TOP_SPEED,
+    TOP_TURN_RATE,
+    car_targets,
+)
 
 
 @dataclass(frozen=True)
@@ -128,15 +134,21 @@ class ShieldConfig:
 
 
 def steady_targets(commands: FloatArray) -> FloatArray:
-    """Steady ``(v [m/s], omega [rad/s])`` of Car commands ``(..., 2)`` (bilinear in CAR_TABLE)."""
-    g = np.clip((np.asarray(commands, dtype=np.float64) + 1.0) * 2.0, 0.0, 4.0)
-    i = np.minimum(g[..., 0].astype(np.int64), 3)
-    j = np.minimum(g[..., 1].astype(np.int64), 3)
-    fi = (g[..., 0] - i)[..., None]
-    fj = (g[..., 1] - j)[..., None]
-    a = CAR_TABLE[i, j] + fj * (CAR_TABLE[i, j + 1] - CAR_TABLE[i, j])
-    b = CAR_TABLE[i + 1, j] + fj * (CAR_TABLE[i + 1, j + 1] - CAR_TABLE[i + 1, j])
-    return np.asarray(a + fi * (b - a))
+    """Steady ``(v [m/s], omega [rad/s])`` of Car commands ``(..., 2)`` in [-1, 1].
+
+    :func:`~crowdpilot.navigation.robot.car_targets` (the robot model's bilinear table) for
+    every command.
+    """
+    u = np.ascontiguousarray(commands, dtype=np.float64)
+    return _steady_batch(u.reshape(-1, 2), CAR_TABLE).reshape(u.shape)
+
+
+@numba.njit(cache=True)
+def _steady_batch(u: FloatArray, table: FloatArray) -> FloatArray:
+    out = np.empty_like(u)
+    for i in range(u.shape[0]):
+        out[i, 0], out[i, 1] = car_targets(u[i, 0], u[i, 1], table)
+    return out
 
 
 def turn_rates(vel_before: FloatArray, vel_now: FloatArray, dt: float) -> FloatArray:
@@ -383,7 +395,7 @@ class PredictiveShield:
         self.overrides += int(np.count_nonzero(pick != 0))
         self.fallbacks += int(np.count_nonzero(none_safe))
         self.last_fallback = none_safe
-        return np.asarray(cands[np.arange(b), pick])
+        return np.asarray(cands[rows, pick])
 
     def describe(self) -> dict[str, Any]:
         """The options and counters, for result files."""
