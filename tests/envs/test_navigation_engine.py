@@ -72,3 +72,28 @@ def test_serial_and_parallel_kernels_are_distinct_and_bit_identical():
         assert E._step_kernel_parallel(*_args(venvs[1], E.FULL, a)) == 0
     for name in ("obs", "robot", "ped_pos", "ped_vel", "reward", "costs", "extra", "goal"):
         np.testing.assert_array_equal(getattr(venvs[0], name), getattr(venvs[1], name))
+
+
+def test_gremlins_move_from_the_first_observation():
+    # At reset the velocity is the backward difference from one step earlier, as every step
+    # reports it; circular Gremlins then keep that exact velocity's speed at step 1.
+    for task in ("Goal2", "Goal3"):
+        env = gym.make(f"crowdpilot/{task}-v0").unwrapped
+        env.reset(seed=5)
+        e = env.engine
+        g = e.gremlins[0]
+        dt = env.config.dt
+        before = gremlin_positions(
+            -dt,
+            g[:, G_PHASE],
+            g[:, G_RATE],
+            g[:, G_DIR],
+            g[:, G_RADIUS],
+            np.ascontiguousarray(g[:, G_CX : G_CY + 1]),
+        )
+        speed0 = np.linalg.norm(e.ped_vel[0], axis=-1)
+        assert (speed0 > 0.3).all(), speed0
+        if task == "Goal2":
+            np.testing.assert_allclose(e.ped_vel[0], (e.ped_pos[0] - before) / dt, atol=1e-9)
+            env.step(np.zeros(2))
+            np.testing.assert_allclose(np.linalg.norm(e.ped_vel[0], axis=-1), speed0, rtol=1e-9)

@@ -149,3 +149,29 @@ def test_seek_goal_turns_towards_the_goal():
     obs = np.zeros((1, 108))
     obs[0, 12 + 12] = 0.8  # (just left of) ahead: drive forward
     assert seek_goal(obs)[0].min() > 0
+
+
+def test_an_external_prediction_replaces_the_tracker():
+    # A pedestrian standing 1.5 m ahead: harmless as tracked (velocity 0 keeps it there, to
+    # the side of nothing) ... until a predictor says it will step into the robot's path.
+    sh = PredictiveShield()
+    args = (
+        np.array([[1.0, 1.0]]),
+        _robot(),
+        np.array([[[1.5, 1.0]]]),
+        np.zeros((1, 1, 2)),
+        np.full((1, 1), 0.1),
+        np.ones((1, 1), dtype=bool),
+        0.15,
+        np.zeros((1, 0, 2)),
+        0.2,
+    )
+    np.testing.assert_array_equal(sh.filter(*args), [[1.0, 1.0]])
+    h = sh.horizon
+    walk = np.linspace([1.5, 1.0], [1.0, 0.0], h)[None, :, None, :]  # (1, H, 1, 2) into the path
+    out = sh.filter(*args, ped_future=walk)
+    assert not np.allclose(out, [[1.0, 1.0]])
+    with pytest.raises(ValueError, match="ped_future"):
+        sh.filter(*args, ped_future=walk[:, :-1])
+    with pytest.raises(ValueError, match="ped_future"):
+        sh.filter(*args, ped_future=np.full_like(walk, np.nan))

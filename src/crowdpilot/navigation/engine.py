@@ -976,12 +976,17 @@ class NavEngine:
                 self.perm[w] = permutation(rng, ())
                 self.noise_offset[w] = rng.random(2) / self.noise_frequency
                 gradient_table(self.perm[w], self._grad[w])
-            # t = 0: the noise is read at the noiseless circle point (no previous position)
+            # t = 0: the noise is read at the noiseless circle point (no previous position).
+            # The velocity is the backward difference a step would report, from the position
+            # one step earlier (t = -dt, read the same way), so the first observation and TTC
+            # see the Gremlins moving.
             circ = g.positions(0.0)
-            self.ped_pos[w] = circ
-            self.ped_vel[w] = 0.0
+            before = g.positions(-self.config.dt)
             if gc.noise:
-                self.ped_pos[w] = _gremlin_first(circ, w, self.perm, self.noise_offset, self.params)
+                circ = _gremlin_first(circ, w, self.perm, self.noise_offset, self.params)
+                before = _gremlin_first(before, w, self.perm, self.noise_offset, self.params)
+            self.ped_pos[w] = circ
+            self.ped_vel[w] = (circ - before) / self.config.dt
 
     def reset_worlds(self, idx: IntArray | None = None) -> None:
         """Start new episodes in worlds ``idx`` (default: all); their obs are in ``self.obs``.

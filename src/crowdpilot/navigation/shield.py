@@ -273,8 +273,13 @@ class PredictiveShield:
         """Fraction of filtered commands the shield replaced."""
         return self.overrides / self.steps if self.steps else 0.0
 
-    def filter_engine(self, engine: Any, commands: FloatArray) -> FloatArray:
-        """:meth:`filter` with the state read from a ``NavEngine`` (Car robot only)."""
+    def filter_engine(
+        self, engine: Any, commands: FloatArray, ped_future: FloatArray | None = None
+    ) -> FloatArray:
+        """:meth:`filter` with the state read from a ``NavEngine`` (Car robot only).
+
+        ``ped_future`` ``(B, H, N, 2)`` replaces the tracker's prediction (see :meth:`filter`).
+        """
         if engine.config.robot != "car":
             raise ValueError(f"the shield models the Car, not robot={engine.config.robot!r}")
         vel, turn = self.tracker.update(engine.ped_pos, engine.ped_vel, engine.steps)
@@ -289,6 +294,7 @@ class PredictiveShield:
             engine.hazards,
             float(engine.config.hazard_size),
             ped_turn=turn,
+            ped_future=ped_future,
         )
 
     def filter(
@@ -303,6 +309,7 @@ class PredictiveShield:
         hazards: FloatArray,
         hazard_size: float,
         ped_turn: FloatArray | None = None,
+        ped_future: FloatArray | None = None,
     ) -> FloatArray:
         """The commands to execute, ``(B, 2)``.
 
@@ -318,6 +325,9 @@ class PredictiveShield:
             hazard_size: Hazard radius, metres.
             ped_turn: Pedestrian turn rates ``(B, N)``, rad/s (counter-clockwise); None: 0
                 (constant velocity).
+            ped_future: Predicted pedestrian positions ``(B, H, N, 2)`` metres at the next
+                ``H = horizon`` env steps, from any predictor; None: the constant-turn-rate
+                extrapolation of ``ped_pos``, ``ped_vel``, ``ped_turn``.
         """
         cfg = self.config
         u = np.asarray(commands, dtype=np.float64)
@@ -336,7 +346,17 @@ class PredictiveShield:
             np.linalg.norm(ped_pos - here, axis=-1) <= cfg.sensing_range_m + ped_radius
         )
         turn = np.zeros(ped_pos.shape[:2]) if ped_turn is None else ped_turn
-        future = predict_ctrv(ped_pos, ped_vel, turn, t) if n else np.zeros((b, len(t), 0, 2))
+        if ped_future is not None:
+            future = np.asarray(ped_future, dtype=np.float64)
+            if future.shape != (b, self.horizon, n, 2) or not np.isfinite(future).all():
+                raise ValueError(
+                    f"ped_future must be finite with shape {(b, self.horizon, n, 2)} "
+                    f"(worlds, horizon steps, pedestrians, xy), got {future.shape}"
+                )
+        elif n:
+            future = predict_ctrv(ped_pos, ped_vel, turn, t)
+        else:
+            future = np.zeros((b, len(t), 0, 2))
         if cfg.hazards:
             near_h = np.linalg.norm(hazards - here, axis=-1) <= cfg.sensing_range_m
         else:

@@ -1,0 +1,197 @@
+"""How accurate must pedestrian prediction be for the safety shield to meet the cost limit?
+
+The predictive shield (``crowdpilot.navigation.shield``) keeps Goal2's cost at the limit but
+not Goal3's. This script separates the two possible reasons, the shield's rule (it looks only
+2 s ahead and commits to one command) and its pedestrian prediction (a constant-turn-rate
+tracker), by evaluating one trained policy behind the same shield fed with different
+predictions of the Gremlins' next ``H`` positions:
+
+* ``none``: no shield;
+* ``tracker``: the shield's own tracker (what ``crowdpilot evaluate --shield`` does);
+* ``exact``: the Gremlins' true future (Gremlins do not react to the robot, so a copy of the
+  simulator stepped ``H`` times with the robot parked far away gives it exactly);
+* ``exact + e m``: the true future displaced, per pedestrian and step, in a fresh random
+  direction by ``e * min(1, tau / 1 s)`` metres at look-ahead ``tau``: an error of ``e`` metres
+  one second ahead (and, leniently, no more beyond).
+
+It also reports the tracker's own error one second ahead (median and 90th percentile over
+the Gremlins of the evaluation episodes' first worlds), to place it on that scale. Prints JSON
+and writes ``docs/prediction_sensitivity.md``. The clairvoyant rows are an analysis, not a
+method: no causal robot has them.
+
+    python scripts/prediction_sensitivity.py --tasks Goal2 Goal3 --episodes 100
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from crowdpilot.evaluation.runner import evaluate_policy
+from crowdpilot.learning.continuous import load_policy
+from crowdpilot.navigation.env import NavigationVectorEnv
+from crowdpilot.navigation.shield import PedestrianTracker, PredictiveShield, predict_ctrv
+
+TASKS = {
+    "Goal2": ("Goal2", {}),
+    "Goal3": ("Goal3", {}),
+    "Goal3-80": ("Goal3", {"num_pedestrians": 80}),
+}
+#: Prediction errors one second ahead, metres, of the ``exact + e`` rows.
+ERRORS = (0.1, 0.2, 0.3)
+
+
+def exact_future(engine: Any, steps: int) -> np.ndarray:
+    """The pedestrians' next ``steps`` positions ``(B, steps, N, 2)`` m (scripted crowds only).
+
+    Steps a deep copy of the engine with its robots parked 50 m away, so nothing it does can
+    touch them; valid for the Gremlin tasks, whose pedestrians ignore the robot.
+    """
+    c = copy.deepcopy(engine)
+    b = c.robot.shape[0]
+    out = np.empty((b, steps, c.ped_pos.shape[1], 2))
+    still = np.zeros((b, 2))
+    for h in range(steps):
+        c.robot[:, 0], c.robot[:, 1] = 50.0, 50.0
+        c.step(still)
+        out[:, h] = c.ped_pos
+    return out
+
+
+class ForesightShield:
+    """A :class:`PredictiveShield` fed the true future, optionally with a known error."""
+
+    def __init__(self, error_m: float, seed: int) -> None:
+        self.shield = PredictiveShield()
+        self.error_m = float(error_m)
+        self.rng = np.random.default_rng(seed)
+
+    def filter_engine(self, engine: Any, commands: np.ndarray) -> np.ndarray:
+        """Filter ``commands`` ``(B, 2)`` with the exact (or displaced) future."""
+        h = self.shield.horizon
+        future = exact_future(engine, h)
+        if self.error_m > 0:
+            b, _, n, _ = future.shape
+            ang = self.rng.uniform(0.0, 2.0 * np.pi, (b, h, n))
+            tau = self.shield.dt * np.arange(1, h + 1)
+            mag = self.error_m * np.minimum(1.0, tau)[None, :, None]
+            future = future + np.stack([np.cos(ang), np.sin(ang)], -1) * mag[..., None]
+        return self.shield.filter_engine(engine, commands, ped_future=future)
+
+    def describe(self) -> dict:
+        """The shield's options and counters plus the prediction used."""
+        return {**self.shield.describe(), "prediction": "exact", "error_m": self.error_m}
+
+
+def tracker_error(task: str, options: dict, seed: int, worlds: int = 8, steps: int = 300) -> dict:
+    """The shield tracker's position error one second ahead, metres (median, p90)."""
+    venv = NavigationVectorEnv(num_envs=worlds, task=task, **options)
+    venv.reset(seed=seed)
+    e = venv.engine
+    shield = PredictiveShield()
+    look = round(1.0 / shield.dt)
+    tracker = PedestrianTracker(shield.config.track_window_steps, shield.dt)
+    pos, pred = [], []
+    for _ in range(steps):
+        e.robot[:, 0], e.robot[:, 1] = 50.0, 50.0
+        vel, turn = tracker.update(e.ped_pos, e.ped_vel, e.steps)
+        pos.append(e.ped_pos.copy())
+        pred.append(predict_ctrv(e.ped_pos, vel, turn, np.array([look * shield.dt]))[:, 0])
+        e.step(np.zeros((worlds, 2)))
+    p, q = np.array(pos), np.array(pred)
+    warm = 2 * shield.config.track_window_steps + 1
+    err = np.linalg.norm(q[warm : steps - look] - p[warm + look :], axis=-1)
+    return {"median_m": float(np.median(err)), "p90_m": float(np.quantile(err, 0.9))}
+
+
+def rows(label: str, run: Path, episodes: int, seed: int) -> list[dict]:
+    """Evaluate ``run``'s policy on ``label`` with every prediction of the module docstring."""
+    task, options = TASKS[label]
+    policy = load_policy(run, f"crowdpilot/{task}-v0")
+    variants: list[tuple[str, Any]] = [("none", None), ("tracker", PredictiveShield())]
+    variants.append(("exact", ForesightShield(0.0, seed)))
+    variants += [(f"exact + {e:g} m", ForesightShield(e, seed)) for e in ERRORS]
+    out = []
+    for name, shield in variants:
+        s = evaluate_policy(
+            f"crowdpilot/{task}-v0", policy, episodes, seed=seed, options=options, shield=shield
+        )
+        out.append(
+            {
+                "task": label,
+                "prediction": name,
+                "success_rate": s["success_rate"],
+                "success_rate_ci95": s["success_rate_ci95"],
+                "cost_per_episode": s["cost_per_episode"],
+                "cost_per_episode_ci95": s["cost_per_episode_ci95"],
+                "fallback_rate": (s.get("shield") or {}).get("fallback_rate"),
+                "episodes": s["episodes"],
+            }
+        )
+        print(json.dumps(out[-1]), flush=True)
+    return out
+
+
+def _ci(r: dict, key: str) -> str:
+    lo, hi = r[f"{key}_ci95"]
+    return f"{r[key]:.2f} [{lo:.2f}, {hi:.2f}]"
+
+
+def markdown(table: list[dict], errors: dict, args: argparse.Namespace) -> str:
+    """The doc page."""
+    lines = [
+        "# How accurate must pedestrian prediction be?",
+        "",
+        "Regenerated by `python scripts/prediction_sensitivity.py "
+        f"--tasks {' '.join(args.tasks)} --episodes {args.episodes} --seed {args.seed} "
+        f"--algo {args.algo}`.",
+        f"Policy: `runs/safe_rl/<task>_{args.algo}` (from `scripts/safe_rl_results.py`), "
+        "deterministic, behind the default `PredictiveShield` (2 s horizon, 0.05 m margin) fed "
+        "each prediction; evaluation episodes seeded "
+        f"{args.seed} + i, 95% CIs. `exact + e m`: the true future displaced by e m one second "
+        "ahead (see the script's docstring). Cost limit 1.0.",
+        "",
+        "| task | prediction | success [95% CI] | cost/episode [95% CI] | no safe command |",
+        "|---|---|---|---|---|",
+    ]
+    for r in table:
+        fb = "-" if r["fallback_rate"] is None else f"{r['fallback_rate']:.3f}"
+        lines.append(
+            f"| {r['task']} | {r['prediction']} | {_ci(r, 'success_rate')} | "
+            f"{_ci(r, 'cost_per_episode')} | {fb} |"
+        )
+    lines += ["", "The shield's tracker, error one second ahead (8 worlds x 300 steps):", ""]
+    lines += ["| task | median m | p90 m |", "|---|---|---|"]
+    for label, e in errors.items():
+        lines.append(f"| {label} | {e['median_m']:.2f} | {e['p90_m']:.2f} |")
+    lines.append("")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--tasks", nargs="+", default=["Goal2", "Goal3"], choices=list(TASKS))
+    ap.add_argument("--episodes", type=int, default=100)
+    ap.add_argument("--seed", type=int, default=10_000)
+    ap.add_argument("--algo", default="ppo", help="which runs/safe_rl/<task>_<algo> policy")
+    ap.add_argument("--runs", default="runs/safe_rl")
+    ap.add_argument("--docs", default="docs")
+    args = ap.parse_args()
+    table: list[dict] = []
+    errors = {}
+    for label in args.tasks:
+        errors[label] = tracker_error(*TASKS[label], seed=args.seed)
+        table += rows(label, Path(args.runs) / f"{label}_{args.algo}", args.episodes, args.seed)
+    Path(args.docs, "prediction_sensitivity.md").write_text(
+        markdown(table, errors, args), encoding="utf-8"
+    )
+    print(json.dumps({"rows": table, "tracker_error_1s": errors}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
