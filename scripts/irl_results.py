@@ -139,8 +139,8 @@ def main() -> int:
     )
     rows = [
         "| scenario | runs | shortest mean | learned mean | shortest max | learned max | "
-        "impr. mean | impr. max | p (mean) | p (max) | reached (S/L) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "impr. mean | impr. max | p (mean) | p (max) | reached (S/L) | human's side (S/L) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for sc, t in tables.items():
         s, lr = t["shortest"], t["learned"]
@@ -150,7 +150,8 @@ def main() -> int:
             f"{s['max_diff_se']:.2f} | {lr['max_diff']:.2f} ± {lr['max_diff_se']:.2f} | "
             f"{t['improvement_mean_pct']:.1f}% | {t['improvement_max_pct']:.1f}% | "
             f"{t['p_value_mean']:.3g} | {t['p_value_max']:.3g} | "
-            f"{s['reached']:.2f}/{lr['reached']:.2f} |"
+            f"{s['reached']:.2f}/{lr['reached']:.2f} | "
+            f"{s['same_side']:.2f}/{lr['same_side']:.2f} |"
         )
     weights = ", ".join(f"{k} {v:.3g}" for k, v in learned["weights"].items())
     body = "\n".join(
@@ -161,7 +162,8 @@ def main() -> int:
             f"{learned['learn_s']:.1f} s; held-out seeds {args.eval_seed}.."
             f"{args.eval_seed + args.eval_episodes - 1}, {args.pedestrians} pedestrians per "
             "episode. Differences in cells (mean ± s.e. over runs); p: two-sided Wilcoxon "
-            "signed-rank test over paired runs.",
+            "signed-rank test over paired runs; human's side: fraction of runs that pass every "
+            "obstacle on the side the human passed it (`same_side`).",
             "",
             *rows,
             "",

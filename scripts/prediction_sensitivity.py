@@ -10,9 +10,11 @@ predictions of the Gremlins' next ``H`` positions:
 * ``tracker``: the shield's own tracker (what ``crowdpilot evaluate --shield`` does);
 * ``exact``: the Gremlins' true future (Gremlins do not react to the robot, so a copy of the
   simulator stepped ``H`` times with the robot parked far away gives it exactly);
-* ``exact + e m``: the true future displaced, per pedestrian and step, in a fresh random
-  direction by ``e * min(1, tau / 1 s)`` metres at look-ahead ``tau``: an error of ``e`` metres
-  one second ahead (and, leniently, no more beyond).
+* ``exact + e m``: the true future displaced by ``e * min(1, tau / 1 s)`` metres at look-ahead
+  ``tau``, in one random direction per pedestrian, drawn afresh at every env step: a smooth
+  predicted path that is ``e`` metres off one second ahead (and, leniently, no more beyond),
+  like a real predictor's. (A fresh direction per look-ahead step instead would average out
+  over the horizon and be far more lenient.)
 
 It also reports the tracker's own error one second ahead (median and 90th percentile over
 the Gremlins of the evaluation episodes' first worlds), to place it on that scale. Prints JSON
@@ -77,7 +79,7 @@ class ForesightShield:
         future = exact_future(engine, h)
         if self.error_m > 0:
             b, _, n, _ = future.shape
-            ang = self.rng.uniform(0.0, 2.0 * np.pi, (b, h, n))
+            ang = self.rng.uniform(0.0, 2.0 * np.pi, (b, 1, n))  # one direction per path
             tau = self.shield.dt * np.arange(1, h + 1)
             mag = self.error_m * np.minimum(1.0, tau)[None, :, None]
             future = future + np.stack([np.cos(ang), np.sin(ang)], -1) * mag[..., None]

@@ -13,7 +13,7 @@ from crowdpilot.cli import main
 from crowdpilot.crowd.continuum import ContinuumCrowdsModel
 from crowdpilot.irl import FeatureSet, Lattice, UnreachableGoalError
 from crowdpilot.irl.crowd_planner import LearnedCost, ShortestCost, run_robot
-from crowdpilot.irl.pipeline import learn, path_difference
+from crowdpilot.irl.pipeline import learn, obstacle_points, path_difference, same_side
 from crowdpilot.irl.traces import record_traces
 from crowdpilot.world.scenario import parse_scenario
 
@@ -241,3 +241,20 @@ def test_cli_end_to_end(tmp_path, capsys) -> None:
     assert set(weights2) == set(FeatureSet(("distance", "density", "constant")).labels)
     assert "turn_45" not in weights2
     assert main([*learn_args, "--features", "distance,bogus"]) == 2
+
+
+def test_same_side_tells_the_homotopy_class_around_each_obstacle() -> None:
+    blocked = np.zeros((9, 9), dtype=bool)
+    blocked[3:6, 3:6] = True  # a block in the middle
+    blocked[:, 0] = True  # a wall on the border: no sides
+    pts = obstacle_points(blocked)
+    assert pts.shape == (1, 2) and blocked[int(pts[0, 0]), int(pts[0, 1])]
+    # from (4, 1) to (4, 7): above the block (rows 1-2) or below it (rows 6-7)
+    above = [(4, 1), (3, 2), (2, 3), (2, 4), (2, 5), (3, 6), (4, 7)]
+    high = [(4, 1), (2, 1), (1, 2), (1, 3), (1, 4), (1, 5), (1, 6), (2, 7), (4, 7)]
+    below = [(4, 1), (5, 2), (6, 3), (6, 4), (6, 5), (5, 6), (4, 7)]
+    assert same_side(high, above, pts) and same_side(above, above, pts)
+    assert not same_side(below, above, pts) and not same_side(above, below, pts)
+    assert same_side(below, above, np.zeros((0, 2)))  # nothing to pass
+    with pytest.raises(ValueError, match="non-empty"):
+        same_side([], above, pts)

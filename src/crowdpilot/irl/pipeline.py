@@ -26,7 +26,9 @@ shortest`` in percent.
 
 Evaluation JSON (stable keys): ``scenario``, ``seed``, ``seeds``, ``episodes``, ``runs``
 (number of paired runs), ``shortest`` and ``learned`` (each ``mean_diff``, ``max_diff``,
-``mean_diff_se``, ``max_diff_se``, ``reached`` fraction, ``path_cells`` mean),
+``mean_diff_se``, ``max_diff_se``, ``reached`` fraction, ``path_cells`` mean, ``same_side``:
+the fraction of runs whose path passes every obstacle on the human's side, see
+:func:`same_side`),
 ``improvement_mean_pct``, ``improvement_max_pct``, ``p_value_mean``, ``p_value_max``,
 ``test``, ``weights`` (label -> weight), ``radius``, ``per_run`` (list of per-run records). Saved as
 ``RUN/eval_<scenario>_seed<seed>.json``, with the paths (and the density at the robot's
@@ -71,6 +73,43 @@ def path_difference(robot_cells: object, human_cells: object) -> tuple[float, fl
         raise ValueError("path_difference needs two non-empty cell paths")
     d = np.sqrt(((r[:, None, :] - hc[None, :, :]) ** 2).sum(axis=-1)).min(axis=1)
     return float(d.mean()), float(d.max())
+
+
+def obstacle_points(blocked: np.ndarray) -> FloatArray:
+    """One cell ``(iy, ix)`` inside every obstacle that does not touch the map's border.
+
+    Obstacles are the 8-connected components of ``blocked`` ``(H, W)``; a component that
+    touches the border cannot be walked around, so it has no sides. Returns ``(K, 2)``.
+    """
+    from scipy import ndimage
+
+    b = np.asarray(blocked, dtype=bool)
+    labels, n = ndimage.label(b, structure=np.ones((3, 3), dtype=bool))
+    edge = set(np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]])))
+    pts = [np.argwhere(labels == k)[0] for k in range(1, n + 1) if k not in edge]
+    return np.array(pts, dtype=np.float64).reshape(-1, 2)
+
+
+def same_side(robot_cells: object, human_cells: object, obstacles: FloatArray) -> bool:
+    """Whether the robot passes every obstacle on the same side as the human.
+
+    The two paths (``(n, 2)`` / ``(m, 2)`` cells, same start) are in the same homotopy class
+    when the closed loop human path -> reversed robot path (closed by straight segments
+    between their ends) winds around no obstacle: its winding number about each point of
+    ``obstacles`` ``(K, 2)`` (from :func:`obstacle_points`) is 0.
+    """
+    r = np.asarray(robot_cells, dtype=np.float64).reshape(-1, 2)
+    hc = np.asarray(human_cells, dtype=np.float64).reshape(-1, 2)
+    if len(r) == 0 or len(hc) == 0:
+        raise ValueError("same_side needs two non-empty cell paths")
+    pts = np.asarray(obstacles, dtype=np.float64).reshape(-1, 2)
+    if len(pts) == 0:
+        return True
+    loop = np.concatenate([hc, r[::-1]])
+    ang = np.arctan2(loop[None, :, 0] - pts[:, None, 0], loop[None, :, 1] - pts[:, None, 1])
+    turn = np.diff(np.concatenate([ang, ang[:, :1]], axis=1), axis=1)
+    turn = (turn + np.pi) % (2.0 * np.pi) - np.pi
+    return bool(np.all(np.abs(turn.sum(axis=1)) < np.pi))
 
 
 # --------------------------------------------------------------------------------------------
@@ -247,6 +286,7 @@ def evaluate(  # noqa: C901
     origin = (float(grid.origin[0]), float(grid.origin[1]))
     lattice = Lattice(grid.blocked, h, tuple(config.get("turns", DEFAULT_TURNS)))
     dt = float(scenario.time_step)
+    sides = obstacle_points(grid.blocked)
     learned = LearnedCost(lattice, fs, theta, float(config["radius"]))
     shortest = ShortestCost(lattice)
     per_run: list[dict[str, Any]] = []
@@ -329,6 +369,7 @@ def evaluate(  # noqa: C901
                     "steps": run.steps,
                     "replans": run.replans,
                     "path_cells": len(run.cells),
+                    "same_side": same_side(run.cells, human, sides),
                 }
                 robot_paths[name] = run.cells
             per_run.append(result)
@@ -365,6 +406,7 @@ def evaluate(  # noqa: C901
             "max_diff_se": _se(max_v),
             "reached": float(np.mean([r[name]["reached"] for r in per_run])),
             "path_cells": float(np.mean([r[name]["path_cells"] for r in per_run])),
+            "same_side": float(np.mean([r[name]["same_side"] for r in per_run])),
         }
     s_mean, l_mean = table["shortest"]["mean_diff"], table["learned"]["mean_diff"]
     s_max, l_max = table["shortest"]["max_diff"], table["learned"]["max_diff"]
