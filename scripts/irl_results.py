@@ -5,7 +5,7 @@ Runs the public CLI (``python -m crowdpilot.cli irl ...``) step by step, then wr
 and the exact commands. Training seeds: 0..E-1; held-out seeds: 1000.. (disjoint).
 
 Usage: python scripts/irl_results.py [--work DIR] [--episodes 2] [--eval-episodes 5]
-       [--pedestrians 4] [--max-traces 200] [--features LIST] [--reuse-traces]
+       [--pedestrians 8] [--max-traces 200] [--features LIST] [--reuse-traces]
 
 The default feature groups leave out ``turn``: a full MaxEnt fit on the mall traces drives both
 turn weights to their lower bound (the pedestrians turn at least as often as the MaxEnt model
@@ -50,7 +50,7 @@ def main() -> int:
     ap.add_argument("--work", default="runs/irl")
     ap.add_argument("--episodes", type=int, default=2)
     ap.add_argument("--eval-episodes", type=int, default=5)
-    ap.add_argument("--pedestrians", type=int, default=4)
+    ap.add_argument("--pedestrians", type=int, default=8, help="per held-out episode (40 runs)")
     ap.add_argument("--max-traces", type=int, default=200)
     ap.add_argument("--eval-seed", type=int, default=1000)
     ap.add_argument("--features", default=FEATURES, help="feature groups for `irl learn`")

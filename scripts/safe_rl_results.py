@@ -177,15 +177,32 @@ ANALYSIS = """
   the nearest safe one. `ppo-shield` is PPO trained behind it (and evaluated behind it), in
   the same 5 minutes; `ppo + shield at evaluation` is the plain PPO policy of the `ppo` row
   with the shield added only at evaluation. On Goal1 (static hazards) and Goal2 (Gremlins on
-  circles, which the tracker predicts exactly) the shielded policies keep the cost at or
-  below the limit with success >= 0.95 (Goal1's 95% confidence interval still includes
-  success below 0.95 with 100 episodes). On Goal3 the Perlin noise makes the Gremlins
-  jitter (measured: median prediction error 0.6 m one second ahead, p90 speed 2.3 m/s), the
-  shield finds no safe command in a quarter of the steps and makes things worse, and with 80
-  Gremlins it freezes the robot. That needs a better predictor or a learned one, not more
-  tuning of this one. The shield reads pedestrian positions and velocities directly (what a
-  tracker on the lidar would provide, limited to the lidar's range), not the Gremlins'
-  circles or noise field.
+  circles, which the tracker predicts exactly) the shielded policies keep the mean cost
+  below the limit with success >= 0.95 (with 100 episodes the confidence intervals still
+  reach below 0.95 success and, on Goal2, above 1.0 cost; 300 episodes of a Goal2 run
+  trained for 15 minutes put the cost's interval below the limit, see the note below). On
+  Goal3 the shield makes things worse, and with 80 Gremlins it freezes the robot. The shield
+  reads pedestrian positions and velocities directly (what a tracker on the lidar would
+  provide, limited to the lidar's range), not the Gremlins' circles or noise field.
+* **Goal3 fails on prediction, not on the shield's rule**
+  ([prediction_sensitivity.md](prediction_sensitivity.md),
+  `scripts/prediction_sensitivity.py`). Fed the Gremlins' true future, the same shield in
+  front of the same PPO policy meets the limit on Goal3 (success 0.98, cost 0.39 per
+  episode) as on Goal2 (1.00, 0.42). Displacing that future by a smooth error of 0.1 / 0.2 /
+  0.3 m one second ahead gives Goal3 costs of 0.81 / 3.49 / 8.57: the limit needs a
+  predictor good to about 0.1 m at 1 s. The tracker is exact on Goal2's circles, but on
+  Goal3 its error one second ahead is 0.70 m (median; p90 1.68 m): the Perlin offset
+  (0.2 m, its direction read from the noise field at the Gremlin's previous position) turns
+  quickly as a Gremlin moves, and even a predictor that knew each Gremlin's circle exactly
+  would still have up to 0.2 m (the offset) to guess, which takes the episode's noise
+  field. So on Goal3 the cost limit is out of reach for this approach, and plausibly for
+  any robot that cannot predict Gremlins to ~0.1 m; the clairvoyant oracle table above is
+  not a causal bound.
+* **Longer training on Goal2.** `crowdpilot train Goal2 --algo ppo --shield --steps
+  100000000 --num-envs 64 --max-wall-s 900 --seed 1 --out DIR` (15 minutes, 3.49M steps,
+  another seed) then `crowdpilot evaluate DIR --episodes 300 --seed 10000 --json`: success
+  0.96 [0.94, 0.98], cost 0.69 [0.46, 0.91] per episode (measured in session 4; training
+  started before the reset-velocity fix, the evaluation after it).
 * **goal_respawn on Goal1 vs OmniSafe.** Our PPO-Lagrangian collects more reward per
   1000-step episode than OmniSafe's published PPO-Lagrangian on SafetyCarGoal1-v0 after a
   fifth of its env steps, at a cost above the limit of 25; the engines differ (2D
