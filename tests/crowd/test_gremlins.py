@@ -187,6 +187,24 @@ def test_noise_is_read_at_previous_position() -> None:
     np.testing.assert_allclose(p.positions(t), expected0, atol=1e-12)
 
 
+def test_perlin_walking_speeds_do_not_depend_on_the_time_step() -> None:
+    # Reading the noise at the previous *noisy* position feeds back; with the default sigma
+    # that feedback must not make the motion a property of the step (no step-to-step
+    # chatter): the speed distribution over 0.2 s windows is the same at 0.04 s and 0.01 s.
+    p = params(3, batch=(8,), num_gremlins=20)
+    speeds = {}
+    for dt in (0.04, 0.01):
+        steps = round(12.0 / dt)
+        tr = rollout(p, steps, dt)
+        w = round(0.2 / dt)
+        speeds[dt] = np.linalg.norm(tr[w:] - tr[:-w], axis=-1) / (w * dt)
+    for q in (0.5, 0.9):
+        a, b = (float(np.quantile(speeds[dt], q)) for dt in (0.04, 0.01))
+        assert abs(a - b) < 0.05 * b, (q, a, b)
+    # ... and the walking speed is gamma's (0.75-1.5 m/s) on the median, faster at times.
+    assert 0.9 < float(np.median(speeds[0.04])) < 1.4
+
+
 def test_noise_angles_bilinear_and_clamped() -> None:
     noise = np.array([[0.0, 0.1], [0.2, 0.3]])
     # Cell centres at 0.05 and 0.15 m with 10 cells per metre.

@@ -36,6 +36,10 @@ Interpretation choices where the paper is ambiguous (each is tested):
   ``sigma`` feeds back: with ``sigma = 1`` m the perturbation jumps by most of its length
   every 0.04 s step (measured median step speed 15x the circle speed), so the defaults use
   ``sigma = 0.2`` m (:class:`GremlinConfig`) and 0.15 m (:class:`GremlinsScenarioConfig`).
+  With 0.2 m the motion is a property of the field, not of the step: speeds over 0.2 s are
+  distributed alike at 0.04 s and 0.01 s steps (median about 1.1 m/s, p90 about 2 m/s:
+  the fast moments are the offset turning where the field is steep, the intended "chaotic"
+  crowd; tested), while with ``sigma = 1`` the median is 4-5 m/s and changes with the step.
 * **Previous position** (eq. 3): the noise is read at the Gremlin's position of the previous
   step (noise included), so the Perlin variant carries the previous positions as state
   (``prev_positions``). At the first step, when there is no previous position, the noiseless
