@@ -41,8 +41,9 @@ Design:
       so the shield helps on Goal1/Goal2 and not on Goal3.
 
 Shapes: ``B`` worlds, ``K = 26`` candidates, ``H`` horizon steps, ``N`` pedestrians, ``M``
-hazards. Pedestrian predictions are numpy over ``(B, H, N)``; the ``(B, K, H, N)`` clearance
-is one numba kernel (no temporaries of that size).
+hazards. Pedestrian predictions are numpy over ``(H, S)`` for the ``S`` sensed pedestrians
+only; the ``(B, K, H, N)`` clearance is one numba kernel that loops over each world's sensed
+objects only (no temporaries of that size).
 """
 
 from __future__ import annotations
@@ -354,7 +355,13 @@ class PredictiveShield:
                     f"(worlds, horizon steps, pedestrians, xy), got {future.shape}"
                 )
         elif n:
-            future = predict_ctrv(ped_pos, ped_vel, turn, t)
+            future = np.zeros((b, len(t), n, 2))
+            wb, wj = np.nonzero(near)  # only the sensed pedestrians are ever read
+            if len(wb):
+                sub = predict_ctrv(
+                    ped_pos[wb, wj][None], ped_vel[wb, wj][None], turn[wb, wj][None], t
+                )  # (1, T, S, 2)
+                future[wb, :, wj] = sub[0].transpose(1, 0, 2)
         else:
             future = np.zeros((b, len(t), 0, 2))
         if cfg.hazards:
@@ -459,7 +466,20 @@ def _clearances(
     out = np.full((nb, nk, nh), np.inf)
     haz = np.full((nb, nk), np.inf)
     ends = np.zeros((nb, nk, 2))
+    peds = np.empty(nn, dtype=np.int64)
+    objs = np.empty(hazards.shape[1], dtype=np.int64)
     for b in range(nb):
+        # the sensed pedestrians and hazards of this world, in index order
+        m = 0
+        for j in range(nn):
+            if near[b, j]:
+                peds[m] = j
+                m += 1
+        mh = 0
+        for j in range(hazards.shape[1]):
+            if near_h[b, j]:
+                objs[mh] = j
+                mh += 1
         for k in range(nk):
             x, y, psi, v, om = robot[b, 0], robot[b, 1], robot[b, 2], robot[b, 3], robot[b, 4]
             tv, tw = targets[b, k, 0], targets[b, k, 1]
@@ -472,19 +492,19 @@ def _clearances(
                 psi += om * dt
                 best = np.inf
                 grow = growth * (h + 1) * dt
-                for j in range(nn):
-                    if near[b, j]:
-                        dx = x - future[b, h, j, 0]
-                        dy = y - future[b, h, j, 1]
-                        g = math.sqrt(dx * dx + dy * dy) - rsum[b, j] - grow
-                        best = min(best, g)
+                for q in range(m):
+                    j = peds[q]
+                    dx = x - future[b, h, j, 0]
+                    dy = y - future[b, h, j, 1]
+                    g = math.sqrt(dx * dx + dy * dy) - rsum[b, j] - grow
+                    best = min(best, g)
                 out[b, k, h] = best
-                for j in range(hazards.shape[1] if h < hazard_steps else 0):
-                    if near_h[b, j]:
-                        dx = x - hazards[b, j, 0]
-                        dy = y - hazards[b, j, 1]
-                        g = math.sqrt(dx * dx + dy * dy) - hazard_size
-                        haz[b, k] = min(haz[b, k], g)
+                for q in range(mh if h < hazard_steps else 0):
+                    j = objs[q]
+                    dx = x - hazards[b, j, 0]
+                    dy = y - hazards[b, j, 1]
+                    g = math.sqrt(dx * dx + dy * dy) - hazard_size
+                    haz[b, k] = min(haz[b, k], g)
                 if h == match_steps - 1:
                     ends[b, k, 0], ends[b, k, 1] = x, y
     return out, haz, ends
