@@ -107,3 +107,28 @@ def test_fit_moves_towards_demonstrations_and_errors():
         LocalConfig(horizon=0)
     with pytest.raises(ValueError, match="distance"):
         LocalIRL(lat, FeatureSet(["constant"]))
+
+
+def test_iterate_averaging_is_the_geometric_mean_of_the_last_iterates():
+    lat, fs, _, dens, vel, _theta, _, paths = _setup(3)
+    demos = [Demonstration(p, dens, vel) for p in paths]
+    local = LocalIRL(lat, fs, LocalConfig(radius=5.0, horizon=5, lr=0.05))
+    th0 = np.ones(fs.num_features)
+    n = sum(len(range(d.num_steps)) for d in demos)  # stride 1: steps per epoch
+    before = []  # the weights each step starts from
+    orig = local.local_gradient
+
+    def spy(th, demo, t):
+        before.append(np.log(th))
+        return orig(th, demo, t)
+
+    local.local_gradient = spy  # type: ignore[method-assign]
+    last = local.fit(demos, th0, epochs=2, rng=np.random.default_rng(4))
+    local.local_gradient = orig  # type: ignore[method-assign]
+    after = [*before[1:], np.log(last)]  # log-weights after each of the 2 n steps
+    assert len(after) == 2 * n
+    avg = local.fit(demos, th0, epochs=2, rng=np.random.default_rng(4), average=0.5)
+    np.testing.assert_allclose(np.log(avg), np.mean(after[n:], axis=0), rtol=1e-9, atol=1e-12)
+    assert not np.allclose(avg, last)
+    with pytest.raises(ValueError, match="average"):
+        local.fit(demos, th0, average=1.0)

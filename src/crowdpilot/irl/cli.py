@@ -62,6 +62,7 @@ def _learn(args: argparse.Namespace) -> int:
         max_iter=args.max_iter,
         seed=args.seed,
         features=feats,
+        average=args.average,
     )
     if not args.quiet:
         print(json.dumps(result, indent=2))
@@ -143,6 +144,12 @@ def add_irl_parser(subparsers: Any) -> None:
     p.add_argument("--max-traces", type=int, default=None, help="use at most N traces")
     p.add_argument("--max-iter", type=int, default=30, help="L-BFGS iterations (maxent)")
     p.add_argument("--seed", type=int, default=0, help="shuffling seed")
+    p.add_argument(
+        "--average",
+        type=float,
+        default=0.0,
+        help="iterate averaging: mean log-weights over the last fraction of the steps (local)",
+    )
     p.add_argument(
         "--features",
         default=None,

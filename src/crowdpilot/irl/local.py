@@ -314,6 +314,7 @@ class LocalIRL:
         theta0: object | None = None,
         epochs: int = 5,
         rng: np.random.Generator | None = None,
+        average: float = 0.0,
     ) -> FloatArray:
         """Stochastic learning: one Adam step on log-weights per local demonstration.
 
@@ -322,10 +323,16 @@ class LocalIRL:
             theta0: Initial weights (default ones).
             epochs: Passes over all (demo, t) pairs, shuffled each pass.
             rng: Shuffling randomness (default ``default_rng(0)``).
+            average: Iterate averaging (Polyak-Ruppert): return the mean log-weights over the
+                last ``average`` fraction of the steps, in ``[0, 1)``; 0 returns the last
+                iterate. Averaging removes most of the step-to-step noise of the stochastic
+                steps, so the result depends much less on the visiting order.
 
         Returns:
             Learned weights ``(K,)``, all >= ``min_weight``.
         """
+        if not 0.0 <= average < 1.0:
+            raise ValueError(f"average must be in [0, 1), got {average!r}")
         if len(demos) == 0:
             raise ValueError("no demonstrations given")
         cfg = self.config
@@ -341,6 +348,9 @@ class LocalIRL:
         m = np.zeros(k)
         v = np.zeros(k)
         it = 0
+        total = int(epochs) * len(pairs)
+        first_avg = total - max(1, round(average * total)) if average > 0 else total
+        acc = np.zeros(k)
         for _ in range(int(epochs)):
             for i, t in pairs[rng.permutation(len(pairs))]:
                 r = self.local_gradient(np.exp(logt), demos[int(i)], int(t))
@@ -350,6 +360,10 @@ class LocalIRL:
                 v = 0.999 * v + 0.001 * g * g
                 logt -= cfg.lr * (m / (1 - 0.9**it)) / (np.sqrt(v / (1 - 0.999**it)) + 1e-12)
                 logt = np.maximum(logt, math.log(cfg.min_weight))
+                if it > first_avg:
+                    acc += logt
+        if average > 0 and it > first_avg:
+            return np.exp(acc / (it - first_avg))
         return np.exp(logt)
 
 

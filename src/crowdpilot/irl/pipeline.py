@@ -8,8 +8,8 @@ group per trace with the crowd fields at the trace's first cell) on a
 * ``weights.json``: ``{"labels": [...], "weights": {label: w}}`` (cost per metre, or per step
   for ``constant``);
 * ``config.json``: ``method``, ``features``, ``radius``, ``horizon``, ``epochs``, ``stride``,
-  ``lr``, ``cell_size``, ``turns``, ``scenario``, ``train_seeds``, ``traces``, ``n_traces``,
-  ``n_updates``, ``learn_s``.
+  ``lr``, ``average``, ``cell_size``, ``turns``, ``scenario``, ``train_seeds``, ``traces``,
+  ``n_traces``, ``n_updates``, ``learn_s``.
 
 **Evaluate** (:func:`evaluate`): for ``episodes`` held-out runs (seeds ``seed ..
 seed + episodes - 1``; for the training scenario they must be disjoint from the training
@@ -131,6 +131,7 @@ def learn(
     seed: int = 0,
     features: tuple[str, ...] = DEFAULT_FEATURES,
     terminal: str = "octile",
+    average: float = 0.0,
 ) -> dict[str, Any]:
     """Learn weights from traces; write ``weights.json`` and ``config.json`` into ``out_dir``.
 
@@ -149,6 +150,8 @@ def learn(
         features: Feature group names.
         terminal: Terminal prior of the local learner: ``"octile"`` or ``"geodesic"``
             (obstacle-aware distance to the goal; see :mod:`crowdpilot.irl.local`).
+        average: Iterate averaging of the local learner: mean log-weights over the last
+            ``average`` fraction of its steps (0 = last iterate; see ``LocalIRL.fit``).
 
     Returns:
         The config dict (also written), with ``weights``.
@@ -177,7 +180,7 @@ def learn(
     n_updates = 0
     if method == "local":
         learner = LocalIRL(src.lattice, fs, cfg)
-        theta = learner.fit(demos, epochs=epochs, rng=np.random.default_rng(seed))
+        theta = learner.fit(demos, epochs=epochs, rng=np.random.default_rng(seed), average=average)
         n_updates = epochs * sum(len(range(0, d.num_steps, stride)) for d in demos)
     else:
         from crowdpilot.irl.maxent import DemoGroup, MaxEntIRL
@@ -202,6 +205,7 @@ def learn(
         "lr": float(lr),
         "max_iter": int(max_iter),
         "terminal": terminal,
+        "average": float(average),
         "cell_size": float(src.meta["cell_size"]),
         "turns": list(src.meta.get("turns", DEFAULT_TURNS)),
         "scenario": src.meta.get("scenario"),
