@@ -4,8 +4,15 @@ Runs the public CLI (``python -m crowdpilot.cli irl ...``) step by step, then wr
 ``docs/irl.md``'s results section (between the ``<!-- results -->`` markers) with the table
 and the exact commands. Training seeds: 0..E-1; held-out seeds: 1000.. (disjoint).
 
-Usage: python scripts/irl_results.py [--work DIR] [--episodes 2] [--eval-episodes 5]
-       [--pedestrians 8] [--max-traces 200] [--features LIST] [--reuse-traces]
+Usage: python scripts/irl_results.py [--work DIR] [--episodes 4] [--eval-episodes 5]
+       [--pedestrians 8] [--max-traces N] [--average 0.5] [--features LIST] [--reuse-traces]
+
+Defaults chosen on validation seeds 500-504 (mall, 40 runs; `irl evaluate --seed 500`), never
+on the held-out 1000-1004: all traces of 4 training episodes instead of the first 200 of 2
+(mean / max improvement 29.8 / 10.7 % -> 33-40 / 15-19 %), and iterate averaging over the
+second half of the learner's steps, which makes the result depend less on the visiting order
+(shuffling seeds 0 / 1: 36.2 / 17.0 % and 33.3 / 14.7 % with it, 42.1 / 20.4 % and
+29.4 / 11.7 % without, radius 15).
 
 The default feature groups leave out ``turn``: a full MaxEnt fit on the mall traces drives both
 turn weights to their lower bound (the pedestrians turn at least as often as the MaxEnt model
@@ -48,10 +55,11 @@ def main() -> int:
     """Run the pipeline and write docs/irl.md."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", default="runs/irl")
-    ap.add_argument("--episodes", type=int, default=2)
+    ap.add_argument("--episodes", type=int, default=4, help="training episodes (traces)")
     ap.add_argument("--eval-episodes", type=int, default=5)
     ap.add_argument("--pedestrians", type=int, default=8, help="per held-out episode (40 runs)")
-    ap.add_argument("--max-traces", type=int, default=200)
+    ap.add_argument("--max-traces", type=int, default=100_000, help="default: all traces")
+    ap.add_argument("--average", type=float, default=0.5, help="`irl learn --average`")
     ap.add_argument("--eval-seed", type=int, default=1000)
     ap.add_argument("--features", default=FEATURES, help="feature groups for `irl learn`")
     ap.add_argument("--method", default="local", choices=("local", "maxent"), help="`irl learn`")
@@ -96,6 +104,8 @@ def main() -> int:
                 args.features,
                 "--method",
                 args.method,
+                "--average",
+                str(args.average),
             ],
             log,
         )
