@@ -13,7 +13,14 @@ from crowdpilot.cli import main
 from crowdpilot.crowd.continuum import ContinuumCrowdsModel
 from crowdpilot.irl import FeatureSet, Lattice, UnreachableGoalError
 from crowdpilot.irl.crowd_planner import LearnedCost, ShortestCost, run_robot
-from crowdpilot.irl.pipeline import learn, obstacle_points, path_difference, same_side
+from crowdpilot.irl.pipeline import (
+    evaluate,
+    learn,
+    load_prior,
+    obstacle_points,
+    path_difference,
+    same_side,
+)
 from crowdpilot.irl.traces import record_traces
 from crowdpilot.world.scenario import parse_scenario
 
@@ -258,3 +265,41 @@ def test_same_side_tells_the_homotopy_class_around_each_obstacle() -> None:
     assert same_side(below, above, np.zeros((0, 2)))  # nothing to pass
     with pytest.raises(ValueError, match="non-empty"):
         same_side([], above, pts)
+
+
+def test_mean_prior_is_the_average_crowd_and_travels_with_the_run(tmp_path) -> None:
+    sc = parse_scenario(
+        CORRIDOR.replace("inflow = 0.0", "inflow = 1.0").replace(
+            "max_agents = 6", "max_agents = 10"
+        )
+    )
+    tr = record_traces(sc, episodes=1, seed=0, steps=90)
+    dens, vel = tr.mean_fields()
+    frames = tr.arrays["crowd_offsets"].shape[1] - 1
+    each = [tr.fields(0, f)[0] for f in range(frames)]
+    np.testing.assert_allclose(dens, np.mean(each, axis=0), rtol=1e-12)
+    np.testing.assert_allclose(tr.mean_fields(every=2)[0], np.mean(each[::2], axis=0))
+    # Everybody walks west: the average flow points west wherever people were.
+    walked = dens > 1e-3
+    assert walked.any() and np.all(vel[walked, 0] < 0)
+    assert np.all(vel[dens == 0] == 0)
+    run = tmp_path / "run"
+    cfg = learn(tr, run, stride=3, horizon=4, radius=4, prior="mean")
+    assert cfg["prior"] == "mean"
+    d2, v2 = load_prior(run, tr.lattice.shape)
+    np.testing.assert_allclose(d2, dens)
+    np.testing.assert_allclose(v2, vel)
+    table = evaluate(run, sc, seed=50, episodes=1, pedestrians=1, steps=90, min_cells=6)
+    assert table["runs"] == 1
+    # Bad input: unknown prior, missing or corrupt prior file, fields of another map.
+    with pytest.raises(ValueError, match="prior"):
+        learn(tr, tmp_path / "x", prior="typical")
+    (run / "prior.npz").write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="corrupt prior"):
+        evaluate(run, sc, seed=50, episodes=1, pedestrians=1, steps=90, min_cells=6)
+    (run / "prior.npz").unlink()
+    with pytest.raises(ValueError, match="missing"):
+        load_prior(run, tr.lattice.shape)
+    np.savez(run / "prior.npz", density=dens[:-1], velocity=vel[:-1])
+    with pytest.raises(ValueError, match="do not match"):
+        load_prior(run, tr.lattice.shape)

@@ -63,6 +63,7 @@ def _learn(args: argparse.Namespace) -> int:
         seed=args.seed,
         features=feats,
         average=args.average,
+        prior=args.prior,
     )
     if not args.quiet:
         print(json.dumps(result, indent=2))
@@ -144,6 +145,12 @@ def add_irl_parser(subparsers: Any) -> None:
     p.add_argument("--max-traces", type=int, default=None, help="use at most N traces")
     p.add_argument("--max-iter", type=int, default=30, help="L-BFGS iterations (maxent)")
     p.add_argument("--seed", type=int, default=0, help="shuffling seed")
+    p.add_argument(
+        "--prior",
+        choices=("empty", "mean"),
+        default="empty",
+        help="crowd assumed beyond the sensing radius: none, or the traces' average crowd",
+    )
     p.add_argument(
         "--average",
         type=float,

@@ -8,8 +8,8 @@ group per trace with the crowd fields at the trace's first cell) on a
 * ``weights.json``: ``{"labels": [...], "weights": {label: w}}`` (cost per metre, or per step
   for ``constant``);
 * ``config.json``: ``method``, ``features``, ``radius``, ``horizon``, ``epochs``, ``stride``,
-  ``lr``, ``average``, ``cell_size``, ``turns``, ``scenario``, ``train_seeds``, ``traces``,
-  ``n_traces``, ``n_updates``, ``learn_s``.
+  ``lr``, ``average``, ``prior``, ``cell_size``, ``turns``, ``scenario``, ``train_seeds``,
+  ``traces``, ``n_traces``, ``n_updates``, ``learn_s``.
 
 **Evaluate** (:func:`evaluate`): for ``episodes`` held-out runs (seeds ``seed ..
 seed + episodes - 1``; for the training scenario they must be disjoint from the training
@@ -53,6 +53,9 @@ from crowdpilot.irl.lattice import DEFAULT_TURNS, FloatArray, Lattice
 from crowdpilot.irl.local import LocalConfig, LocalIRL
 from crowdpilot.irl.traces import TraceSet, _atomic_write, cells_to_path, load_traces, walker_paths
 from crowdpilot.world.scenario import Scenario
+
+#: Crowd fields assumed beyond the sensing radius (see :func:`learn`).
+PRIORS = ("empty", "mean")
 
 
 def write_json(path: Path, data: Any) -> None:
@@ -132,6 +135,7 @@ def learn(
     features: tuple[str, ...] = DEFAULT_FEATURES,
     terminal: str = "octile",
     average: float = 0.0,
+    prior: str = "empty",
 ) -> dict[str, Any]:
     """Learn weights from traces; write ``weights.json`` and ``config.json`` into ``out_dir``.
 
@@ -152,6 +156,9 @@ def learn(
             (obstacle-aware distance to the goal; see :mod:`crowdpilot.irl.local`).
         average: Iterate averaging of the local learner: mean log-weights over the last
             ``average`` fraction of its steps (0 = last iterate; see ``LocalIRL.fit``).
+        prior: Crowd fields assumed beyond the sensing radius, in learning and planning:
+            ``"empty"`` (no crowd) or ``"mean"`` (the traces' average crowd,
+            :meth:`~crowdpilot.irl.traces.TraceSet.mean_fields`, saved as ``prior.npz``).
 
     Returns:
         The config dict (also written), with ``weights``.
@@ -175,11 +182,14 @@ def learn(
     fs = FeatureSet(features)
     if terminal not in ("octile", "geodesic"):
         raise ValueError(f"terminal must be 'octile' or 'geodesic', got {terminal!r}")
+    if prior not in PRIORS:
+        raise ValueError(f"prior must be one of {PRIORS}, got {prior!r}")
     cfg = LocalConfig(radius=radius, horizon=horizon, stride=stride, lr=lr, terminal=terminal)  # type: ignore[arg-type]
+    prior_d, prior_v = src.mean_fields() if prior == "mean" else (None, None)
     t0 = time.perf_counter()
     n_updates = 0
     if method == "local":
-        learner = LocalIRL(src.lattice, fs, cfg)
+        learner = LocalIRL(src.lattice, fs, cfg, prior_density=prior_d, prior_velocity=prior_v)
         theta = learner.fit(demos, epochs=epochs, rng=np.random.default_rng(seed), average=average)
         n_updates = epochs * sum(len(range(0, d.num_steps, stride)) for d in demos)
     else:
@@ -195,6 +205,11 @@ def learn(
     out.mkdir(parents=True, exist_ok=True)
     weights = {lab: float(w) for lab, w in zip(fs.labels, theta, strict=True)}
     write_json(out / "weights.json", {"labels": list(fs.labels), "weights": weights})
+    if prior_d is not None and prior_v is not None:
+        pd, pv = prior_d, prior_v
+        _atomic_write(
+            out / "prior.npz", lambda f: np.savez_compressed(f, density=pd, velocity=pv), "wb"
+        )
     config = {
         "method": method,
         "features": list(features),
@@ -206,6 +221,7 @@ def learn(
         "max_iter": int(max_iter),
         "terminal": terminal,
         "average": float(average),
+        "prior": prior,
         "cell_size": float(src.meta["cell_size"]),
         "turns": list(src.meta.get("turns", DEFAULT_TURNS)),
         "scenario": src.meta.get("scenario"),
@@ -218,6 +234,28 @@ def learn(
     }
     write_json(out / "config.json", config)
     return {**config, "weights": weights}
+
+
+def load_prior(run_dir: str | Path, shape: tuple[int, int]) -> tuple[FloatArray, FloatArray]:
+    """The ``prior.npz`` fields of a run learned with ``prior="mean"``, checked.
+
+    Raises:
+        ValueError: missing or corrupt file, wrong shapes or non-finite values.
+    """
+    path = Path(run_dir) / "prior.npz"
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            dens = np.asarray(z["density"], dtype=np.float64)
+            vel = np.asarray(z["velocity"], dtype=np.float64)
+    except FileNotFoundError as exc:
+        raise ValueError(f"{path}: missing (the run was learned with prior='mean')") from exc
+    except (OSError, KeyError, ValueError) as exc:
+        raise ValueError(f"{path}: corrupt prior file ({exc})") from exc
+    if dens.shape != shape or vel.shape != (*shape, 2):
+        raise ValueError(f"{path}: fields of shape {dens.shape} do not match the map {shape}")
+    if not (np.isfinite(dens).all() and np.isfinite(vel).all()) or np.any(dens < 0):
+        raise ValueError(f"{path}: prior fields must be finite, density >= 0")
+    return dens, vel
 
 
 def load_run(run_dir: str | Path) -> tuple[dict[str, Any], FeatureSet, FloatArray]:
@@ -291,7 +329,17 @@ def evaluate(  # noqa: C901
     lattice = Lattice(grid.blocked, h, tuple(config.get("turns", DEFAULT_TURNS)))
     dt = float(scenario.time_step)
     sides = obstacle_points(grid.blocked)
-    learned = LearnedCost(lattice, fs, theta, float(config["radius"]))
+    prior_d, prior_v = (
+        load_prior(run_dir, lattice.shape) if config.get("prior") == "mean" else (None, None)
+    )
+    learned = LearnedCost(
+        lattice,
+        fs,
+        theta,
+        float(config["radius"]),
+        prior_density=prior_d,
+        prior_velocity=prior_v,
+    )
     shortest = ShortestCost(lattice)
     per_run: list[dict[str, Any]] = []
     saved: dict[str, list[Any]] = {"human": [], "learned": [], "shortest": [], "density": []}

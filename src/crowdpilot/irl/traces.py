@@ -329,6 +329,32 @@ class TraceSet:
             float(self.meta.get("rho_bar", 0.5)),
         )
 
+    def mean_fields(self, every: int = 1) -> tuple[FloatArray, FloatArray]:
+        """The crowd's average over every ``every``-th frame of every episode.
+
+        Density ``(ny, nx)`` is the mean people per cell; velocity ``(ny, nx, 2)`` m/s is the
+        density-weighted mean (the average flow where people walk, 0 where nobody ever was).
+        A static map of the usual crowd (for example the lanes that form around an obstacle),
+        usable as the prior beyond the sensing radius.
+        """
+        if int(every) < 1:
+            raise ValueError(f"every must be >= 1, got {every!r}")
+        off = self.arrays["crowd_offsets"]
+        ny, nx = self.lattice.shape
+        dens = np.zeros((ny, nx))
+        mom = np.zeros((ny, nx, 2))
+        n = 0
+        for e in range(off.shape[0]):
+            for f in range(0, off.shape[1] - 1, int(every)):
+                d, v = self.fields(e, f)
+                dens += d
+                mom += d[..., None] * v
+                n += 1
+        if n == 0:
+            raise ValueError("the trace set holds no crowd frames")
+        vel = np.where(dens[..., None] > 0, mom / np.maximum(dens, 1e-12)[..., None], 0.0)
+        return dens / n, vel
+
     def demonstration(self, i: int) -> Demonstration:
         """Walker ``i`` as a :class:`~crowdpilot.irl.local.Demonstration` with lazy fields."""
         tr = self.trace(i)
