@@ -5,14 +5,20 @@ Runs the public CLI (``python -m crowdpilot.cli irl ...``) step by step, then wr
 and the exact commands. Training seeds: 0..E-1; held-out seeds: 1000.. (disjoint).
 
 Usage: python scripts/irl_results.py [--work DIR] [--episodes 4] [--eval-episodes 5]
-       [--pedestrians 8] [--max-traces N] [--average 0.5] [--features LIST] [--reuse-traces]
+       [--pedestrians 8] [--max-traces N] [--average 0.5] [--prior mean] [--features LIST]
+       [--reuse-traces]
 
 Defaults chosen on validation seeds 500-504 (mall, 40 runs; `irl evaluate --seed 500`), never
 on the held-out 1000-1004: all traces of 4 training episodes instead of the first 200 of 2
 (mean / max improvement 29.8 / 10.7 % -> 33-40 / 15-19 %), and iterate averaging over the
 second half of the learner's steps, which makes the result depend less on the visiting order
 (shuffling seeds 0 / 1: 36.2 / 17.0 % and 33.3 / 14.7 % with it, 42.1 / 20.4 % and
-29.4 / 11.7 % without, radius 15).
+29.4 / 11.7 % without, radius 15), and the traces' average crowd as the static prior beyond
+the sensing radius (`--prior mean`; the empty crowd before): 52.1 / 32.4 % and 52.1 / 31.5 %
+(seeds 0 / 1), the learned path on the human's side of every obstacle in 93 % of the runs
+instead of 80-82 %: the average crowd shows the lanes that form on either side of the kiosk,
+which decide the side a pedestrian passes it on. The mall prior is a map of mall: on lanes
+and crossing the same weights plan with the empty prior (`prior` in the evaluation JSON).
 
 The default feature groups leave out ``turn``: a full MaxEnt fit on the mall traces drives both
 turn weights to their lower bound (the pedestrians turn at least as often as the MaxEnt model
@@ -60,6 +66,7 @@ def main() -> int:
     ap.add_argument("--pedestrians", type=int, default=8, help="per held-out episode (40 runs)")
     ap.add_argument("--max-traces", type=int, default=100_000, help="default: all traces")
     ap.add_argument("--average", type=float, default=0.5, help="`irl learn --average`")
+    ap.add_argument("--prior", default="mean", choices=("empty", "mean"), help="`irl learn`")
     ap.add_argument("--eval-seed", type=int, default=1000)
     ap.add_argument("--features", default=FEATURES, help="feature groups for `irl learn`")
     ap.add_argument("--method", default="local", choices=("local", "maxent"), help="`irl learn`")
@@ -106,6 +113,8 @@ def main() -> int:
                 args.method,
                 "--average",
                 str(args.average),
+                "--prior",
+                args.prior,
             ],
             log,
         )

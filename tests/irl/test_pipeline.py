@@ -290,7 +290,11 @@ def test_mean_prior_is_the_average_crowd_and_travels_with_the_run(tmp_path) -> N
     np.testing.assert_allclose(d2, dens)
     np.testing.assert_allclose(v2, vel)
     table = evaluate(run, sc, seed=50, episodes=1, pedestrians=1, steps=90, min_cells=6)
-    assert table["runs"] == 1
+    assert table["runs"] == 1 and table["prior"] == "mean"
+    # On another scene (another map) the same weights plan with the empty prior.
+    other = parse_scenario(CORRIDOR.replace('name = "corridor"', 'name = "hall"'))
+    t2 = evaluate(run, other, seed=50, episodes=1, pedestrians=1, steps=90, min_cells=6)
+    assert t2["prior"] == "empty"
     # Bad input: unknown prior, missing or corrupt prior file, fields of another map.
     with pytest.raises(ValueError, match="prior"):
         learn(tr, tmp_path / "x", prior="typical")

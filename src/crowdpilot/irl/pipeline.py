@@ -30,9 +30,12 @@ Evaluation JSON (stable keys): ``scenario``, ``seed``, ``seeds``, ``episodes``, 
 the fraction of runs whose path passes every obstacle on the human's side, see
 :func:`same_side`),
 ``improvement_mean_pct``, ``improvement_max_pct``, ``p_value_mean``, ``p_value_max``,
-``test``, ``weights`` (label -> weight), ``radius``, ``per_run`` (list of per-run records). Saved as
-``RUN/eval_<scenario>_seed<seed>.json``, with the paths (and the density at the robot's
-start) in ``RUN/eval_<scenario>_seed<seed>.npz`` for :mod:`crowdpilot.irl.render`.
+``test``, ``weights`` (label -> weight), ``radius``, ``prior`` (the crowd assumed beyond the
+sensing radius: ``"mean"`` only for a run learned with ``prior="mean"`` evaluated on its
+training scenario, whose map it is; else ``"empty"``), ``per_run`` (list of per-run
+records). Saved as ``RUN/eval_<scenario>_seed<seed>.json``, with the paths (and the density
+at the robot's start) in ``RUN/eval_<scenario>_seed<seed>.npz`` for
+:mod:`crowdpilot.irl.render`.
 """
 
 from __future__ import annotations
@@ -329,9 +332,10 @@ def evaluate(  # noqa: C901
     lattice = Lattice(grid.blocked, h, tuple(config.get("turns", DEFAULT_TURNS)))
     dt = float(scenario.time_step)
     sides = obstacle_points(grid.blocked)
-    prior_d, prior_v = (
-        load_prior(run_dir, lattice.shape) if config.get("prior") == "mean" else (None, None)
-    )
+    # The mean-crowd prior is a map of the training scene: used on that scene only; on
+    # another scene the same weights plan with the empty prior (reported as "prior").
+    use_mean = config.get("prior") == "mean" and scenario.name == config.get("scenario")
+    prior_d, prior_v = load_prior(run_dir, lattice.shape) if use_mean else (None, None)
     learned = LearnedCost(
         lattice,
         fs,
@@ -473,6 +477,7 @@ def evaluate(  # noqa: C901
     table["test"] = "scipy.stats.wilcoxon (paired signed-rank, two-sided) over runs"
     table["weights"] = {lab: float(w) for lab, w in zip(fs.labels, theta, strict=True)}
     table["radius"] = float(config["radius"])
+    table["prior"] = "mean" if use_mean else "empty"
     table["min_cells"] = int(min_cells)
     table["steps"] = int(steps)
     table["per_run"] = per_run
