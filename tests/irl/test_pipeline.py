@@ -239,6 +239,15 @@ def test_cli_end_to_end(tmp_path, capsys) -> None:
     r = _cli("render", str(run), "--scenario", str(sc_file), "--seed", "50", "--out", str(png))
     assert r.returncode == 0, r.stderr
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    gif = tmp_path / "p.gif"  # the paths drawn growing, start to goal
+    r = _cli("render", str(run), "--scenario", str(sc_file), "--seed", "50", "--out", str(gif))
+    assert r.returncode == 0, r.stderr
+    assert gif.read_bytes()[:6] == b"GIF89a"
+    import imageio.v3 as iio
+
+    assert 2 <= iio.imread(gif, index=None).shape[0] <= 40  # repeated frames may be merged
+    r = _cli("render", str(run), "--scenario", str(sc_file), "--seed", "50", "--out", "x.jpg")
+    assert r.returncode != 0 and ".png or .gif" in r.stderr
     # --features selects the feature groups of the learned run.
     run2 = tmp_path / "run2"
     learn_args = ["irl", "learn", "--traces", str(tr), "--out", str(run2), "--quiet"]

@@ -7,7 +7,8 @@
 * ``crowdpilot irl evaluate RUN --scenario S --seed S [--json]`` runs the held-out
   comparison against the shortest path and prints/saves the table
   (``RUN/eval_<scenario>_seed<seed>.json``; keys in :mod:`crowdpilot.irl.pipeline`).
-* ``crowdpilot irl render RUN --scenario S --seed S --index K --out FILE.png`` draws run ``K``.
+* ``crowdpilot irl render RUN --scenario S --seed S --index K --out FILE.png|.gif`` draws run
+  ``K`` (a GIF draws the paths growing from start to goal).
 """
 
 from __future__ import annotations
@@ -178,10 +179,10 @@ def add_irl_parser(subparsers: Any) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     p.set_defaults(func=_evaluate)
 
-    p = sub.add_parser("render", help="draw human / learned / shortest paths (PNG)")
+    p = sub.add_parser("render", help="draw human / learned / shortest paths (PNG or animated GIF)")
     p.add_argument("run", help="run directory")
     p.add_argument("--scenario", required=True, help="scenario of the evaluation")
     p.add_argument("--seed", type=int, required=True, help="seed of the evaluation")
     p.add_argument("--index", type=int, default=0, help="run index (default 0)")
-    p.add_argument("--out", required=True, help="output PNG")
+    p.add_argument("--out", required=True, help="output .png, or .gif for an animation")
     p.set_defaults(func=_render)

@@ -40,20 +40,33 @@ def _cells(data: dict[str, Any], key: str, i: int) -> np.ndarray:
     return np.asarray(data[f"{key}_cells"][off[i] : off[i + 1]])
 
 
-def render_run(path: str | Path, index: int, out: str | Path, pixels: int = 900) -> Path:
-    """Draw run ``index`` of an evaluation file as a PNG.
+def render_run(
+    path: str | Path, index: int, out: str | Path, pixels: int = 900, frames: int = 40
+) -> Path:
+    """Draw run ``index`` of an evaluation file as a PNG, or animate it as a GIF.
+
+    A ``.png`` shows the three whole paths; a ``.gif`` draws them growing together, from
+    the start to the goal in ``frames`` steps (each path at the same fraction of its
+    length), over the density at the robot's start.
 
     Args:
         path: Evaluation ``.npz``.
         index: Run index (0-based, as in ``per_run`` of the JSON).
-        out: Output PNG path.
+        out: Output path ending in ``.png`` or ``.gif``.
         pixels: Figure width in pixels.
+        frames: GIF frames (>= 2).
     """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    out = Path(out)
+    kind = out.suffix.lower()
+    if kind not in (".png", ".gif"):
+        raise ValueError(f"{out}: the picture must end in .png or .gif")
+    if kind == ".gif" and frames < 2:
+        raise ValueError(f"frames must be >= 2, got {frames}")
     data = load_eval_paths(path)
     n = data["density"].shape[0]
     if not 0 <= index < n:
@@ -79,11 +92,13 @@ def render_run(path: str | Path, index: int, out: str | Path, pixels: int = 900)
         "shortest": ("tab:red", "shortest"),
         "learned": ("tab:blue", "learned"),
     }
+    lines, points = [], []
     for key, (color, label) in styles.items():
         c = _cells(data, key, index)
-        xs = ox + (c[:, 1] + 0.5) * h
-        ys = oy + (c[:, 0] + 0.5) * h
-        ax.plot(xs, ys, "-", color=color, lw=2, label=label, alpha=0.85)
+        xy = np.stack([ox + (c[:, 1] + 0.5) * h, oy + (c[:, 0] + 0.5) * h], axis=1)
+        (line,) = ax.plot(xy[:, 0], xy[:, 1], "-", color=color, lw=2, label=label, alpha=0.85)
+        lines.append(line)
+        points.append(xy)
     hc = _cells(data, "human", index)
     ax.plot(ox + (hc[0, 1] + 0.5) * h, oy + (hc[0, 0] + 0.5) * h, "ko", ms=7)
     ax.plot(ox + (hc[-1, 1] + 0.5) * h, oy + (hc[-1, 0] + 0.5) * h, "k*", ms=12)
@@ -92,12 +107,24 @@ def render_run(path: str | Path, index: int, out: str | Path, pixels: int = 900)
     ax.set_aspect("equal")
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, 1.13), ncol=3, frameon=False)
     fig.colorbar(im, ax=ax, fraction=0.025, pad=0.01, label="density (people per cell)")
-    out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=out.name, suffix=".tmp.png")
+    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=out.name, suffix=".tmp" + kind)
     os.close(fd)
     try:
-        fig.savefig(tmp, dpi=100)
+        if kind == ".png":
+            fig.savefig(tmp, dpi=100)
+        else:
+            import imageio.v3 as iio
+
+            images = []
+            for k in range(1, frames + 1):
+                for line, xy in zip(lines, points, strict=True):
+                    m = max(1, round(k / frames * len(xy)))
+                    line.set_data(xy[:m, 0], xy[:m, 1])
+                fig.canvas.draw()
+                rgba = np.asarray(fig.canvas.buffer_rgba())  # type: ignore[attr-defined]
+                images.append(rgba[..., :3].copy())
+            iio.imwrite(tmp, np.stack(images), extension=".gif", duration=80, loop=0)
         os.replace(tmp, out)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
