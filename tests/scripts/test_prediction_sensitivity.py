@@ -1,0 +1,58 @@
+"""scripts/prediction_sensitivity.py: its "exact" future is the simulator's, and its error."""
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+
+from crowdpilot.navigation.env import NavigationVectorEnv
+
+_PATH = Path(__file__).resolve().parents[2] / "scripts" / "prediction_sensitivity.py"
+_spec = importlib.util.spec_from_file_location("prediction_sensitivity", _PATH)
+assert _spec is not None and _spec.loader is not None
+sens = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(sens)
+
+
+def test_exact_future_is_what_the_gremlins_then_do_whatever_the_robot_does():
+    for task in ("Goal2", "Goal3"):
+        venv = NavigationVectorEnv(num_envs=3, task=task)
+        venv.reset(seed=4)
+        e = venv.engine
+        rng = np.random.default_rng(0)
+        for _ in range(5):
+            venv.step(rng.uniform(-1, 1, (3, 2)))
+        future = sens.exact_future(e, 12)
+        same = np.ones(3, dtype=bool)  # worlds still in the episode the future was taken in
+        for h in range(12):
+            before = e.steps.copy()
+            venv.step(rng.uniform(-1, 1, (3, 2)))  # the robot drives about meanwhile
+            same &= e.steps == before + 1
+            np.testing.assert_array_equal(future[same, h], e.ped_pos[same])
+        assert same.any()
+
+
+def test_displaced_future_is_off_by_the_stated_error_one_second_ahead():
+    venv = NavigationVectorEnv(num_envs=2, task="Goal3")
+    venv.reset(seed=1)
+    e = venv.engine
+    shield = sens.ForesightShield(0.3, seed=0)
+    seen = {}
+    orig = shield.shield.filter_engine
+
+    def spy(engine, commands, ped_future=None):
+        seen["future"] = ped_future
+        return orig(engine, commands, ped_future=ped_future)
+
+    shield.shield.filter_engine = spy
+    shield.filter_engine(e, np.zeros((2, 2)))
+    exact = sens.exact_future(e, shield.shield.horizon)
+    off = np.linalg.norm(seen["future"] - exact, axis=-1)  # (B, H, N)
+    tau = shield.shield.dt * np.arange(1, shield.shield.horizon + 1)
+    np.testing.assert_allclose(
+        off, np.broadcast_to(0.3 * np.minimum(1.0, tau)[None, :, None], off.shape)
+    )
+    # one direction per pedestrian along the whole predicted path (a smooth, biased path)
+    d = seen["future"] - exact
+    unit = d / np.linalg.norm(d, axis=-1, keepdims=True)
+    np.testing.assert_allclose(unit, np.broadcast_to(unit[:, :1], unit.shape), atol=1e-9)
