@@ -77,7 +77,7 @@ def render_run(
     ny, nx = blocked.shape
     extent = (ox, ox + nx * h, oy, oy + ny * h)
     fig = plt.figure(figsize=(pixels / 100, max(2.5, pixels / 100 * ny / nx + 0.6)), dpi=100)
-    ax = fig.add_axes((0.02, 0.02, 0.96, 0.86))
+    ax = fig.add_axes((0.05, 0.05, 0.83, 0.84))
     im = ax.imshow(data["density"][index], origin="lower", extent=extent, cmap="Greens", vmin=0)
     ax.imshow(
         np.where(blocked, 1.0, np.nan),
