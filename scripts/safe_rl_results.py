@@ -166,7 +166,7 @@ ANALYSIS = """
   multiplier climbs to 15-20, which costs success but does not reduce contact: the policy
   does not find *how* to avoid the Gremlins from the cost signal in this budget. With 80
   Gremlins the multiplier wins outright and the robot stops reaching the goal.
-* **The limit is not physically out of reach.** The oracle table below gives the least cost a
+* **The limit is not physically out of reach.** The oracle table above gives the least cost a
   robot with the Car's top speed could achieve with perfect foresight (holonomic, no turning
   limits): zero in almost every episode, even with 80 Gremlins. What the policies lack is
   anticipation: seeing where the Gremlins will be.
