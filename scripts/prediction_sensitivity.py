@@ -21,7 +21,7 @@ the Gremlins of the evaluation episodes' first worlds), to place it on that scal
 and writes ``docs/prediction_sensitivity.md``. The clairvoyant rows are an analysis, not a
 method: no causal robot has them.
 
-    python scripts/prediction_sensitivity.py --tasks Goal2 Goal3 --episodes 100
+    python scripts/prediction_sensitivity.py --tasks Goal2 Goal3 Goal3-80 --episodes 100 --jobs 2
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -175,20 +176,35 @@ def markdown(table: list[dict], errors: dict, args: argparse.Namespace) -> str:
     return "\n".join(lines)
 
 
+def _task(job: tuple[str, argparse.Namespace]) -> tuple[str, dict, list[dict]]:
+    """The tracker error and the table rows of one task (a worker of ``--jobs``)."""
+    label, args = job
+    err = tracker_error(*TASKS[label], seed=args.seed)
+    return (
+        label,
+        err,
+        rows(label, Path(args.runs) / f"{label}_{args.algo}", args.episodes, args.seed),
+    )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--tasks", nargs="+", default=["Goal2", "Goal3"], choices=list(TASKS))
+    ap.add_argument("--tasks", nargs="+", default=list(TASKS), choices=list(TASKS))
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--seed", type=int, default=10_000)
     ap.add_argument("--algo", default="ppo", help="which runs/safe_rl/<task>_<algo> policy")
     ap.add_argument("--runs", default="runs/safe_rl")
     ap.add_argument("--docs", default="docs")
+    ap.add_argument("--jobs", type=int, default=1, help="tasks evaluated at the same time")
     args = ap.parse_args()
-    table: list[dict] = []
-    errors = {}
-    for label in args.tasks:
-        errors[label] = tracker_error(*TASKS[label], seed=args.seed)
-        table += rows(label, Path(args.runs) / f"{label}_{args.algo}", args.episodes, args.seed)
+    jobs = [(label, args) for label in args.tasks]
+    if args.jobs > 1:
+        with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+            done = list(pool.map(_task, jobs))
+    else:
+        done = [_task(j) for j in jobs]
+    table = [r for _, _, task_rows in done for r in task_rows]
+    errors = {label: err for label, err, _ in done}
     Path(args.docs, "prediction_sensitivity.md").write_text(
         markdown(table, errors, args), encoding="utf-8"
     )

@@ -198,10 +198,10 @@ ANALYSIS = """
   field. So on Goal3 the cost limit is out of reach for this approach, and plausibly for
   any robot that cannot predict Gremlins to ~0.1 m; the clairvoyant oracle table above is
   not a causal bound. With 80 Gremlins even the true future is not enough for this rule
-  (`python scripts/prediction_sensitivity.py --tasks Goal3-80 --docs DIR`: success 0.26,
-  cost 7.52 per episode, no safe command in 14 % of the steps): kept out of contact command
-  by command, the robot rarely gets through a crowd that dense within the time limit; that
-  needs planning further ahead (as the oracle does), not only prediction.
+  (same page: success 0.26, cost 7.52 per episode, no safe command in 14 % of the steps):
+  kept out of contact command by command, the robot rarely gets through a crowd that dense
+  within the time limit; that needs planning further ahead (as the oracle does), not only
+  prediction.
 * **Longer training on Goal2.** `crowdpilot train Goal2 --algo ppo --shield --steps
   100000000 --num-envs 64 --max-wall-s 900 --seed 1 --out DIR` (15 minutes, 3.49M steps,
   another seed) then `crowdpilot evaluate DIR --episodes 300 --seed 10000 --json`: success
