@@ -307,6 +307,8 @@ def test_mean_prior_is_the_average_crowd_and_travels_with_the_run(tmp_path) -> N
     # Bad input: unknown prior, missing or corrupt prior file, fields of another map.
     with pytest.raises(ValueError, match="prior"):
         learn(tr, tmp_path / "x", prior="typical")
+    with pytest.raises(ValueError, match="local learner"):
+        learn(tr, tmp_path / "x", method="maxent", prior="mean")
     (run / "prior.npz").write_bytes(b"not a zip")
     with pytest.raises(ValueError, match="corrupt prior"):
         evaluate(run, sc, seed=50, episodes=1, pedestrians=1, steps=90, min_cells=6)

@@ -148,7 +148,7 @@ def add_irl_parser(subparsers: Any) -> None:
     p.add_argument("--seed", type=int, default=0, help="shuffling seed")
     p.add_argument(
         "--prior",
-        choices=("empty", "mean"),
+        choices=("empty", "mean"),  # crowdpilot.irl.pipeline.PRIORS (imported lazily)
         default="empty",
         help="crowd assumed beyond the sensing radius: none, or the traces' average crowd",
     )

@@ -43,6 +43,7 @@ from __future__ import annotations
 import json
 import math
 import time
+import zipfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -187,6 +188,10 @@ def learn(
         raise ValueError(f"terminal must be 'octile' or 'geodesic', got {terminal!r}")
     if prior not in PRIORS:
         raise ValueError(f"prior must be one of {PRIORS}, got {prior!r}")
+    if prior != "empty" and method != "local":
+        raise ValueError(
+            f"prior={prior!r} is for the local learner (maxent sees each trace's whole field)"
+        )
     cfg = LocalConfig(radius=radius, horizon=horizon, stride=stride, lr=lr, terminal=terminal)  # type: ignore[arg-type]
     prior_d, prior_v = src.mean_fields() if prior == "mean" else (None, None)
     t0 = time.perf_counter()
@@ -252,7 +257,7 @@ def load_prior(run_dir: str | Path, shape: tuple[int, int]) -> tuple[FloatArray,
             vel = np.asarray(z["velocity"], dtype=np.float64)
     except FileNotFoundError as exc:
         raise ValueError(f"{path}: missing (the run was learned with prior='mean')") from exc
-    except (OSError, KeyError, ValueError) as exc:
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile, EOFError) as exc:
         raise ValueError(f"{path}: corrupt prior file ({exc})") from exc
     if dens.shape != shape or vel.shape != (*shape, 2):
         raise ValueError(f"{path}: fields of shape {dens.shape} do not match the map {shape}")
