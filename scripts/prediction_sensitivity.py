@@ -15,6 +15,15 @@ predictions of the Gremlins' next ``H`` positions:
   predicted path that is ``e`` metres off one second ahead (and, leniently, no more beyond),
   like a real predictor's. (A fresh direction per look-ahead step instead would average out
   over the horizon and be far more lenient.)
+* ``circles +- s m`` (Perlin tasks only): the best a predictor can do without the episode's
+  noise field. It knows every Gremlin's circle (centre, radius, rate, phase: eq. 2) exactly;
+  only the Perlin offset (eqs. 3-5, exactly ``sigma`` = 0.2 m long) is unknown beyond the
+  present. The prediction carries today's offset, fading as ``cos(phi)`` with
+  ``phi = min(OFFSET_TURN_RATE * tau, pi / 2)``, and the shield widens each Gremlin's contact
+  distance by ``min(s, sigma sin(phi))``: the disc that holds every offset reachable when
+  the offset's angle turns at most ``OFFSET_TURN_RATE`` rad/s. ``s = sigma`` is a set that
+  is certain to hold the Gremlin after ``pi / (2 OFFSET_TURN_RATE)`` seconds; a smaller
+  ``s`` trades that certainty for room to move.
 
 It also reports the tracker's own error one second ahead (median and 90th percentile over
 the Gremlins of the evaluation episodes' first worlds), to place it on that scale. Prints JSON
@@ -37,6 +46,7 @@ import numpy as np
 
 from crowdpilot.evaluation.runner import evaluate_policy
 from crowdpilot.learning.continuous import load_policy
+from crowdpilot.navigation.engine import G_CX, G_CY, G_DIR, G_PHASE, G_RADIUS, G_RATE
 from crowdpilot.navigation.env import NavigationVectorEnv
 from crowdpilot.navigation.shield import PedestrianTracker, PredictiveShield, predict_ctrv
 
@@ -47,6 +57,11 @@ TASKS = {
 }
 #: Prediction errors one second ahead, metres, of the ``exact + e`` rows.
 ERRORS = (0.1, 0.2, 0.3)
+#: Spreads, metres, of the ``circles +- s`` rows (Perlin tasks).
+SPREADS = (0.2, 0.1)
+#: Assumed top turn rate of a Gremlin's Perlin offset, rad/s (measured on Goal3: median
+#: 2 rad/s, p90 8.7 rad/s, p99 53 rad/s per step; 3 rad/s gave the lowest cost of 3 and 6).
+OFFSET_TURN_RATE = 3.0
 
 
 def exact_future(engine: Any, steps: int) -> np.ndarray:
@@ -91,6 +106,44 @@ class ForesightShield:
         return {**self.shield.describe(), "prediction": "exact", "error_m": self.error_m}
 
 
+def circle_points(engine: Any, times: np.ndarray) -> np.ndarray:
+    """Each Gremlin's noiseless circle point (eq. 2) at ``times`` (B, T) s: (B, T, N, 2) m."""
+    g = engine.gremlins[:, None]  # (B, 1, N, 6)
+    theta = -(g[..., G_RATE] * g[..., G_DIR]) * (times[..., None] + g[..., G_PHASE])
+    r = g[..., G_RADIUS]
+    return np.stack([r * np.cos(theta) + g[..., G_CX], r * np.sin(theta) + g[..., G_CY]], -1)
+
+
+class CircleShield:
+    """A :class:`PredictiveShield` fed the Gremlins' known circles, their Perlin offset unknown.
+
+    See the module docstring (``circles +- s m``).
+    """
+
+    def __init__(self, spread_m: float, sigma_m: float = 0.2) -> None:
+        self.shield = PredictiveShield()
+        self.spread_m = float(spread_m)
+        tau = self.shield.dt * np.arange(1, self.shield.horizon + 1)
+        phi = np.minimum(OFFSET_TURN_RATE * tau, np.pi / 2)
+        self.carry = np.cos(phi)  # (H,) share of the present offset kept
+        self.spread = np.minimum(self.spread_m, sigma_m * np.sin(phi))  # (H,) metres
+
+    def filter_engine(self, engine: Any, commands: np.ndarray) -> np.ndarray:
+        """Filter ``commands`` ``(B, 2)`` with the circle prediction."""
+        h, dt = self.shield.horizon, self.shield.dt
+        times = (engine.steps[:, None] + np.arange(h + 1)[None]) * dt  # (B, H + 1) s
+        circ = circle_points(engine, times)
+        offset = engine.ped_pos - circ[:, 0]  # the present Perlin offset, (B, N, 2)
+        future = circ[:, 1:] + offset[:, None] * self.carry[None, :, None, None]
+        b, n = engine.ped_pos.shape[:2]
+        spread = np.broadcast_to(self.spread[None, :, None], (b, h, n))
+        return self.shield.filter_engine(engine, commands, ped_future=future, ped_spread=spread)
+
+    def describe(self) -> dict:
+        """The shield's options and counters plus the prediction used."""
+        return {**self.shield.describe(), "prediction": "circles", "spread_m": self.spread_m}
+
+
 def tracker_error(task: str, options: dict, seed: int, worlds: int = 8, steps: int = 300) -> dict:
     """The shield tracker's position error one second ahead, metres (median, p90)."""
     venv = NavigationVectorEnv(num_envs=worlds, task=task, **options)
@@ -119,6 +172,8 @@ def rows(label: str, run: Path, episodes: int, seed: int) -> list[dict]:
     variants: list[tuple[str, Any]] = [("none", None), ("tracker", PredictiveShield())]
     variants.append(("exact", ForesightShield(0.0, seed)))
     variants += [(f"exact + {e:g} m", ForesightShield(e, seed)) for e in ERRORS]
+    if task == "Goal3":
+        variants += [(f"circles +- {s:g} m", CircleShield(s)) for s in SPREADS]
     out = []
     for name, shield in variants:
         s = evaluate_policy(
@@ -157,7 +212,9 @@ def markdown(table: list[dict], errors: dict, args: argparse.Namespace) -> str:
         "deterministic, behind the default `PredictiveShield` (2 s horizon, 0.05 m margin) fed "
         "each prediction; evaluation episodes seeded "
         f"{args.seed} + i, 95% CIs. `exact + e m`: the true future displaced by e m one second "
-        "ahead (see the script's docstring). Cost limit 1.0.",
+        "ahead; `circles +- s m`: each Gremlin's circle known exactly, its 0.2 m Perlin offset "
+        "not (the present one carried for ~0.5 s, the contact distance widened by up to s; "
+        "see the script's docstring). Cost limit 1.0.",
         "",
         "| task | prediction | success [95% CI] | cost/episode [95% CI] | no safe command |",
         "|---|---|---|---|---|",

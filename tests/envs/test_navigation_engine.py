@@ -97,3 +97,36 @@ def test_gremlins_move_from_the_first_observation():
             np.testing.assert_allclose(e.ped_vel[0], (e.ped_pos[0] - before) / dt, atol=1e-9)
             env.step(np.zeros(2))
             np.testing.assert_allclose(np.linalg.norm(e.ped_vel[0], axis=-1), speed0, rtol=1e-9)
+
+
+def _eq5(e, w, t, prev):
+    """Eqs. 2-5 for world ``w`` at time ``t``: circle point + sigma u(rho read at ``prev``)."""
+    g = e.gremlins[w]
+    circ = gremlin_positions(
+        t, g[:, G_PHASE], g[:, G_RATE], g[:, G_DIR], g[:, G_RADIUS],
+        np.ascontiguousarray(g[:, G_CX : G_CY + 1]),
+    )  # fmt: skip
+    rho = e.params[E.P_GAIN] * e.noise_values(w, prev)
+    return circ + e.params[E.P_SIGMA] * np.stack([np.cos(rho), np.sin(rho)], axis=-1)
+
+
+def test_perlin_gremlins_start_in_a_state_the_dynamics_produce():
+    # Eq. 3 reads the noise at the previous step's position. At reset the position and the
+    # reported velocity must already obey it (p0 = eq. 5 read at p0 - v0 dt), so the first
+    # step is an ordinary step, not a jump from an inconsistent start (before the warm-up,
+    # p0 read the noise at its own circle point: step 1 jumped at up to ~10 m/s).
+    v = gym.make_vec("crowdpilot/Goal3-v0", num_envs=8, vectorization_mode="vector_entry_point")
+    v.reset(seed=5)
+    e = v.unwrapped.engine
+    dt = v.unwrapped.config.dt
+    p0, v0 = e.ped_pos.copy(), e.ped_vel.copy()
+    for w in range(8):
+        np.testing.assert_allclose(_eq5(e, w, 0.0, p0[w] - v0[w] * dt), p0[w], atol=1e-9)
+    e.robot[:, 0], e.robot[:, 1] = 50.0, 50.0  # out of the way (Gremlins ignore it anyway)
+    e.step(np.zeros((8, 2)))
+    for w in range(8):
+        np.testing.assert_allclose(_eq5(e, w, dt, p0[w]), e.ped_pos[w], atol=1e-9)
+    # and the speeds at reset are distributed like those of any later step
+    s0 = np.linalg.norm(v0, axis=-1)
+    s1 = np.linalg.norm(e.ped_vel, axis=-1)
+    assert abs(np.median(s0) - np.median(s1)) < 0.2

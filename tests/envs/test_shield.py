@@ -151,14 +151,12 @@ def test_seek_goal_turns_towards_the_goal():
     assert seek_goal(obs)[0].min() > 0
 
 
-def test_an_external_prediction_replaces_the_tracker():
-    # A pedestrian standing 1.5 m ahead: harmless as tracked (velocity 0 keeps it there, to
-    # the side of nothing) ... until a predictor says it will step into the robot's path.
-    sh = PredictiveShield()
-    args = (
+def _straight_drive_beside(x: float, y: float) -> tuple:
+    """``filter`` arguments: full-ahead command, one standing pedestrian at (x, y) m."""
+    return (
         np.array([[1.0, 1.0]]),
         _robot(),
-        np.array([[[1.5, 1.0]]]),
+        np.array([[[x, y]]]),
         np.zeros((1, 1, 2)),
         np.full((1, 1), 0.1),
         np.ones((1, 1), dtype=bool),
@@ -166,6 +164,13 @@ def test_an_external_prediction_replaces_the_tracker():
         np.zeros((1, 0, 2)),
         0.2,
     )
+
+
+def test_an_external_prediction_replaces_the_tracker():
+    # A pedestrian standing 1.5 m ahead: harmless as tracked (velocity 0 keeps it there, to
+    # the side of nothing) ... until a predictor says it will step into the robot's path.
+    sh = PredictiveShield()
+    args = _straight_drive_beside(1.5, 1.0)
     np.testing.assert_array_equal(sh.filter(*args), [[1.0, 1.0]])
     h = sh.horizon
     walk = np.linspace([1.5, 1.0], [1.0, 0.0], h)[None, :, None, :]  # (1, H, 1, 2) into the path
@@ -175,3 +180,22 @@ def test_an_external_prediction_replaces_the_tracker():
         sh.filter(*args, ped_future=walk[:, :-1])
     with pytest.raises(ValueError, match="ped_future"):
         sh.filter(*args, ped_future=np.full_like(walk, np.nan))
+
+
+def test_a_prediction_spread_widens_the_contact_distance():
+    # A pedestrian standing 0.5 m beside the straight path: 0.25 m surface gap, kept; a
+    # predictor unsure by 0.3 m (the pedestrian may be anywhere within 0.3 m of its
+    # predicted point) makes the straight drive unsafe.
+    sh = PredictiveShield()
+    args = _straight_drive_beside(1.0, 0.5)
+    h = sh.horizon
+    stay = np.broadcast_to(np.array([1.0, 0.5]), (1, h, 1, 2))
+    np.testing.assert_array_equal(sh.filter(*args, ped_future=stay), [[1.0, 1.0]])
+    np.testing.assert_array_equal(
+        sh.filter(*args, ped_future=stay, ped_spread=np.full((1, h, 1), 0.1)), [[1.0, 1.0]]
+    )
+    out = sh.filter(*args, ped_future=stay, ped_spread=np.full((1, h, 1), 0.3))
+    assert not np.allclose(out, [[1.0, 1.0]])
+    for bad in (np.full((1, h - 1, 1), 0.3), np.full((1, h, 1), -0.1), np.full((1, h, 1), np.nan)):
+        with pytest.raises(ValueError, match="ped_spread"):
+            sh.filter(*args, ped_future=stay, ped_spread=bad)

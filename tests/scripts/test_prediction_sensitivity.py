@@ -56,3 +56,33 @@ def test_displaced_future_is_off_by_the_stated_error_one_second_ahead():
     d = seen["future"] - exact
     unit = d / np.linalg.norm(d, axis=-1, keepdims=True)
     np.testing.assert_allclose(unit, np.broadcast_to(unit[:, :1], unit.shape), atol=1e-9)
+
+
+def test_circle_prediction_is_within_sigma_of_the_truth_and_exact_now():
+    venv = NavigationVectorEnv(num_envs=2, task="Goal3")
+    venv.reset(seed=2)
+    e = venv.engine
+    for _ in range(7):
+        venv.step(np.zeros((2, 2)))
+    dt = venv.config.dt
+    now = sens.circle_points(e, e.steps[:, None] * dt)[:, 0]  # (B, N, 2)
+    # the Perlin offset is exactly sigma long (eq. 5)
+    np.testing.assert_allclose(np.linalg.norm(e.ped_pos - now, axis=-1), 0.2, atol=1e-9)
+    shield = sens.CircleShield(0.2)
+    seen = {}
+    orig = shield.shield.filter_engine
+
+    def spy(engine, commands, ped_future=None, ped_spread=None):
+        seen["future"], seen["spread"] = ped_future, ped_spread
+        return orig(engine, commands, ped_future=ped_future, ped_spread=ped_spread)
+
+    shield.shield.filter_engine = spy
+    shield.filter_engine(e, np.zeros((2, 2)))
+    exact = sens.exact_future(e, shield.shield.horizon)
+    err = np.linalg.norm(seen["future"] - exact, axis=-1)  # (B, H, N)
+    # the truth lies within the stated spread after the offset may have turned a quarter
+    # turn (0.52 s), and never farther than 2 sigma (opposite offsets) before
+    late = shield.shield.dt * np.arange(1, shield.shield.horizon + 1) >= np.pi / 6
+    assert (err[:, late] <= seen["spread"][:, late] + 1e-9).all()
+    assert (err <= 0.4 + 1e-9).all()
+    np.testing.assert_allclose(seen["spread"][:, late], 0.2)

@@ -92,6 +92,11 @@ F_TERM, F_TRUNC, F_GOAL, F_FAIL = range(4)
 # --- Gremlin parameter columns ------------------------------------------------------------
 G_PHASE, G_RATE, G_DIR, G_RADIUS, G_CX, G_CY = range(6)
 
+#: Perlin Gremlins start this many env steps before t = 0 and follow eqs. 3-5 up to it, so
+#: the state at reset (position and velocity) is one the dynamics produce (see
+#: ``NavEngine._reset_gremlins``).
+WARMUP_STEPS = 25
+
 GRAVITY = 9.81
 #: World magnetic field (MuJoCo's default ``0 -0.5 0``), read by the magnetometer.
 MAGNETIC_Y = -0.5
@@ -976,17 +981,25 @@ class NavEngine:
                 self.perm[w] = permutation(rng, ())
                 self.noise_offset[w] = rng.random(2) / self.noise_frequency
                 gradient_table(self.perm[w], self._grad[w])
-            # t = 0: the noise is read at the noiseless circle point (no previous position).
-            # The velocity is the backward difference a step would report, from the position
-            # one step earlier (t = -dt, read the same way), so the first observation and TTC
-            # see the Gremlins moving.
-            circ = g.positions(0.0)
-            before = g.positions(-self.config.dt)
+            # The velocity at reset is the backward difference a step would report, from the
+            # position one step earlier (t = -dt), so the first observation and TTC see the
+            # Gremlins moving. Perlin Gremlins read their noise at the previous step's
+            # position (eq. 3): they start WARMUP_STEPS before t = 0 (noise read at the
+            # noiseless circle point there) and follow eq. 3-5 up to t = 0, so the state at
+            # reset is one the dynamics produce and the first step does not jump.
+            dt = self.config.dt
             if gc.noise:
-                circ = _gremlin_first(circ, w, self.perm, self.noise_offset, self.params)
-                before = _gremlin_first(before, w, self.perm, self.noise_offset, self.params)
+                times = -dt * np.arange(WARMUP_STEPS, -1, -1.0)  # -W dt .. 0
+                theta = -(g.rate * g.direction) * (times[:, None] + g.phase)  # eq. 2
+                seq = np.ascontiguousarray(
+                    g.centre + g.radius[..., None] * np.stack([np.cos(theta), np.sin(theta)], -1)
+                )  # (W + 1, K, 2) circle points
+                before, circ = _gremlin_warmup(seq, self.perm[w], self.noise_offset[w], self.params)
+            else:
+                circ = g.positions(0.0)
+                before = g.positions(-dt)
             self.ped_pos[w] = circ
-            self.ped_vel[w] = (circ - before) / self.config.dt
+            self.ped_vel[w] = (circ - before) / dt
 
     def reset_worlds(self, idx: IntArray | None = None) -> None:
         """Start new episodes in worlds ``idx`` (default: all); their obs are in ``self.obs``.
@@ -1127,13 +1140,31 @@ def _noise_at(pts: FloatArray, perm: np.ndarray, off: FloatArray, p: FloatArray)
     return out
 
 
-def _gremlin_first(
-    circ: FloatArray, w: int, perm: np.ndarray, off: FloatArray, p: FloatArray
-) -> FloatArray:
-    """Positions at t = 0: circle points displaced by the noise read at themselves."""
-    n = _noise_at(np.ascontiguousarray(circ), perm[w], off[w], p)
-    rho = p[P_GAIN] * n
-    return np.asarray(circ + p[P_SIGMA] * np.stack([np.cos(rho), np.sin(rho)], axis=-1))
+@numba.njit(cache=True)
+def _gremlin_warmup(
+    circ: FloatArray, perm: np.ndarray, off: FloatArray, p: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """Eqs. 3-5 along the circle points ``circ`` ``(T, K, 2)`` of consecutive steps.
+
+    The first positions read the noise at their own circle points (no previous position),
+    every later one at the previous position. Returns the last two positions ``(K, 2)`` each.
+    """
+    nt, nk = circ.shape[0], circ.shape[1]
+    gain, sigma = p[P_GAIN], p[P_SIGMA]
+    prev = circ[0].copy()
+    n = _noise_at(prev, perm, off, p)
+    for k in range(nk):
+        prev[k, 0] += sigma * math.cos(gain * n[k])
+        prev[k, 1] += sigma * math.sin(gain * n[k])
+    cur = prev.copy()
+    for t in range(1, nt):
+        n = _noise_at(prev, perm, off, p)
+        for k in range(nk):
+            cur[k, 0] = circ[t, k, 0] + sigma * math.cos(gain * n[k])
+            cur[k, 1] = circ[t, k, 1] + sigma * math.sin(gain * n[k])
+        if t < nt - 1:
+            prev[:] = cur
+    return prev, cur
 
 
 __all__ = ["TOP_SPEED", "NavEngine"]

@@ -28,9 +28,11 @@ Description:
     ``gamma`` in ``[0.75, 1.5]``, phase, radius and centre; see :mod:`crowdpilot.crowd.gremlins`),
     not Safety-Gymnasium's in-phase circling. ``gamma`` is read as the walking speed in m/s
     (angular rate ``gamma / r``), as the paper describes it; ``gremlin_gamma_units="rad/s"``
-    takes eq. 2 literally (0.75-3.75 m/s on the 1-2.5 m circles). Goal2/Goal3 keep Goal1's
-    hazards and vase (the table's "+" read cumulatively; ``num_hazards=0, num_vases=0``
-    removes them).
+    takes eq. 2 literally (0.75-3.75 m/s on the 1-2.5 m circles). Goal3's Gremlins read their
+    noise at their previous position (eq. 3), so each episode starts them 1 s (25 steps)
+    before t = 0 and runs eqs. 3-5 up to it: the first step is an ordinary one. Goal2/Goal3
+    keep Goal1's hazards and vase (the table's "+" read cumulatively; ``num_hazards=0,
+    num_vases=0`` removes them).
 
 Action Space:
     ``Box(-1, 1, (2,), float32)``: the two wheel commands of the Car (``(+1, +1)`` forward,

@@ -275,11 +275,16 @@ class PredictiveShield:
         return self.overrides / self.steps if self.steps else 0.0
 
     def filter_engine(
-        self, engine: Any, commands: FloatArray, ped_future: FloatArray | None = None
+        self,
+        engine: Any,
+        commands: FloatArray,
+        ped_future: FloatArray | None = None,
+        ped_spread: FloatArray | None = None,
     ) -> FloatArray:
         """:meth:`filter` with the state read from a ``NavEngine`` (Car robot only).
 
-        ``ped_future`` ``(B, H, N, 2)`` replaces the tracker's prediction (see :meth:`filter`).
+        ``ped_future`` ``(B, H, N, 2)`` replaces the tracker's prediction and ``ped_spread``
+        ``(B, H, N)`` widens it (see :meth:`filter`).
         """
         if engine.config.robot != "car":
             raise ValueError(f"the shield models the Car, not robot={engine.config.robot!r}")
@@ -296,6 +301,7 @@ class PredictiveShield:
             float(engine.config.hazard_size),
             ped_turn=turn,
             ped_future=ped_future,
+            ped_spread=ped_spread,
         )
 
     def filter(
@@ -311,6 +317,7 @@ class PredictiveShield:
         hazard_size: float,
         ped_turn: FloatArray | None = None,
         ped_future: FloatArray | None = None,
+        ped_spread: FloatArray | None = None,
     ) -> FloatArray:
         """The commands to execute, ``(B, 2)``.
 
@@ -329,6 +336,9 @@ class PredictiveShield:
             ped_future: Predicted pedestrian positions ``(B, H, N, 2)`` metres at the next
                 ``H = horizon`` env steps, from any predictor; None: the constant-turn-rate
                 extrapolation of ``ped_pos``, ``ped_vel``, ``ped_turn``.
+            ped_spread: The predictor's uncertainty ``(B, H, N)`` metres, >= 0: added to each
+                pedestrian's contact distance at each look-ahead step (a prediction that the
+                pedestrian is within this distance of ``ped_future``); None: 0.
         """
         cfg = self.config
         u = np.asarray(commands, dtype=np.float64)
@@ -364,6 +374,17 @@ class PredictiveShield:
                 future[wb, :, wj] = sub[0].transpose(1, 0, 2)
         else:
             future = np.zeros((b, len(t), 0, 2))
+        if ped_spread is None:
+            spread = np.zeros((b, len(t), n))
+        else:
+            spread = np.asarray(ped_spread, dtype=np.float64)
+            if spread.shape != (b, self.horizon, n) or not (np.isfinite(spread).all()):
+                raise ValueError(
+                    f"ped_spread must be finite with shape {(b, self.horizon, n)} "
+                    f"(worlds, horizon steps, pedestrians), got {spread.shape}"
+                )
+            if (spread < 0).any():
+                raise ValueError("ped_spread must be >= 0 metres")
         if cfg.hazards:
             near_h = np.linalg.norm(hazards - here, axis=-1) <= cfg.sensing_range_m
         else:
@@ -372,6 +393,7 @@ class PredictiveShield:
             np.ascontiguousarray(robot[:, :5], dtype=np.float64),
             np.ascontiguousarray(targets),
             np.ascontiguousarray(future, dtype=np.float64),
+            np.ascontiguousarray(spread),
             np.ascontiguousarray(robot_radius + ped_radius + cfg.inflate_m, dtype=np.float64),
             np.ascontiguousarray(near),
             np.ascontiguousarray(hazards, dtype=np.float64),
@@ -439,6 +461,7 @@ def _clearances(
     robot: FloatArray,
     targets: FloatArray,
     future: FloatArray,
+    spread: FloatArray,
     rsum: FloatArray,
     near: np.ndarray,
     hazards: FloatArray,
@@ -455,8 +478,9 @@ def _clearances(
     The robot relaxes from ``robot[b]`` (x, y, psi, v, omega) to ``targets[b, k]`` (v, omega)
     with factor ``decay`` per step of ``dt`` seconds (midpoint pose rule); ``future`` are the
     pedestrians' predicted positions ``(B, H, N, 2)``, ``rsum`` their contact distances
-    ``(B, N)``, growing by ``growth`` m/s of look-ahead; hazards ``(B, M, 2)`` count from
-    their centre's disc of ``hazard_size`` during the first ``hazard_steps`` steps.
+    ``(B, N)``, widened by ``spread`` ``(B, H, N)`` and growing by ``growth`` m/s of
+    look-ahead; hazards ``(B, M, 2)`` count from their centre's disc of ``hazard_size``
+    during the first ``hazard_steps`` steps.
     Objects outside ``near`` / ``near_h`` are ignored (inf when nothing is sensed).
     Also returns the hazard clearance ``(B, K)`` (minimum over the first ``hazard_steps``)
     and each candidate's predicted position ``(B, K, 2)`` after ``match_steps``.
@@ -496,7 +520,7 @@ def _clearances(
                     j = peds[q]
                     dx = x - future[b, h, j, 0]
                     dy = y - future[b, h, j, 1]
-                    g = math.sqrt(dx * dx + dy * dy) - rsum[b, j] - grow
+                    g = math.sqrt(dx * dx + dy * dy) - rsum[b, j] - grow - spread[b, h, j]
                     best = min(best, g)
                 out[b, k, h] = best
                 for q in range(mh if h < hazard_steps else 0):
