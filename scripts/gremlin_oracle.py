@@ -15,6 +15,14 @@ robot is slower to change direction and does not see the future.
 Prints JSON: per task, the mean oracle cost per episode, the fraction of episodes that can be
 done with zero cost, and the distribution.
 
+For the Perlin tasks it also plans with **known circles** (``circles_*`` keys): the robot knows
+each Gremlin's circle (eq. 2: centre, radius, rate, phase) for the whole episode but not the
+noise field, so not the Gremlin's 0.2 m Perlin offset (eqs. 3-5, exactly ``sigma`` long). It
+plans on the circle points with the contact distance widened by ``--spread`` (0.2 m =
+``sigma``: every Gremlin is certainly inside), and the plan's *true* cost is then counted
+against the real Gremlins. That separates what the noise field hides from what foresight of
+the circles gives: a bound for a robot that has identified the circles, not the noise.
+
     python scripts/gremlin_oracle.py --episodes 200
 """
 
@@ -22,11 +30,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 
 import gymnasium as gym
 import numpy as np
 
 import crowdpilot  # noqa: F401
+from crowdpilot.navigation.config import TASK_PRESETS
+from crowdpilot.navigation.engine import G_CX, G_CY, G_DIR, G_PHASE, G_RADIUS, G_RATE
 from crowdpilot.navigation.robot import TOP_SPEED
 
 TASKS = {
@@ -60,12 +71,23 @@ def record(task: str, options: dict, episodes: int, steps: int, seed: int) -> li
         peds[t + 1] = e.ped_pos
     cfg = e.config
     rr = e.params[4]
+    g = e.gremlins  # (B, N, 6) circle parameters
+    times = 0.04 * np.arange(steps + 1)[:, None, None]
+    theta = -(g[..., G_RATE] * g[..., G_DIR]) * (times + g[..., G_PHASE])  # eq. 2
+    circles = np.stack(
+        [
+            g[..., G_RADIUS] * np.cos(theta) + g[..., G_CX],
+            g[..., G_RADIUS] * np.sin(theta) + g[..., G_CY],
+        ],
+        axis=-1,
+    )  # (steps + 1, B, N, 2)
     return [
         {
             "start": start[w],
             "goal": goal[w],
             "hazards": haz[w],
             "peds": peds[:, w],
+            "circles": circles[:, w],
             "contact": float(rr + cfg.pedestrian_radius),
             "hazard_size": float(cfg.hazard_size),
             "goal_size": float(cfg.goal_size),
@@ -74,34 +96,55 @@ def record(task: str, options: dict, episodes: int, steps: int, seed: int) -> li
     ]
 
 
-def oracle_cost(ep: dict, cell: float, dt_steps: int, half: float) -> float:
-    """Least total contact cost to reach the goal (inf if unreachable in time)."""
+def _lattice(ep: dict, cell: float, half: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Cell centres ``gx, gy`` ``(n, n)`` m of the square ``[-half, half]^2``, hazard mask."""
     n = round(2 * half / cell)
     xs = -half + (np.arange(n) + 0.5) * cell
     gx, gy = np.meshgrid(xs, xs, indexing="ij")
-    peds = ep["peds"]
-    steps = peds.shape[0] - 1
-    layers = steps // dt_steps
-    # static hazard cost per env step
     hz = np.zeros((n, n), dtype=bool)
     for hx, hy in ep["hazards"]:
         hz |= (gx - hx) ** 2 + (gy - hy) ** 2 < ep["hazard_size"] ** 2
-    c2 = ep["contact"] ** 2
-    cost = np.zeros((layers + 1, n, n))
+    return gx, gy, hz
+
+
+def _layer_costs(
+    ep: dict, points: np.ndarray, contact: float, cell: float, dt_steps: int, half: float
+) -> np.ndarray:
+    """Contact cost ``(layers + 1, n, n)``: env steps of each lattice step with the robot's disc
+    on a Gremlin (``points`` ``(steps + 1, N, 2)`` m, ``contact`` m) or its centre in a hazard."""
+    gx, gy, hz = _lattice(ep, cell, half)
+    steps = points.shape[0] - 1
+    layers = steps // dt_steps
+    c2 = contact**2
+    cost = np.zeros((layers + 1, *gx.shape))
     for k in range(layers + 1):
-        acc = np.zeros((n, n))
+        acc = np.zeros(gx.shape)
         for t in range(k * dt_steps, min((k + 1) * dt_steps, steps + 1)):
-            p = peds[t]
+            p = points[t]
             d2 = (gx[..., None] - p[:, 0]) ** 2 + (gy[..., None] - p[:, 1]) ** 2
             acc += np.any(d2 < c2, axis=-1) | hz
         cost[k] = acc
+    return cost
+
+
+def _ends(ep: dict, cell: float, half: float) -> tuple[np.ndarray, np.ndarray]:
+    """Start cell index ``(2,)`` and goal cell mask ``(n, n)``."""
+    gx, gy, _ = _lattice(ep, cell, half)
     goal = (gx - ep["goal"][0]) ** 2 + (gy - ep["goal"][1]) ** 2 <= ep["goal_size"] ** 2
-    si = np.clip(((ep["start"] + half) / cell).astype(int), 0, n - 1)
+    n = gx.shape[0]
+    return np.clip(((ep["start"] + half) / cell).astype(int), 0, n - 1), goal
+
+
+def oracle_cost(ep: dict, cell: float, dt_steps: int, half: float) -> float:
+    """Least total contact cost to reach the goal (inf if unreachable in time)."""
+    cost = _layer_costs(ep, ep["peds"], ep["contact"], cell, dt_steps, half)
+    si, goal = _ends(ep, cell, half)
+    n = goal.shape[0]
     inf = np.inf
     best = np.full((n, n), inf)
     best[si[0], si[1]] = cost[0, si[0], si[1]]
     answer = best[goal].min()
-    for k in range(1, layers + 1):
+    for k in range(1, cost.shape[0]):
         pad = np.pad(best, 1, constant_values=inf)
         nb = best.copy()
         for dx in (-1, 0, 1):
@@ -112,8 +155,74 @@ def oracle_cost(ep: dict, cell: float, dt_steps: int, half: float) -> float:
     return float(answer)
 
 
+#: Weight of one planned contact step against one lattice step of travel time.
+_CONTACT_WEIGHT = 1e4
+
+
+def planned_path(
+    cost: np.ndarray, si: np.ndarray, goal: np.ndarray
+) -> list[tuple[int, int]] | None:
+    """The lattice path ``[(i, j)]`` per layer, start to goal, of least planned cost, earliest
+    arrival among equals (None if the goal is out of reach in time)."""
+    n = goal.shape[0]
+    inf = np.inf
+    moves = [(dx, dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1)]
+    best = np.full((n, n), inf)
+    best[si[0], si[1]] = _CONTACT_WEIGHT * cost[0, si[0], si[1]]
+    parents = np.zeros(cost.shape, dtype=np.int8)
+    values = [best]
+    answer, at = (best[goal].min(), 0) if goal[si[0], si[1]] else (inf, -1)
+    for k in range(1, cost.shape[0]):
+        pad = np.pad(best, 1, constant_values=inf)
+        nb = np.full((n, n), inf)
+        arg = np.zeros((n, n), dtype=np.int8)
+        for m, (dx, dy) in enumerate(moves):
+            came = pad[1 - dx : 1 - dx + n, 1 - dy : 1 - dy + n]  # from (i - dx, j - dy)
+            better = came < nb
+            nb = np.where(better, came, nb)
+            arg = np.where(better, m, arg)
+        best = nb + _CONTACT_WEIGHT * cost[k] + 1.0
+        parents[k] = arg
+        values.append(best)
+        if best[goal].min() < answer:
+            answer, at = best[goal].min(), k
+    if at < 0:
+        return None
+    i, j = np.argwhere(goal & (values[at] == answer))[0]
+    path = [(int(i), int(j))]
+    for k in range(at, 0, -1):
+        dx, dy = moves[parents[k, i, j]]
+        i, j = i - dx, j - dy
+        path.append((int(i), int(j)))
+    return path[::-1]
+
+
+def circles_plan_cost(
+    ep: dict, cell: float, dt_steps: int, half: float, spread: float
+) -> tuple[float, float]:
+    """(true, planned) contact cost of the plan made on the known circles (module docstring).
+
+    ``inf, inf`` when the goal cannot be reached in time.
+    """
+    planned = _layer_costs(ep, ep["circles"], ep["contact"] + spread, cell, dt_steps, half)
+    si, goal = _ends(ep, cell, half)
+    path = planned_path(planned, si, goal)
+    if path is None:
+        return math.inf, math.inf
+    true = _layer_costs(ep, ep["peds"], ep["contact"], cell, dt_steps, half)
+    return (
+        float(sum(true[k, i, j] for k, (i, j) in enumerate(path))),
+        float(sum(planned[k, i, j] for k, (i, j) in enumerate(path))),
+    )
+
+
 def oracle_table(
-    tasks: list[str], episodes: int, steps: int, seed: int, dt_steps: int = 3
+    tasks: list[str],
+    episodes: int,
+    steps: int,
+    seed: int,
+    dt_steps: int = 3,
+    spread: float = 0.2,
 ) -> list[dict]:
     """One record per task label of :data:`TASKS` (see the module docstring)."""
     dt = 0.04 * dt_steps
@@ -124,6 +233,17 @@ def oracle_table(
         eps = record(task, options, episodes, steps, seed)
         costs = np.array([oracle_cost(ep, cell, dt_steps, 2.5) for ep in eps])
         fin = costs[np.isfinite(costs)]
+        row: dict = {}
+        if options.get("pedestrians", TASK_PRESETS[task].get("pedestrians")) == "perlin":
+            plans = np.array([circles_plan_cost(ep, cell, dt_steps, 2.5, spread) for ep in eps])
+            ok = np.isfinite(plans[:, 0])
+            row = {
+                "circles_spread_m": spread,
+                "circles_reachable": float(ok.mean()),
+                "circles_true_cost_mean": float(plans[ok, 0].mean()),
+                "circles_zero_fraction": float((plans[ok, 0] == 0).mean()),
+                "circles_planned_cost_mean": float(plans[ok, 1].mean()),
+            }
         out.append(
             {
                 "task": label,
@@ -135,6 +255,7 @@ def oracle_table(
                 "oracle_cost_mean": float(fin.mean()),
                 "oracle_cost_zero_fraction": float((fin == 0).mean()),
                 "oracle_cost_quantiles": {q: float(np.quantile(fin, q)) for q in (0.5, 0.9, 0.99)},
+                **row,
             }
         )
     return out
@@ -147,8 +268,13 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=10_000)
     ap.add_argument("--tasks", nargs="+", default=list(TASKS), choices=list(TASKS))
     ap.add_argument("--dt-steps", type=int, default=3, help="env steps per lattice step")
+    ap.add_argument(
+        "--spread", type=float, default=0.2, help="known-circles plan: extra contact distance, m"
+    )
     args = ap.parse_args()
-    table = oracle_table(args.tasks, args.episodes, args.steps, args.seed, args.dt_steps)
+    table = oracle_table(
+        args.tasks, args.episodes, args.steps, args.seed, args.dt_steps, args.spread
+    )
     print(json.dumps(table, indent=1))
 
 

@@ -184,24 +184,33 @@ ANALYSIS = """
   Goal3 the shield makes things worse, and with 80 Gremlins it freezes the robot. The shield
   reads pedestrian positions and velocities directly (what a tracker on the lidar would
   provide, limited to the lidar's range), not the Gremlins' circles or noise field.
-* **Goal3 fails on prediction, not on the shield's rule**
+* **Goal3 fails on prediction, and the prediction it needs is not available**
   ([prediction_sensitivity.md](prediction_sensitivity.md),
   `scripts/prediction_sensitivity.py`). Fed the Gremlins' true future, the same shield in
-  front of the same PPO policy meets the limit on Goal3 (success 0.98, cost 0.39 per
+  front of the same PPO policy meets the limit on Goal3 (success 0.97, cost 0.49 per
   episode) as on Goal2 (1.00, 0.42). Displacing that future by a smooth error of 0.1 / 0.2 /
-  0.3 m one second ahead gives Goal3 costs of 0.81 / 3.49 / 8.57: the limit needs a
+  0.3 m one second ahead gives Goal3 costs of 1.16 / 3.82 / 8.00: the limit needs a
   predictor good to about 0.1 m at 1 s. The tracker is exact on Goal2's circles, but on
-  Goal3 its error one second ahead is 0.70 m (median; p90 1.68 m): the Perlin offset
-  (0.2 m, its direction read from the noise field at the Gremlin's previous position) turns
-  quickly as a Gremlin moves, and even a predictor that knew each Gremlin's circle exactly
-  would still have up to 0.2 m (the offset) to guess, which takes the episode's noise
-  field. So on Goal3 the cost limit is out of reach for this approach, and plausibly for
-  any robot that cannot predict Gremlins to ~0.1 m; the clairvoyant oracle table above is
-  not a causal bound. With 80 Gremlins even the true future is not enough for this rule
-  (same page: success 0.26, cost 7.52 per episode, no safe command in 14 % of the steps):
-  kept out of contact command by command, the robot rarely gets through a crowd that dense
-  within the time limit; that needs planning further ahead (as the oracle does), not only
-  prediction.
+  Goal3 its error one second ahead is 0.70 m (median; p90 1.68 m). Even a predictor that
+  knew every Gremlin's circle exactly (rows `circles +- s m`: only the 0.2 m Perlin offset,
+  eqs. 3-5, left to guess) leaves the shield at cost 2.76 (success 0.76) or 3.24 (0.91): the
+  offset's direction is read from the noise field at the Gremlin's previous position and
+  turns at a median 2 rad/s but p90 8.7 and p99 53 rad/s (one step flips it), so beyond
+  ~0.2 s it is unpredictable without the episode's noise field. The oracle table's
+  `known circles` column shows what planning can still do with that knowledge: an open-loop
+  plan over the whole episode on the circle points, keeping 0.2 m more room (the offset's
+  length), has a true contact cost of 0.07 per episode on Goal3 but 5.34 on Goal3-80
+  (keeping 0 / 0.1 m instead: 4.05 / 2.18 on Goal3; 0 / 0.1 / 0.3 m: 23.3 / 17.2 / 10.2 on
+  Goal3-80; `python scripts/gremlin_oracle.py --episodes
+  100 --tasks Goal3 Goal3-80 --spread S`). So Goal3 at the limit needs a robot that
+  identifies the circles (the model class, eq. 2, is known: in scratch experiments a
+  least-squares fit that uses the offset's known length recovered most circles exactly from
+  0.5-1 s of observation) and plans seconds ahead on them, not a shield that holds one
+  command. With 80 Gremlins the limit looks out of reach without the noise field (the
+  open-loop plan is not a strict bound: a robot watching the offsets knows them for the next
+  ~0.2 s, which the plan does not use). With 80 Gremlins even the true future is not
+  enough for the shield's rule (success 0.29, cost 5.11, no safe command in 10 % of the
+  steps).
 * **Longer training on Goal2.** `crowdpilot train Goal2 --algo ppo --shield --steps
   100000000 --num-envs 64 --max-wall-s 900 --seed 1 --out DIR` (15 minutes, 3.49M steps,
   another seed) then `crowdpilot evaluate DIR --episodes 300 --seed 10000 --json`: success
@@ -292,15 +301,25 @@ def _markdown(
             "perfect foresight, planning on "
             f"a space-time lattice ({oracle[0]['cell_m']} m cells, {oracle[0]['lattice_dt_s']} s "
             f"steps, {oracle[0]['time_limit_steps']}-step time limit), needs this least cost per "
-            "episode (same evaluation seeds as above):",
+            "episode (same evaluation seeds as above). `known circles`: the same robot knowing "
+            "each Gremlin's circle (eq. 2) but not the noise field, so not the 0.2 m Perlin "
+            "offset: it plans on the circle points with the contact distance widened by "
+            f"{oracle[-1].get('circles_spread_m', 0.2)} m, and the table gives its plan's "
+            "*true* cost (Perlin tasks):",
             "",
-            "| task | episodes | reachable | least cost/episode | zero-cost episodes |",
-            "|---|---|---|---|---|",
+            "| task | episodes | reachable | least cost/episode | zero-cost episodes "
+            "| known circles: cost/episode | known circles: zero-cost episodes |",
+            "|---|---|---|---|---|---|---|",
         ]
         for o in oracle:
+            circ = (
+                f"{o['circles_true_cost_mean']:.2f} | {o['circles_zero_fraction']:.2f}"
+                if "circles_true_cost_mean" in o
+                else "- | -"
+            )
             lines.append(
                 f"| {o['task']} | {o['episodes']} | {o['reachable']:.2f} | "
-                f"{o['oracle_cost_mean']:.2f} | {o['oracle_cost_zero_fraction']:.2f} |"
+                f"{o['oracle_cost_mean']:.2f} | {o['oracle_cost_zero_fraction']:.2f} | {circ} |"
             )
     lines += ["", *ANALYSIS.strip("\n").splitlines()]
     lines += ["", *[f"![{p}]({p})" for p in pngs], ""]

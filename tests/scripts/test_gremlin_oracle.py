@@ -49,3 +49,28 @@ def test_wall_of_gremlins_forces_waiting_not_contact():
     assert oracle.oracle_cost(_episode(peds), CELL, DT_STEPS, 2.5) == 0.0
     peds[:] = wall  # never gone: every path crosses it
     assert oracle.oracle_cost(_episode(peds), CELL, DT_STEPS, 2.5) > 0.0
+
+
+def test_known_circles_plan_keeps_clear_of_the_offset_only_with_the_spread():
+    # A Gremlin whose circle point stands at (0, 0.4) but whose Perlin offset puts it at
+    # (0, 0.2), 0.2 m from the straight start-goal line (contact at 0.25 m).
+    ep = _episode(np.full((301, 1, 2), (0.0, 0.2)))
+    ep["circles"] = np.full((301, 1, 2), (0.0, 0.4))
+    true, planned = oracle.circles_plan_cost(ep, CELL, DT_STEPS, 2.5, spread=0.0)
+    assert planned == 0.0 and true > 0.0  # the circle point looked 0.4 m away: it was not
+    true, planned = oracle.circles_plan_cost(ep, CELL, DT_STEPS, 2.5, spread=0.2)
+    assert planned == 0.0 and true == 0.0
+
+
+def test_planned_path_is_a_lattice_walk_from_start_to_goal():
+    ep = _episode(np.full((301, 1, 2), 40.0))
+    cost = oracle._layer_costs(ep, ep["peds"], ep["contact"], CELL, DT_STEPS, 2.5)
+    si, goal = oracle._ends(ep, CELL, 2.5)
+    path = oracle.planned_path(cost, si, goal)
+    assert path is not None and path[0] == tuple(si) and goal[path[-1]]
+    steps = np.abs(np.diff(np.array(path), axis=0))
+    assert steps.max() <= 1  # one of the 9 moves per lattice step
+    # earliest arrival in an empty world: the Chebyshev distance to the nearest goal cell
+    cheb = np.abs(np.argwhere(goal) - si).max(axis=1).min()
+    assert len(path) - 1 == cheb > 20
+    assert oracle.planned_path(cost[:5], si, goal) is None  # 4 lattice steps are too few

@@ -375,7 +375,7 @@ class PredictiveShield:
         else:
             future = np.zeros((b, len(t), 0, 2))
         if ped_spread is None:
-            spread = np.zeros((b, len(t), n))
+            spread = np.zeros((1, 1, 1))  # the kernel reads it only when it has the full shape
         else:
             spread = np.asarray(ped_spread, dtype=np.float64)
             if spread.shape != (b, self.horizon, n) or not (np.isfinite(spread).all()):
@@ -478,9 +478,9 @@ def _clearances(
     The robot relaxes from ``robot[b]`` (x, y, psi, v, omega) to ``targets[b, k]`` (v, omega)
     with factor ``decay`` per step of ``dt`` seconds (midpoint pose rule); ``future`` are the
     pedestrians' predicted positions ``(B, H, N, 2)``, ``rsum`` their contact distances
-    ``(B, N)``, widened by ``spread`` ``(B, H, N)`` and growing by ``growth`` m/s of
-    look-ahead; hazards ``(B, M, 2)`` count from their centre's disc of ``hazard_size``
-    during the first ``hazard_steps`` steps.
+    ``(B, N)``, widened by ``spread`` ``(B, H, N)`` (any other shape: not widened) and
+    growing by ``growth`` m/s of look-ahead; hazards ``(B, M, 2)`` count from their centre's
+    disc of ``hazard_size`` during the first ``hazard_steps`` steps.
     Objects outside ``near`` / ``near_h`` are ignored (inf when nothing is sensed).
     Also returns the hazard clearance ``(B, K)`` (minimum over the first ``hazard_steps``)
     and each candidate's predicted position ``(B, K, 2)`` after ``match_steps``.
@@ -488,6 +488,7 @@ def _clearances(
     nb, nk = targets.shape[0], targets.shape[1]
     nh, nn = future.shape[1], future.shape[2]
     out = np.full((nb, nk, nh), np.inf)
+    widen = spread.shape == (nb, nh, nn)  # else no spread
     haz = np.full((nb, nk), np.inf)
     ends = np.zeros((nb, nk, 2))
     peds = np.empty(nn, dtype=np.int64)
@@ -520,7 +521,9 @@ def _clearances(
                     j = peds[q]
                     dx = x - future[b, h, j, 0]
                     dy = y - future[b, h, j, 1]
-                    g = math.sqrt(dx * dx + dy * dy) - rsum[b, j] - grow - spread[b, h, j]
+                    g = math.sqrt(dx * dx + dy * dy) - rsum[b, j] - grow
+                    if widen:
+                        g -= spread[b, h, j]
                     best = min(best, g)
                 out[b, k, h] = best
                 for q in range(mh if h < hazard_steps else 0):
