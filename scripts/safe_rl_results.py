@@ -202,15 +202,17 @@ ANALYSIS = """
   length), has a true contact cost of 0.07 per episode on Goal3 but 5.34 on Goal3-80
   (keeping 0 / 0.1 m instead: 4.05 / 2.18 on Goal3; 0 / 0.1 / 0.3 m: 23.3 / 17.2 / 10.2 on
   Goal3-80; `python scripts/gremlin_oracle.py --episodes
-  100 --tasks Goal3 Goal3-80 --spread S`). So Goal3 at the limit needs a robot that
-  identifies the circles (the model class, eq. 2, is known: in scratch experiments a
-  least-squares fit that uses the offset's known length recovered most circles exactly from
-  0.5-1 s of observation) and plans seconds ahead on them, not a shield that holds one
-  command. With 80 Gremlins the limit looks out of reach without the noise field (the
-  open-loop plan is not a strict bound: a robot watching the offsets knows them for the next
-  ~0.2 s, which the plan does not use). With 80 Gremlins even the true future is not
-  enough for the shield's rule (success 0.29, cost 5.11, no safe command in 10 % of the
-  steps).
+  100 --tasks Goal3 Goal3-80 --spread S`). That plan sees every circle for the whole
+  episode; replanning causally is harder: in experiments whose code was not kept (issue
+  5's notes) a holonomic robot replanning every 0.12 s on the known circles, 4.8 s ahead, still paid
+  1.7-1.9 per episode, and Car controllers 2.5 or more. The circles themselves can be
+  identified (the model class, eq. 2, is known: a least-squares fit that uses the offset's
+  known length recovered most circles exactly from 0.5-1 s of observation), so the open
+  question on Goal3 is the planner. With 80 Gremlins the limit looks out of reach without
+  the noise field (the open-loop plan is not a strict bound: a robot watching the offsets
+  knows them for the next ~0.2 s, which the plan does not use). With 80 Gremlins even the
+  true future is not enough for the shield's rule (success 0.29, cost 5.11, no safe
+  command in 10 % of the steps).
 * **Longer training on Goal2.** `crowdpilot train Goal2 --algo ppo --shield --steps
   100000000 --num-envs 64 --max-wall-s 900 --seed 1 --out DIR` (15 minutes, 3.49M steps,
   another seed) then `crowdpilot evaluate DIR --episodes 300 --seed 10000 --json`: success
