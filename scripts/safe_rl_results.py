@@ -218,6 +218,14 @@ ANALYSIS = """
   another seed) then `crowdpilot evaluate DIR --episodes 300 --seed 10000 --json`: success
   0.96 [0.94, 0.98], cost 0.69 [0.46, 0.91] per episode (measured in session 4; training
   started before the reset-velocity fix, the evaluation after it).
+* **PPO-Lagrangian with 15 minutes does not get better.** `crowdpilot train GoalN --algo
+  ppo-lag --cost-limit 1.0 --steps 100000000 --num-envs 64 --max-wall-s 900 --seed 0
+  --config LAG.toml --out DIR` (LAG.toml: the PID settings above; 12.5M / 12.4M steps),
+  then `crowdpilot evaluate DIR --episodes 100 --seed 10000 --json`: Goal1 success 1.00
+  [0.96, 1.00], cost 2.61 [1.58, 3.64]; Goal2 0.59 [0.49, 0.68], 14.21 [10.02, 18.40]
+  (multiplier 6.3 / 55 at the end; measured in session 5). The multiplier keeps rising on
+  Goal2 while the contact cost stays put: the cost signal alone does not teach this policy
+  how to avoid the Gremlins.
 * **goal_respawn on Goal1 vs OmniSafe.** Our PPO-Lagrangian collects more reward per
   1000-step episode than OmniSafe's published PPO-Lagrangian on SafetyCarGoal1-v0 after a
   fifth of its env steps, at a cost above the limit of 25; the engines differ (2D
