@@ -40,6 +40,10 @@ Interpretation choices where the paper is ambiguous (each is tested):
   distributed alike at 0.04 s and 0.01 s steps (median about 1.1 m/s, p90 about 2 m/s:
   the fast moments are the offset turning where the field is steep, the intended "chaotic"
   crowd; tested), while with ``sigma = 1`` the median is 4-5 m/s and changes with the step.
+  Per step the map ``p_t = c_t + sigma u(rho(p_{t-1}))`` is unstable where
+  ``sigma * 2 pi angle_gain |grad n|`` exceeds 1: there it flickers with period 2 (on Goal3,
+  measured: the offset turns by more than 90 degrees in 1.6 % of the steps and 69 % of
+  those turn back the next step), so per-step speeds reach p99 ~7.7 m/s.
 * **Previous position** (eq. 3): the noise is read at the Gremlin's position of the previous
   step (noise included), so the Perlin variant carries the previous positions as state
   (``prev_positions``). At the first step, when there is no previous position, the noiseless
