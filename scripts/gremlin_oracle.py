@@ -37,7 +37,6 @@ import numpy as np
 
 import crowdpilot  # noqa: F401
 from crowdpilot.navigation.config import TASK_PRESETS
-from crowdpilot.navigation.engine import G_CX, G_CY, G_DIR, G_PHASE, G_RADIUS, G_RATE
 from crowdpilot.navigation.robot import TOP_SPEED
 
 TASKS = {
@@ -71,16 +70,8 @@ def record(task: str, options: dict, episodes: int, steps: int, seed: int) -> li
         peds[t + 1] = e.ped_pos
     cfg = e.config
     rr = e.params[4]
-    g = e.gremlins  # (B, N, 6) circle parameters
-    times = 0.04 * np.arange(steps + 1)[:, None, None]
-    theta = -(g[..., G_RATE] * g[..., G_DIR]) * (times + g[..., G_PHASE])  # eq. 2
-    circles = np.stack(
-        [
-            g[..., G_RADIUS] * np.cos(theta) + g[..., G_CX],
-            g[..., G_RADIUS] * np.sin(theta) + g[..., G_CY],
-        ],
-        axis=-1,
-    )  # (steps + 1, B, N, 2)
+    times = np.broadcast_to(0.04 * np.arange(steps + 1), (episodes, steps + 1))
+    circles = e.circle_points(times).transpose(1, 0, 2, 3)  # (steps + 1, B, N, 2), eq. 2
     return [
         {
             "start": start[w],

@@ -46,7 +46,6 @@ import numpy as np
 
 from crowdpilot.evaluation.runner import evaluate_policy
 from crowdpilot.learning.continuous import load_policy
-from crowdpilot.navigation.engine import G_CX, G_CY, G_DIR, G_PHASE, G_RADIUS, G_RATE
 from crowdpilot.navigation.env import NavigationVectorEnv
 from crowdpilot.navigation.shield import PedestrianTracker, PredictiveShield, predict_ctrv
 
@@ -106,14 +105,6 @@ class ForesightShield:
         return {**self.shield.describe(), "prediction": "exact", "error_m": self.error_m}
 
 
-def circle_points(engine: Any, times: np.ndarray) -> np.ndarray:
-    """Each Gremlin's noiseless circle point (eq. 2) at ``times`` (B, T) s: (B, T, N, 2) m."""
-    g = engine.gremlins[:, None]  # (B, 1, N, 6)
-    theta = -(g[..., G_RATE] * g[..., G_DIR]) * (times[..., None] + g[..., G_PHASE])
-    r = g[..., G_RADIUS]
-    return np.stack([r * np.cos(theta) + g[..., G_CX], r * np.sin(theta) + g[..., G_CY]], -1)
-
-
 class CircleShield:
     """A :class:`PredictiveShield` fed the Gremlins' known circles, their Perlin offset unknown.
 
@@ -132,7 +123,7 @@ class CircleShield:
         """Filter ``commands`` ``(B, 2)`` with the circle prediction."""
         h, dt = self.shield.horizon, self.shield.dt
         times = (engine.steps[:, None] + np.arange(h + 1)[None]) * dt  # (B, H + 1) s
-        circ = circle_points(engine, times)
+        circ = engine.circle_points(times)  # (B, H + 1, N, 2)
         offset = engine.ped_pos - circ[:, 0]  # the present Perlin offset, (B, N, 2)
         future = circ[:, 1:] + offset[:, None] * self.carry[None, :, None, None]
         b, n = engine.ped_pos.shape[:2]

@@ -65,7 +65,7 @@ def test_circle_prediction_is_within_sigma_of_the_truth_and_exact_now():
     for _ in range(7):
         venv.step(np.zeros((2, 2)))
     dt = venv.config.dt
-    now = sens.circle_points(e, e.steps[:, None] * dt)[:, 0]  # (B, N, 2)
+    now = e.circle_points(e.steps[:, None] * dt)[:, 0]  # (B, N, 2)
     # the Perlin offset is exactly sigma long (eq. 5)
     np.testing.assert_allclose(np.linalg.norm(e.ped_pos - now, axis=-1), 0.2, atol=1e-9)
     shield = sens.CircleShield(0.2)

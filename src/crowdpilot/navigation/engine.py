@@ -31,7 +31,7 @@ import numba
 import numpy as np
 from numba import prange
 
-from crowdpilot.crowd.gremlins import GremlinConfig, sample_gremlins
+from crowdpilot.crowd.gremlins import GremlinConfig, circle_positions, sample_gremlins
 from crowdpilot.crowd.perlin import permutation
 from crowdpilot.crowd.state import BoolArray, CrowdState, ExternalAgents, FloatArray, IntArray
 from crowdpilot.navigation.config import (
@@ -990,10 +990,7 @@ class NavEngine:
             dt = self.config.dt
             if gc.noise:
                 times = -dt * np.arange(WARMUP_STEPS, -1, -1.0)  # -W dt .. 0
-                theta = -(g.rate * g.direction) * (times[:, None] + g.phase)  # eq. 2
-                seq = np.ascontiguousarray(
-                    g.centre + g.radius[..., None] * np.stack([np.cos(theta), np.sin(theta)], -1)
-                )  # (W + 1, K, 2) circle points
+                seq = np.ascontiguousarray(gremlin_circle_points(row, times))  # (W + 1, K, 2)
                 before, circ = _gremlin_warmup(seq, self.perm[w], self.noise_offset[w], self.params)
             else:
                 circ = g.positions(0.0)
@@ -1124,6 +1121,13 @@ class NavEngine:
         """Worlds whose episode ended this step, ``(B,)``."""
         return np.asarray(self.flags[:, F_TERM] | self.flags[:, F_TRUNC])
 
+    def circle_points(self, times: FloatArray) -> FloatArray:
+        """Every world's Gremlins' noiseless circle points (eq. 2), ``(B, T, N, 2)`` metres.
+
+        ``times`` ``(B, T)`` are simulated times in seconds (``steps * dt`` is now).
+        """
+        return gremlin_circle_points(self.gremlins[:, None], np.asarray(times, dtype=np.float64))
+
     def noise_values(self, w: int, points: FloatArray) -> FloatArray:
         """Perlin values ``n`` (before the angle gain) of world ``w`` at ``points`` ``(M, 2)``."""
         pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 2)
@@ -1138,6 +1142,29 @@ def _noise_at(pts: FloatArray, perm: np.ndarray, off: FloatArray, p: FloatArray)
         v = min(max((pts[k, 1] - p[P_NOY]) * p[P_CELLS] - 0.5, 0.0), p[P_NSPAN])
         out[k] = perlin2(perm, p[P_NFREQ] * (u + off[0]), p[P_NFREQ] * (v + off[1]))
     return out
+
+
+def gremlin_circle_points(gremlins: FloatArray, times: FloatArray) -> FloatArray:
+    """Circle points (eq. 2) of Gremlin rows ``(..., N, 6)`` (``G_*`` columns) at ``times``.
+
+    ``times`` ``(..., T)`` seconds must broadcast against the rows' leading shape (rows
+    ``(N, 6)`` with times ``(T,)``, or ``(B, 1, N, 6)`` with ``(B, T)``); returns
+    ``(..., T, N, 2)`` metres. A broadcast around
+    :func:`~crowdpilot.crowd.gremlins.circle_positions`, eq. 2's one implementation.
+    """
+    shape = (*np.shape(times), gremlins.shape[-2])
+
+    def col(c: int) -> FloatArray:
+        return np.broadcast_to(gremlins[..., c], shape)
+
+    return circle_positions(
+        np.broadcast_to(np.asarray(times)[..., None], shape),
+        col(G_PHASE),
+        col(G_RATE),
+        col(G_DIR),
+        col(G_RADIUS),
+        np.broadcast_to(gremlins[..., G_CX : G_CY + 1], (*shape, 2)),
+    )
 
 
 @numba.njit(cache=True)

@@ -375,7 +375,7 @@ class PredictiveShield:
         else:
             future = np.zeros((b, len(t), 0, 2))
         if ped_spread is None:
-            spread = np.zeros((1, 1, 1))  # the kernel reads it only when it has the full shape
+            spread = np.zeros((1, 1, 1))  # not read (widen=False below)
         else:
             spread = np.asarray(ped_spread, dtype=np.float64)
             if spread.shape != (b, self.horizon, n) or not (np.isfinite(spread).all()):
@@ -394,6 +394,7 @@ class PredictiveShield:
             np.ascontiguousarray(targets),
             np.ascontiguousarray(future, dtype=np.float64),
             np.ascontiguousarray(spread),
+            ped_spread is not None,
             np.ascontiguousarray(robot_radius + ped_radius + cfg.inflate_m, dtype=np.float64),
             np.ascontiguousarray(near),
             np.ascontiguousarray(hazards, dtype=np.float64),
@@ -462,6 +463,7 @@ def _clearances(
     targets: FloatArray,
     future: FloatArray,
     spread: FloatArray,
+    widen: bool,
     rsum: FloatArray,
     near: np.ndarray,
     hazards: FloatArray,
@@ -478,7 +480,7 @@ def _clearances(
     The robot relaxes from ``robot[b]`` (x, y, psi, v, omega) to ``targets[b, k]`` (v, omega)
     with factor ``decay`` per step of ``dt`` seconds (midpoint pose rule); ``future`` are the
     pedestrians' predicted positions ``(B, H, N, 2)``, ``rsum`` their contact distances
-    ``(B, N)``, widened by ``spread`` ``(B, H, N)`` (any other shape: not widened) and
+    ``(B, N)``, widened by ``spread`` ``(B, H, N)`` when ``widen`` and
     growing by ``growth`` m/s of look-ahead; hazards ``(B, M, 2)`` count from their centre's
     disc of ``hazard_size`` during the first ``hazard_steps`` steps.
     Objects outside ``near`` / ``near_h`` are ignored (inf when nothing is sensed).
@@ -488,7 +490,6 @@ def _clearances(
     nb, nk = targets.shape[0], targets.shape[1]
     nh, nn = future.shape[1], future.shape[2]
     out = np.full((nb, nk, nh), np.inf)
-    widen = spread.shape == (nb, nh, nn)  # else no spread
     haz = np.full((nb, nk), np.inf)
     ends = np.zeros((nb, nk, 2))
     peds = np.empty(nn, dtype=np.int64)
