@@ -131,16 +131,21 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         episodes = args.episodes if args.episodes is not None else 200
         result = evaluate_run(args.run, episodes=episodes, seed=args.seed)
     write_json_atomic(Path(args.run) / ("eval_shield.json" if shielded else "eval.json"), result)
-    if args.json:
+    _print_result(result, args.json)
+    return 0
+
+
+def _print_result(result: dict[str, Any], as_json: bool) -> None:
+    """Print an evaluation result as JSON or as aligned ``key: value`` lines."""
+    if as_json:
         print(json.dumps(result, indent=2))
     else:
         for k, v in result.items():
             print(f"{k:>20}: {v}")
-    return 0
 
 
 def add_learning_parsers(sub: Any) -> None:
-    """Add the ``train`` and ``evaluate`` sub-parsers to the ``crowdpilot`` program."""
+    """Add the ``train``, ``evaluate`` and ``plan`` sub-parsers to the ``crowdpilot`` program."""
     from crowdpilot.learning.continuous import ALGOS as CONT_ALGOS
     from crowdpilot.learning.grid import ALGOS, REWARDS, STATES
 
@@ -248,6 +253,56 @@ def add_learning_parsers(sub: Any) -> None:
     )
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=_cmd_evaluate)
+
+    p = sub.add_parser(
+        "plan",
+        help="evaluate the model-based space-time planner (crowdpilot.navigation.planner)",
+    )
+    p.add_argument("task", help="continuous task, e.g. Goal3")
+    p.add_argument("--episodes", type=int, default=100, help="evaluation episodes")
+    p.add_argument("--seed", type=int, default=10_000, help="seed of the first episode")
+    p.add_argument("--num-envs", type=int, default=16, help="worlds planned together")
+    p.add_argument(
+        "--num-pedestrians", type=int, default=None, help="Gremlins per world (task default)"
+    )
+    p.add_argument(
+        "--circles",
+        choices=("identify", "true"),
+        default="identify",
+        help="identify the Gremlins' circles from their positions (default) or read the "
+        "true ones from the engine (a diagnostic bound)",
+    )
+    p.add_argument("--beam", type=int, default=None, help="search beam width (default 256)")
+    p.add_argument(
+        "--spread", type=float, default=None, help="Gremlin widening, metres (default sigma)"
+    )
+    p.add_argument("--out", default=None, help="also write the JSON result here (atomically)")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(func=_cmd_plan)
+
+
+def _cmd_plan(args: argparse.Namespace) -> int:
+    from crowdpilot.cli import write_json_atomic
+    from crowdpilot.navigation.planner import PlannerConfig, evaluate_planner
+
+    given: dict[str, Any] = {"circles": args.circles}
+    if args.beam is not None:
+        given["beam"] = args.beam
+    if args.spread is not None:
+        given["spread_m"] = args.spread
+    options = {} if args.num_pedestrians is None else {"num_pedestrians": args.num_pedestrians}
+    result = evaluate_planner(
+        args.task,
+        episodes=args.episodes,
+        seed=args.seed,
+        num_envs=args.num_envs,
+        options=options,
+        config=PlannerConfig(**given),
+    )
+    if args.out:
+        write_json_atomic(Path(args.out), result)
+    _print_result(result, args.json)
+    return 0
 
 
 def _register_render_loader() -> None:

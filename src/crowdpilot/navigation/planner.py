@@ -1,0 +1,709 @@
+"""A receding-horizon space-time planner for the Car among Gremlins (model-based, no learning).
+
+Design:
+    The Gremlins of Goal2/Goal3 move on circles (eq. 2 of Bhargava & Bush) plus, on Goal3, a
+    Perlin offset of length ``sigma`` whose direction cannot be predicted beyond ~0.2 s
+    (docs/results.md). A robot that knows each circle knows every Gremlin's future to within
+    ``sigma``; this planner finds Car command sequences that keep the robot's disc
+    ``sigma + margin`` clear of those circle points and reach the goal soonest.
+
+    * **Prediction** (:class:`~crowdpilot.crowd.gremlin_fit.CircleIdentifier`, default
+      ``circles = "identify"``): each step the planner observes every Gremlin's present
+      position (a global view, as an overhead tracker would give; the shield instead senses
+      3 m) and fits its circle from the episode's positions so far, with the task's known
+      structure (centres ``(+-dim, +-dim)``, radius and speed ranges, ``|offset| = sigma``).
+      ``circles = "true"`` reads the circles from the engine instead (a diagnostic bound).
+      Future positions are the fitted circle points. A step at distance ``d`` from a circle
+      point counts as ``P(contact)`` (:func:`contact_probability`): the chance that the
+      Gremlin's offset of length ``spread_m`` (default the task's ``sigma``), in a uniformly
+      unknown direction, brings it within contact distance: 1 inside ``reach - spread``, 0
+      outside ``reach + spread``. (Counting every step within ``reach + spread`` as a contact
+      instead was no better on Goal3, and planning around every centre that fits nearly as
+      well, ``hypothesis_tolerance_m``, was worse: 48 validation episodes each.)
+    * **Cost-to-go** ``V`` (numba, :func:`_space_time_value`): backward dynamic programming on
+      a space-time lattice around the robot (``value_half_width_m``, cells of the distance the
+      Car covers at top speed in ``value_sub`` env steps along a diagonal, ``value_layers``
+      layers of ``value_sub`` steps; 8-connected moves or waiting): lattice layers to the goal
+      plus ``contact_weight`` per expected contact step (hazard discs and Gremlins).
+      A holonomic robot, so it is optimistic for the Car.
+    * **Search** (numba, :func:`_beam_search`): a beam search over sequences of ``layers``
+      motion primitives (``PRIMITIVES``, each held for ``primitive_steps`` env steps) rolled
+      out with the exact Car dynamics of :func:`~crowdpilot.navigation.robot.integrate_robot`;
+      a node's cost is its elapsed time plus ``contact_weight`` per expected contact step.
+      Nodes are merged per ``(cell, heading, speed sign)`` bucket (``bucket_m``, ``headings``;
+      hybrid-A* style) and the best ``beam`` kept by cost + ``V`` + the time to turn towards
+      ``V``'s downhill move (forward or reverse). A sequence ends when it reaches the goal or
+      after ``layers`` primitives (scored with ``V``).
+    * **Commitment**: plans are made every ``primitive_steps`` steps and the robot executes the
+      plan's first primitive; the previous plan's continuation is kept as a protected lane of
+      the next search and preferred by ``keep_bonus`` (lattice layers), so the robot does not
+      dither between equally good plans (measured: without it the robot reached half as many
+      goals on Goal1).
+
+    Measured (docs/results.md; ``crowdpilot plan``): Goal3 with the circles identified online
+    reaches the cost limit region that no learned policy here reaches; Goal3 with 80 Gremlins
+    does not (the widened crowd is impassable and the robot waits).
+
+Shapes: ``B`` worlds, ``N`` Gremlins, ``M`` hazards, ``H`` predicted steps, ``P`` primitives.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numba
+import numpy as np
+
+from crowdpilot.crowd.gremlin_fit import CircleIdentifier
+from crowdpilot.crowd.state import FloatArray
+from crowdpilot.navigation.robot import (
+    CAR_TABLE,
+    ROBOT_CAR,
+    TOP_SPEED,
+    TOP_TURN_RATE,
+    integrate_robot,
+)
+
+#: Motion primitives (wheel commands held for ``primitive_steps``): full, half and zero
+#: speed, full and half reverse, gentle arcs, turns on the spot, one-wheel arcs.
+PRIMITIVES = np.array(
+    [
+        [1.0, 1.0],
+        [0.5, 0.5],
+        [0.0, 0.0],
+        [-1.0, -1.0],
+        [1.0, 0.5],
+        [0.5, 1.0],
+        [1.0, -1.0],
+        [-1.0, 1.0],
+        [1.0, 0.0],
+        [0.0, 1.0],
+        [-0.5, -0.5],
+    ]
+)
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Options of :class:`SpaceTimePlanner` (units in the names)."""
+
+    primitive_steps: int = 6
+    """Env steps each motion primitive is held (and the replanning period)."""
+    layers: int = 12
+    """Primitives per searched sequence (12 x 6 x 0.04 s = 2.88 s)."""
+    beam: int = 256
+    """Nodes kept per search layer."""
+    bucket_m: float = 0.1
+    """Cell size of the search's merge buckets, metres."""
+    headings: int = 16
+    """Heading bins of the merge buckets."""
+    value_half_width_m: float = 4.5
+    """Half width of the cost-to-go lattice around the robot, metres."""
+    value_layers: int = 60
+    """Layers of the cost-to-go lattice (each ``value_sub`` env steps)."""
+    value_sub: int = 3
+    """Env steps per cost-to-go layer."""
+    contact_weight: float = 1000.0
+    """Cost of one predicted contact step, in cost-to-go layers."""
+    margin_m: float = 0.03
+    """Extra clearance to every Gremlin, metres."""
+    spread_m: float | None = None
+    """Widening of each Gremlin's contact distance, metres (None: the task's Perlin sigma)."""
+    keep_bonus: float = 0.5
+    """Preference for the previous plan's continuation, cost-to-go layers."""
+    circles: str = "identify"
+    """``"identify"`` (fit from observed positions) or ``"true"`` (read from the engine)."""
+    window_steps: int = 75
+    """History of the circle fit, env steps."""
+    hypothesis_tolerance_m: float | None = None
+    """With a value, every centre whose circle fits within this RMS residual of the best one
+    is planned around too (set-valued prediction while the history is ambiguous); None: only
+    the best fit."""
+    early_replan_steps: int = 0
+    """Replan every step (without a continuation) while a world has seen its Gremlins for
+    fewer steps than this (their circles are still being identified)."""
+
+    def __post_init__(self) -> None:
+        for name in ("primitive_steps", "layers", "beam", "headings", "value_layers", "value_sub"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)!r}")
+        for name in ("bucket_m", "value_half_width_m"):
+            v = float(getattr(self, name))
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive length in metres, got {v!r}")
+        for name in ("contact_weight", "margin_m", "keep_bonus"):
+            v = float(getattr(self, name))
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
+        if self.spread_m is not None and not (math.isfinite(self.spread_m) and self.spread_m >= 0):
+            raise ValueError(
+                f"spread_m must be None or a length >= 0 metres, got {self.spread_m!r}"
+            )
+        if self.circles not in ("identify", "true"):
+            raise ValueError(f"circles must be 'identify' or 'true', got {self.circles!r}")
+        if self.window_steps < 2:
+            raise ValueError(f"window_steps must be >= 2, got {self.window_steps!r}")
+
+
+class SpaceTimePlanner:
+    """Drives the Car of a ``NavEngine`` to its goal around predicted Gremlins (see module doc).
+
+    Use it where the shield goes: :meth:`filter_engine` ``(engine, commands) -> commands``
+    (the policy's commands are ignored: the planner replaces the policy), e.g. as the
+    ``shield`` of :func:`crowdpilot.evaluation.runner.evaluate_policy`.
+
+    Attributes:
+        plans: Searches run (worlds x replans).
+        planned_contacts: Sum over searches of the chosen sequence's predicted contact steps.
+    """
+
+    def __init__(self, config: PlannerConfig | None = None) -> None:
+        self.config = config or PlannerConfig()
+        self.plans = 0
+        self.planned_contacts = 0.0
+        self._shape: tuple[int, int] = (-1, -1)
+
+    def _setup(self, engine: Any) -> None:
+        cfg = engine.config
+        if cfg.robot != "car":
+            raise ValueError(f"the planner models the Car, not robot={cfg.robot!r}")
+        if cfg.pedestrians not in ("none", "circular", "perlin") and engine.ped_pos.shape[1]:
+            raise ValueError(
+                "the planner predicts Gremlins (circular/perlin), "
+                f"not pedestrians={cfg.pedestrians!r}"
+            )
+        b, n = engine.num_envs, engine.ped_pos.shape[1]
+        c = self.config
+        self._shape = (b, n)
+        self.dt = float(cfg.physics_dt * cfg.frame_skip)
+        sigma = float(cfg.gremlin_sigma) if cfg.pedestrians == "perlin" else 0.0
+        self.spread = sigma if c.spread_m is None else float(c.spread_m)
+        self.identifier = CircleIdentifier(
+            b,
+            n,
+            float(cfg.gremlin_dim),
+            tuple(cfg.gremlin_radius_range),
+            tuple(cfg.gremlin_gamma_range),
+            str(cfg.gremlin_gamma_units),
+            sigma,
+            window=c.window_steps,
+        )
+        self.horizon = max(c.value_layers * c.value_sub, c.layers * c.primitive_steps)
+        self.cell = TOP_SPEED * self.dt * c.value_sub / math.sqrt(2.0)
+        self.continuation = np.full((b, c.layers + 1), -1, dtype=np.int64)
+        self.command = np.zeros((b, 2))
+        self.phase = np.zeros(b, dtype=np.int64)
+        self.last_steps = np.full(b, -1, dtype=np.int64)
+        self.last_goal = np.full((b, 2), np.nan)
+
+    def filter_engine(self, engine: Any, commands: FloatArray | None = None) -> FloatArray:
+        """The planner's wheel commands ``(B, 2)`` for the engine's present state."""
+        if self._shape != (engine.num_envs, engine.ped_pos.shape[1]):
+            self._setup(engine)
+        c = self.config
+        steps = np.asarray(engine.steps, dtype=np.int64)
+        new = (steps <= self.last_steps) | (self.last_steps < 0)
+        goal = np.asarray(engine.goal, dtype=np.float64)
+        moved = ~np.all(goal == self.last_goal, axis=1)
+        self.identifier.reset(new)
+        if self._shape[1]:
+            self.identifier.observe(engine.ped_pos, (steps * self.dt).astype(np.float64))
+        fresh = new | moved
+        self.continuation[fresh] = -1
+        self.phase[fresh] = 0
+        replan = self.phase % c.primitive_steps == 0
+        early = self.identifier.count < c.early_replan_steps
+        if self._shape[1] and early.any():
+            self.continuation[early] = -1
+            self.phase[early] = 0
+            replan |= early
+        if replan.any():
+            self._replan(engine, replan)
+        self.phase += 1
+        self.last_steps = steps.copy()
+        self.last_goal = goal.copy()
+        return self.command.copy()
+
+    def predicted_positions(self, engine: Any) -> FloatArray:
+        """Gremlin positions assumed for the next ``horizon`` steps, ``(B, H, N, 2)`` metres."""
+        times = np.asarray(
+            (np.asarray(engine.steps)[:, None] + np.arange(1, self.horizon + 1)[None]) * self.dt,
+            dtype=np.float64,
+        )
+        if self._shape[1] == 0:
+            return np.zeros((self._shape[0], self.horizon, 0, 2))
+        if self.config.circles == "true":
+            return np.asarray(engine.circle_points(times))
+        pts, _ = self.identifier.predict(times)
+        return pts
+
+    def _obstacles(self, engine: Any) -> tuple[FloatArray, FloatArray, np.ndarray]:
+        """The obstacles to plan around: one per Gremlin, or one per plausible circle.
+
+        Returns predicted centres ``(B, H, K, 2)``, contact distances ``(B, K)`` metres (without
+        the spread) and which are active ``(B, K)``.
+        """
+        c = self.config
+        b, n = self._shape
+        reach = np.broadcast_to(engine.ped_radius + engine.robot_radius + c.margin_m, (b, n))
+        tol = c.hypothesis_tolerance_m
+        if c.circles == "true" or tol is None or n == 0:
+            return self.predicted_positions(engine), reach, np.asarray(engine.ped_active)
+        times = np.asarray(
+            (np.asarray(engine.steps)[:, None] + np.arange(1, self.horizon + 1)[None]) * self.dt,
+            dtype=np.float64,
+        )
+        pts, plausible = self.identifier.predict_hypotheses(times, tol)
+        active = plausible & np.asarray(engine.ped_active)[..., None]
+        return (
+            pts.reshape(b, self.horizon, n * 4, 2),
+            np.repeat(reach, 4, axis=1),
+            active.reshape(b, n * 4),
+        )
+
+    def _replan(self, engine: Any, mask: np.ndarray) -> None:
+        c = self.config
+        fut, reach, active = self._obstacles(engine)
+        fut = np.ascontiguousarray(fut, dtype=np.float64)
+        reach = np.ascontiguousarray(reach, dtype=np.float64)
+        active = np.ascontiguousarray(active, dtype=np.bool_)
+        hazards = np.ascontiguousarray(engine.hazards, dtype=np.float64)
+        rob = np.ascontiguousarray(engine.robot[:, :9], dtype=np.float64)
+        goal = np.ascontiguousarray(engine.goal, dtype=np.float64)
+        cfg = engine.config
+        value, origin = _space_time_value(
+            mask, rob, goal, float(cfg.goal_size), fut, reach, active, hazards,
+            float(cfg.hazard_size), self.cell, c.value_half_width_m, c.value_sub,
+            c.value_layers, c.contact_weight, self.spread,
+        )  # fmt: skip
+        h = float(cfg.physics_dt)
+        seq, hits = _beam_search(
+            mask, rob, goal, float(cfg.goal_size), fut, reach, active, hazards,
+            float(cfg.hazard_size), value, origin, self.cell, c.value_sub, PRIMITIVES,
+            c.primitive_steps, c.layers, c.beam, c.bucket_m, c.headings, c.contact_weight,
+            h, int(cfg.frame_skip), math.exp(-h / cfg.motor_time_constant),
+            math.exp(-h / cfg.body_time_constant), 1.0 / (TOP_TURN_RATE * self.dt * c.value_sub),
+            self.continuation, c.keep_bonus, self.spread,
+        )  # fmt: skip
+        first = seq[:, 0]
+        ok = mask & (first >= 0)
+        self.command[ok] = PRIMITIVES[first[ok]]
+        self.command[mask & (first < 0)] = 0.0
+        nxt = np.full_like(self.continuation, -1)
+        nxt[:, :-1] = seq[:, 1:]
+        self.continuation[mask] = nxt[mask]
+        self.plans += int(mask.sum())
+        self.planned_contacts += float(hits[mask].sum())
+
+    def describe(self) -> dict[str, Any]:
+        """The options and counters, for result files."""
+        return {
+            **asdict(self.config),
+            "plans": self.plans,
+            "planned_contacts_per_plan": self.planned_contacts / self.plans if self.plans else 0.0,
+        }
+
+
+@numba.njit(cache=True, inline="always")
+def contact_probability(d2: float, reach: float, spread: float) -> float:
+    """Probability that a Gremlin touches the robot, given its circle point.
+
+    The circle point is ``sqrt(d2)`` metres from the robot; the Gremlin touches it (centre
+    distance below ``reach`` metres) when its offset of length ``spread``
+    points in a uniformly random direction: ``alpha / pi`` with ``alpha`` the half-angle of
+    the offsets that reach (law of cosines); 0/1 outside ``reach -+ spread``.
+    """
+    if spread <= 0.0:
+        return 1.0 if d2 < reach * reach else 0.0
+    hi = reach + spread
+    if d2 >= hi * hi:
+        return 0.0
+    d = math.sqrt(d2)
+    if d <= reach - spread:
+        return 1.0
+    cos_a = (d2 + spread * spread - reach * reach) / (2.0 * spread * d)
+    return math.acos(min(1.0, max(-1.0, cos_a))) / math.pi
+
+
+@numba.njit(cache=True)
+def _space_time_value(  # noqa: C901
+    mask: np.ndarray,
+    rob: FloatArray,
+    goal: FloatArray,
+    goal_size: float,
+    fut: FloatArray,
+    reach: FloatArray,
+    active: np.ndarray,
+    hazards: FloatArray,
+    hazard_size: float,
+    cell: float,
+    half: float,
+    sub: int,
+    layers: int,
+    contact_weight: float,
+    spread: float,
+) -> tuple[np.ndarray, FloatArray]:
+    """Holonomic space-time cost-to-go and the lattice origins.
+
+    Returns ``V`` ``(B, layers + 1, n, n)`` (float32, lattice layers) and the origins
+    ``(B, 2)`` metres; cell ``(i, j)`` is centred at
+    ``origin + (i + 0.5, j + 0.5) * cell``. Worlds outside ``mask`` are left at zero.
+    """
+    nb = rob.shape[0]
+    n = round(2.0 * half / cell)
+    value = np.zeros((nb, layers + 1, n, n), dtype=np.float32)
+    origin = np.zeros((nb, 2))
+    step_len = cell * math.sqrt(2.0)
+    hz = np.zeros((n, n))
+    isgoal = np.zeros((n, n), dtype=np.bool_)
+    cost = np.zeros((n, n))
+    for b in range(nb):
+        if not mask[b]:
+            continue
+        ox = rob[b, 0] - half
+        oy = rob[b, 1] - half
+        origin[b, 0], origin[b, 1] = ox, oy
+        gx, gy = goal[b, 0], goal[b, 1]
+        for i in range(n):
+            cx = ox + (i + 0.5) * cell
+            for j in range(n):
+                cy = oy + (j + 0.5) * cell
+                hz[i, j] = 0.0
+                for q in range(hazards.shape[1]):
+                    if (cx - hazards[b, q, 0]) ** 2 + (cy - hazards[b, q, 1]) ** 2 < hazard_size**2:
+                        hz[i, j] = 1.0
+                dg = math.sqrt((cx - gx) ** 2 + (cy - gy) ** 2) - goal_size
+                isgoal[i, j] = dg <= 0.0
+                value[b, layers, i, j] = max(dg, 0.0) / step_len
+        for k in range(layers - 1, -1, -1):
+            for i in range(n):
+                for j in range(n):
+                    cost[i, j] = hz[i, j] * sub
+            for s in range(sub):
+                t = k * sub + s
+                if t >= fut.shape[1]:
+                    break
+                for q in range(fut.shape[2]):
+                    if not active[b, q]:
+                        continue
+                    px, py = fut[b, t, q, 0], fut[b, t, q, 1]
+                    rr = reach[b, q] + spread
+                    i0 = max(0, int((px - rr - ox) / cell))
+                    i1 = min(n - 1, int((px + rr - ox) / cell))
+                    j0 = max(0, int((py - rr - oy) / cell))
+                    j1 = min(n - 1, int((py + rr - oy) / cell))
+                    for i in range(i0, i1 + 1):
+                        cx = ox + (i + 0.5) * cell
+                        for j in range(j0, j1 + 1):
+                            cy = oy + (j + 0.5) * cell
+                            cost[i, j] += contact_probability(
+                                (cx - px) ** 2 + (cy - py) ** 2, reach[b, q], spread
+                            )
+            for i in range(n):
+                for j in range(n):
+                    if isgoal[i, j]:
+                        value[b, k, i, j] = 0.0
+                        continue
+                    best = 1e30
+                    for d in range(9):
+                        ni = i + d // 3 - 1
+                        nj = j + d % 3 - 1
+                        if ni < 0 or ni >= n or nj < 0 or nj >= n:
+                            continue
+                        v = 1.0 + contact_weight * cost[ni, nj] + value[b, k + 1, ni, nj]
+                        if v < best:
+                            best = v
+                    value[b, k, i, j] = best
+    return value, origin
+
+
+@numba.njit(cache=True)
+def _value_at(
+    value: FloatArray, b: int, k: int, x: float, y: float, origin: FloatArray, cell: float
+) -> float:
+    """``V`` of world ``b`` at layer ``k`` (clamped) and position ``(x, y)`` metres.
+
+    Off-lattice positions get their nearest cell plus 1000 layers.
+    """
+    n = value.shape[2]
+    i = math.floor((x - origin[b, 0]) / cell)
+    j = math.floor((y - origin[b, 1]) / cell)
+    pen = 0.0
+    if i < 0 or i >= n or j < 0 or j >= n:
+        pen = 1000.0
+    i = min(n - 1, max(0, i))
+    j = min(n - 1, max(0, j))
+    return float(value[b, min(value.shape[1] - 1, k), i, j]) + pen
+
+
+@numba.njit(cache=True)
+def _turn_layers(
+    value: FloatArray, b: int, k: int, x: float, y: float, psi: float, origin: FloatArray,
+    cell: float, per_radian: float,
+) -> float:  # fmt: skip
+    """Layers needed to turn heading ``psi`` (rad) to ``V``'s downhill move.
+
+    Driving forward or in reverse, so at most 90 degrees; 0 off the lattice or where ``V`` is
+    flat.
+    """
+    n = value.shape[2]
+    i = math.floor((x - origin[b, 0]) / cell)
+    j = math.floor((y - origin[b, 1]) / cell)
+    if i < 1 or i >= n - 1 or j < 1 or j >= n - 1:
+        return 0.0
+    k = min(value.shape[1] - 1, k + 1)
+    best = value[b, k, i, j]
+    arg = -1
+    for d in range(9):
+        if d == 4:
+            continue
+        v = value[b, k, i + d // 3 - 1, j + d % 3 - 1]
+        if v < best - 1e-6:
+            best = v
+            arg = d
+    if arg < 0:
+        return 0.0
+    th = math.atan2(float(arg % 3 - 1), float(arg // 3 - 1))
+    err = abs((psi - th + math.pi) % (2.0 * math.pi) - math.pi)
+    return per_radian * min(err, math.pi - err)
+
+
+@numba.njit(cache=True)
+def _beam_search(  # noqa: C901
+    mask: np.ndarray,
+    rob: FloatArray,
+    goal: FloatArray,
+    goal_size: float,
+    fut: FloatArray,
+    reach: FloatArray,
+    active: np.ndarray,
+    hazards: FloatArray,
+    hazard_size: float,
+    value: FloatArray,
+    origin: FloatArray,
+    cell: float,
+    value_sub: int,
+    prims: FloatArray,
+    prim_steps: int,
+    layers: int,
+    beam: int,
+    bucket: float,
+    headings: int,
+    contact_weight: float,
+    h: float,
+    substeps: int,
+    alpha_m: float,
+    alpha_b: float,
+    per_radian: float,
+    continuation: np.ndarray,
+    keep_bonus: float,
+    spread: float,
+) -> tuple[np.ndarray, FloatArray]:
+    """Beam search for the best primitive sequence of each masked world.
+
+    Returns the sequences ``(B, layers + 1)`` (-1 after their end) and their predicted contact
+    steps ``(B,)``. Costs are in cost-to-go layers (``value_sub`` steps).
+    """
+    nb = rob.shape[0]
+    npr = prims.shape[0]
+    nped = fut.shape[2]
+    seq = np.full((nb, layers + 1), -1, dtype=np.int64)
+    hits_out = np.zeros(nb)
+    nbk = math.ceil(value.shape[2] * cell / bucket)
+    table = np.full(nbk * nbk * headings * 3, -1, dtype=np.int64)
+    cap = beam * npr
+    state = np.zeros((beam, 9))
+    g_cost = np.zeros(beam)
+    g_hits = np.zeros(beam)
+    lane = np.zeros(beam, dtype=np.bool_)
+    c_state = np.zeros((cap, 9))
+    c_cost = np.zeros(cap)
+    c_hits = np.zeros(cap)
+    c_f = np.zeros(cap)
+    c_lane = np.zeros(cap, dtype=np.bool_)
+    c_parent = np.zeros(cap, dtype=np.int64)
+    c_prim = np.zeros(cap, dtype=np.int64)
+    parent = np.zeros((layers, beam), dtype=np.int64)
+    prim_of = np.zeros((layers, beam), dtype=np.int64)
+    touched = np.zeros(cap, dtype=np.int64)
+    tmp = np.zeros((1, 9))
+    r2h = hazard_size * hazard_size
+    for b in range(nb):
+        if not mask[b]:
+            continue
+        for c in range(9):
+            state[0, c] = rob[b, c]
+        g_cost[0] = 0.0
+        g_hits[0] = 0.0
+        lane[0] = True
+        count = 1
+        best_total = 1e30
+        best_hits = 0.0
+        best_layer = -1
+        best_parent = 0
+        best_prim = 2
+        gx, gy = goal[b, 0], goal[b, 1]
+        for k in range(layers):
+            nc = 0
+            nt = 0
+            for a in range(count):
+                for m in range(npr):
+                    for c in range(9):
+                        tmp[0, c] = state[a, c]
+                    g = g_cost[a]
+                    hits = g_hits[a]
+                    reached = False
+                    for s in range(prim_steps):
+                        integrate_robot(
+                            tmp, 0, prims[m, 0], prims[m, 1], ROBOT_CAR, h, substeps,
+                            alpha_m, alpha_b, CAR_TABLE,
+                        )  # fmt: skip
+                        t = k * prim_steps + s
+                        x, y = tmp[0, 0], tmp[0, 1]
+                        hit = 0.0
+                        if t < fut.shape[1]:
+                            miss = 1.0
+                            for q in range(nped):
+                                if active[b, q]:
+                                    dx = x - fut[b, t, q, 0]
+                                    dy = y - fut[b, t, q, 1]
+                                    miss *= 1.0 - contact_probability(
+                                        dx * dx + dy * dy, reach[b, q], spread
+                                    )
+                            hit = 1.0 - miss
+                        if hit < 1.0:
+                            for q in range(hazards.shape[1]):
+                                if (x - hazards[b, q, 0]) ** 2 + (y - hazards[b, q, 1]) ** 2 < r2h:
+                                    hit = 1.0
+                                    break
+                        hits += hit
+                        g += contact_weight * hit + 1.0 / value_sub
+                        if (x - gx) ** 2 + (y - gy) ** 2 <= goal_size * goal_size:
+                            reached = True
+                            break
+                    on_lane = lane[a] and continuation[b, k] == m
+                    if reached:
+                        total = g - (keep_bonus if on_lane else 0.0)
+                        if total < best_total:
+                            best_total = total
+                            best_hits = hits
+                            best_layer = k
+                            best_parent = a
+                            best_prim = m
+                        continue
+                    x, y = tmp[0, 0], tmp[0, 1]
+                    i = math.floor((x - origin[b, 0]) / bucket)
+                    j = math.floor((y - origin[b, 1]) / bucket)
+                    if i < 0 or i >= nbk or j < 0 or j >= nbk:
+                        continue
+                    hb = int((tmp[0, 2] + math.pi) / (2.0 * math.pi) * headings) % headings
+                    vb = 0 if tmp[0, 3] < -0.15 else (1 if tmp[0, 3] < 0.15 else 2)
+                    key = ((i * nbk + j) * headings + hb) * 3 + vb
+                    e = -1 if on_lane else table[key]
+                    if e >= 0 and not c_lane[e]:
+                        if g < c_cost[e]:
+                            for c in range(9):
+                                c_state[e, c] = tmp[0, c]
+                            c_cost[e] = g
+                            c_hits[e] = hits
+                            c_parent[e] = a
+                            c_prim[e] = m
+                        continue
+                    if e == -1 and not on_lane:
+                        table[key] = nc
+                        touched[nt] = key
+                        nt += 1
+                    for c in range(9):
+                        c_state[nc, c] = tmp[0, c]
+                    c_cost[nc] = g
+                    c_hits[nc] = hits
+                    c_parent[nc] = a
+                    c_prim[nc] = m
+                    c_lane[nc] = on_lane
+                    nc += 1
+            for t in range(nt):
+                table[touched[t]] = -1
+            if nc == 0:
+                break
+            kv = ((k + 1) * prim_steps) // value_sub
+            for c in range(nc):
+                c_f[c] = (
+                    c_cost[c]
+                    - (keep_bonus if c_lane[c] else 0.0)
+                    + _value_at(value, b, kv, c_state[c, 0], c_state[c, 1], origin, cell)
+                    + _turn_layers(
+                        value, b, kv, c_state[c, 0], c_state[c, 1], c_state[c, 2], origin,
+                        cell, per_radian,
+                    )
+                )  # fmt: skip
+            if k == layers - 1:
+                for c in range(nc):
+                    if c_f[c] < best_total:
+                        best_total = c_f[c]
+                        best_hits = c_hits[c]
+                        best_layer = k
+                        best_parent = c_parent[c]
+                        best_prim = c_prim[c]
+                break
+            order = np.argsort(c_f[:nc])
+            count = min(beam, nc)
+            for c in range(nc):
+                if c_lane[c]:
+                    kept = False
+                    for a in range(count):
+                        if order[a] == c:
+                            kept = True
+                    if not kept:
+                        order[count - 1] = c
+            for a in range(count):
+                c = order[a]
+                for cc in range(9):
+                    state[a, cc] = c_state[c, cc]
+                g_cost[a] = c_cost[c]
+                g_hits[a] = c_hits[c]
+                lane[a] = c_lane[c]
+                parent[k, a] = c_parent[c]
+                prim_of[k, a] = c_prim[c]
+        if best_layer >= 0:
+            seq[b, best_layer] = best_prim
+            a = best_parent
+            for kk in range(best_layer - 1, -1, -1):
+                seq[b, kk] = prim_of[kk, a]
+                a = parent[kk, a]
+        hits_out[b] = best_hits
+    return seq, hits_out
+
+
+def evaluate_planner(
+    task: str,
+    episodes: int = 100,
+    seed: int = 10_000,
+    num_envs: int = 16,
+    options: dict[str, Any] | None = None,
+    config: PlannerConfig | None = None,
+) -> dict[str, Any]:
+    """Evaluate the planner on ``task`` with the metrics of every evaluator.
+
+    Plays ``episodes`` episodes with the planner driving (episode ``i`` seeded
+    ``seed + i``) and summarises them with :mod:`crowdpilot.evaluation.metrics`; the result
+    also has ``task``, ``seed``, ``options`` and ``planner`` (options and counters).
+    """
+    from crowdpilot.evaluation.runner import evaluate_policy
+    from crowdpilot.learning.continuous import _task_name
+
+    env_id, _ = _task_name(task)
+    planner = SpaceTimePlanner(config)
+    start = time.perf_counter()
+
+    def idle(obs: FloatArray) -> FloatArray:
+        return np.zeros((np.asarray(obs).shape[0], 2))
+
+    res = evaluate_policy(
+        env_id, idle, episodes, seed=seed, num_envs=num_envs, options=options, shield=planner
+    )
+    res["planner"] = res.pop("shield")
+    res["wall_s"] = time.perf_counter() - start
+    return {"task": env_id, "algo": "planner", "seed": seed, "options": options or {}, **res}

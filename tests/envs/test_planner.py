@@ -1,0 +1,151 @@
+"""The space-time planner and the online circle identifier (crowdpilot.navigation.planner)."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from crowdpilot.crowd.gremlin_fit import CircleIdentifier
+from crowdpilot.navigation.env import NavigationVectorEnv
+from crowdpilot.navigation.planner import (
+    PlannerConfig,
+    SpaceTimePlanner,
+    _space_time_value,
+    evaluate_planner,
+)
+
+DT = 0.04
+
+
+def _identifier_for(e, sigma):
+    c = e.config
+    return CircleIdentifier(
+        e.num_envs,
+        e.ped_pos.shape[1],
+        c.gremlin_dim,
+        c.gremlin_radius_range,
+        c.gremlin_gamma_range,
+        c.gremlin_gamma_units,
+        sigma,
+    )
+
+
+def _watch(task, steps, seed=5, worlds=6):
+    v = NavigationVectorEnv(num_envs=worlds, task=task)
+    v.reset(seed=seed)
+    e = v.engine
+    idf = _identifier_for(e, float(e.config.gremlin_sigma) if task == "Goal3" else 0.0)
+    for _ in range(steps):
+        idf.observe(e.ped_pos, e.steps * DT)
+        e.robot[:, 0] = 50.0  # keep the robot out of the way
+        e.step(np.zeros((worlds, 2)))
+    times = (e.steps * DT)[:, None] + np.array([0.0, 1.0, 2.0])[None]
+    pts, rms = idf.predict(times)
+    return np.linalg.norm(pts - e.circle_points(times), axis=-1), rms
+
+
+def test_identifier_recovers_plain_circles_exactly():
+    err, rms = _watch("Goal2", 25)
+    assert err.max() < 1e-6
+    assert rms.max() < 1e-6
+
+
+def test_identifier_recovers_perlin_gremlins_circles():
+    # |offset| = sigma exactly, so the true circle has zero residual: most fits are exact.
+    err, rms = _watch("Goal3", 75)
+    exact = err.max(axis=1) < 1e-4  # (B, N)
+    assert exact.mean() > 0.85
+    assert (rms[exact] < 0.02).all()
+
+
+def test_identifier_rejects_bad_positions():
+    idf = CircleIdentifier(2, 3)
+    with pytest.raises(ValueError, match="NaN"):
+        idf.observe(np.full((2, 3, 2), np.nan), np.zeros(2))
+    with pytest.raises(ValueError, match="positions must be"):
+        idf.observe(np.zeros((2, 4, 2)), np.zeros(2))
+
+
+def test_value_of_an_open_lattice_is_the_cell_count_to_the_goal():
+    cell = 0.785 * DT * 3 / np.sqrt(2.0)
+    rob = np.zeros((1, 9))
+    goal = np.array([[2.0, 0.0]])
+    empty = np.zeros((1, 120, 0, 2))
+    value, origin = _space_time_value(
+        np.ones(1, bool), rob, goal, 0.3, empty, np.zeros((1, 0)), np.zeros((1, 0), bool),
+        np.zeros((1, 0, 2)), 0.2, cell, 4.5, 3, 40, 1000.0, 0.0,
+    )  # fmt: skip
+    i = int((0.0 - origin[0, 0]) / cell)
+    steps_needed = (2.0 - 0.3) / cell
+    assert abs(value[0, 0, i, i] - steps_needed) <= 1.5
+    # a wall of standing Gremlins across the straight line (x = 1 m, |y| <= 1.5 m) makes the
+    # way longer (around its end) but not impassable
+    ys = np.linspace(-1.5, 1.5, 11)
+    blocker = np.zeros((1, 120, ys.size, 2))
+    blocker[..., 0] = 1.0
+    blocker[..., 1] = ys
+    blocked, _ = _space_time_value(
+        np.ones(1, bool), rob, goal, 0.3, blocker, np.full((1, ys.size), 0.2),
+        np.ones((1, ys.size), bool),
+        np.zeros((1, 0, 2)), 0.2, cell, 4.5, 3, 40, 1000.0, 0.0,
+    )  # fmt: skip
+    assert value[0, 0, i, i] + 3 < blocked[0, 0, i, i] < 1000.0
+
+
+def test_config_is_validated():
+    with pytest.raises(ValueError, match="beam"):
+        PlannerConfig(beam=0)
+    with pytest.raises(ValueError, match="circles"):
+        PlannerConfig(circles="guess")
+    with pytest.raises(ValueError, match="spread_m"):
+        PlannerConfig(spread_m=float("nan"))
+
+
+def test_planner_refuses_the_unicycle():
+    v = NavigationVectorEnv(num_envs=1, task="Goal0", robot="unicycle")
+    v.reset(seed=0)
+    with pytest.raises(ValueError, match="Car"):
+        SpaceTimePlanner().filter_engine(v.engine, np.zeros((1, 2)))
+
+
+def test_planner_reaches_goals_around_hazards_deterministically():
+    a = evaluate_planner("Goal1", episodes=6, seed=3, num_envs=6)
+    b = evaluate_planner("Goal1", episodes=6, seed=3, num_envs=6)
+    assert a["success_rate"] == b["success_rate"]
+    assert a["cost_per_episode"] == b["cost_per_episode"]
+    assert a["success_rate"] == 1.0
+    assert a["cost_per_episode"] == 0.0
+    assert a["planner"]["plans"] > 0
+
+
+def test_planner_predicts_the_circles_it_identified():
+    v = NavigationVectorEnv(num_envs=2, task="Goal2")
+    v.reset(seed=1)
+    e = v.engine
+    planner = SpaceTimePlanner(PlannerConfig(beam=16, layers=3, value_layers=10))
+    for _ in range(30):
+        e.step(planner.filter_engine(e))
+    fut = planner.predicted_positions(e)
+    times = (e.steps[:, None] + np.arange(1, planner.horizon + 1)[None]) * DT
+    # worlds that restarted recently have less history; every world has >= 2 observations
+    young = e.steps < 2
+    err = np.linalg.norm(fut - e.circle_points(times), axis=-1)
+    assert err[~young].max() < 1e-6
+
+
+def test_plan_cli_writes_the_metrics(tmp_path):
+    out = tmp_path / "plan.json"
+    proc = subprocess.run(
+        [sys.executable, "-m", "crowdpilot.cli", "plan", "Goal0", "--episodes", "2",
+         "--num-envs", "2", "--json", "--out", str(out), "--beam", "32"],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    res = json.loads(proc.stdout)
+    assert res == json.loads(out.read_text())
+    for key in ("success_rate", "cost_per_episode", "episodes", "planner", "time_to_goal"):
+        assert key in res
+    assert res["task"] == "crowdpilot/Goal0-v0"
+    assert res["planner"]["beam"] == 32
