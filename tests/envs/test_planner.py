@@ -6,6 +6,8 @@ import sys
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from crowdpilot.crowd.gremlin_fit import CircleIdentifier
 from crowdpilot.navigation.env import NavigationVectorEnv
@@ -13,6 +15,7 @@ from crowdpilot.navigation.planner import (
     PlannerConfig,
     SpaceTimePlanner,
     _space_time_value,
+    contact_probability,
     evaluate_planner,
 )
 
@@ -60,6 +63,40 @@ def test_identifier_recovers_perlin_gremlins_circles():
     assert (rms[exact] < 0.02).all()
 
 
+def test_only_the_true_centre_stays_plausible_on_plain_circles():
+    v = NavigationVectorEnv(num_envs=4, task="Goal2")
+    v.reset(seed=2)
+    e = v.engine
+    idf = _identifier_for(e, 0.0)
+    for _ in range(50):
+        idf.observe(e.ped_pos, e.steps * DT)
+        e.robot[:, 0] = 50.0
+        e.step(np.zeros((4, 2)))
+    times = (e.steps * DT)[:, None] + np.array([0.5, 1.0])[None]
+    pts, plausible = idf.predict_hypotheses(times, 0.02)
+    assert (plausible.sum(-1) == 1).all()
+    best = np.take_along_axis(pts, plausible.argmax(-1)[:, None, :, None, None], axis=3)[:, :, :, 0]
+    assert np.abs(best - e.circle_points(times)).max() < 1e-6
+
+
+def test_contact_probability_known_values():
+    assert contact_probability(0.9**2, 0.5, 0.2) == 0.0  # beyond reach + spread
+    assert contact_probability(0.25**2, 0.5, 0.2) == 1.0  # inside reach - spread
+    # d^2 + s^2 = reach^2: the offsets that reach span exactly half the circle
+    assert contact_probability(0.5**2 - 0.2**2, 0.5, 0.2) == pytest.approx(0.5)
+    assert contact_probability(0.3**2, 0.5, 0.0) == 1.0
+    assert contact_probability(0.6**2, 0.5, 0.0) == 0.0
+
+
+@settings(max_examples=30, deadline=None)
+@given(d=st.floats(0.05, 1.0), reach=st.floats(0.25, 0.6), spread=st.floats(0.01, 0.24))
+def test_contact_probability_matches_random_offsets(d, reach, spread):
+    angles = np.linspace(0.0, 2.0 * np.pi, 20_001)[:-1]
+    offsets = spread * np.stack([np.cos(angles), np.sin(angles)], 1)
+    hit = np.linalg.norm(np.array([d, 0.0]) - offsets, axis=1) < reach
+    assert contact_probability(d * d, reach, spread) == pytest.approx(hit.mean(), abs=2e-3)
+
+
 def test_identifier_rejects_bad_positions():
     idf = CircleIdentifier(2, 3)
     with pytest.raises(ValueError, match="NaN"):
@@ -101,6 +138,8 @@ def test_config_is_validated():
         PlannerConfig(circles="guess")
     with pytest.raises(ValueError, match="spread_m"):
         PlannerConfig(spread_m=float("nan"))
+    with pytest.raises(ValueError, match="hypothesis_tolerance_m"):
+        PlannerConfig(hypothesis_tolerance_m=-0.1)
 
 
 def test_planner_refuses_the_unicycle():

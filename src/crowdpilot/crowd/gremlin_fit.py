@@ -26,6 +26,9 @@ Everything is numpy over ``(K, B, N)``; no per-Gremlin Python loop.
 
 from __future__ import annotations
 
+import math
+
+import numba
 import numpy as np
 
 from crowdpilot.crowd.state import FloatArray, IntArray
@@ -44,7 +47,9 @@ class CircleIdentifier:
         gamma_units: ``"m/s"`` or ``"rad/s"``.
         sigma: Length of the Perlin offset, metres (0 for Goal2's plain circles).
         window: Positions kept per world (the fit's history), env steps.
-        iterations: Gauss-Newton iterations per centre.
+        iterations: Gauss-Newton iterations per start.
+        starts: Extra starting rates per centre (spread over the speed range), besides the
+            angle regression's.
     """
 
     def __init__(
@@ -58,6 +63,7 @@ class CircleIdentifier:
         sigma: float = 0.2,
         window: int = 75,
         iterations: int = 12,
+        starts: int = 4,
     ) -> None:
         if num_envs < 1 or num_gremlins < 0:
             raise ValueError(
@@ -76,6 +82,7 @@ class CircleIdentifier:
         self.sigma = float(sigma)
         self.window = int(window)
         self.iterations = int(iterations)
+        self.starts = int(starts)
         self.positions = np.zeros((window, num_envs, num_gremlins, 2))
         self.times = np.zeros((window, num_envs))
         self.count = np.zeros(num_envs, dtype=np.int64)
@@ -117,82 +124,16 @@ class CircleIdentifier:
         of range) and parameters ``(B, N, 4, 3)``.
         """
         k_all = self.window
-        idx = np.arange(k_all)[:, None]
         first = k_all - np.maximum(self.count, 1)
-        valid = idx >= first[None, :]  # (K, B)
-        take = np.where(valid, idx, first[None, :])
-        pos = np.take_along_axis(self.positions, take[:, :, None, None], axis=0)
-        ts = np.take_along_axis(self.times, take, axis=0)
-        w = valid.astype(np.float64)[..., None]  # (K, B, 1)
-        wsum = np.maximum(w.sum(0), 1.0)  # (B, 1)
-        t_mean = (w[..., 0] * ts).sum(0) / wsum[:, 0]
-        tc = (ts - t_mean) * valid
-        denom = np.maximum((tc**2).sum(0), 1e-12)[:, None]
-        rms_all, x_all = [], []
-        for c in self.centres:
-            d0 = pos - c
-            theta = np.unwrap(np.arctan2(d0[..., 1], d0[..., 0]), axis=0)
-            r = (w * np.hypot(d0[..., 0], d0[..., 1])).sum(0) / wsum
-            th_mean = (w * theta).sum(0) / wsum
-            om = (tc[..., None] * (theta - th_mean)).sum(0) / denom
-            x = np.stack([r, th_mean - om * t_mean[:, None], om], axis=-1)
-            for _ in range(self.iterations):
-                x = x + self._gauss_newton_step(x, pos, ts, w, c)
-            res2 = self._residual(x, pos, ts, c) ** 2
-            if res2.ndim == 4:
-                res2 = res2.sum(-1)
-            rms = np.sqrt((res2 * w).sum(0) / wsum)
-            speed = np.abs(x[..., 2]) * (x[..., 0] if self.gamma_units == "m/s" else 1.0)
-            ok = (
-                (x[..., 0] > self.radius_range[0] - 0.1)
-                & (x[..., 0] < self.radius_range[1] + 0.1)
-                & (speed > self.speed_range[0] - 0.1)
-                & (speed < self.speed_range[1] + 0.1)
-            )
-            rms_all.append(np.where(ok & np.isfinite(rms), rms, rms + 10.0))
-            x_all.append(x)
-        rms_c = np.nan_to_num(np.stack(rms_all, -1), nan=1e9)
-        params = np.nan_to_num(np.stack(x_all, -2))
+        speeds = np.linspace(self.speed_range[0], self.speed_range[1], self.starts)
+        lo = np.array([self.radius_range[0] - 0.1, self.speed_range[0] - 0.1])
+        hi = np.array([self.radius_range[1] + 0.1, self.speed_range[1] + 0.1])
+        rms, params = _fit_circles(
+            self.positions, self.times, first, self.centres, self.sigma, speeds,
+            self.gamma_units == "m/s", self.iterations, lo, hi,
+        )  # fmt: skip
         params[self.count < 2, :, :, 2] = 0.0
-        return rms_c, params
-
-    def _residual(
-        self, x: FloatArray, pos: FloatArray, ts: FloatArray, c: FloatArray
-    ) -> FloatArray:
-        """``(K, B, N)`` (sigma > 0) or ``(K, B, N, 2)`` (sigma = 0) residuals, metres."""
-        the = x[..., 1] + x[..., 2] * ts[..., None]
-        d = pos - c - x[..., 0, None] * np.stack([np.cos(the), np.sin(the)], -1)
-        if self.sigma == 0.0:
-            return d
-        return np.asarray(np.hypot(d[..., 0], d[..., 1]) - self.sigma)
-
-    def _gauss_newton_step(
-        self, x: FloatArray, pos: FloatArray, ts: FloatArray, w: FloatArray, c: FloatArray
-    ) -> FloatArray:
-        """One damped Gauss-Newton update of ``x`` ``(B, N, 3)``."""
-        the = x[..., 1] + x[..., 2] * ts[..., None]
-        u = np.stack([np.cos(the), np.sin(the)], -1)
-        up = np.stack([-np.sin(the), np.cos(the)], -1)
-        d = pos - c - x[..., 0, None] * u
-        r = x[..., 0, None]
-        tt = ts[..., None, None]
-        if self.sigma == 0.0:
-            # 2-D residual d: J = -[u, r up, r up t]
-            jac = -np.stack([u, r * up, r * up * tt], -1) * w[..., None, None]
-            f = d * w[..., None]
-            a = np.einsum("kbnci,kbncj->bnij", jac, jac)
-            g = -np.einsum("kbnci,kbnc->bni", jac, f)
-        else:
-            nd = np.hypot(d[..., 0], d[..., 1]) + 1e-9
-            n = d / nd[..., None]
-            j1 = -(n * u).sum(-1)
-            j2 = -x[..., 0] * (n * up).sum(-1)
-            jac = np.stack([j1, j2, j2 * ts[..., None]], -1) * w[..., None]
-            f = (nd - self.sigma) * w
-            a = np.einsum("kbni,kbnj->bnij", jac, jac)
-            g = -np.einsum("kbni,kbn->bni", jac, f)
-        a = a + 1e-4 * np.eye(3)
-        return np.asarray(np.linalg.solve(a, g[..., None])[..., 0])
+        return rms, params
 
     def predict_hypotheses(
         self, times: FloatArray, tolerance: float
@@ -223,3 +164,158 @@ class CircleIdentifier:
         the = x[:, None, :, 1] + x[:, None, :, 2] * np.asarray(times)[..., None]
         pts = c[:, None] + x[:, None, :, 0, None] * np.stack([np.cos(the), np.sin(the)], -1)
         return np.asarray(pts), rms
+
+
+@numba.njit(cache=True)
+def _fit_circles(  # noqa: C901
+    positions: FloatArray,
+    times: FloatArray,
+    first: IntArray,
+    centres: FloatArray,
+    sigma: float,
+    speeds: FloatArray,
+    speed_is_mps: bool,
+    iterations: int,
+    lo: FloatArray,
+    hi: FloatArray,
+) -> tuple[FloatArray, FloatArray]:
+    """Gauss-Newton fits of ``(r, a, omega)`` for every world, Gremlin and centre.
+
+    ``positions`` ``(K, B, N, 2)`` and ``times`` ``(K, B)``, of which samples ``first[b]:``
+    are valid. Each fit starts from the angle regression's rate and from ``speeds`` (with the
+    regression's sign) and keeps the lowest RMS residual; out-of-range fits (``lo``/``hi``
+    bounds on radius and speed) get 10 m added. Returns ``(B, N, 4)`` RMS and
+    ``(B, N, 4, 3)`` parameters.
+    """
+    nk, nb, nn = positions.shape[0], positions.shape[1], positions.shape[2]
+    nc = centres.shape[0]
+    rms_out = np.zeros((nb, nn, nc))
+    par_out = np.zeros((nb, nn, nc, 3))
+    theta = np.zeros(nk)
+    for b in range(nb):
+        k0 = first[b]
+        m = nk - k0
+        tm = 0.0
+        for k in range(k0, nk):
+            tm += times[k, b]
+        tm /= m
+        den = 0.0
+        for k in range(k0, nk):
+            den += (times[k, b] - tm) ** 2
+        den = max(den, 1e-12)
+        for q in range(nn):
+            for c in range(nc):
+                cx, cy = centres[c, 0], centres[c, 1]
+                r0 = 0.0
+                prev = 0.0
+                for k in range(k0, nk):
+                    dx = positions[k, b, q, 0] - cx
+                    dy = positions[k, b, q, 1] - cy
+                    r0 += math.sqrt(dx * dx + dy * dy)
+                    th = math.atan2(dy, dx)
+                    if k > k0:  # unwrap
+                        th += 2.0 * math.pi * round((prev - th) / (2.0 * math.pi))
+                    theta[k] = th
+                    prev = th
+                r0 /= m
+                thm = 0.0
+                for k in range(k0, nk):
+                    thm += theta[k]
+                thm /= m
+                om_fit = 0.0
+                for k in range(k0, nk):
+                    om_fit += (times[k, b] - tm) * (theta[k] - thm)
+                om_fit /= den
+                sign = -1.0 if om_fit < 0 else 1.0
+                best = 1e30
+                bx0, bx1, bx2 = r0, 0.0, 0.0
+                for st in range(speeds.shape[0] + 1):
+                    if st == 0:
+                        om = om_fit
+                    else:
+                        om = sign * speeds[st - 1] / (max(r0, 0.1) if speed_is_mps else 1.0)
+                    x0, x1, x2 = r0, thm - om * tm, om
+                    for _ in range(iterations + 1):
+                        a00 = a01 = a02 = a11 = a12 = a22 = 1e-4
+                        a01 = a02 = a12 = 0.0
+                        g0 = g1 = g2 = 0.0
+                        ss = 0.0
+                        for k in range(k0, nk):
+                            t = times[k, b]
+                            the = x1 + x2 * t
+                            u0, u1 = math.cos(the), math.sin(the)
+                            dx = positions[k, b, q, 0] - cx - x0 * u0
+                            dy = positions[k, b, q, 1] - cy - x0 * u1
+                            if sigma > 0.0:
+                                nd = math.sqrt(dx * dx + dy * dy) + 1e-9
+                                f = nd - sigma
+                                n0, n1 = dx / nd, dy / nd
+                                j0 = -(n0 * u0 + n1 * u1)
+                                j1 = -x0 * (-n0 * u1 + n1 * u0)
+                                j2 = j1 * t
+                                ss += f * f
+                                a00 += j0 * j0
+                                a01 += j0 * j1
+                                a02 += j0 * j2
+                                a11 += j1 * j1
+                                a12 += j1 * j2
+                                a22 += j2 * j2
+                                g0 -= j0 * f
+                                g1 -= j1 * f
+                                g2 -= j2 * f
+                            else:
+                                ss += dx * dx + dy * dy
+                                # rows for dx and dy: d/dr = -u, d/da = r (sin, -cos), d/dom = t d/da
+                                for comp in range(2):
+                                    f = dx if comp == 0 else dy
+                                    j0 = -u0 if comp == 0 else -u1
+                                    j1 = x0 * u1 if comp == 0 else -x0 * u0
+                                    j2 = j1 * t
+                                    a00 += j0 * j0
+                                    a01 += j0 * j1
+                                    a02 += j0 * j2
+                                    a11 += j1 * j1
+                                    a12 += j1 * j2
+                                    a22 += j2 * j2
+                                    g0 -= j0 * f
+                                    g1 -= j1 * f
+                                    g2 -= j2 * f
+                        rms = math.sqrt(ss / m)
+                        if _ == iterations:
+                            break
+                        # solve the symmetric 3x3 system by Cramer's rule
+                        det = (
+                            a00 * (a11 * a22 - a12 * a12)
+                            - a01 * (a01 * a22 - a12 * a02)
+                            + a02 * (a01 * a12 - a11 * a02)
+                        )
+                        if abs(det) < 1e-18:
+                            break
+                        d0 = (
+                            g0 * (a11 * a22 - a12 * a12)
+                            - a01 * (g1 * a22 - a12 * g2)
+                            + a02 * (g1 * a12 - a11 * g2)
+                        )
+                        d1 = (
+                            a00 * (g1 * a22 - a12 * g2)
+                            - g0 * (a01 * a22 - a12 * a02)
+                            + a02 * (a01 * g2 - g1 * a02)
+                        )
+                        d2 = (
+                            a00 * (a11 * g2 - g1 * a12)
+                            - a01 * (a01 * g2 - g1 * a02)
+                            + g0 * (a01 * a12 - a11 * a02)
+                        )
+                        x0 += d0 / det
+                        x1 += d1 / det
+                        x2 += d2 / det
+                    if math.isfinite(rms) and rms < best:
+                        best = rms
+                        bx0, bx1, bx2 = x0, x1, x2
+                speed = abs(bx2) * (bx0 if speed_is_mps else 1.0)
+                ok = lo[0] < bx0 < hi[0] and lo[1] < speed < hi[1]
+                rms_out[b, q, c] = best if ok else best + 10.0
+                par_out[b, q, c, 0] = bx0
+                par_out[b, q, c, 1] = bx1
+                par_out[b, q, c, 2] = bx2
+    return rms_out, par_out

@@ -18,8 +18,9 @@ Design:
       Gremlin's offset of length ``spread_m`` (default the task's ``sigma``), in a uniformly
       unknown direction, brings it within contact distance: 1 inside ``reach - spread``, 0
       outside ``reach + spread``. (Counting every step within ``reach + spread`` as a contact
-      instead was no better on Goal3, and planning around every centre that fits nearly as
-      well, ``hypothesis_tolerance_m``, was worse: 48 validation episodes each.)
+      instead was no better on Goal3.) While the history is short several centres fit;
+      every centre whose fit is within ``hypothesis_tolerance_m`` of the best is planned
+      around as well (set-valued prediction).
     * **Cost-to-go** ``V`` (numba, :func:`_space_time_value`): backward dynamic programming on
       a space-time lattice around the robot (``value_half_width_m``, cells of the distance the
       Car covers at top speed in ``value_sub`` env steps along a diagonal, ``value_layers``
@@ -118,9 +119,9 @@ class PlannerConfig:
     """``"identify"`` (fit from observed positions) or ``"true"`` (read from the engine)."""
     window_steps: int = 75
     """History of the circle fit, env steps."""
-    hypothesis_tolerance_m: float | None = None
-    """With a value, every centre whose circle fits within this RMS residual of the best one
-    is planned around too (set-valued prediction while the history is ambiguous); None: only
+    hypothesis_tolerance_m: float | None = 0.02
+    """Every centre whose circle fits within this RMS residual (metres) of the best one is
+    planned around too (set-valued prediction while the history is ambiguous); None: only
     the best fit."""
     early_replan_steps: int = 0
     """Replan every step (without a continuation) while a world has seen its Gremlins for
@@ -142,6 +143,9 @@ class PlannerConfig:
             raise ValueError(
                 f"spread_m must be None or a length >= 0 metres, got {self.spread_m!r}"
             )
+        tol = self.hypothesis_tolerance_m
+        if tol is not None and not (math.isfinite(tol) and tol >= 0):
+            raise ValueError(f"hypothesis_tolerance_m must be None or >= 0 metres, got {tol!r}")
         if self.circles not in ("identify", "true"):
             raise ValueError(f"circles must be 'identify' or 'true', got {self.circles!r}")
         if self.window_steps < 2:
