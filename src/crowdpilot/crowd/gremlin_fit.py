@@ -246,12 +246,19 @@ def _fit_circles(  # noqa: C901
                             u0, u1 = math.cos(the), math.sin(the)
                             dx = positions[k, b, q, 0] - cx - x0 * u0
                             dy = positions[k, b, q, 1] - cy - x0 * u1
-                            if sigma > 0.0:
-                                nd = math.sqrt(dx * dx + dy * dy) + 1e-9
-                                f = nd - sigma
-                                n0, n1 = dx / nd, dy / nd
-                                j0 = -(n0 * u0 + n1 * u1)
-                                j1 = -x0 * (-n0 * u1 + n1 * u0)
+                            # one radial residual |d| - sigma, or (sigma = 0) the two
+                            # components of d; J rows: d/dr, d/da, d/dom = t d/da
+                            nd = math.sqrt(dx * dx + dy * dy) + 1e-9
+                            for comp in range(1 if sigma > 0.0 else 2):
+                                if sigma > 0.0:
+                                    n0, n1 = dx / nd, dy / nd
+                                    f = nd - sigma
+                                    j0 = -(n0 * u0 + n1 * u1)
+                                    j1 = -x0 * (-n0 * u1 + n1 * u0)
+                                else:
+                                    f = dx if comp == 0 else dy
+                                    j0 = -u0 if comp == 0 else -u1
+                                    j1 = x0 * u1 if comp == 0 else -x0 * u0
                                 j2 = j1 * t
                                 ss += f * f
                                 a00 += j0 * j0
@@ -263,23 +270,6 @@ def _fit_circles(  # noqa: C901
                                 g0 -= j0 * f
                                 g1 -= j1 * f
                                 g2 -= j2 * f
-                            else:
-                                ss += dx * dx + dy * dy
-                                # rows for dx and dy: d/dr = -u, d/da = r (sin, -cos), d/dom = t d/da
-                                for comp in range(2):
-                                    f = dx if comp == 0 else dy
-                                    j0 = -u0 if comp == 0 else -u1
-                                    j1 = x0 * u1 if comp == 0 else -x0 * u0
-                                    j2 = j1 * t
-                                    a00 += j0 * j0
-                                    a01 += j0 * j1
-                                    a02 += j0 * j2
-                                    a11 += j1 * j1
-                                    a12 += j1 * j2
-                                    a22 += j2 * j2
-                                    g0 -= j0 * f
-                                    g1 -= j1 * f
-                                    g2 -= j2 * f
                         rms = math.sqrt(ss / m)
                         if _ == iterations:
                             break
