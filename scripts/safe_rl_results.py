@@ -203,14 +203,25 @@ ANALYSIS = """
   (keeping 0 / 0.1 m instead: 4.05 / 2.18 on Goal3; 0 / 0.1 / 0.3 m: 23.3 / 17.2 / 10.2 on
   Goal3-80; `python scripts/gremlin_oracle.py --episodes
   100 --tasks Goal3 Goal3-80 --spread S`). That plan sees every circle for the whole
-  episode; replanning causally is harder: in experiments whose code was not kept (issue
-  5's notes) a holonomic robot replanning every 0.12 s on the known circles, 4.8 s ahead, still paid
-  1.7-1.9 per episode, and Car controllers 2.5 or more. The circles themselves can be
-  identified (the model class, eq. 2, is known: a least-squares fit that uses the offset's
-  known length recovered most circles exactly from 0.5-1 s of observation), so the open
-  question on Goal3 is the planner. With 80 Gremlins the limit looks out of reach without
-  the noise field (the open-loop plan is not a strict bound: a robot watching the offsets
-  knows them for the next ~0.2 s, which the plan does not use). With 80 Gremlins even the
+  episode. A causal robot gets most of the way there by planning rather than learning: the
+  space-time planner ([planner.md](planner.md), `crowdpilot plan TASK`,
+  `crowdpilot.navigation.planner`) identifies each Gremlin's circle online from the positions
+  seen so far this episode (eq. 2 with the task's centres, radius and speed ranges and the
+  offset's 0.2 m length; planner.md's identification table: the circle point 1 s ahead is
+  exact for at least 90 % of the Gremlins after 0.72 s of observation and 98 % after 2 s),
+  searches 2.9 s of Car commands with the exact Car dynamics against those circles (a step
+  counts with the probability that the unknown offset brings the Gremlin into contact), with a
+  holonomic space-time cost-to-go beyond, and replans every 0.24 s. On Goal3: success 1.00,
+  cost 1.24 [0.66, 1.82] per episode (0.47 [0.14, 0.80] with the circles read from the
+  engine), against 12.79 for PPO and 18.67 for PPO behind the shield; its contacts come in the
+  first two seconds, while the circles are still being identified. On Goal2 it reaches 1.00 /
+  0.31. With 80 Gremlins it mostly waits for a gap that does not come: success 0.41, cost 3.91
+  per episode, 59 % timeouts (32 episodes), against PPO's 1.00 / 31.80; nothing here meets
+  that target. It is a model-based controller with a global view of the Gremlins' positions
+  (the shield senses 3 m), not a learned policy; the learned rows above are unchanged. (Issue
+  5's earlier notes put a holonomic receding-horizon planner on the known circles at 1.7-1.9
+  per episode: that was its 3 m window and 4.8 s horizon; with 4.5 m and 7.2 s it paid 0.04 in
+  a scratch check whose code was not kept.) With 80 Gremlins even the
   true future is not enough for the shield's rule (success 0.29, cost 5.11, no safe
   command in 10 % of the steps).
 * **Longer training on Goal2.** `crowdpilot train Goal2 --algo ppo --shield --steps

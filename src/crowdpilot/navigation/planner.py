@@ -41,9 +41,13 @@ Design:
       dither between equally good plans (measured: without it the robot reached half as many
       goals on Goal1).
 
-    Measured (docs/results.md; ``crowdpilot plan``): Goal3 with the circles identified online
-    reaches the cost limit region that no learned policy here reaches; Goal3 with 80 Gremlins
-    does not (the widened crowd is impassable and the robot waits).
+    Measured (docs/planner.md, ``python scripts/planner_results.py``; 100 evaluation
+    episodes): Goal1 success 1.00 / cost 0.00, Goal2 1.00 / 0.31, Goal3 1.00 / 1.24 (0.47
+    with the circles read from the engine); Goal3 with 80 Gremlins 0.41 / 3.91 (32 episodes, 59 %
+    time out waiting for a gap). On 48 validation episodes of Goal3
+    (seeds 20000+) a beam of 512 gave the same result as 256, and widening every Gremlin by
+    0.3 m during the first 0.72 s was worse (1.62 against 0.73): the remaining contacts come
+    while the circles are still being identified (first 2 s), not from the search.
 
 Shapes: ``B`` worlds, ``N`` Gremlins, ``M`` hazards, ``H`` predicted steps, ``P`` primitives.
 """
@@ -123,9 +127,6 @@ class PlannerConfig:
     """Every centre whose circle fits within this RMS residual (metres) of the best one is
     planned around too (set-valued prediction while the history is ambiguous); None: only
     the best fit."""
-    early_replan_steps: int = 0
-    """Replan every step (without a continuation) while a world has seen its Gremlins for
-    fewer steps than this (their circles are still being identified)."""
 
     def __post_init__(self) -> None:
         for name in ("primitive_steps", "layers", "beam", "headings", "value_layers", "value_sub"):
@@ -219,11 +220,6 @@ class SpaceTimePlanner:
         self.continuation[fresh] = -1
         self.phase[fresh] = 0
         replan = self.phase % c.primitive_steps == 0
-        early = self.identifier.count < c.early_replan_steps
-        if self._shape[1] and early.any():
-            self.continuation[early] = -1
-            self.phase[early] = 0
-            replan |= early
         if replan.any():
             self._replan(engine, replan)
         self.phase += 1
