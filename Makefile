@@ -48,6 +48,7 @@ bench: $(VENV)/.installed
 	$(BIN)/python benchmarks/bench_envs.py
 	$(BIN)/python benchmarks/bench_irl.py
 	$(BIN)/python benchmarks/bench_shield.py
+	$(BIN)/python benchmarks/bench_planner.py
 
 clean:
 	rm -rf $(VENV) out .pytest_cache .mypy_cache .ruff_cache
