@@ -3,8 +3,9 @@
 Prints a JSON list of records ``{"task", "num_envs", "num_pedestrians", "beam",
 "env_steps_per_s_plain", "env_steps_per_s_planned", "planner_ms_per_world_step",
 "ms_per_world_search", "world_steps_measured"}``: the batched engine stepped with zero
-commands, alone and driven by :class:`SpaceTimePlanner` (which searches every ``primitive_steps`` steps), measured in one
-run so the ratio is fair on a shared machine. Compile time is excluded (one warm-up step).
+commands, alone and driven by :class:`SpaceTimePlanner` (which searches every
+``primitive_steps`` steps), measured in one run so the ratio is fair on a shared machine.
+Compile time is excluded (one warm-up step).
 
 Usage: ``python benchmarks/bench_planner.py [--seconds 5] [--num-envs 16]``.
 """
