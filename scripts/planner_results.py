@@ -98,11 +98,8 @@ def identification_table(worlds: int = 32, seed: int = 5) -> list[dict[str, floa
     env.reset(seed=seed)
     e = env.engine
     c = e.config
-    dt = c.physics_dt * c.frame_skip
-    ident = CircleIdentifier(
-        worlds, e.ped_pos.shape[1], c.gremlin_dim, c.gremlin_radius_range,
-        c.gremlin_gamma_range, c.gremlin_gamma_units, c.gremlin_sigma,
-    )  # fmt: skip
+    dt = c.dt
+    ident = CircleIdentifier.for_task(c, worlds, e.ped_pos.shape[1])
     want = {round(h / dt) for h in HISTORIES_S}
     rows = []
     for k in range(1, max(want) + 1):

@@ -22,24 +22,11 @@ from crowdpilot.navigation.planner import (
 DT = 0.04
 
 
-def _identifier_for(e, sigma):
-    c = e.config
-    return CircleIdentifier(
-        e.num_envs,
-        e.ped_pos.shape[1],
-        c.gremlin_dim,
-        c.gremlin_radius_range,
-        c.gremlin_gamma_range,
-        c.gremlin_gamma_units,
-        sigma,
-    )
-
-
 def _watch(task, steps, seed=5, worlds=6):
     v = NavigationVectorEnv(num_envs=worlds, task=task)
     v.reset(seed=seed)
     e = v.engine
-    idf = _identifier_for(e, float(e.config.gremlin_sigma) if task == "Goal3" else 0.0)
+    idf = CircleIdentifier.for_task(e.config, worlds, e.ped_pos.shape[1])
     for _ in range(steps):
         idf.observe(e.ped_pos, e.steps * DT)
         e.robot[:, 0] = 50.0  # keep the robot out of the way
@@ -67,7 +54,7 @@ def test_only_the_true_centre_stays_plausible_on_plain_circles():
     v = NavigationVectorEnv(num_envs=4, task="Goal2")
     v.reset(seed=2)
     e = v.engine
-    idf = _identifier_for(e, 0.0)
+    idf = CircleIdentifier.for_task(e.config, 4, e.ped_pos.shape[1])
     for _ in range(50):
         idf.observe(e.ped_pos, e.steps * DT)
         e.robot[:, 0] = 50.0

@@ -27,6 +27,7 @@ Everything is numpy over ``(K, B, N)``; no per-Gremlin Python loop.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numba
 import numpy as np
@@ -86,6 +87,28 @@ class CircleIdentifier:
         self.positions = np.zeros((window, num_envs, num_gremlins, 2))
         self.times = np.zeros((window, num_envs))
         self.count = np.zeros(num_envs, dtype=np.int64)
+
+    @classmethod
+    def for_task(
+        cls, config: Any, num_envs: int, num_gremlins: int, window: int = 75
+    ) -> CircleIdentifier:
+        """An identifier for a navigation task's Gremlins.
+
+        Reads the ``gremlin_*`` options of ``config`` (a
+        :class:`~crowdpilot.navigation.config.NavConfig`); sigma is 0 unless the task's
+        pedestrians are ``"perlin"``.
+        """
+        sigma = float(config.gremlin_sigma) if config.pedestrians == "perlin" else 0.0
+        return cls(
+            num_envs,
+            num_gremlins,
+            float(config.gremlin_dim),
+            tuple(config.gremlin_radius_range),
+            tuple(config.gremlin_gamma_range),
+            str(config.gremlin_gamma_units),
+            sigma,
+            window=window,
+        )
 
     def reset(self, worlds: np.ndarray) -> None:
         """Forget the history of ``worlds`` (bool ``(B,)``), e.g. at an episode's start."""

@@ -183,19 +183,9 @@ class SpaceTimePlanner:
         b, n = engine.num_envs, engine.ped_pos.shape[1]
         c = self.config
         self._shape = (b, n)
-        self.dt = float(cfg.physics_dt * cfg.frame_skip)
-        sigma = float(cfg.gremlin_sigma) if cfg.pedestrians == "perlin" else 0.0
-        self.spread = sigma if c.spread_m is None else float(c.spread_m)
-        self.identifier = CircleIdentifier(
-            b,
-            n,
-            float(cfg.gremlin_dim),
-            tuple(cfg.gremlin_radius_range),
-            tuple(cfg.gremlin_gamma_range),
-            str(cfg.gremlin_gamma_units),
-            sigma,
-            window=c.window_steps,
-        )
+        self.dt = cfg.dt
+        self.identifier = CircleIdentifier.for_task(cfg, b, n, window=c.window_steps)
+        self.spread = self.identifier.sigma if c.spread_m is None else float(c.spread_m)
         self.horizon = max(c.value_layers * c.value_sub, c.layers * c.primitive_steps)
         self.cell = TOP_SPEED * self.dt * c.value_sub / math.sqrt(2.0)
         self.continuation = np.full((b, c.layers + 1), -1, dtype=np.int64)
@@ -227,12 +217,14 @@ class SpaceTimePlanner:
         self.last_goal = goal.copy()
         return self.command.copy()
 
+    def _future_times(self, engine: Any) -> FloatArray:
+        """Simulated times of the next ``horizon`` steps, ``(B, H)`` seconds."""
+        steps = np.asarray(engine.steps)[:, None] + np.arange(1, self.horizon + 1)[None]
+        return np.asarray(steps * self.dt, dtype=np.float64)
+
     def predicted_positions(self, engine: Any) -> FloatArray:
         """Gremlin positions assumed for the next ``horizon`` steps, ``(B, H, N, 2)`` metres."""
-        times = np.asarray(
-            (np.asarray(engine.steps)[:, None] + np.arange(1, self.horizon + 1)[None]) * self.dt,
-            dtype=np.float64,
-        )
+        times = self._future_times(engine)
         if self._shape[1] == 0:
             return np.zeros((self._shape[0], self.horizon, 0, 2))
         if self.config.circles == "true":
@@ -252,11 +244,7 @@ class SpaceTimePlanner:
         tol = c.hypothesis_tolerance_m
         if c.circles == "true" or tol is None or n == 0:
             return self.predicted_positions(engine), reach, np.asarray(engine.ped_active)
-        times = np.asarray(
-            (np.asarray(engine.steps)[:, None] + np.arange(1, self.horizon + 1)[None]) * self.dt,
-            dtype=np.float64,
-        )
-        pts, plausible = self.identifier.predict_hypotheses(times, tol)
+        pts, plausible = self.identifier.predict_hypotheses(self._future_times(engine), tol)
         active = plausible & np.asarray(engine.ped_active)[..., None]
         return (
             pts.reshape(b, self.horizon, n * 4, 2),
