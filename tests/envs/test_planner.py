@@ -146,6 +146,31 @@ def test_planner_reaches_goals_around_hazards_deterministically():
     assert a["planner"]["plans"] > 0
 
 
+def test_planner_commands_do_not_depend_on_the_thread_count():
+    import numba
+
+    def drive(threads):
+        v = NavigationVectorEnv(num_envs=4, task="Goal3")
+        v.reset(seed=2)
+        e = v.engine
+        planner = SpaceTimePlanner(PlannerConfig(beam=32, layers=4, value_layers=20))
+        numba.set_num_threads(threads)
+        try:
+            out = []
+            for _ in range(13):
+                cmd = planner.filter_engine(e)
+                out.append(cmd)
+                e.step(cmd)
+        finally:
+            numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+        return np.array(out), planner.planned_contacts
+
+    one, two = drive(1), drive(min(2, numba.config.NUMBA_NUM_THREADS))
+    np.testing.assert_array_equal(one[0], two[0])
+    assert one[1] == two[1]
+    assert np.abs(one[0]).sum() > 0  # the robots were driven
+
+
 def test_planner_predicts_the_circles_it_identified():
     v = NavigationVectorEnv(num_envs=2, task="Goal2")
     v.reset(seed=1)

@@ -35,6 +35,8 @@ Design:
       hybrid-A* style) and the best ``beam`` kept by cost + ``V`` + the time to turn towards
       ``V``'s downhill move (forward or reverse). A sequence ends when it reaches the goal or
       after ``layers`` primitives (scored with ``V``).
+    * **Parallel worlds**: both kernels run their worlds with ``numba.prange`` (each world's
+      scratch arrays are private to it, so results do not depend on the thread count).
     * **Commitment**: plans are made every ``primitive_steps`` steps and the robot executes the
       plan's first primitive; the previous plan's continuation is kept as a protected lane of
       the next search and preferred by ``keep_bonus`` (lattice layers), so the robot does not
@@ -316,7 +318,7 @@ def contact_probability(d2: float, reach: float, spread: float) -> float:
     return math.acos(min(1.0, max(-1.0, cos_a))) / math.pi
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, parallel=True)
 def _space_time_value(  # noqa: C901
     mask: np.ndarray,
     rob: FloatArray,
@@ -345,12 +347,12 @@ def _space_time_value(  # noqa: C901
     value = np.zeros((nb, layers + 1, n, n), dtype=np.float32)
     origin = np.zeros((nb, 2))
     step_len = cell * math.sqrt(2.0)
-    hz = np.zeros((n, n))
-    isgoal = np.zeros((n, n), dtype=np.bool_)
-    cost = np.zeros((n, n))
-    for b in range(nb):
+    for b in numba.prange(nb):
         if not mask[b]:
             continue
+        hz = np.zeros((n, n))
+        isgoal = np.zeros((n, n), dtype=np.bool_)
+        cost = np.zeros((n, n))
         ox = rob[b, 0] - half
         oy = rob[b, 1] - half
         origin[b, 0], origin[b, 1] = ox, oy
@@ -459,7 +461,7 @@ def _turn_layers(
     return per_radian * min(err, math.pi - err)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, parallel=True)
 def _beam_search(  # noqa: C901
     mask: np.ndarray,
     rob: FloatArray,
@@ -501,27 +503,27 @@ def _beam_search(  # noqa: C901
     seq = np.full((nb, layers + 1), -1, dtype=np.int64)
     hits_out = np.zeros(nb)
     nbk = math.ceil(value.shape[2] * cell / bucket)
-    table = np.full(nbk * nbk * headings * 3, -1, dtype=np.int64)
     cap = beam * npr
-    state = np.zeros((beam, 9))
-    g_cost = np.zeros(beam)
-    g_hits = np.zeros(beam)
-    lane = np.zeros(beam, dtype=np.bool_)
-    c_state = np.zeros((cap, 9))
-    c_cost = np.zeros(cap)
-    c_hits = np.zeros(cap)
-    c_f = np.zeros(cap)
-    c_lane = np.zeros(cap, dtype=np.bool_)
-    c_parent = np.zeros(cap, dtype=np.int64)
-    c_prim = np.zeros(cap, dtype=np.int64)
-    parent = np.zeros((layers, beam), dtype=np.int64)
-    prim_of = np.zeros((layers, beam), dtype=np.int64)
-    touched = np.zeros(cap, dtype=np.int64)
-    tmp = np.zeros((1, 9))
     r2h = hazard_size * hazard_size
-    for b in range(nb):
+    for b in numba.prange(nb):
         if not mask[b]:
             continue
+        table = np.full(nbk * nbk * headings * 3, -1, dtype=np.int64)
+        state = np.zeros((beam, 9))
+        g_cost = np.zeros(beam)
+        g_hits = np.zeros(beam)
+        lane = np.zeros(beam, dtype=np.bool_)
+        c_state = np.zeros((cap, 9))
+        c_cost = np.zeros(cap)
+        c_hits = np.zeros(cap)
+        c_f = np.zeros(cap)
+        c_lane = np.zeros(cap, dtype=np.bool_)
+        c_parent = np.zeros(cap, dtype=np.int64)
+        c_prim = np.zeros(cap, dtype=np.int64)
+        parent = np.zeros((layers, beam), dtype=np.int64)
+        prim_of = np.zeros((layers, beam), dtype=np.int64)
+        touched = np.zeros(cap, dtype=np.int64)
+        tmp = np.zeros((1, 9))
         for c in range(9):
             state[0, c] = rob[b, c]
         g_cost[0] = 0.0
