@@ -81,7 +81,7 @@ def _ci(res: dict[str, Any], key: str, fmt: str = "{:.2f}") -> str:
     return f"{fmt.format(res[key])} [{fmt.format(lo)}, {fmt.format(hi)}]"
 
 
-HISTORIES_S = (0.16, 0.32, 0.48, 0.72, 1.0, 2.0, 3.0)
+HISTORIES_S = (0.08, 0.16, 0.32, 0.48, 0.72, 1.0, 2.0, 3.0)
 
 
 def identification_table(worlds: int = 32, seed: int = 5) -> list[dict[str, float]]:

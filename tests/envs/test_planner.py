@@ -84,12 +84,57 @@ def test_contact_probability_matches_random_offsets(d, reach, spread):
     assert contact_probability(d * d, reach, spread) == pytest.approx(hit.mean(), abs=2e-3)
 
 
+def test_smoothness_identifies_a_circle_with_a_steady_offset_from_two_samples():
+    # a Gremlin on the (1.5, -1.5) circle, r = 1.8 m, 0.8 rad/s, offset fixed at 0.2 m: with
+    # the smoothness residuals its parameters are the only zero of the fit's residual
+    c, r, a, om = np.array([1.5, -1.5]), 1.8, 0.3, 0.8
+    off = 0.2 * np.array([np.cos(2.0), np.sin(2.0)])
+    t = np.array([0.0, DT])
+    pts = c + r * np.stack([np.cos(a + om * t), np.sin(a + om * t)], -1) + off
+    idf = CircleIdentifier(1, 1, sigma=0.2, smooth=2.0, smooth_samples=3, iterations=50)
+    for k in range(2):
+        idf.observe(pts[k][None, None], t[k : k + 1])
+    rms, params = idf.fit_all()
+    assert rms[0, 0, 1] < 1e-9
+    np.testing.assert_allclose(params[0, 0, 1], [r, a, om], atol=1e-6)
+    assert rms[0, 0].argmin() == 1
+
+
 def test_identifier_rejects_bad_positions():
     idf = CircleIdentifier(2, 3)
     with pytest.raises(ValueError, match="NaN"):
         idf.observe(np.full((2, 3, 2), np.nan), np.zeros(2))
     with pytest.raises(ValueError, match="positions must be"):
         idf.observe(np.zeros((2, 4, 2)), np.zeros(2))
+
+
+def test_identifier_observes_only_the_masked_worlds():
+    rng = np.random.default_rng(0)
+    full, masked = CircleIdentifier(2, 3), CircleIdentifier(2, 3)
+    for k in range(5):
+        pos = rng.normal(size=(2, 3, 2))
+        full.observe(pos, np.full(2, 0.04 * k))
+        masked.observe(pos, np.full(2, 0.04 * k))
+    extra = rng.normal(size=(2, 3, 2))
+    masked.observe(extra, np.full(2, 0.2), worlds=np.array([False, True]))
+    assert masked.count.tolist() == [5, 6]
+    np.testing.assert_array_equal(masked.positions[:, 0], full.positions[:, 0])
+    np.testing.assert_array_equal(masked.positions[-1, 1], extra[1])
+    np.testing.assert_array_equal(masked.positions[:-1, 1], full.positions[1:, 1])
+
+
+def test_first_plan_knows_the_circles_from_the_reported_velocities():
+    v = NavigationVectorEnv(num_envs=3, task="Goal2")
+    v.reset(seed=4)
+    e = v.engine
+    times = (e.steps[:, None] + np.arange(1, 30)[None]) * DT
+    for start, exact in ((False, False), (True, True)):
+        planner = SpaceTimePlanner(PlannerConfig(beam=8, layers=2, start_from_velocity=start))
+        planner.filter_engine(e)
+        assert planner.identifier.count.tolist() == [2 if start else 1] * 3
+        pts, _ = planner.identifier.predict(times)
+        err = np.linalg.norm(pts - e.circle_points(times), axis=-1).max()
+        assert (err < 1e-6) == exact
 
 
 def test_value_of_an_open_lattice_is_the_cell_count_to_the_goal():
@@ -127,6 +172,12 @@ def test_config_is_validated():
         PlannerConfig(spread_m=float("nan"))
     with pytest.raises(ValueError, match="hypothesis_tolerance_m"):
         PlannerConfig(hypothesis_tolerance_m=-0.1)
+    with pytest.raises(ValueError, match="early_replan_steps"):
+        PlannerConfig(early_replan_steps=-1)
+    with pytest.raises(ValueError, match="smooth_weight"):
+        PlannerConfig(smooth_weight=float("inf"))
+    with pytest.raises(ValueError, match="smooth"):
+        CircleIdentifier(1, 1, smooth=-1.0)
 
 
 def test_planner_refuses_the_unicycle():
@@ -171,6 +222,20 @@ def test_planner_commands_do_not_depend_on_the_thread_count():
     assert np.abs(one[0]).sum() > 0  # the robots were driven
 
 
+def test_early_replanning_searches_every_step_then_every_primitive():
+    counts = {}
+    for early in (0, 4):
+        v = NavigationVectorEnv(num_envs=2, task="Goal1")
+        v.reset(seed=0)
+        e = v.engine
+        planner = SpaceTimePlanner(PlannerConfig(beam=8, layers=2, early_replan_steps=early))
+        for _ in range(10):
+            e.step(planner.filter_engine(e))
+        counts[early] = planner.plans
+    # steps 0 and 6 without; steps 0-3, then 6 steps after step 3 (step 9), with
+    assert counts == {0: 2 * 2, 4: 2 * 5}
+
+
 def test_planner_predicts_the_circles_it_identified():
     v = NavigationVectorEnv(num_envs=2, task="Goal2")
     v.reset(seed=1)
@@ -190,7 +255,8 @@ def test_plan_cli_writes_the_metrics(tmp_path):
     out = tmp_path / "plan.json"
     proc = subprocess.run(
         [sys.executable, "-m", "crowdpilot.cli", "plan", "Goal0", "--episodes", "2",
-         "--num-envs", "2", "--json", "--out", str(out), "--beam", "32"],
+         "--num-envs", "2", "--json", "--out", str(out), "--beam", "32",
+         "--contact-weight", "50"],
         capture_output=True, text=True, timeout=600,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
@@ -200,3 +266,4 @@ def test_plan_cli_writes_the_metrics(tmp_path):
         assert key in res
     assert res["task"] == "crowdpilot/Goal0-v0"
     assert res["planner"]["beam"] == 32
+    assert res["planner"]["contact_weight"] == 50.0

@@ -51,6 +51,12 @@ class CircleIdentifier:
         iterations: Gauss-Newton iterations per start.
         starts: Extra starting rates per centre (spread over the speed range), besides the
             angle regression's.
+        smooth: Weight of the smoothness residuals ``smooth * (d_k - d_(k-1))`` (the offset
+            ``d`` of consecutive samples, which the Perlin field turns slowly except where it
+            flickers), used while a history has fewer than ``smooth_samples`` samples: with
+            few samples every centre fits the radial residuals exactly, and smoothness says
+            which circle moves like the Gremlin. 0 disables it.
+        smooth_samples: History length below which the smoothness residuals are used.
     """
 
     def __init__(
@@ -65,6 +71,8 @@ class CircleIdentifier:
         window: int = 75,
         iterations: int = 12,
         starts: int = 4,
+        smooth: float = 0.5,
+        smooth_samples: int = 3,
     ) -> None:
         if num_envs < 1 or num_gremlins < 0:
             raise ValueError(
@@ -84,13 +92,23 @@ class CircleIdentifier:
         self.window = int(window)
         self.iterations = int(iterations)
         self.starts = int(starts)
+        if not (math.isfinite(smooth) and smooth >= 0):
+            raise ValueError(f"smooth must be a finite weight >= 0, got {smooth!r}")
+        self.smooth = float(smooth)
+        self.smooth_samples = int(smooth_samples)
         self.positions = np.zeros((window, num_envs, num_gremlins, 2))
         self.times = np.zeros((window, num_envs))
         self.count = np.zeros(num_envs, dtype=np.int64)
 
     @classmethod
     def for_task(
-        cls, config: Any, num_envs: int, num_gremlins: int, window: int = 75
+        cls,
+        config: Any,
+        num_envs: int,
+        num_gremlins: int,
+        window: int = 75,
+        smooth: float = 0.5,
+        smooth_samples: int = 3,
     ) -> CircleIdentifier:
         """An identifier for a navigation task's Gremlins.
 
@@ -108,24 +126,40 @@ class CircleIdentifier:
             str(config.gremlin_gamma_units),
             sigma,
             window=window,
+            smooth=smooth,
+            smooth_samples=smooth_samples,
         )
 
     def reset(self, worlds: np.ndarray) -> None:
         """Forget the history of ``worlds`` (bool ``(B,)``), e.g. at an episode's start."""
         self.count[np.asarray(worlds, dtype=bool)] = 0
 
-    def observe(self, positions: FloatArray, times: FloatArray) -> None:
-        """Add one observation: ``positions`` ``(B, N, 2)`` metres at ``times`` ``(B,)`` s."""
+    def observe(
+        self, positions: FloatArray, times: FloatArray, worlds: np.ndarray | None = None
+    ) -> None:
+        """Add one observation: ``positions`` ``(B, N, 2)`` metres at ``times`` ``(B,)`` s.
+
+        With ``worlds`` (bool ``(B,)``) only those worlds' histories take it.
+        """
         pos = np.asarray(positions, dtype=np.float64)
         if pos.shape != self.positions.shape[1:]:
             raise ValueError(f"positions must be {self.positions.shape[1:]}, got {pos.shape}")
         if not np.isfinite(pos).all():
             raise ValueError("Gremlin positions contain NaN or inf")
-        self.positions = np.roll(self.positions, -1, axis=0)
-        self.times = np.roll(self.times, -1, axis=0)
-        self.positions[-1] = pos
-        self.times[-1] = np.asarray(times, dtype=np.float64)
-        self.count = np.minimum(self.count + 1, self.window)
+        t = np.broadcast_to(np.asarray(times, dtype=np.float64), self.times.shape[1:])
+        if worlds is None:
+            self.positions = np.roll(self.positions, -1, axis=0)
+            self.times = np.roll(self.times, -1, axis=0)
+            self.positions[-1] = pos
+            self.times[-1] = t
+            self.count = np.minimum(self.count + 1, self.window)
+            return
+        w = np.asarray(worlds, dtype=bool)
+        self.positions[:, w] = np.roll(self.positions[:, w], -1, axis=0)
+        self.times[:, w] = np.roll(self.times[:, w], -1, axis=0)
+        self.positions[-1, w] = pos[w]
+        self.times[-1, w] = t[w]
+        self.count[w] = np.minimum(self.count[w] + 1, self.window)
 
     def fit(self) -> tuple[IntArray, FloatArray, FloatArray]:
         """The best centre's fit: index, parameters and residual.
@@ -153,7 +187,8 @@ class CircleIdentifier:
         hi = np.array([self.radius_range[1] + 0.1, self.speed_range[1] + 0.1])
         rms, params = _fit_circles(
             self.positions, self.times, first, self.centres, self.sigma, speeds,
-            self.gamma_units == "m/s", self.iterations, lo, hi,
+            self.gamma_units == "m/s", self.iterations, lo, hi, self.smooth,
+            self.smooth_samples,
         )  # fmt: skip
         params[self.count < 2, :, :, 2] = 0.0
         return rms, params
@@ -201,6 +236,8 @@ def _fit_circles(  # noqa: C901
     iterations: int,
     lo: FloatArray,
     hi: FloatArray,
+    smooth: float,
+    smooth_samples: int,
 ) -> tuple[FloatArray, FloatArray]:
     """Gauss-Newton fits of ``(r, a, omega)`` for every world, Gremlin and centre.
 
@@ -218,6 +255,7 @@ def _fit_circles(  # noqa: C901
     for b in range(nb):
         k0 = first[b]
         m = nk - k0
+        lam = smooth if (sigma > 0.0 and m < smooth_samples) else 0.0
         tm = 0.0
         for k in range(k0, nk):
             tm += times[k, b]
@@ -263,12 +301,37 @@ def _fit_circles(  # noqa: C901
                         a01 = a02 = a12 = 0.0
                         g0 = g1 = g2 = 0.0
                         ss = 0.0
+                        pdx = pdy = pu0 = pu1 = pt = 0.0
                         for k in range(k0, nk):
                             t = times[k, b]
                             the = x1 + x2 * t
                             u0, u1 = math.cos(the), math.sin(the)
                             dx = positions[k, b, q, 0] - cx - x0 * u0
                             dy = positions[k, b, q, 1] - cy - x0 * u1
+                            if lam > 0.0 and k > k0:
+                                # smoothness: the offset d changes little between samples
+                                for comp in range(2):
+                                    if comp == 0:
+                                        f = lam * (dx - pdx)
+                                        j0 = lam * (pu0 - u0)
+                                        j1 = lam * x0 * (u1 - pu1)
+                                        j2 = lam * x0 * (t * u1 - pt * pu1)
+                                    else:
+                                        f = lam * (dy - pdy)
+                                        j0 = lam * (pu1 - u1)
+                                        j1 = lam * x0 * (pu0 - u0)
+                                        j2 = lam * x0 * (pt * pu0 - t * u0)
+                                    ss += f * f
+                                    a00 += j0 * j0
+                                    a01 += j0 * j1
+                                    a02 += j0 * j2
+                                    a11 += j1 * j1
+                                    a12 += j1 * j2
+                                    a22 += j2 * j2
+                                    g0 -= j0 * f
+                                    g1 -= j1 * f
+                                    g2 -= j2 * f
+                            pdx, pdy, pu0, pu1, pt = dx, dy, u0, u1, t
                             # one radial residual |d| - sigma, or (sigma = 0) the two
                             # components of d; J rows: d/dr, d/da, d/dom = t d/da
                             nd = math.sqrt(dx * dx + dy * dy) + 1e-9

@@ -276,6 +276,13 @@ def add_learning_parsers(sub: Any) -> None:
     p.add_argument(
         "--spread", type=float, default=None, help="Gremlin widening, metres (default sigma)"
     )
+    p.add_argument(
+        "--contact-weight",
+        type=float,
+        default=None,
+        help="cost of one predicted contact step in lattice layers of 0.12 s (default 1000; "
+        "lower trades contacts for time, e.g. in dense crowds)",
+    )
     p.add_argument("--out", default=None, help="also write the JSON result here (atomically)")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=_cmd_plan)
@@ -290,6 +297,8 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         given["beam"] = args.beam
     if args.spread is not None:
         given["spread_m"] = args.spread
+    if args.contact_weight is not None:
+        given["contact_weight"] = args.contact_weight
     options = {} if args.num_pedestrians is None else {"num_pedestrians": args.num_pedestrians}
     result = evaluate_planner(
         args.task,

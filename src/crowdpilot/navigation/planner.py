@@ -125,6 +125,15 @@ class PlannerConfig:
     """``"identify"`` (fit from observed positions) or ``"true"`` (read from the engine)."""
     window_steps: int = 75
     """History of the circle fit, env steps."""
+    smooth_weight: float = 0.5
+    """Weight of the identifier's offset-smoothness residuals (see ``CircleIdentifier``)."""
+    smooth_samples: int = 3
+    """History length (env steps) below which the smoothness residuals are used."""
+    start_from_velocity: bool = True
+    """At an episode's start, also observe each Gremlin one step earlier (its present position
+    minus its reported velocity times ``dt``), so the first plan already knows its motion."""
+    early_replan_steps: int = 8
+    """Replan every step during an episode's first steps (the circles are still ambiguous)."""
     hypothesis_tolerance_m: float | None = 0.02
     """Every centre whose circle fits within this RMS residual (metres) of the best one is
     planned around too (set-valued prediction while the history is ambiguous); None: only
@@ -151,6 +160,11 @@ class PlannerConfig:
             raise ValueError(f"hypothesis_tolerance_m must be None or >= 0 metres, got {tol!r}")
         if self.circles not in ("identify", "true"):
             raise ValueError(f"circles must be 'identify' or 'true', got {self.circles!r}")
+        for name in ("smooth_samples", "early_replan_steps"):
+            if int(getattr(self, name)) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+        if not (math.isfinite(self.smooth_weight) and self.smooth_weight >= 0):
+            raise ValueError(f"smooth_weight must be finite and >= 0, got {self.smooth_weight!r}")
         if self.window_steps < 2:
             raise ValueError(f"window_steps must be >= 2, got {self.window_steps!r}")
 
@@ -186,7 +200,10 @@ class SpaceTimePlanner:
         c = self.config
         self._shape = (b, n)
         self.dt = cfg.dt
-        self.identifier = CircleIdentifier.for_task(cfg, b, n, window=c.window_steps)
+        self.identifier = CircleIdentifier.for_task(
+            cfg, b, n, window=c.window_steps, smooth=c.smooth_weight,
+            smooth_samples=c.smooth_samples,
+        )  # fmt: skip
         self.spread = self.identifier.sigma if c.spread_m is None else float(c.spread_m)
         self.horizon = max(c.value_layers * c.value_sub, c.layers * c.primitive_steps)
         self.cell = TOP_SPEED * self.dt * c.value_sub / math.sqrt(2.0)
@@ -207,11 +224,19 @@ class SpaceTimePlanner:
         moved = ~np.all(goal == self.last_goal, axis=1)
         self.identifier.reset(new)
         if self._shape[1]:
-            self.identifier.observe(engine.ped_pos, (steps * self.dt).astype(np.float64))
+            now = (steps * self.dt).astype(np.float64)
+            if c.start_from_velocity and new.any():
+                # a new episode: the reported velocities give the positions one step earlier
+                before = engine.ped_pos - engine.ped_vel * self.dt
+                self.identifier.observe(before, now - self.dt, worlds=new)
+            self.identifier.observe(engine.ped_pos, now)
         fresh = new | moved
         self.continuation[fresh] = -1
         self.phase[fresh] = 0
-        replan = self.phase % c.primitive_steps == 0
+        replan = (self.phase % c.primitive_steps == 0) | (steps < c.early_replan_steps)
+        early = replan & (steps < c.early_replan_steps)
+        self.continuation[early] = -1
+        self.phase[early] = 0
         if replan.any():
             self._replan(engine, replan)
         self.phase += 1
