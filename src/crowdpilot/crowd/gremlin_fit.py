@@ -308,44 +308,35 @@ def _fit_circles(  # noqa: C901
                             u0, u1 = math.cos(the), math.sin(the)
                             dx = positions[k, b, q, 0] - cx - x0 * u0
                             dy = positions[k, b, q, 1] - cy - x0 * u1
-                            if lam > 0.0 and k > k0:
-                                # smoothness: the offset d changes little between samples
-                                for comp in range(2):
-                                    if comp == 0:
-                                        f = lam * (dx - pdx)
-                                        j0 = lam * (pu0 - u0)
-                                        j1 = lam * x0 * (u1 - pu1)
-                                        j2 = lam * x0 * (t * u1 - pt * pu1)
-                                    else:
-                                        f = lam * (dy - pdy)
-                                        j0 = lam * (pu1 - u1)
-                                        j1 = lam * x0 * (pu0 - u0)
-                                        j2 = lam * x0 * (pt * pu0 - t * u0)
-                                    ss += f * f
-                                    a00 += j0 * j0
-                                    a01 += j0 * j1
-                                    a02 += j0 * j2
-                                    a11 += j1 * j1
-                                    a12 += j1 * j2
-                                    a22 += j2 * j2
-                                    g0 -= j0 * f
-                                    g1 -= j1 * f
-                                    g2 -= j2 * f
-                            pdx, pdy, pu0, pu1, pt = dx, dy, u0, u1, t
-                            # one radial residual |d| - sigma, or (sigma = 0) the two
-                            # components of d; J rows: d/dr, d/da, d/dom = t d/da
+                            # rows: two smoothness residuals lam (d_k - d_(k-1)) (the
+                            # offset d changes little between samples), then one radial
+                            # residual |d| - sigma, or (sigma = 0) the two components of d;
+                            # J columns: d/dr, d/da, d/dom
+                            nsm = 2 if (lam > 0.0 and k > k0) else 0
                             nd = math.sqrt(dx * dx + dy * dy) + 1e-9
-                            for comp in range(1 if sigma > 0.0 else 2):
-                                if sigma > 0.0:
+                            for row in range(nsm + (1 if sigma > 0.0 else 2)):
+                                if row == 0 and nsm:
+                                    f = lam * (dx - pdx)
+                                    j0 = lam * (pu0 - u0)
+                                    j1 = lam * x0 * (u1 - pu1)
+                                    j2 = lam * x0 * (t * u1 - pt * pu1)
+                                elif row == 1 and nsm:
+                                    f = lam * (dy - pdy)
+                                    j0 = lam * (pu1 - u1)
+                                    j1 = lam * x0 * (pu0 - u0)
+                                    j2 = lam * x0 * (pt * pu0 - t * u0)
+                                elif sigma > 0.0:
                                     n0, n1 = dx / nd, dy / nd
                                     f = nd - sigma
                                     j0 = -(n0 * u0 + n1 * u1)
                                     j1 = -x0 * (-n0 * u1 + n1 * u0)
+                                    j2 = j1 * t
                                 else:
+                                    comp = row - nsm
                                     f = dx if comp == 0 else dy
                                     j0 = -u0 if comp == 0 else -u1
                                     j1 = x0 * u1 if comp == 0 else -x0 * u0
-                                j2 = j1 * t
+                                    j2 = j1 * t
                                 ss += f * f
                                 a00 += j0 * j0
                                 a01 += j0 * j1
@@ -356,6 +347,7 @@ def _fit_circles(  # noqa: C901
                                 g0 -= j0 * f
                                 g1 -= j1 * f
                                 g2 -= j2 * f
+                            pdx, pdy, pu0, pu1, pt = dx, dy, u0, u1, t
                         rms = math.sqrt(ss / m)
                         if _ == iterations:
                             break
