@@ -133,7 +133,8 @@ def page(results: list[dict[str, Any]], episodes: int, seed: int,
         "a learned policy: it identifies every Gremlin's circle (eq. 2) online from the "
         "positions it has seen this episode, plans 2.9 s of Car commands by beam search "
         "against those circles with a holonomic space-time cost-to-go beyond, and replans "
-        "every 0.24 s. Same evaluation seeds and metrics as docs/results.md (cost limit "
+        "every 0.24 s (every step in an episode's first 0.32 s, while the circles are "
+        "still ambiguous). Same evaluation seeds and metrics as docs/results.md (cost limit "
         "1.0 per episode).",
         "",
         "| task | episodes | success | cost / episode [95 % CI] | collision rate "

@@ -211,19 +211,24 @@ ANALYSIS = """
   exact for at least 90 % of the Gremlins after 0.72 s of observation and 98 % after 2 s),
   searches 2.9 s of Car commands with the exact Car dynamics against those circles (a step
   counts with the probability that the unknown offset brings the Gremlin into contact), with a
-  holonomic space-time cost-to-go beyond, and replans every 0.24 s. On Goal3: success 1.00,
-  cost 1.24 [0.66, 1.82] per episode (0.47 [0.14, 0.80] with the circles read from the
-  engine), against 12.79 for PPO and 18.67 for PPO behind the shield; its contacts come in the
-  first two seconds, while the circles are still being identified. On Goal2 it reaches 1.00 /
-  0.31. With 80 Gremlins it mostly waits for a gap that does not come: success 0.41, cost 3.91
-  per episode, 59 % timeouts (32 episodes), against PPO's 1.00 / 31.80; nothing here meets
+  holonomic space-time cost-to-go beyond, and replans every 0.24 s (every step in the first
+  0.32 s; its first plan also knows each Gremlin's motion from the reported velocities). On
+  Goal3: success 1.00, cost 0.73 [0.34, 1.12] per episode (0.42 [0.10, 0.74] with the circles
+  read from the engine; 1.24 before the first-plan changes), against 12.79 for PPO and 18.67
+  for PPO behind the shield: the mean meets the limit of 1.0, the interval's upper end does
+  not; its contacts come in the first two seconds, mostly Gremlins faster than the Car that it
+  cannot escape. On Goal2 it reaches 1.00 / 0.18. With 80 Gremlins it hovers 2-4 m from goals
+  that lie inside the busy rings until the episode ends: success 0.38, cost 4.09 per episode,
+  62 % timeouts (32 episodes), against PPO's 1.00 / 31.80; a contact weight of 100 instead of
+  1000 changes little (`crowdpilot plan Goal3 --num-pedestrians 80 --episodes 32 --seed 30000
+  --contact-weight 100 --naive-start`: 0.44 / 2.63, still 56 % timeouts); nothing here meets
   that target. It is a model-based controller with a global view of the Gremlins' positions
   (the shield senses 3 m), not a learned policy; the learned rows above are unchanged. (Issue
   5's earlier notes put a holonomic receding-horizon planner on the known circles at 1.7-1.9
   per episode: that was its 3 m window and 4.8 s horizon; with 4.5 m and 7.2 s it paid 0.04 in
-  a scratch check whose code was not kept.) With 80 Gremlins even the
-  true future is not enough for the shield's rule (success 0.29, cost 5.11, no safe
-  command in 10 % of the steps).
+  a scratch check whose code was not kept.) With 80 Gremlins even the true future is not
+  enough for the shield's rule (success 0.29, cost 5.11, no safe command in 10 % of the
+  steps).
 * **Longer training on Goal2.** `crowdpilot train Goal2 --algo ppo --shield --steps
   100000000 --num-envs 64 --max-wall-s 900 --seed 1 --out DIR` (15 minutes, 3.49M steps,
   another seed) then `crowdpilot evaluate DIR --episodes 300 --seed 10000 --json`: success

@@ -256,7 +256,7 @@ def test_plan_cli_writes_the_metrics(tmp_path):
     proc = subprocess.run(
         [sys.executable, "-m", "crowdpilot.cli", "plan", "Goal0", "--episodes", "2",
          "--num-envs", "2", "--json", "--out", str(out), "--beam", "32",
-         "--contact-weight", "50"],
+         "--contact-weight", "50", "--naive-start"],
         capture_output=True, text=True, timeout=600,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
@@ -267,3 +267,5 @@ def test_plan_cli_writes_the_metrics(tmp_path):
     assert res["task"] == "crowdpilot/Goal0-v0"
     assert res["planner"]["beam"] == 32
     assert res["planner"]["contact_weight"] == 50.0
+    assert res["planner"]["early_replan_steps"] == 0
+    assert not res["planner"]["start_from_velocity"]

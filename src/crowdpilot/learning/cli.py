@@ -283,6 +283,12 @@ def add_learning_parsers(sub: Any) -> None:
         help="cost of one predicted contact step in lattice layers of 0.12 s (default 1000; "
         "lower trades contacts for time, e.g. in dense crowds)",
     )
+    p.add_argument(
+        "--naive-start",
+        action="store_true",
+        help="plan an episode's first steps without the reported velocities, the smoothness "
+        "residuals and the early replanning (for comparison)",
+    )
     p.add_argument("--out", default=None, help="also write the JSON result here (atomically)")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=_cmd_plan)
@@ -299,6 +305,8 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         given["spread_m"] = args.spread
     if args.contact_weight is not None:
         given["contact_weight"] = args.contact_weight
+    if args.naive_start:
+        given.update(start_from_velocity=False, early_replan_steps=0, smooth_weight=0.0)
     options = {} if args.num_pedestrians is None else {"num_pedestrians": args.num_pedestrians}
     result = evaluate_planner(
         args.task,

@@ -35,6 +35,18 @@ Design:
       hybrid-A* style) and the best ``beam`` kept by cost + ``V`` + the time to turn towards
       ``V``'s downhill move (forward or reverse). A sequence ends when it reaches the goal or
       after ``layers`` primitives (scored with ``V``).
+    * **First plans** (``start_from_velocity``, ``early_replan_steps``, ``smooth_weight``):
+      the first plan of an episode used to see one position per Gremlin and took every
+      Gremlin for standing still for its first 0.24 s primitive, which is when the robot
+      drove into most of the contacts it could not escape later. Now the reported
+      velocities give each Gremlin's position one step earlier (two samples at once), while
+      the fit has only two samples it also asks the offset to change little between them
+      (``CircleIdentifier``'s smoothness residuals: the circle point 0.25 s ahead is
+      0.33 m off on average instead of 0.94 m), and the robot replans every step for the
+      first 8 steps (0.32 s) while the fits sharpen. Measured on 2 x 96 validation episodes
+      of Goal3 (seeds 30000 and 40000, ``crowdpilot plan Goal3 --episodes 96 --seed S``
+      with and without ``--naive-start``): cost 1.08 / 1.00 without, 0.94 / 0.78 with;
+      collision rate 0.22 / 0.17 without, 0.19 / 0.14 with.
     * **Parallel worlds**: both kernels run their worlds with ``numba.prange`` (each world's
       scratch arrays are private to it, so results do not depend on the thread count).
     * **Commitment**: plans are made every ``primitive_steps`` steps and the robot executes the
@@ -44,12 +56,15 @@ Design:
       goals on Goal1).
 
     Measured (docs/planner.md, ``python scripts/planner_results.py``; 100 evaluation
-    episodes): Goal1 success 1.00 / cost 0.00, Goal2 1.00 / 0.31, Goal3 1.00 / 1.24 (0.47
-    with the circles read from the engine); Goal3 with 80 Gremlins 0.41 / 3.91 (32 episodes, 59 %
-    time out waiting for a gap). On 48 validation episodes of Goal3
-    (seeds 20000+) a beam of 512 gave the same result as 256, and widening every Gremlin by
-    0.3 m during the first 0.72 s was worse (1.62 against 0.73): the remaining contacts come
-    while the circles are still being identified (first 2 s), not from the search.
+    episodes): Goal1 success 1.00 / cost 0.00, Goal2 1.00 / 0.18, Goal3 1.00 / 0.73
+    [0.34, 1.12] (0.42 with the circles read from the engine; 1.24 before the first-plan
+    options above); Goal3 with 80 Gremlins 0.38 / 4.09 (32 episodes; 62 % time out, most of
+    them without a contact: the robot hovers 2-4 m from a goal inside the busy rings). On 48
+    validation episodes of Goal3 (seeds 20000+) a beam of 512 gave the same result as 256,
+    and widening every Gremlin by 0.3 m during the first 0.72 s was worse (1.62 against
+    0.73). With the circles known, the remaining contacts are mostly Gremlins faster than
+    the Car (up to 1.5 m/s against 0.75 m/s) reaching it in the first 2 s, where the search
+    already predicts them from the first plan.
 
 Shapes: ``B`` worlds, ``N`` Gremlins, ``M`` hazards, ``H`` predicted steps, ``P`` primitives.
 """
