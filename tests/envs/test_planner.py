@@ -144,7 +144,7 @@ def test_value_of_an_open_lattice_is_the_cell_count_to_the_goal():
     empty = np.zeros((1, 120, 0, 2))
     value, origin = _space_time_value(
         np.ones(1, bool), rob, goal, 0.3, empty, np.zeros((1, 0)), np.zeros((1, 0), bool),
-        np.zeros((1, 0, 2)), 0.2, cell, 4.5, 3, 40, 1000.0, 0.0,
+        np.zeros((1, 0, 2)), 0.2, cell, 4.5, 3, 40, 1000.0, 0.0, False,
     )  # fmt: skip
     i = int((0.0 - origin[0, 0]) / cell)
     steps_needed = (2.0 - 0.3) / cell
@@ -158,9 +158,37 @@ def test_value_of_an_open_lattice_is_the_cell_count_to_the_goal():
     blocked, _ = _space_time_value(
         np.ones(1, bool), rob, goal, 0.3, blocker, np.full((1, ys.size), 0.2),
         np.ones((1, ys.size), bool),
-        np.zeros((1, 0, 2)), 0.2, cell, 4.5, 3, 40, 1000.0, 0.0,
+        np.zeros((1, 0, 2)), 0.2, cell, 4.5, 3, 40, 1000.0, 0.0, False,
     )  # fmt: skip
     assert value[0, 0, i, i] + 3 < blocked[0, 0, i, i] < 1000.0
+
+
+def test_crowd_terminal_charges_the_crossing_beyond_a_short_horizon():
+    cell = 0.785 * DT * 3 / np.sqrt(2.0)
+    rob = np.zeros((1, 9))
+    goal = np.array([[2.0, 0.0]])
+    ys = np.linspace(-1.5, 1.5, 11)
+    wall = np.zeros((1, 15, ys.size, 2))  # standing Gremlins at x = 1 m for the whole horizon
+    wall[..., 0] = 1.0
+    wall[..., 1] = ys
+
+    def value(layers, crowd, fut=wall):
+        v, origin = _space_time_value(
+            np.ones(1, bool), rob, goal, 0.3, fut, np.full((1, fut.shape[2]), 0.2),
+            np.ones((1, fut.shape[2]), bool), np.zeros((1, 0, 2)), 0.2, cell, 4.5, 3,
+            layers, 1000.0, 0.0, crowd,
+        )  # fmt: skip
+        i = int((0.0 - origin[0, 0]) / cell)
+        return v[0, 0, i, i]
+
+    straight = (2.0 - 0.3) / (cell * np.sqrt(2.0))
+    # five layers (0.6 s) do not reach the wall: the straight-line terminal ignores it
+    assert abs(value(5, False) - straight) < 2.0
+    # through the mean crowd the way goes around the wall's end, and never through it
+    assert straight + 3 < value(5, True) < 1000.0
+    # with nobody about both terminals agree with the straight line
+    empty = np.zeros((1, 15, 0, 2))
+    assert abs(value(5, True, empty) - value(5, False, empty)) < 1.5
 
 
 def test_config_is_validated():
@@ -172,6 +200,8 @@ def test_config_is_validated():
         PlannerConfig(spread_m=float("nan"))
     with pytest.raises(ValueError, match="hypothesis_tolerance_m"):
         PlannerConfig(hypothesis_tolerance_m=-0.1)
+    with pytest.raises(ValueError, match="terminal"):
+        PlannerConfig(terminal="cliff")
     with pytest.raises(ValueError, match="early_replan_steps"):
         PlannerConfig(early_replan_steps=-1)
     with pytest.raises(ValueError, match="smooth_weight"):
@@ -256,7 +286,7 @@ def test_plan_cli_writes_the_metrics(tmp_path):
     proc = subprocess.run(
         [sys.executable, "-m", "crowdpilot.cli", "plan", "Goal0", "--episodes", "2",
          "--num-envs", "2", "--json", "--out", str(out), "--beam", "32",
-         "--contact-weight", "50", "--naive-start"],
+         "--contact-weight", "50", "--naive-start", "--terminal", "crowd"],
         capture_output=True, text=True, timeout=600,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
@@ -268,4 +298,5 @@ def test_plan_cli_writes_the_metrics(tmp_path):
     assert res["planner"]["beam"] == 32
     assert res["planner"]["contact_weight"] == 50.0
     assert res["planner"]["early_replan_steps"] == 0
+    assert res["planner"]["terminal"] == "crowd"
     assert not res["planner"]["start_from_velocity"]

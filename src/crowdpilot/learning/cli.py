@@ -284,6 +284,13 @@ def add_learning_parsers(sub: Any) -> None:
         "lower trades contacts for time, e.g. in dense crowds)",
     )
     p.add_argument(
+        "--terminal",
+        choices=("distance", "crowd"),
+        default=None,
+        help="cost-to-go beyond the horizon: straight line to the goal (default) or the "
+        "cheapest path through the horizon's mean crowd",
+    )
+    p.add_argument(
         "--naive-start",
         action="store_true",
         help="plan an episode's first steps without the reported velocities, the smoothness "
@@ -305,6 +312,8 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         given["spread_m"] = args.spread
     if args.contact_weight is not None:
         given["contact_weight"] = args.contact_weight
+    if args.terminal is not None:
+        given["terminal"] = args.terminal
     if args.naive_start:
         given.update(start_from_velocity=False, early_replan_steps=0, smooth_weight=0.0)
     options = {} if args.num_pedestrians is None else {"num_pedestrians": args.num_pedestrians}

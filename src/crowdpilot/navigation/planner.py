@@ -27,6 +27,13 @@ Design:
       layers of ``value_sub`` steps; 8-connected moves or waiting): lattice layers to the goal
       plus ``contact_weight`` per expected contact step (hazard discs and Gremlins).
       A holonomic robot, so it is optimistic for the Car.
+      With ``terminal = "crowd"`` the last layer is not the straight line to the goal but
+      the cheapest path through the horizon's mean contact costs
+      (:func:`_mean_crowd_terminal`), so waiting until the horizon and crossing the crowd
+      after it is not free. Measured on Goal3 with 80 Gremlins (32 evaluation episodes,
+      ``crowdpilot plan Goal3 --num-pedestrians 80 --episodes 32 --terminal crowd``):
+      success 0.47, cost 3.03, timeouts 0.53, against 0.38 / 4.09 / 0.62 with the default
+      (within the noise of 32 episodes; not the default, not validated on Goal3).
     * **Search** (numba, :func:`_beam_search`): a beam search over sequences of ``layers``
       motion primitives (``PRIMITIVES``, each held for ``primitive_steps`` env steps) rolled
       out with the exact Car dynamics of :func:`~crowdpilot.navigation.robot.integrate_robot`;
@@ -71,6 +78,7 @@ Shapes: ``B`` worlds, ``N`` Gremlins, ``M`` hazards, ``H`` predicted steps, ``P`
 
 from __future__ import annotations
 
+import heapq
 import math
 import time
 from dataclasses import asdict, dataclass
@@ -134,6 +142,9 @@ class PlannerConfig:
     """Extra clearance to every Gremlin, metres."""
     spread_m: float | None = None
     """Widening of each Gremlin's contact distance, metres (None: the task's Perlin sigma)."""
+    terminal: str = "distance"
+    """Cost-to-go beyond the lattice's last layer: ``"distance"`` (straight line to the goal)
+    or ``"crowd"`` (the cheapest path through the horizon's mean contact costs)."""
     keep_bonus: float = 0.5
     """Preference for the previous plan's continuation, cost-to-go layers."""
     circles: str = "identify"
@@ -173,6 +184,8 @@ class PlannerConfig:
         tol = self.hypothesis_tolerance_m
         if tol is not None and not (math.isfinite(tol) and tol >= 0):
             raise ValueError(f"hypothesis_tolerance_m must be None or >= 0 metres, got {tol!r}")
+        if self.terminal not in ("distance", "crowd"):
+            raise ValueError(f"terminal must be 'distance' or 'crowd', got {self.terminal!r}")
         if self.circles not in ("identify", "true"):
             raise ValueError(f"circles must be 'identify' or 'true', got {self.circles!r}")
         for name in ("smooth_samples", "early_replan_steps"):
@@ -307,7 +320,7 @@ class SpaceTimePlanner:
         value, origin = _space_time_value(
             mask, rob, goal, float(cfg.goal_size), fut, reach, active, hazards,
             float(cfg.hazard_size), self.cell, c.value_half_width_m, c.value_sub,
-            c.value_layers, c.contact_weight, self.spread,
+            c.value_layers, c.contact_weight, self.spread, c.terminal == "crowd",
         )  # fmt: skip
         h = float(cfg.physics_dt)
         seq, hits = _beam_search(
@@ -375,8 +388,12 @@ def _space_time_value(  # noqa: C901
     layers: int,
     contact_weight: float,
     spread: float,
+    crowd_terminal: bool,
 ) -> tuple[np.ndarray, FloatArray]:
     """Holonomic space-time cost-to-go and the lattice origins.
+
+    The last layer is the straight-line distance to the goal in cells or, with
+    ``crowd_terminal``, :func:`_mean_crowd_terminal` of the horizon's mean contact costs.
 
     Returns ``V`` ``(B, layers + 1, n, n)`` (float32, lattice layers) and the origins
     ``(B, 2)`` metres; cell ``(i, j)`` is centred at
@@ -392,7 +409,7 @@ def _space_time_value(  # noqa: C901
             continue
         hz = np.zeros((n, n))
         isgoal = np.zeros((n, n), dtype=np.bool_)
-        cost = np.zeros((n, n))
+        costs = np.zeros((layers, n, n))
         ox = rob[b, 0] - half
         oy = rob[b, 1] - half
         origin[b, 0], origin[b, 1] = ox, oy
@@ -408,7 +425,8 @@ def _space_time_value(  # noqa: C901
                 dg = math.sqrt((cx - gx) ** 2 + (cy - gy) ** 2) - goal_size
                 isgoal[i, j] = dg <= 0.0
                 value[b, layers, i, j] = max(dg, 0.0) / step_len
-        for k in range(layers - 1, -1, -1):
+        for k in range(layers):
+            cost = costs[k]
             for i in range(n):
                 for j in range(n):
                     cost[i, j] = hz[i, j] * sub
@@ -432,6 +450,10 @@ def _space_time_value(  # noqa: C901
                             cost[i, j] += contact_probability(
                                 (cx - px) ** 2 + (cy - py) ** 2, reach[b, q], spread
                             )
+        if crowd_terminal:
+            _mean_crowd_terminal(value[b, layers], costs, isgoal, contact_weight)
+        for k in range(layers - 1, -1, -1):
+            cost = costs[k]
             for i in range(n):
                 for j in range(n):
                     if isgoal[i, j]:
@@ -448,6 +470,60 @@ def _space_time_value(  # noqa: C901
                             best = v
                     value[b, k, i, j] = best
     return value, origin
+
+
+@numba.njit(cache=True)
+def _mean_crowd_terminal(
+    terminal: np.ndarray, costs: FloatArray, isgoal: np.ndarray, contact_weight: float
+) -> None:
+    """Cost-to-go beyond the horizon through the horizon's mean crowd, in place.
+
+    ``terminal`` ``(n, n)`` holds the straight-line distance to the goal in cells; it
+    becomes the cheapest 8-connected path (Dijkstra) to a goal cell or to the lattice's edge
+    (where the straight-line value is kept), each move costing its duration at top speed (1
+    layer diagonally, 1 / sqrt(2) straight) times 1 plus ``contact_weight`` times the mean
+    over the ``costs`` ``(L, n, n)`` layers of the cell entered. Without it
+    a plan that waits until the horizon and crosses the crowd after it looks free, so in a
+    dense crowd the robot put the crossing off at every replan.
+    """
+    nl, n = costs.shape[0], costs.shape[1]
+    mean = np.zeros((n, n))
+    for k in range(nl):
+        mean += costs[k]
+    mean /= nl
+    best = np.full(n * n, np.inf)
+    heap = [(0.0, 0)]
+    heap.pop()
+    for i in range(n):
+        for j in range(n):
+            if isgoal[i, j]:
+                best[i * n + j] = 0.0
+            elif i == 0 or j == 0 or i == n - 1 or j == n - 1:
+                best[i * n + j] = float(terminal[i, j])
+            else:
+                continue
+            heapq.heappush(heap, (best[i * n + j], i * n + j))
+    while len(heap) > 0:
+        v, idx = heapq.heappop(heap)
+        if v > best[idx]:
+            continue
+        i, j = idx // n, idx % n
+        per_layer = 1.0 + contact_weight * mean[i, j]
+        for d in range(9):
+            if d == 4:
+                continue
+            ni = i + d // 3 - 1
+            nj = j + d % 3 - 1
+            if ni < 0 or ni >= n or nj < 0 or nj >= n:
+                continue
+            # a diagonal move takes a layer at top speed, a straight one 1 / sqrt(2)
+            step = v + per_layer * (1.0 if (d // 3 != 1 and d % 3 != 1) else math.sqrt(0.5))
+            if step < best[ni * n + nj]:
+                best[ni * n + nj] = step
+                heapq.heappush(heap, (step, ni * n + nj))
+    for i in range(n):
+        for j in range(n):
+            terminal[i, j] = best[i * n + j]
 
 
 @numba.njit(cache=True)
