@@ -106,15 +106,14 @@ class CircleIdentifier:
         config: Any,
         num_envs: int,
         num_gremlins: int,
-        window: int = 75,
-        smooth: float = 0.5,
-        smooth_samples: int = 3,
+        **options: Any,
     ) -> CircleIdentifier:
         """An identifier for a navigation task's Gremlins.
 
         Reads the ``gremlin_*`` options of ``config`` (a
         :class:`~crowdpilot.navigation.config.NavConfig`); sigma is 0 unless the task's
-        pedestrians are ``"perlin"``.
+        pedestrians are ``"perlin"``. ``options`` are the remaining constructor arguments
+        (``window``, ``smooth``, ...).
         """
         sigma = float(config.gremlin_sigma) if config.pedestrians == "perlin" else 0.0
         return cls(
@@ -125,9 +124,7 @@ class CircleIdentifier:
             tuple(config.gremlin_gamma_range),
             str(config.gremlin_gamma_units),
             sigma,
-            window=window,
-            smooth=smooth,
-            smooth_samples=smooth_samples,
+            **options,
         )
 
     def reset(self, worlds: np.ndarray) -> None:
@@ -147,14 +144,7 @@ class CircleIdentifier:
         if not np.isfinite(pos).all():
             raise ValueError("Gremlin positions contain NaN or inf")
         t = np.broadcast_to(np.asarray(times, dtype=np.float64), self.times.shape[1:])
-        if worlds is None:
-            self.positions = np.roll(self.positions, -1, axis=0)
-            self.times = np.roll(self.times, -1, axis=0)
-            self.positions[-1] = pos
-            self.times[-1] = t
-            self.count = np.minimum(self.count + 1, self.window)
-            return
-        w = np.asarray(worlds, dtype=bool)
+        w: slice | np.ndarray = slice(None) if worlds is None else np.asarray(worlds, bool)
         self.positions[:, w] = np.roll(self.positions[:, w], -1, axis=0)
         self.times[:, w] = np.roll(self.times[:, w], -1, axis=0)
         self.positions[-1, w] = pos[w]

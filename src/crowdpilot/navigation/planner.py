@@ -261,8 +261,8 @@ class SpaceTimePlanner:
         fresh = new | moved
         self.continuation[fresh] = -1
         self.phase[fresh] = 0
-        replan = (self.phase % c.primitive_steps == 0) | (steps < c.early_replan_steps)
-        early = replan & (steps < c.early_replan_steps)
+        early = steps < c.early_replan_steps
+        replan = (self.phase % c.primitive_steps == 0) | early
         self.continuation[early] = -1
         self.phase[early] = 0
         if replan.any():
