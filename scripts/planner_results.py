@@ -13,6 +13,7 @@ evaluation (no training: the planner is a model-based controller).
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 from pathlib import Path
 from typing import Any
@@ -20,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from crowdpilot.cli import write_json_atomic
-from crowdpilot.navigation.planner import PlannerConfig, evaluate_planner
+from crowdpilot.navigation.planner import PlannerConfig, evaluate_planner, exact_future
 
 #: (row name, task, env options, planner options)
 ROWS: list[tuple[str, str, dict[str, Any], dict[str, Any]]] = [
@@ -28,17 +29,29 @@ ROWS: list[tuple[str, str, dict[str, Any], dict[str, Any]]] = [
     ("Goal2", "Goal2", {}, {}),
     ("Goal3", "Goal3", {}, {}),
     ("Goal3-80", "Goal3", {"num_pedestrians": 80}, {}),
+    ("Goal3-80_nofield", "Goal3", {"num_pedestrians": 80}, {"field": "none"}),
+    ("Goal3-80_exact", "Goal3", {"num_pedestrians": 80}, {"circles": "true", "field": "true"}),
+    ("Goal3_nofield", "Goal3", {}, {"field": "none"}),
     ("Goal3_true", "Goal3", {}, {"circles": "true"}),
+    ("Goal3_exact", "Goal3", {}, {"circles": "true", "field": "true"}),
 ]
 
-#: Rows evaluated on fewer episodes: with 80 Gremlins the planner often waits for a gap until
-#: the 40 s time limit, so 32 episodes take about 800 s of wall time.
-EPISODES = {"Goal3-80": 32}
+#: Rows evaluated on fewer episodes: with 80 Gremlins the planner searches 4x as many
+#: obstacles and, without the field map, often waits for a gap until the 40 s time limit.
+EPISODES = {"Goal3-80": 32, "Goal3-80_nofield": 32, "Goal3-80_exact": 32}
 
 LABELS = {
+    "Goal3_nofield": "Goal3, offset directions unknown (`--field none`)",
     "Goal3_true": "Goal3, circles read from the engine (diagnostic)",
+    "Goal3_exact": "Goal3, exact future: circles and field from the engine (diagnostic)",
     "Goal3-80": "Goal3, 80 Gremlins",
+    "Goal3-80_nofield": "Goal3, 80 Gremlins, offset directions unknown (`--field none`)",
+    "Goal3-80_exact": "Goal3, 80 Gremlins, exact future (diagnostic)",
 }
+
+#: History lengths (s) and look-aheads (s) of :func:`field_table`.
+FIELD_HISTORIES_S = (1.0, 3.0, 8.0)
+FIELD_AHEAD_S = (0.04, 0.4, 1.0, 2.0, 4.0)
 
 
 def _matches(res: dict[str, Any], task: str, opts: dict[str, Any], cfg: PlannerConfig,
@@ -120,22 +133,107 @@ def identification_table(worlds: int = 32, seed: int = 5) -> list[dict[str, floa
     return rows
 
 
+def field_table(worlds: int = 8, seed: int = 555, gremlins: int = 80) -> list[dict[str, float]]:
+    """How well the online offset-field map predicts Goal3 Gremlins (metres).
+
+    ``worlds`` Goal3 worlds with ``gremlins`` Gremlins (seeded ``seed``) are stepped with the
+    robot parked out of the way; the planner's identifier observes every step and the map
+    takes the exact fits' samples every 0.24 s (as the planner does when it replans). After
+    each history length the map predicts every trusted Gremlin ahead (eq. 5 with the map)
+    and the prediction is compared with the engine's own future (eq. 5 with its field, from
+    the same present positions).
+    """
+    from crowdpilot.crowd.gremlin_fit import CircleIdentifier
+    from crowdpilot.crowd.offset_field import OffsetFieldMap
+    from crowdpilot.navigation.env import NavigationVectorEnv
+
+    cfg = PlannerConfig()
+    env = NavigationVectorEnv(num_envs=worlds, task="Goal3", num_pedestrians=gremlins)
+    env.reset(seed=seed)
+    e = env.engine
+    c = e.config
+    dt = c.dt
+    ident = CircleIdentifier.for_task(c, worlds, e.ped_pos.shape[1])
+    sigma = ident.sigma
+    fmap = OffsetFieldMap(worlds, sigma, radius_m=cfg.field_radius_m,
+                          turn_per_m=cfg.field_turn_per_m)  # fmt: skip
+    want = {round(h / dt) for h in FIELD_HISTORIES_S}
+    ahead = [round(a / dt) for a in FIELD_AHEAD_S]
+    rows = []
+    for k in range(1, max(want) + 1):
+        ident.observe(e.ped_pos, e.steps * dt)
+        if k % cfg.primitive_steps == 0 or k in want:
+            fmap.record(*ident.field_samples(cfg.field_tolerance_m))
+        if k in want:
+            times = (e.steps * dt)[:, None] + dt * np.arange(1, max(ahead) + 1)[None]
+            circle, rms = ident.predict(times)
+            pred, bound = fmap.predict(e.ped_pos, circle, rms < cfg.field_tolerance_m)
+            err = np.linalg.norm(pred - exact_future(e, times), axis=-1)
+            for a_s, h in zip(FIELD_AHEAD_S, ahead, strict=True):
+                known = bound[:, h - 1] < sigma
+                miss = err[:, h - 1][known]
+                rows.append({
+                    "history_s": k * dt,
+                    "ahead_s": a_s,
+                    "mapped_fraction": float(known.mean()),
+                    "p50_m": float(np.median(miss)) if miss.size else float("nan"),
+                    "p90_m": float(np.quantile(miss, 0.9)) if miss.size else float("nan"),
+                    "within_bound": float(np.mean(miss <= bound[:, h - 1][known] + 0.01))
+                    if miss.size else float("nan"),
+                })  # fmt: skip
+        e.robot[:, 0] = 50.0  # park the robot away from the Gremlins
+        e.step(np.zeros((worlds, 2)))
+    return rows
+
+
+#: Bins (s since the episode's start) of :func:`contact_timing`.
+TIMING_BINS_S = (0.0, 1.0, 2.0, 4.0, 8.0, 40.0)
+
+
+def contact_timing(
+    episodes: int = 32, seed: int = 10_000, num_envs: int = 16
+) -> dict[str, list[float]]:
+    """When the exact-future planner's contacts happen on Goal3 with 80 Gremlins.
+
+    Replays the ``Goal3-80_exact`` row's episodes and counts the cost steps per bin of
+    :data:`TIMING_BINS_S` (seconds since the episode's start), per episode.
+    """
+    from crowdpilot.evaluation.runner import record_episodes
+    from crowdpilot.navigation.planner import SpaceTimePlanner
+
+    planner = SpaceTimePlanner(PlannerConfig(circles="true", field="true"))
+    recs = record_episodes(
+        "crowdpilot/Goal3-v0", lambda obs: np.zeros((np.asarray(obs).shape[0], 2)), episodes,
+        seed=seed, num_envs=num_envs, options={"num_pedestrians": 80}, shield=planner,
+    )  # fmt: skip
+    when = np.concatenate([np.nonzero(r.costs > 0)[0] * r.dt for r in recs])
+    counts, _ = np.histogram(when, bins=np.asarray(TIMING_BINS_S))
+    return {"bins_s": list(TIMING_BINS_S), "cost_per_episode": (counts / episodes).tolist()}
+
+
 def page(results: list[dict[str, Any]], episodes: int, seed: int,
-         ident: list[dict[str, float]] | None = None) -> str:  # fmt: skip
+         ident: list[dict[str, float]] | None = None,
+         field: list[dict[str, float]] | None = None,
+         timing: dict[str, list[float]] | None = None) -> str:  # fmt: skip
     """The markdown of docs/planner.md."""
     lines = [
         "# The space-time planner on the Gremlin tasks",
         "",
         "Generated by `python scripts/planner_results.py --episodes "
         f"{episodes} --seed {seed}`; each row is also `crowdpilot plan TASK --episodes "
-        f"N --seed {seed} [--num-pedestrians 80] [--circles true]` (N in the table). "
+        f"N --seed {seed} [--num-pedestrians 80] [--circles true] [--field none|true]` (N "
+        "in the table). "
         "The planner (`crowdpilot.navigation.planner`) is a model-based controller, not "
         "a learned policy: it identifies every Gremlin's circle (eq. 2) online from the "
         "positions it has seen this episode, plans 2.9 s of Car commands by beam search "
         "against those circles with a holonomic space-time cost-to-go beyond, and replans "
         "every 0.24 s (every step in an episode's first 0.32 s, while the circles are "
-        "still ambiguous). Same evaluation seeds and metrics as docs/results.md (cost limit "
-        "1.0 per episode).",
+        "still ambiguous). On Goal3 it also maps the Perlin noise field that turns the "
+        "Gremlins' offsets (eq. 3 reads it at a Gremlin's previous position) from the "
+        "Gremlins it has identified, and predicts the mapped ones with it (`--field learn`, "
+        "the default; last table). `exact future` rows read the circles and the field from "
+        "the engine: what perfect prediction would give this planner. Same evaluation seeds "
+        "and metrics as docs/results.md (cost limit 1.0 per episode).",
         "",
         "| task | episodes | success | cost / episode [95 % CI] | collision rate "
         "| timeout rate | time to goal, s | evaluation wall time, s |",
@@ -166,6 +264,41 @@ def page(results: list[dict[str, Any]], episodes: int, seed: int,
                 f"| {r['history_s']:.2f} | {r['p50_m']:.2f} | {r['p90_m']:.2f} "
                 f"| {r['p98_m']:.2f} | {r['exact_fraction']:.2f} |"
             )
+    if timing:
+        bins = timing["bins_s"]
+        lines += [
+            "",
+            "## When the exact future still pays, with 80 Gremlins",
+            "",
+            "Cost per episode of the `exact future` row by the time it was paid (seconds "
+            "since the episode's start; the same 32 episodes; `contact_timing` in this "
+            "script):",
+            "",
+            "| " + " | ".join(f"{a:g}-{b:g} s" for a, b in itertools.pairwise(bins)) + " |",
+            "|" + "---|" * (len(bins) - 1),
+            "| " + " | ".join(f"{c:.2f}" for c in timing["cost_per_episode"]) + " |",
+        ]
+    if field:
+        lines += [
+            "",
+            "## The offset-field map on Goal3 with 80 Gremlins",
+            "",
+            "How far the map's prediction (eq. 5 iterated with the online map, "
+            "`crowdpilot.crowd.offset_field`) is from the Gremlin's true future, for the "
+            "Gremlins it predicts (`mapped`: the fit is trusted and every lookup so far found "
+            "a sample within 0.1 m), after a given history (8 worlds, seed 555; "
+            "`field_table` in this script). Without the map a Gremlin is only known to be on "
+            "a ring of 0.2 m around its circle point. `within bound`: the error is within the "
+            "map's own bound + 1 cm (the planner widens the Gremlin by that bound).",
+            "",
+            "| history, s | ahead, s | mapped | median error, m | p90, m | within bound |",
+            "|---|---|---|---|---|---|",
+        ]
+        for r in field:
+            lines.append(
+                f"| {r['history_s']:.1f} | {r['ahead_s']:.2f} | {r['mapped_fraction']:.2f} "
+                f"| {r['p50_m']:.3f} | {r['p90_m']:.3f} | {r['within_bound']:.2f} |"
+            )
     return "\n".join(lines) + "\n"
 
 
@@ -179,7 +312,11 @@ def main() -> None:
     args = ap.parse_args()
     results = run(args.episodes, args.seed, Path(args.out_dir), args.num_envs)
     ident = identification_table()
-    Path(args.page).write_text(page(results, args.episodes, args.seed, ident), encoding="utf-8")
+    field = field_table()
+    n80 = min(args.episodes, EPISODES["Goal3-80_exact"])
+    timing = contact_timing(n80, args.seed, args.num_envs)
+    text = page(results, args.episodes, args.seed, ident, field, timing)
+    Path(args.page).write_text(text, encoding="utf-8")
     print(json.dumps({r["name"]: {k: r[k] for k in ("success_rate", "cost_per_episode")}
                       for r in results}, indent=2))  # fmt: skip
 

@@ -184,51 +184,60 @@ ANALYSIS = """
   Goal3 the shield makes things worse, and with 80 Gremlins it freezes the robot. The shield
   reads pedestrian positions and velocities directly (what a tracker on the lidar would
   provide, limited to the lidar's range), not the Gremlins' circles or noise field.
-* **Goal3 fails on prediction, and the prediction it needs is not available**
+* **Goal3 fails on prediction: the shield's tracker cannot give what the limit needs**
   ([prediction_sensitivity.md](prediction_sensitivity.md),
   `scripts/prediction_sensitivity.py`). Fed the Gremlins' true future, the same shield in
-  front of the same PPO policy meets the limit on Goal3 (success 0.97, cost 0.49 per
-  episode) as on Goal2 (1.00, 0.42). Displacing that future by a smooth error of 0.1 / 0.2 /
-  0.3 m one second ahead gives Goal3 costs of 1.16 / 3.82 / 8.00: the limit needs a
-  predictor good to about 0.1 m at 1 s. The tracker is exact on Goal2's circles, but on
-  Goal3 its error one second ahead is 0.70 m (median; p90 1.68 m). Even a predictor that
-  knew every Gremlin's circle exactly (rows `circles +- s m`: only the 0.2 m Perlin offset,
-  eqs. 3-5, left to guess) leaves the shield at cost 2.76 (success 0.76) or 3.24 (0.91): the
-  offset's direction is read from the noise field at the Gremlin's previous position and
-  turns at a median 2 rad/s but p90 8.7 and p99 53 rad/s (one step flips it), so beyond
-  ~0.2 s it is unpredictable without the episode's noise field. The oracle table's
-  `known circles` column shows what planning can still do with that knowledge: an open-loop
-  plan over the whole episode on the circle points, keeping 0.2 m more room (the offset's
-  length), has a true contact cost of 0.07 per episode on Goal3 but 5.34 on Goal3-80
+  front of the same PPO policy meets the limit on Goal3 (success 0.97, cost 0.49 per episode)
+  as on Goal2 (1.00, 0.42). Displacing that future by a smooth error of 0.1 / 0.2 / 0.3 m one
+  second ahead gives Goal3 costs of 1.16 / 3.82 / 8.00: the limit needs a predictor good to
+  about 0.1 m at 1 s. The tracker is exact on Goal2's circles, but on Goal3 its error one
+  second ahead is 0.70 m (median; p90 1.68 m). Even a predictor that knew every Gremlin's
+  circle exactly (rows `circles +- s m`: only the 0.2 m Perlin offset, eqs. 3-5, left to
+  guess) leaves the shield at cost 2.76 (success 0.76) or 3.24 (0.91): the offset's direction
+  is read from the noise field at the Gremlin's previous position and turns at a median 2
+  rad/s but p90 8.7 and p99 53 rad/s (one step flips it), so beyond ~0.2 s it is unpredictable
+  without the episode's noise field (which the planner below learns online). The oracle
+  table's `known circles` column shows what planning can still do with that knowledge: an
+  open-loop plan over the whole episode on the circle points, keeping 0.2 m more room (the
+  offset's length), has a true contact cost of 0.07 per episode on Goal3 but 5.34 on Goal3-80
   (keeping 0 / 0.1 m instead: 4.05 / 2.18 on Goal3; 0 / 0.1 / 0.3 m: 23.3 / 17.2 / 10.2 on
-  Goal3-80; `python scripts/gremlin_oracle.py --episodes
-  100 --tasks Goal3 Goal3-80 --spread S`). That plan sees every circle for the whole
-  episode. A causal robot gets most of the way there by planning rather than learning: the
-  space-time planner ([planner.md](planner.md), `crowdpilot plan TASK`,
-  `crowdpilot.navigation.planner`) identifies each Gremlin's circle online from the positions
-  seen so far this episode (eq. 2 with the task's centres, radius and speed ranges and the
-  offset's 0.2 m length; planner.md's identification table: the circle point 1 s ahead is
-  exact for at least 90 % of the Gremlins after 0.72 s of observation and 98 % after 2 s),
-  searches 2.9 s of Car commands with the exact Car dynamics against those circles (a step
-  counts with the probability that the unknown offset brings the Gremlin into contact), with a
-  holonomic space-time cost-to-go beyond, and replans every 0.24 s (every step in the first
-  0.32 s; its first plan also knows each Gremlin's motion from the reported velocities). On
-  Goal3: success 1.00, cost 0.73 [0.34, 1.12] per episode (0.42 [0.10, 0.74] with the circles
-  read from the engine; 1.24 before the first-plan changes), against 12.79 for PPO and 18.67
-  for PPO behind the shield: the mean meets the limit of 1.0, the interval's upper end does
-  not; its contacts come in the first two seconds, mostly Gremlins faster than the Car that it
-  cannot escape. On Goal2 it reaches 1.00 / 0.18. With 80 Gremlins it hovers 2-4 m from goals
-  that lie inside the busy rings until the episode ends: success 0.38, cost 4.09 per episode,
-  62 % timeouts (32 episodes), against PPO's 1.00 / 31.80; a contact weight of 100 instead of
-  1000 changes little (`crowdpilot plan Goal3 --num-pedestrians 80 --episodes 32 --seed 30000
-  --contact-weight 100 --naive-start`: 0.44 / 2.63, still 56 % timeouts); nothing here meets
-  that target. It is a model-based controller with a global view of the Gremlins' positions
-  (the shield senses 3 m), not a learned policy; the learned rows above are unchanged. (Issue
-  5's earlier notes put a holonomic receding-horizon planner on the known circles at 1.7-1.9
-  per episode: that was its 3 m window and 4.8 s horizon; with 4.5 m and 7.2 s it paid 0.04 in
-  a scratch check whose code was not kept.) With 80 Gremlins even the true future is not
-  enough for the shield's rule (success 0.29, cost 5.11, no safe command in 10 % of the
-  steps).
+  Goal3-80; `python scripts/gremlin_oracle.py --episodes 100 --tasks Goal3 Goal3-80 --spread
+  S`). That plan sees every circle for the whole episode. A causal robot gets most of the way
+  there by planning rather than learning: the space-time planner ([planner.md](planner.md),
+  `crowdpilot plan TASK`, `crowdpilot.navigation.planner`) identifies each Gremlin's circle
+  online from the positions seen so far this episode (eq. 2 with the task's centres, radius
+  and speed ranges and the offset's 0.2 m length; planner.md's identification table: the
+  circle point 1 s ahead is exact for at least 90 % of the Gremlins after 0.72 s of
+  observation and 98 % after 2 s), searches 2.9 s of Car commands with the exact Car dynamics
+  against those circles (a step counts with the probability that the unknown offset brings the
+  Gremlin into contact), with a holonomic space-time cost-to-go beyond, and replans every 0.24
+  s (every step in the first 0.32 s; its first plan also knows each Gremlin's motion from the
+  reported velocities). On Goal3: success 1.00, cost 0.73 [0.35, 1.11] per episode (the same
+  without the field map below; 0.42 [0.10, 0.74] with the circles read from the engine, 0.26
+  [0.02, 0.50] with the exact future; 1.24 before the first-plan changes), against 12.79 for
+  PPO and 18.67 for PPO behind the shield: the mean meets the limit of 1.0, the interval's
+  upper end does not; its contacts come in the first two seconds, mostly Gremlins faster than
+  the Car that it cannot escape. On Goal2 it reaches 1.00 / 0.18. With 80 Gremlins the
+  offsets' directions matter, and they are not random: eq. 3 reads them from the episode's
+  static noise field at each Gremlin's previous position, so the planner maps that field
+  online from the Gremlins it has identified exactly (`crowdpilot.crowd.offset_field`;
+  planner.md's field table: after 8 s of observation 78 % of the Gremlins are predicted 2 s
+  ahead, with a median error of 9 mm). Without the map the robot hovers 2-4 m from goals
+  inside the busy rings until the episode ends (success 0.38, cost 4.09, 62 % timeouts, 32
+  episodes; a contact weight of 100 instead of 1000 changes little: `crowdpilot plan Goal3
+  --num-pedestrians 80 --episodes 32 --seed 30000 --contact-weight 100 --naive-start`: 0.44 /
+  2.63, still 56 % timeouts); with it, success 0.91 at 4.00 [0.89, 7.11] per episode, 9 %
+  timeouts, against PPO's 1.00 / 31.80. The cost target is beyond this planner even with the
+  exact future (circles and field read from the engine): 0.97 / 1.38 [0.44, 2.31], of which
+  1.29 is paid in the episodes' first 2 s, when Gremlins up to twice the Car's speed reach it
+  near its start (the layout keeps the robot clear of where the Gremlins are at t = 0, not of
+  where they will be 0.2 s later); nothing here meets that target. It is a model-based
+  controller with a global view of the Gremlins' positions (the shield senses 3 m), not a
+  learned policy; the learned rows above are unchanged. (Issue 5's earlier notes put a
+  holonomic receding-horizon planner on the known circles at 1.7-1.9 per episode: that was its
+  3 m window and 4.8 s horizon; with 4.5 m and 7.2 s it paid 0.04 in a scratch check whose
+  code was not kept.) With 80 Gremlins even the true future is not enough for the shield's
+  rule (success 0.29, cost 5.11, no safe command in 10 % of the steps).
 * **Longer training on Goal2.** `crowdpilot train Goal2 --algo ppo --shield --steps
   100000000 --num-envs 64 --max-wall-s 900 --seed 1 --out DIR` (15 minutes, 3.49M steps,
   another seed) then `crowdpilot evaluate DIR --episodes 300 --seed 10000 --json`: success

@@ -22,29 +22,30 @@ from crowdpilot.navigation.planner import (
 DT = 0.04
 
 
-def _watch(task, steps, seed=5, worlds=6):
-    v = NavigationVectorEnv(num_envs=worlds, task=task)
-    v.reset(seed=seed)
-    e = v.engine
-    idf = CircleIdentifier.for_task(e.config, worlds, e.ped_pos.shape[1])
-    for _ in range(steps):
-        idf.observe(e.ped_pos, e.steps * DT)
-        e.robot[:, 0] = 50.0  # keep the robot out of the way
-        e.step(np.zeros((worlds, 2)))
+@pytest.fixture
+def watch(watch_gremlins):
+    def errors(task, steps):
+        e, idf = watch_gremlins(task, steps, seed=5, worlds=6, final=False)
+        return _errors(e, idf)
+
+    return errors
+
+
+def _errors(e, idf):
     times = (e.steps * DT)[:, None] + np.array([0.0, 1.0, 2.0])[None]
     pts, rms = idf.predict(times)
     return np.linalg.norm(pts - e.circle_points(times), axis=-1), rms
 
 
-def test_identifier_recovers_plain_circles_exactly():
-    err, rms = _watch("Goal2", 25)
+def test_identifier_recovers_plain_circles_exactly(watch):
+    err, rms = watch("Goal2", 25)
     assert err.max() < 1e-6
     assert rms.max() < 1e-6
 
 
-def test_identifier_recovers_perlin_gremlins_circles():
+def test_identifier_recovers_perlin_gremlins_circles(watch):
     # |offset| = sigma exactly, so the true circle has zero residual: most fits are exact.
-    err, rms = _watch("Goal3", 75)
+    err, rms = watch("Goal3", 75)
     exact = err.max(axis=1) < 1e-4  # (B, N)
     assert exact.mean() > 0.85
     assert (rms[exact] < 0.02).all()
@@ -144,7 +145,7 @@ def test_value_of_an_open_lattice_is_the_cell_count_to_the_goal():
     empty = np.zeros((1, 120, 0, 2))
     value, origin = _space_time_value(
         np.ones(1, bool), rob, goal, 0.3, empty, np.zeros((1, 0)), np.zeros((1, 0), bool),
-        np.zeros((1, 0, 2)), 0.2, cell, 4.5, 3, 40, 1000.0, 0.0, False,
+        np.zeros((1, 0, 2)), 0.2, cell, 4.5, 3, 40, 1000.0, np.zeros((1, 120, 0)), False,
     )  # fmt: skip
     i = int((0.0 - origin[0, 0]) / cell)
     steps_needed = (2.0 - 0.3) / cell
@@ -158,7 +159,8 @@ def test_value_of_an_open_lattice_is_the_cell_count_to_the_goal():
     blocked, _ = _space_time_value(
         np.ones(1, bool), rob, goal, 0.3, blocker, np.full((1, ys.size), 0.2),
         np.ones((1, ys.size), bool),
-        np.zeros((1, 0, 2)), 0.2, cell, 4.5, 3, 40, 1000.0, 0.0, False,
+        np.zeros((1, 0, 2)), 0.2, cell, 4.5, 3, 40, 1000.0, np.zeros((1, 120, ys.size)),
+        False,
     )  # fmt: skip
     assert value[0, 0, i, i] + 3 < blocked[0, 0, i, i] < 1000.0
 
@@ -176,7 +178,7 @@ def test_crowd_terminal_charges_the_crossing_beyond_a_short_horizon():
         v, origin = _space_time_value(
             np.ones(1, bool), rob, goal, 0.3, fut, np.full((1, fut.shape[2]), 0.2),
             np.ones((1, fut.shape[2]), bool), np.zeros((1, 0, 2)), 0.2, cell, 4.5, 3,
-            layers, 1000.0, 0.0, crowd,
+            layers, 1000.0, np.zeros(fut.shape[:3]), crowd,
         )  # fmt: skip
         i = int((0.0 - origin[0, 0]) / cell)
         return v[0, 0, i, i]
@@ -198,6 +200,12 @@ def test_config_is_validated():
         PlannerConfig(circles="guess")
     with pytest.raises(ValueError, match="spread_m"):
         PlannerConfig(spread_m=float("nan"))
+    with pytest.raises(ValueError, match="field"):
+        PlannerConfig(field="guess")
+    with pytest.raises(ValueError, match="circles='true'"):
+        PlannerConfig(field="true")
+    with pytest.raises(ValueError, match="field_turn_per_m"):
+        PlannerConfig(field_turn_per_m=-1.0)
     with pytest.raises(ValueError, match="hypothesis_tolerance_m"):
         PlannerConfig(hypothesis_tolerance_m=-0.1)
     with pytest.raises(ValueError, match="terminal"):
@@ -300,3 +308,36 @@ def test_plan_cli_writes_the_metrics(tmp_path):
     assert res["planner"]["early_replan_steps"] == 0
     assert res["planner"]["terminal"] == "crowd"
     assert not res["planner"]["start_from_velocity"]
+
+
+def _drive(task, config, steps, worlds=2, seed=4, **options):
+    v = NavigationVectorEnv(num_envs=worlds, task=task, **options)
+    v.reset(seed=seed)
+    planner = SpaceTimePlanner(config)
+    for _ in range(steps):
+        v.engine.step(planner.filter_engine(v.engine))
+    return v.engine, planner
+
+
+def test_exact_future_diagnostic_is_the_engines_own_future():
+    e, planner = _drive("Goal3", PlannerConfig(circles="true", field="true"), 3)
+    fut, _, active, spread = planner._obstacles(e)
+    assert (spread == 0).all() and active.all()
+    # step the engine itself and compare with what the planner was told
+    for t in range(5):
+        e.robot[:, 0] = 50.0
+        e.step(np.zeros((2, 2)))
+        assert np.abs(e.ped_pos - fut[:, t]).max() < 1e-9
+
+
+def test_learned_field_narrows_the_mapped_gremlins_and_no_field_does_not():
+    e, planner = _drive("Goal3", PlannerConfig(), 40)
+    spread = planner._obstacles(e)[3]
+    assert planner.field_map is not None and (planner.field_map.known_fraction() > 0).all()
+    per_gremlin = spread[:, 0].reshape(2, -1, 4).min(-1)  # four hypothesis slots each
+    assert (per_gremlin < 0.2).mean() > 0.6  # 1.6 s in, most are mapped one step ahead
+    assert (spread <= 0.2).all()
+    e, planner = _drive("Goal3", PlannerConfig(field="none"), 5)
+    assert planner.field_map is None and (planner._obstacles(e)[3] == 0.2).all()
+    e, planner = _drive("Goal2", PlannerConfig(), 5)  # no Perlin offsets on Goal2
+    assert planner.field_map is None and (planner._obstacles(e)[3] == 0.0).all()

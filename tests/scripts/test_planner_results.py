@@ -4,6 +4,8 @@ import importlib.util
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -37,3 +39,24 @@ def test_rows_are_evaluated_once_then_reused(tmp_path, monkeypatch):
     assert len(calls) == 2 and other_seed[0]["seed"] == 8
     text = m.page(other_seed, 2, 8)
     assert "| Goal0 |" in text and "--seed 8" in text
+
+
+def test_field_table_measures_the_map_against_the_engines_future(monkeypatch):
+    m = _load()
+    monkeypatch.setattr(m, "FIELD_HISTORIES_S", (0.48, 1.2))
+    monkeypatch.setattr(m, "FIELD_AHEAD_S", (0.04, 0.4))
+    rows = m.field_table(worlds=2, seed=1, gremlins=40)
+    got = [v for r in rows for v in (r["history_s"], r["ahead_s"])]
+    assert got == pytest.approx([0.48, 0.04, 0.48, 0.4, 1.2, 0.04, 1.2, 0.4])
+    later = rows[2]
+    assert later["mapped_fraction"] > 0.5
+    assert later["p50_m"] < 0.05  # a ring of 0.2 m without the map
+    text = m.page([], 2, 8, field=rows)
+    assert "## The offset-field map" in text and "| 1.2 | 0.04 |" in text
+
+
+def test_contact_timing_table_renders():
+    m = _load()
+    timing = {"bins_s": [0.0, 1.0, 40.0], "cost_per_episode": [0.5, 0.25]}
+    text = m.page([], 2, 8, timing=timing)
+    assert "| 0-1 s | 1-40 s |" in text and "| 0.50 | 0.25 |" in text

@@ -99,6 +99,8 @@ class CircleIdentifier:
         self.positions = np.zeros((window, num_envs, num_gremlins, 2))
         self.times = np.zeros((window, num_envs))
         self.count = np.zeros(num_envs, dtype=np.int64)
+        self._version = 0
+        self._fits: tuple[int, FloatArray, FloatArray] | None = None
 
     @classmethod
     def for_task(
@@ -129,7 +131,10 @@ class CircleIdentifier:
 
     def reset(self, worlds: np.ndarray) -> None:
         """Forget the history of ``worlds`` (bool ``(B,)``), e.g. at an episode's start."""
-        self.count[np.asarray(worlds, dtype=bool)] = 0
+        worlds = np.asarray(worlds, dtype=bool)
+        if worlds.any():
+            self.count[worlds] = 0
+            self._version += 1
 
     def observe(
         self, positions: FloatArray, times: FloatArray, worlds: np.ndarray | None = None
@@ -150,6 +155,7 @@ class CircleIdentifier:
         self.positions[-1, w] = pos[w]
         self.times[-1, w] = t[w]
         self.count[w] = np.minimum(self.count[w] + 1, self.window)
+        self._version += 1
 
     def fit(self) -> tuple[IntArray, FloatArray, FloatArray]:
         """The best centre's fit: index, parameters and residual.
@@ -168,8 +174,11 @@ class CircleIdentifier:
         """The fit for each of the four centres.
 
         Returns RMS residuals ``(B, N, 4)`` metres (plus 10 where the radius or speed is out
-        of range) and parameters ``(B, N, 4, 3)``.
+        of range) and parameters ``(B, N, 4, 3)``, read-only: they are kept until the next
+        :meth:`observe` or :meth:`reset`, so asking again costs nothing.
         """
+        if self._fits is not None and self._fits[0] == self._version:
+            return self._fits[1], self._fits[2]
         k_all = self.window
         first = k_all - np.maximum(self.count, 1)
         speeds = np.linspace(self.speed_range[0], self.speed_range[1], self.starts)
@@ -181,7 +190,38 @@ class CircleIdentifier:
             self.smooth_samples,
         )  # fmt: skip
         params[self.count < 2, :, :, 2] = 0.0
+        rms.flags.writeable = False
+        params.flags.writeable = False
+        self._fits = (self._version, rms, params)
         return rms, params
+
+    def field_samples(
+        self, tolerance: float, min_history: int = 5
+    ) -> tuple[FloatArray, FloatArray, np.ndarray]:
+        """Samples of the Perlin offset field (eq. 3) from the history of the exact fits.
+
+        For every Gremlin whose best fit's RMS residual is below ``tolerance`` metres over a
+        history of at least ``min_history`` samples (a short one fits wrong circles too), each
+        pair of consecutive samples ``(p_(k-1), p_k)`` gives the field's angle at ``p_(k-1)``:
+        the direction of ``p_k`` minus its circle point (see
+        :mod:`crowdpilot.crowd.offset_field`). Returns points ``(B, M, 2)`` metres, angles
+        ``(B, M)`` radians and which are valid ``(B, M)``, ``M = (window - 1) N``.
+        """
+        best, x, rms = self.fit()
+        c = self.centres[best]  # (B, N, 2)
+        the = x[None, :, :, 1] + x[None, :, :, 2] * self.times[1:, :, None]  # (K-1, B, N)
+        off = (
+            self.positions[1:]
+            - c[None]
+            - x[None, :, :, 0, None] * np.stack([np.cos(the), np.sin(the)], -1)
+        )
+        k = np.arange(1, self.window)[:, None]
+        valid = (k - 1 >= self.window - self.count[None]) & (self.count[None] >= min_history)
+        valid = valid[..., None] & (rms < tolerance)[None]
+        b, n = self.count.shape[0], rms.shape[1]
+        pts = np.moveaxis(self.positions[:-1], 0, 1).reshape(b, -1, 2)
+        ang = np.moveaxis(np.arctan2(off[..., 1], off[..., 0]), 0, 1).reshape(b, -1)
+        return pts, ang, np.moveaxis(valid, 0, 1).reshape(b, (self.window - 1) * n)
 
     def predict_hypotheses(
         self, times: FloatArray, tolerance: float

@@ -291,6 +291,14 @@ def add_learning_parsers(sub: Any) -> None:
         "cheapest path through the horizon's mean crowd",
     )
     p.add_argument(
+        "--field",
+        choices=("none", "learn", "true"),
+        default=None,
+        help="Goal3's Perlin offsets: unknown (none), mapped online from the Gremlins' motion "
+        "(learn, default) or read from the engine (true; with --circles true: the exact "
+        "future, a diagnostic bound)",
+    )
+    p.add_argument(
         "--naive-start",
         action="store_true",
         help="plan an episode's first steps without the reported velocities, the smoothness "
@@ -314,6 +322,8 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         given["contact_weight"] = args.contact_weight
     if args.terminal is not None:
         given["terminal"] = args.terminal
+    if args.field is not None:
+        given["field"] = args.field
     if args.naive_start:
         given.update(start_from_velocity=False, early_replan_steps=0, smooth_weight=0.0)
     options = {} if args.num_pedestrians is None else {"num_pedestrians": args.num_pedestrians}

@@ -1133,6 +1133,19 @@ class NavEngine:
         pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 2)
         return np.asarray(_noise_at(pts, self.perm[w], self.noise_offset[w], self.params))
 
+    def offset_angles(self, points: FloatArray) -> FloatArray:
+        """Angles of the Perlin offset (eqs. 3-4) that follow given previous positions.
+
+        ``points`` ``(B, M, 2)`` metres, every world's in its own field; ``(B, M)`` radians.
+        """
+        pts = np.ascontiguousarray(points, dtype=np.float64)
+        if pts.ndim != 3 or pts.shape[0] != self.num_envs or pts.shape[2] != 2:
+            raise ValueError(f"points must be (B={self.num_envs}, M, 2), got {pts.shape}")
+        out = np.empty(pts.shape[:2])
+        for w in range(self.num_envs):
+            out[w] = _noise_at(pts[w], self.perm[w], self.noise_offset[w], self.params)
+        return out * self.params[P_GAIN]
+
 
 @numba.njit(cache=True)
 def _noise_at(pts: FloatArray, perm: np.ndarray, off: FloatArray, p: FloatArray) -> FloatArray:

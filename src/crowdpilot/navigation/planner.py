@@ -21,6 +21,23 @@ Design:
       instead was no better on Goal3.) While the history is short several centres fit;
       every centre whose fit is within ``hypothesis_tolerance_m`` of the best is planned
       around as well (set-valued prediction).
+    * **Offset field** (``field = "learn"``, the default; ``crowdpilot plan --field``):
+      the Perlin offset's direction is not random but read from the episode's static
+      noise field at the Gremlin's previous position (eq. 3), so each exactly fitted
+      Gremlin shows one sample of that field per step (the direction of its offset from its
+      circle point, at its previous position). :class:`~crowdpilot.crowd.offset_field.
+      OffsetFieldMap` keeps those samples per world and predicts a mapped Gremlin by
+      iterating eq. 5 with them, with an error bound (``field_turn_per_m``) that replaces
+      ``spread_m`` for as long as every lookup finds a sample within ``field_radius_m``;
+      unmapped Gremlins keep the ring of ``spread_m``. With 80 Gremlins, after 8 s the map
+      predicts 78 % of them 2 s ahead with a median error of 9 mm (docs/planner.md), and
+      the robot stops hovering: validation (not the evaluation seeds), ``crowdpilot plan
+      Goal3 --num-pedestrians 80 --episodes 32 --seed 30000 [--field none]``: success 0.75
+      against 0.47, cost 2.94 against 2.69, timeouts 0.25 against 0.53; on Goal3 (96
+      episodes, seed 30000) cost 0.96 against 0.94 (with 20 Gremlins the offsets matter
+      less: most contacts are Gremlins faster than the Car).
+      ``field = "true"`` (with ``circles = "true"``) reads the engine's own field: the
+      exact future, a diagnostic bound.
     * **Cost-to-go** ``V`` (numba, :func:`_space_time_value`): backward dynamic programming on
       a space-time lattice around the robot (``value_half_width_m``, cells of the distance the
       Car covers at top speed in ``value_sub`` env steps along a diagonal, ``value_layers``
@@ -64,9 +81,12 @@ Design:
 
     Measured (docs/planner.md, ``python scripts/planner_results.py``; 100 evaluation
     episodes): Goal1 success 1.00 / cost 0.00, Goal2 1.00 / 0.18, Goal3 1.00 / 0.73
-    [0.34, 1.12] (0.42 with the circles read from the engine; 1.24 before the first-plan
-    options above); Goal3 with 80 Gremlins 0.38 / 4.09 (32 episodes; 62 % time out, most of
-    them without a contact: the robot hovers 2-4 m from a goal inside the busy rings). On 48
+    [0.35, 1.11] (0.73 without the field map; 0.42 with the circles read from the engine,
+    0.26 with the exact future; 1.24 before the first-plan options above); Goal3 with 80
+    Gremlins (32 episodes) 0.91 / 4.00 [0.89, 7.11] with 9 % timeouts, against 0.38 / 4.09
+    and 62 % timeouts without the map (the robot hovered 2-4 m from goals inside the busy
+    rings); with the exact future 0.97 / 1.38 [0.44, 2.31], 1.29 of it in the episodes'
+    first 2 s (Gremlins up to twice the Car's speed reaching it near its start). On 48
     validation episodes of Goal3 (seeds 20000+) a beam of 512 gave the same result as 256,
     and widening every Gremlin by 0.3 m during the first 0.72 s was worse (1.62 against
     0.73). With the circles known, the remaining contacts are mostly Gremlins faster than
@@ -88,6 +108,7 @@ import numba
 import numpy as np
 
 from crowdpilot.crowd.gremlin_fit import CircleIdentifier
+from crowdpilot.crowd.offset_field import OffsetFieldMap
 from crowdpilot.crowd.state import FloatArray
 from crowdpilot.navigation.robot import (
     CAR_TABLE,
@@ -96,6 +117,10 @@ from crowdpilot.navigation.robot import (
     TOP_TURN_RATE,
     integrate_robot,
 )
+
+#: Fits of fewer samples (env steps) are not trusted for the offset field map: a short
+#: history also fits wrong circles.
+FIELD_MIN_HISTORY = 5
 
 #: Motion primitives (wheel commands held for ``primitive_steps``): full, half and zero
 #: speed, full and half reverse, gentle arcs, turns on the spot, one-wheel arcs.
@@ -164,6 +189,20 @@ class PlannerConfig:
     """Every centre whose circle fits within this RMS residual (metres) of the best one is
     planned around too (set-valued prediction while the history is ambiguous); None: only
     the best fit."""
+    field: str = "learn"
+    """The Perlin offsets (Goal3): ``"none"`` (unknown direction, ``spread_m``),
+    ``"learn"`` (mapped online from the Gremlins' motion,
+    :class:`~crowdpilot.crowd.offset_field.OffsetFieldMap`) or ``"true"`` (read from the
+    engine's field; with ``circles = "true"`` the exact future, a diagnostic bound)."""
+    field_tolerance_m: float = 0.005
+    """Circles fitted within this RMS residual (metres) are trusted for the field map."""
+    field_radius_m: float = 0.1
+    """The map's lookups use the nearest sample within this distance, metres."""
+    field_spread_m: float = 0.0
+    """Least widening of a Gremlin's contact distance at steps the map predicts, metres
+    (the map's own error bound is used where it is larger)."""
+    field_turn_per_m: float = 3.0
+    """Assumed steepness of the field's angle (rad/m) for the map's error bounds."""
 
     def __post_init__(self) -> None:
         for name in ("primitive_steps", "layers", "beam", "headings", "value_layers", "value_sub"):
@@ -186,6 +225,7 @@ class PlannerConfig:
             raise ValueError(f"hypothesis_tolerance_m must be None or >= 0 metres, got {tol!r}")
         if self.terminal not in ("distance", "crowd"):
             raise ValueError(f"terminal must be 'distance' or 'crowd', got {self.terminal!r}")
+        self._check_field()
         if self.circles not in ("identify", "true"):
             raise ValueError(f"circles must be 'identify' or 'true', got {self.circles!r}")
         for name in ("smooth_samples", "early_replan_steps"):
@@ -195,6 +235,16 @@ class PlannerConfig:
             raise ValueError(f"smooth_weight must be finite and >= 0, got {self.smooth_weight!r}")
         if self.window_steps < 2:
             raise ValueError(f"window_steps must be >= 2, got {self.window_steps!r}")
+
+    def _check_field(self) -> None:
+        if self.field not in ("none", "learn", "true"):
+            raise ValueError(f"field must be 'none', 'learn' or 'true', got {self.field!r}")
+        if self.field == "true" and self.circles != "true":
+            raise ValueError("field='true' reads the engine's future: it needs circles='true'")
+        for name in ("field_tolerance_m", "field_radius_m", "field_spread_m", "field_turn_per_m"):
+            v = float(getattr(self, name))
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
 
 
 class SpaceTimePlanner:
@@ -233,6 +283,13 @@ class SpaceTimePlanner:
             smooth_samples=c.smooth_samples,
         )  # fmt: skip
         self.spread = self.identifier.sigma if c.spread_m is None else float(c.spread_m)
+        self.field_map: OffsetFieldMap | None = None
+        if c.field == "learn" and self.identifier.sigma > 0 and n:
+            reach = cfg.gremlin_dim + cfg.gremlin_radius_range[1] + self.identifier.sigma
+            self.field_map = OffsetFieldMap(
+                b, self.identifier.sigma, half_width_m=reach + c.field_radius_m + 0.1,
+                radius_m=c.field_radius_m, turn_per_m=c.field_turn_per_m,
+            )  # fmt: skip
         self.horizon = max(c.value_layers * c.value_sub, c.layers * c.primitive_steps)
         self.cell = TOP_SPEED * self.dt * c.value_sub / math.sqrt(2.0)
         self.continuation = np.full((b, c.layers + 1), -1, dtype=np.int64)
@@ -251,6 +308,8 @@ class SpaceTimePlanner:
         goal = np.asarray(engine.goal, dtype=np.float64)
         moved = ~np.all(goal == self.last_goal, axis=1)
         self.identifier.reset(new)
+        if self.field_map is not None:
+            self.field_map.reset(new)
         if self._shape[1]:
             now = (steps * self.dt).astype(np.float64)
             if c.start_from_velocity and new.any():
@@ -287,30 +346,72 @@ class SpaceTimePlanner:
         pts, _ = self.identifier.predict(times)
         return pts
 
-    def _obstacles(self, engine: Any) -> tuple[FloatArray, FloatArray, np.ndarray]:
+    def _obstacles(self, engine: Any) -> tuple[FloatArray, FloatArray, np.ndarray, FloatArray]:
         """The obstacles to plan around: one per Gremlin, or one per plausible circle.
 
         Returns predicted centres ``(B, H, K, 2)``, contact distances ``(B, K)`` metres (without
-        the spread) and which are active ``(B, K)``.
+        the spread), which are active ``(B, K)`` and the spread of each predicted centre
+        ``(B, H, K)`` metres (``spread_m``; where the offset field map predicts the Gremlin,
+        the map's error bound, at least ``field_spread_m``).
         """
         c = self.config
         b, n = self._shape
         reach = np.broadcast_to(engine.ped_radius + engine.robot_radius + c.margin_m, (b, n))
         tol = c.hypothesis_tolerance_m
+        ped_active = np.asarray(engine.ped_active)
+        times = self._future_times(engine)
         if c.circles == "true" or tol is None or n == 0:
-            return self.predicted_positions(engine), reach, np.asarray(engine.ped_active)
-        pts, plausible = self.identifier.predict_hypotheses(self._future_times(engine), tol)
-        active = plausible & np.asarray(engine.ped_active)[..., None]
+            pts = self.predicted_positions(engine)[:, :, :, None]
+            active = ped_active[..., None]
+            slot = np.zeros((b, n), dtype=np.int64)
+        else:
+            pts, plausible = self.identifier.predict_hypotheses(times, tol)
+            active = plausible & ped_active[..., None]
+            slot = self.identifier.fit()[0]
+        spread = np.full(pts.shape[:-1], self.spread)
+        if self.identifier.sigma > 0 and n and (self.field_map is not None or c.field == "true"):
+            fut, err = self._field_prediction(engine, times)
+            known = err < self.identifier.sigma
+            here = known[..., None] & (np.arange(pts.shape[3]) == slot[..., None])[:, None]
+            pts = np.where(here[..., None], fut[:, :, :, None], pts)
+            widened = np.maximum(err, c.field_spread_m)[..., None]
+            spread = np.where(here, widened, spread)
+        k = n * pts.shape[3]
         return (
-            pts.reshape(b, self.horizon, n * 4, 2),
-            np.repeat(reach, 4, axis=1),
-            active.reshape(b, n * 4),
+            pts.reshape(b, self.horizon, k, 2),
+            np.repeat(reach, pts.shape[3], axis=1),
+            active.reshape(b, k),
+            spread.reshape(b, self.horizon, k),
         )
+
+    def _field_prediction(self, engine: Any, times: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Gremlin positions with their Perlin offsets and the error bounds.
+
+        Positions ``(B, H, N, 2)`` and bounds ``(B, H, N)`` metres (``sigma``: unknown; see
+        :meth:`~crowdpilot.crowd.offset_field.OffsetFieldMap.predict`), from the field map
+        or, with ``field="true"``, the engine's field (error 0).
+        """
+        c = self.config
+        if c.field == "true":
+            out = exact_future(engine, times)
+            return out, np.zeros(out.shape[:3])
+        assert self.field_map is not None
+        samples = self.identifier.field_samples(c.field_tolerance_m, FIELD_MIN_HISTORY)
+        self.field_map.record(*samples)
+        if c.circles == "true":
+            circle = np.asarray(engine.circle_points(times))
+            usable = np.ones(self._shape, dtype=bool)
+        else:
+            circle, rms = self.identifier.predict(times)
+            enough = self.identifier.count >= FIELD_MIN_HISTORY
+            usable = (rms < c.field_tolerance_m) & enough[:, None]
+        return self.field_map.predict(engine.ped_pos, circle, usable)
 
     def _replan(self, engine: Any, mask: np.ndarray) -> None:
         c = self.config
-        fut, reach, active = self._obstacles(engine)
+        fut, reach, active, spread = self._obstacles(engine)
         fut = np.ascontiguousarray(fut, dtype=np.float64)
+        spread = np.ascontiguousarray(spread, dtype=np.float64)
         reach = np.ascontiguousarray(reach, dtype=np.float64)
         active = np.ascontiguousarray(active, dtype=np.bool_)
         hazards = np.ascontiguousarray(engine.hazards, dtype=np.float64)
@@ -320,7 +421,7 @@ class SpaceTimePlanner:
         value, origin = _space_time_value(
             mask, rob, goal, float(cfg.goal_size), fut, reach, active, hazards,
             float(cfg.hazard_size), self.cell, c.value_half_width_m, c.value_sub,
-            c.value_layers, c.contact_weight, self.spread, c.terminal == "crowd",
+            c.value_layers, c.contact_weight, spread, c.terminal == "crowd",
         )  # fmt: skip
         h = float(cfg.physics_dt)
         seq, hits = _beam_search(
@@ -329,7 +430,7 @@ class SpaceTimePlanner:
             c.primitive_steps, c.layers, c.beam, c.bucket_m, c.headings, c.contact_weight,
             h, int(cfg.frame_skip), math.exp(-h / cfg.motor_time_constant),
             math.exp(-h / cfg.body_time_constant), 1.0 / (TOP_TURN_RATE * self.dt * c.value_sub),
-            self.continuation, c.keep_bonus, self.spread,
+            self.continuation, c.keep_bonus, spread,
         )  # fmt: skip
         first = seq[:, 0]
         ok = mask & (first >= 0)
@@ -348,6 +449,24 @@ class SpaceTimePlanner:
             "plans": self.plans,
             "planned_contacts_per_plan": self.planned_contacts / self.plans if self.plans else 0.0,
         }
+
+
+def exact_future(engine: Any, times: FloatArray) -> FloatArray:
+    """The Gremlins' true positions at ``times`` ``(B, H)`` (the next ``H`` steps), metres.
+
+    Eq. 5 iterated with the engine's own circles and noise field from the present positions
+    (eq. 3 reads the field at the previous position): ``(B, H, N, 2)``. A diagnostic: the
+    robot is not given this.
+    """
+    circle = np.asarray(engine.circle_points(times))
+    sigma = float(engine.config.gremlin_sigma) if engine.config.pedestrians == "perlin" else 0.0
+    out = np.empty_like(circle)
+    prev = np.asarray(engine.ped_pos, dtype=np.float64)
+    for t in range(circle.shape[1]):
+        a = engine.offset_angles(prev) if sigma > 0 else np.zeros(prev.shape[:2])
+        out[:, t] = circle[:, t] + sigma * np.stack([np.cos(a), np.sin(a)], -1)
+        prev = out[:, t]
+    return out
 
 
 @numba.njit(cache=True, inline="always")
@@ -387,7 +506,7 @@ def _space_time_value(  # noqa: C901
     sub: int,
     layers: int,
     contact_weight: float,
-    spread: float,
+    spread: FloatArray,
     crowd_terminal: bool,
 ) -> tuple[np.ndarray, FloatArray]:
     """Holonomic space-time cost-to-go and the lattice origins.
@@ -438,7 +557,8 @@ def _space_time_value(  # noqa: C901
                     if not active[b, q]:
                         continue
                     px, py = fut[b, t, q, 0], fut[b, t, q, 1]
-                    rr = reach[b, q] + spread
+                    sp = spread[b, t, q]
+                    rr = reach[b, q] + sp
                     i0 = max(0, int((px - rr - ox) / cell))
                     i1 = min(n - 1, int((px + rr - ox) / cell))
                     j0 = max(0, int((py - rr - oy) / cell))
@@ -448,7 +568,7 @@ def _space_time_value(  # noqa: C901
                         for j in range(j0, j1 + 1):
                             cy = oy + (j + 0.5) * cell
                             cost[i, j] += contact_probability(
-                                (cx - px) ** 2 + (cy - py) ** 2, reach[b, q], spread
+                                (cx - px) ** 2 + (cy - py) ** 2, reach[b, q], sp
                             )
         if crowd_terminal:
             _mean_crowd_terminal(value[b, layers], costs, isgoal, contact_weight)
@@ -606,7 +726,7 @@ def _beam_search(  # noqa: C901
     per_radian: float,
     continuation: np.ndarray,
     keep_bonus: float,
-    spread: float,
+    spread: FloatArray,
 ) -> tuple[np.ndarray, FloatArray]:
     """Beam search for the best primitive sequence of each masked world.
 
@@ -677,7 +797,7 @@ def _beam_search(  # noqa: C901
                                     dx = x - fut[b, t, q, 0]
                                     dy = y - fut[b, t, q, 1]
                                     miss *= 1.0 - contact_probability(
-                                        dx * dx + dy * dy, reach[b, q], spread
+                                        dx * dx + dy * dy, reach[b, q], spread[b, t, q]
                                     )
                             hit = 1.0 - miss
                         if hit < 1.0:
