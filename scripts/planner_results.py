@@ -178,7 +178,7 @@ def field_table(worlds: int = 8, seed: int = 555, gremlins: int = 80) -> list[di
                     "mapped_fraction": float(known.mean()),
                     "p50_m": float(np.median(miss)) if miss.size else float("nan"),
                     "p90_m": float(np.quantile(miss, 0.9)) if miss.size else float("nan"),
-                    "within_bound": float(np.mean(miss <= bound[:, h - 1][known] + 0.01))
+                    "within_estimate": float(np.mean(miss <= bound[:, h - 1][known] + 0.01))
                     if miss.size else float("nan"),
                 })  # fmt: skip
         e.robot[:, 0] = 50.0  # park the robot away from the Gremlins
@@ -288,16 +288,17 @@ def page(results: list[dict[str, Any]], episodes: int, seed: int,
             "Gremlins it predicts (`mapped`: the fit is trusted and every lookup so far found "
             "a sample within 0.1 m), after a given history (8 worlds, seed 555; "
             "`field_table` in this script). Without the map a Gremlin is only known to be on "
-            "a ring of 0.2 m around its circle point. `within bound`: the error is within the "
-            "map's own bound + 1 cm (the planner widens the Gremlin by that bound).",
+            "a ring of 0.2 m around its circle point. `within estimate`: the error is within "
+            "the map's own error estimate + 1 cm (the planner widens the Gremlin by that "
+            "estimate; it is not a bound where the field is steep).",
             "",
-            "| history, s | ahead, s | mapped | median error, m | p90, m | within bound |",
+            "| history, s | ahead, s | mapped | median error, m | p90, m | within estimate |",
             "|---|---|---|---|---|---|",
         ]
         for r in field:
             lines.append(
                 f"| {r['history_s']:.1f} | {r['ahead_s']:.2f} | {r['mapped_fraction']:.2f} "
-                f"| {r['p50_m']:.3f} | {r['p90_m']:.3f} | {r['within_bound']:.2f} |"
+                f"| {r['p50_m']:.3f} | {r['p90_m']:.3f} | {r['within_estimate']:.2f} |"
             )
     return "\n".join(lines) + "\n"
 

@@ -294,7 +294,7 @@ def test_plan_cli_writes_the_metrics(tmp_path):
     proc = subprocess.run(
         [sys.executable, "-m", "crowdpilot.cli", "plan", "Goal0", "--episodes", "2",
          "--num-envs", "2", "--json", "--out", str(out), "--beam", "32",
-         "--contact-weight", "50", "--naive-start", "--terminal", "crowd"],
+         "--contact-weight", "50", "--naive-start", "--terminal", "crowd", "--field", "none"],
         capture_output=True, text=True, timeout=600,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
@@ -308,6 +308,17 @@ def test_plan_cli_writes_the_metrics(tmp_path):
     assert res["planner"]["early_replan_steps"] == 0
     assert res["planner"]["terminal"] == "crowd"
     assert not res["planner"]["start_from_velocity"]
+    assert res["planner"]["field"] == "none"
+
+
+def test_plan_cli_refuses_the_true_field_without_the_true_circles():
+    proc = subprocess.run(
+        [sys.executable, "-m", "crowdpilot.cli", "plan", "Goal3", "--episodes", "1",
+         "--field", "true"],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert proc.returncode != 0
+    assert "circles='true'" in proc.stderr
 
 
 def _drive(task, config, steps, worlds=2, seed=4, **options):

@@ -175,7 +175,8 @@ class CircleIdentifier:
 
         Returns RMS residuals ``(B, N, 4)`` metres (plus 10 where the radius or speed is out
         of range) and parameters ``(B, N, 4, 3)``, read-only: they are kept until the next
-        :meth:`observe` or :meth:`reset`, so asking again costs nothing.
+        :meth:`observe` or :meth:`reset`, so asking again costs nothing (the cache knows the
+        history only: change no fit setting such as ``sigma`` or ``smooth`` after a fit).
         """
         if self._fits is not None and self._fits[0] == self._version:
             return self._fits[1], self._fits[2]

@@ -47,7 +47,7 @@ class OffsetFieldMap:
         cell_m: Grid cell, metres (one sample kept per cell: the latest).
         radius_m: A lookup uses the nearest sample within this distance, metres.
         turn_per_m: Assumed steepness of the field's angle, radians per metre, for the
-            predictions' error bound (see :meth:`predict`).
+            predictions' error estimate (see :meth:`predict`).
     """
 
     def __init__(
@@ -124,11 +124,14 @@ class OffsetFieldMap:
             usable: Gremlins whose circle is trusted, ``(B, N)`` bool (others: unknown).
 
         Returns:
-            Positions ``(B, H, N, 2)`` metres and their error bound ``(B, H, N)`` metres:
+            Positions ``(B, H, N, 2)`` metres and their error estimate ``(B, H, N)`` metres:
             ``sigma`` where unknown (the position is then the circle point), else
-            ``sigma * turn_per_m * (d + e)`` with ``d`` the lookup's distance to its sample
-            and ``e`` the previous step's bound (an angle error of ``turn_per_m`` radians per
-            metre of position error).
+            ``e_t = sigma * min(1, turn_per_m * (d_t + e_(t-1)))`` with ``d_t`` the lookup's
+            distance to its sample and ``e_0 = 0`` (an angle error of ``turn_per_m`` radians
+            per metre of position error). Once ``e_t`` reaches ``sigma`` or a lookup finds
+            no sample, that Gremlin's remaining steps are unknown. It is an estimate, not a
+            bound: where the field is steeper than ``turn_per_m`` (it flickers there) the
+            error can exceed it (docs/planner.md: 91-95 % of the errors within it + 1 cm).
         """
         p0 = np.ascontiguousarray(present, dtype=np.float64)
         c = np.ascontiguousarray(circle, dtype=np.float64)

@@ -27,7 +27,7 @@ Design:
       Gremlin shows one sample of that field per step (the direction of its offset from its
       circle point, at its previous position). :class:`~crowdpilot.crowd.offset_field.
       OffsetFieldMap` keeps those samples per world and predicts a mapped Gremlin by
-      iterating eq. 5 with them, with an error bound (``field_turn_per_m``) that replaces
+      iterating eq. 5 with them, with an error estimate (``field_turn_per_m``) that replaces
       ``spread_m`` for as long as every lookup finds a sample within ``field_radius_m``;
       unmapped Gremlins keep the ring of ``spread_m``. With 80 Gremlins, after 8 s the map
       predicts 78 % of them 2 s ahead with a median error of 9 mm (docs/planner.md), and
@@ -119,7 +119,9 @@ from crowdpilot.navigation.robot import (
 )
 
 #: Fits of fewer samples (env steps) are not trusted for the offset field map: a short
-#: history also fits wrong circles.
+#: history also fits wrong circles. (Review: with 5 samples about a quarter of the fits
+#: under the 5 mm tolerance are still the wrong circle, and their samples spoil map cells for
+#: the first 1-3 s until the window's re-recording overwrites them; see the session-8 note.)
 FIELD_MIN_HISTORY = 5
 
 #: Motion primitives (wheel commands held for ``primitive_steps``): full, half and zero
@@ -200,9 +202,9 @@ class PlannerConfig:
     """The map's lookups use the nearest sample within this distance, metres."""
     field_spread_m: float = 0.0
     """Least widening of a Gremlin's contact distance at steps the map predicts, metres
-    (the map's own error bound is used where it is larger)."""
+    (the map's own error estimate is used where it is larger)."""
     field_turn_per_m: float = 3.0
-    """Assumed steepness of the field's angle (rad/m) for the map's error bounds."""
+    """Assumed steepness of the field's angle (rad/m) for the map's error estimates."""
 
     def __post_init__(self) -> None:
         for name in ("primitive_steps", "layers", "beam", "headings", "value_layers", "value_sub"):
@@ -352,7 +354,7 @@ class SpaceTimePlanner:
         Returns predicted centres ``(B, H, K, 2)``, contact distances ``(B, K)`` metres (without
         the spread), which are active ``(B, K)`` and the spread of each predicted centre
         ``(B, H, K)`` metres (``spread_m``; where the offset field map predicts the Gremlin,
-        the map's error bound, at least ``field_spread_m``).
+        the map's error estimate, at least ``field_spread_m``).
         """
         c = self.config
         b, n = self._shape
@@ -385,9 +387,9 @@ class SpaceTimePlanner:
         )
 
     def _field_prediction(self, engine: Any, times: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Gremlin positions with their Perlin offsets and the error bounds.
+        """Gremlin positions with their Perlin offsets and their error estimates.
 
-        Positions ``(B, H, N, 2)`` and bounds ``(B, H, N)`` metres (``sigma``: unknown; see
+        Positions ``(B, H, N, 2)`` and estimates ``(B, H, N)`` metres (``sigma``: unknown; see
         :meth:`~crowdpilot.crowd.offset_field.OffsetFieldMap.predict`), from the field map
         or, with ``field="true"``, the engine's field (error 0).
         """
