@@ -21,7 +21,12 @@ from typing import Any
 import numpy as np
 
 from crowdpilot.cli import write_json_atomic
-from crowdpilot.navigation.planner import PlannerConfig, evaluate_planner, exact_future
+from crowdpilot.navigation.planner import (
+    FIELD_MIN_HISTORY,
+    PlannerConfig,
+    evaluate_planner,
+    exact_future,
+)
 
 #: (row name, task, env options, planner options)
 ROWS: list[tuple[str, str, dict[str, Any], dict[str, Any]]] = [
@@ -163,7 +168,7 @@ def field_table(worlds: int = 8, seed: int = 555, gremlins: int = 80) -> list[di
     for k in range(1, max(want) + 1):
         ident.observe(e.ped_pos, e.steps * dt)
         if k % cfg.primitive_steps == 0 or k in want:
-            fmap.record(*ident.field_samples(cfg.field_tolerance_m))
+            fmap.record(*ident.field_samples(cfg.field_tolerance_m, FIELD_MIN_HISTORY))
         if k in want:
             times = (e.steps * dt)[:, None] + dt * np.arange(1, max(ahead) + 1)[None]
             circle, rms = ident.predict(times)

@@ -1141,10 +1141,8 @@ class NavEngine:
         pts = np.ascontiguousarray(points, dtype=np.float64)
         if pts.ndim != 3 or pts.shape[0] != self.num_envs or pts.shape[2] != 2:
             raise ValueError(f"points must be (B={self.num_envs}, M, 2), got {pts.shape}")
-        out = np.empty(pts.shape[:2])
-        for w in range(self.num_envs):
-            out[w] = _noise_at(pts[w], self.perm[w], self.noise_offset[w], self.params)
-        return out * self.params[P_GAIN]
+        n = _noise_at_worlds(pts, self.perm, self.noise_offset, self.params)
+        return np.asarray(n * self.params[P_GAIN])
 
 
 @numba.njit(cache=True)
@@ -1154,6 +1152,17 @@ def _noise_at(pts: FloatArray, perm: np.ndarray, off: FloatArray, p: FloatArray)
         u = min(max((pts[k, 0] - p[P_NOX]) * p[P_CELLS] - 0.5, 0.0), p[P_NSPAN])
         v = min(max((pts[k, 1] - p[P_NOY]) * p[P_CELLS] - 0.5, 0.0), p[P_NSPAN])
         out[k] = perlin2(perm, p[P_NFREQ] * (u + off[0]), p[P_NFREQ] * (v + off[1]))
+    return out
+
+
+@numba.njit(cache=True)
+def _noise_at_worlds(
+    pts: FloatArray, perm: np.ndarray, off: FloatArray, p: FloatArray
+) -> FloatArray:
+    """:func:`_noise_at` for every world: ``pts`` ``(B, M, 2)`` -> ``(B, M)``."""
+    out = np.empty(pts.shape[:2])
+    for w in range(pts.shape[0]):
+        out[w] = _noise_at(pts[w], perm[w], off[w], p)
     return out
 
 

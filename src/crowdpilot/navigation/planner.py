@@ -287,9 +287,9 @@ class SpaceTimePlanner:
         self.spread = self.identifier.sigma if c.spread_m is None else float(c.spread_m)
         self.field_map: OffsetFieldMap | None = None
         if c.field == "learn" and self.identifier.sigma > 0 and n:
-            reach = cfg.gremlin_dim + cfg.gremlin_radius_range[1] + self.identifier.sigma
+            extent = cfg.gremlin_dim + cfg.gremlin_radius_range[1] + self.identifier.sigma
             self.field_map = OffsetFieldMap(
-                b, self.identifier.sigma, half_width_m=reach + c.field_radius_m + 0.1,
+                b, self.identifier.sigma, half_width_m=extent + c.field_radius_m + 0.1,
                 radius_m=c.field_radius_m, turn_per_m=c.field_turn_per_m,
             )  # fmt: skip
         self.horizon = max(c.value_layers * c.value_sub, c.layers * c.primitive_steps)
