@@ -105,3 +105,62 @@ def test_corrupt_trajectory_file_is_named(tmp_path):
     np.savez(p, frame=np.zeros(3, np.int64))
     with pytest.raises(TrajectoryFileError, match="meta"):
         load_trajectories(p)
+
+
+@pytest.mark.parametrize(
+    "command",
+    [
+        ["simulate", "lanes", "--steps", "5", "--out", "{d}"],
+        ["train", "GridGoal1", "--episodes", "2", "--out", "{d}"],
+        ["train", "Goal1", "--steps", "256", "--out", "{d}"],
+        ["evaluate", "{d}"],
+        ["plan", "Goal1", "--episodes", "1", "--num-envs", "1"],
+        ["render", "--task", "Goal1", "--gif", "{d}.gif"],
+        ["irl", "traces", "lanes", "--out", "{d}"],
+        ["irl", "learn", "--traces", "{d}", "--out", "{d}"],
+        ["irl", "evaluate", "{d}", "--scenario", "lanes"],
+        ["irl", "render", "{d}", "--scenario", "lanes", "--out", "{d}.png"],
+    ],
+)
+@pytest.mark.parametrize("seed", ["-1", "x"])
+def test_every_seed_flag_must_be_a_non_negative_integer(tmp_path, capsys, command, seed):
+    from crowdpilot.cli import main
+
+    args = [a.format(d=tmp_path / "d") for a in command]
+    with pytest.raises(SystemExit) as exc:
+        main([*args, "--seed", seed])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "argument --seed" in err and "integer >= 0" in err and "Traceback" not in err
+    assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize(
+    ("flag", "value"), [("--max-frames", "0"), ("--dt", "0"), ("--dt", "nan"), ("--dt", "-1")]
+)
+def test_simulate_checks_max_frames_and_dt_before_writing(tmp_path, capsys, flag, value):
+    from crowdpilot.cli import main
+
+    out = tmp_path / "o"
+    assert main(["simulate", "lanes", "--steps", "5", flag, value, "--out", str(out)]) == 2
+    assert flag in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_unwritable_out_is_a_one_line_error():
+    proc = cli("simulate", "lanes", "--steps", "5", "--out", "/proc/nope", "--quiet", check=False)
+    assert proc.returncode == 1
+    assert "Traceback" not in proc.stderr
+    assert proc.stderr.startswith("crowdpilot: error:") and "/proc/nope" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_keyboard_interrupt_is_reported_without_traceback(monkeypatch, capsys):
+    import crowdpilot.cli
+
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(crowdpilot.cli, "_cmd_scenarios", interrupted)
+    assert crowdpilot.cli.main(["scenarios"]) == 130
+    assert capsys.readouterr().err.strip() == "crowdpilot: interrupted"

@@ -8,13 +8,16 @@
   one episode of a continuous navigation task (``Goal0`` .. ``Goal3``, ``Crowd``) and writes
   a top-down GIF (policies: :mod:`crowdpilot.navigation.policies`; trained runs later).
 
-Invalid input ends with ``crowdpilot: error: ...`` on stderr and exit status 2.
+Invalid input ends with ``crowdpilot: error: ...`` on stderr and exit status 2; a file that
+cannot be written (an ``OSError``) with exit status 1; Ctrl-C with ``crowdpilot: interrupted``
+and exit status 130 (no traceback in any of these).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import tempfile
@@ -27,6 +30,17 @@ from crowdpilot import __version__
 
 class CliError(Exception):
     """A user-facing error: printed without a traceback."""
+
+
+def non_negative_int(text: str) -> int:
+    """Argparse type of every ``--seed``: an integer >= 0 (argparse names the flag)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {value}")
+    return value
 
 
 def write_json_atomic(path: Path, data: Any) -> None:
@@ -62,10 +76,14 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from crowdpilot.trajectories import save_trajectories
     from crowdpilot.world.scenario import load_scenario
 
-    scenario = load_scenario(args.scenario)
-    model = make_model(args.model)
     if args.steps < 1:
         raise CliError(f"--steps must be >= 1, got {args.steps}")
+    if args.max_frames < 1:
+        raise CliError(f"--max-frames must be >= 1, got {args.max_frames}")
+    if args.dt is not None and not (math.isfinite(args.dt) and args.dt > 0):
+        raise CliError(f"--dt must be a finite number > 0 seconds, got {args.dt}")
+    scenario = load_scenario(args.scenario)
+    model = make_model(args.model)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     result = run_simulation(
@@ -107,7 +125,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scenario", help="built-in scenario name or path to a scenario .toml file")
     p.add_argument("--model", choices=MODEL_NAMES, default="continuum", help="crowd model")
     p.add_argument("--steps", type=int, default=300, help="number of steps (default 300)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="random seed (default 0)")
     p.add_argument(
         "--dt",
         type=float,
@@ -145,6 +163,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (CliError, ScenarioError, TrajectoryFileError, ValueError) as exc:
         print(f"crowdpilot: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:
+        print(f"crowdpilot: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("crowdpilot: interrupted", file=sys.stderr)
+        return 130
     return code
 
 

@@ -217,3 +217,35 @@ def test_shielded_training_and_its_evaluation(tmp_path):
         main(["train", "GridGoal0", "--shield", "--episodes", "1", "--out", str(tmp_path / "g")])
         == 2
     )
+
+
+@pytest.mark.parametrize(
+    ("key", "value"),
+    [
+        ("cost_limit", float("nan")),
+        ("gamma", 3.0),
+        ("gamma", 0.0),
+        ("net_arch", [0]),
+        ("net_arch", "64"),
+        ("learning_rate", float("nan")),
+        ("learning_rate", 0.0),
+        ("n_epochs", "ten"),
+        ("n_epochs", 2.5),
+        ("gae_lambda", 1.5),
+        ("target_kl", float("inf")),
+        ("lambda_lr", 0.0),
+        ("torch_threads", 0),
+        ("seed", -1),
+        ("tensorboard", "no"),
+    ],
+)
+def test_config_values_are_validated_naming_the_key(key, value):
+    with pytest.raises(ValueError, match=key):
+        ContinuousTrainConfig(task="Goal1", **{key: value})
+
+
+def test_valid_config_edge_values_are_accepted():
+    c = ContinuousTrainConfig(
+        task="Goal1", gamma=1, net_arch=[], target_kl=0.02, sac_gradient_steps=-1, cost_limit=0
+    )
+    assert c.net_arch == () and c.gamma == 1

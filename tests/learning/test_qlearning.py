@@ -193,14 +193,17 @@ def test_cli_tabular_hyperparameters_reach_the_run_config(tmp_path):
     )
 
 
+def _dqn_config(**kw):
+    """A small DQN run on GridGoal1 (goal_lidar_memory state, progress reward)."""
+    return GridTrainConfig(
+        task="GridGoal1", algo="dqn", state="goal_lidar_memory", reward="progress", **kw
+    )
+
+
 def test_dqn_epsilon_decays_over_the_configured_steps_not_the_upper_bound(tmp_path):
     from stable_baselines3 import DQN
 
-    cfg = GridTrainConfig(
-        task="GridGoal1",
-        algo="dqn",
-        state="goal_lidar_memory",
-        reward="progress",
+    cfg = _dqn_config(
         episodes=3,
         dqn_exploration_steps=30,
     )
@@ -213,11 +216,7 @@ def test_dqn_epsilon_decays_over_the_configured_steps_not_the_upper_bound(tmp_pa
 
 
 def test_dqn_keeps_the_best_validated_parameters(tmp_path):
-    cfg = GridTrainConfig(
-        task="GridGoal1",
-        algo="dqn",
-        state="goal_lidar_memory",
-        reward="progress",
+    cfg = _dqn_config(
         episodes=4,
         dqn_exploration_steps=50,
         dqn_select_every=100,
@@ -272,3 +271,25 @@ def test_cli_action_mode_and_time_limit_reach_the_run_and_its_evaluation(tmp_pat
         GridTrainConfig(task="GridGoal0", max_episode_steps=0)
     with pytest.raises(ValueError, match="action_mode"):
         GridTrainConfig(task="GridGoal0", action_mode="diagonal")
+
+
+def test_dqn_model_files_are_written_atomically(tmp_path, monkeypatch):
+    from pathlib import Path
+
+    from stable_baselines3 import DQN
+
+    def broken_save(self, path, *args, **kwargs):
+        Path(path).write_bytes(b"partial")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(DQN, "save", broken_save)
+    cfg = _dqn_config(
+        episodes=3,
+        dqn_exploration_steps=50,
+        dqn_select_every=50,
+        dqn_select_episodes=1,
+    )
+    with pytest.raises(OSError, match="disk full"):
+        train_grid(cfg, tmp_path, progress=False)
+    assert not (tmp_path / "model.zip").exists() and not (tmp_path / "best.zip").exists()
+    assert not list(tmp_path.glob("*.tmp*"))

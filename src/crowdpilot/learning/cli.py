@@ -3,7 +3,8 @@
 * ``crowdpilot train TASK --algo qlearning|dqn --state cell|cell_heading_lidar --episodes N
   --seed S --out DIR`` trains on a grid task (``GridGoal0/1/2``) and writes a run directory
   (see :mod:`crowdpilot.learning.grid`); ``--reward seed|progress`` picks the reward,
-  ``--resume`` continues an interrupted Q-learning run from its last checkpoint.
+  ``--resume`` continues a Q-learning run from its last checkpoint or, once finished, up to a
+  larger ``--episodes`` (DQN runs cannot be resumed).
 * ``crowdpilot evaluate DIR --episodes 200 --json`` plays the greedy policy of a run and
   prints ``success_rate``, ``collision_rate``, ``timeout_rate``, ``mean_steps_to_goal``,
   ``mean_return``, ``episodes``; the result is also saved as ``DIR/eval.json``.
@@ -13,6 +14,10 @@ Continuous tasks (``Goal0``-``Goal3``, ``Crowd``; :mod:`crowdpilot.learning.cont
 * ``crowdpilot train TASK --algo reinforce|ppo|sac|ppo-lag --steps N --num-envs B
   --cost-limit C --seed S --out DIR [--resume] [--curriculum] [--config FILE]``: flags override
   the TOML/YAML config file, which overrides the defaults; unknown config keys are errors.
+  ``--resume`` of a finished run continues from its final model up to the new ``--steps``.
+
+Flags of the other task family (``--lr`` for ``Goal1``, ``--steps`` for ``GridGoal1``, ...)
+are errors naming them; an existing run in ``--out`` is never overwritten without ``--resume``.
 * ``crowdpilot evaluate DIR [--task TASK] --episodes N --seed S --json``: the metrics of
   :mod:`crowdpilot.evaluation.metrics` (``success_rate``, ``cost_per_episode``, ... each with
   ``_ci95`` and ``_n``), also saved as ``DIR/eval.json``.
@@ -38,15 +43,53 @@ _CONT_FLAGS = {
     "max_wall_s": "max_wall_s",
     "shield": "shield",
 }
+#: ``train`` flags of one task family only (argparse dest -> flag); their defaults are
+#: ``None`` (``False`` for switches) so that giving one for the other family is an error.
+_CONT_ONLY = {
+    "steps": "--steps",
+    "num_envs": "--num-envs",
+    "cost_limit": "--cost-limit",
+    "curriculum": "--curriculum",
+    "max_wall_s": "--max-wall-s",
+    "shield": "--shield",
+    "config": "--config",
+}
+_GRID_ONLY = {
+    "state": "--state",
+    "reward": "--reward",
+    "action_mode": "--action-mode",
+    "max_episode_steps": "--max-episode-steps",
+    "episodes": "--episodes",
+    "lr": "--lr",
+    "final_lr": "--final-lr",
+    "gamma": "--gamma",
+}
+#: Documented defaults of the grid-only flags (applied when not given).
+_GRID_DEFAULTS = {"state": "cell", "reward": "default", "action_mode": "turn", "episodes": 15_000}
+
+
+def _reject_flags(args: argparse.Namespace, flags: dict[str, str], family: str) -> None:
+    """Raise ValueError naming every flag of ``flags`` given on the command line."""
+    values = {flag: getattr(args, dest) for dest, flag in flags.items()}
+    given = [flag for flag, v in values.items() if v is not None and v is not False]
+    if given:
+        other = "grid" if family == "continuous" else "continuous"
+        raise ValueError(
+            f"{', '.join(given)}: only for {other} tasks, but {args.task} is a {family} task"
+        )
 
 
 def _train_continuous(args: argparse.Namespace) -> int:
     from crowdpilot.learning.continuous import (
+        ALGOS,
         ContinuousTrainConfig,
         load_config_file,
         train_continuous,
     )
 
+    _reject_flags(args, _GRID_ONLY, "continuous")
+    if args.algo is not None and args.algo not in ALGOS:
+        raise ValueError(f"--algo must be one of {ALGOS} for continuous tasks, got {args.algo!r}")
     values: dict[str, Any] = {}
     if args.config:
         values.update(load_config_file(args.config))
@@ -72,14 +115,16 @@ def _cmd_train(args: argparse.Namespace) -> int:
         return _train_continuous(args)
     from crowdpilot.learning.grid import ALGOS, GridTrainConfig, train_grid
 
-    if args.shield:
-        raise ValueError("--shield is only for continuous tasks")
+    _reject_flags(args, _CONT_ONLY, "grid")
     if args.algo is None:
         args.algo = "qlearning"
     if args.algo not in ALGOS:
         raise ValueError(f"--algo must be one of {ALGOS} for grid tasks, got {args.algo!r}")
     if args.seed is None:
         args.seed = 0
+    for dest, default in _GRID_DEFAULTS.items():
+        if getattr(args, dest) is None:
+            setattr(args, dest, default)
 
     tabular = {
         k: v
@@ -110,6 +155,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from crowdpilot.learning.continuous import evaluate_continuous_run, is_continuous_run
     from crowdpilot.learning.grid import evaluate_run
 
+    if args.episodes is not None and args.episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
     shielded = args.shield or args.shield_horizon is not None or args.shield_margin is not None
     if is_continuous_run(args.run):
         shield = None
@@ -146,6 +193,7 @@ def _print_result(result: dict[str, Any], as_json: bool) -> None:
 
 def add_learning_parsers(sub: Any) -> None:
     """Add the ``train``, ``evaluate`` and ``plan`` sub-parsers to the ``crowdpilot`` program."""
+    from crowdpilot.cli import non_negative_int
     from crowdpilot.learning.continuous import ALGOS as CONT_ALGOS
     from crowdpilot.learning.grid import ALGOS, REWARDS, STATES
 
@@ -162,16 +210,19 @@ def add_learning_parsers(sub: Any) -> None:
     p.add_argument(
         "--state",
         choices=STATES,
-        default="cell",
+        default=None,
         help="observation encoding of the grid tasks (default: cell, 400 states)",
     )
     p.add_argument(
-        "--reward", choices=REWARDS, default="default", help="reward mode (default: the task's own)"
+        "--reward",
+        choices=REWARDS,
+        default=None,
+        help="reward mode (grid; default: the task's own)",
     )
     p.add_argument(
         "--action-mode",
         choices=("turn", "relative"),
-        default="turn",
+        default=None,
         help="grid actions: turn (turns do not move, default) or relative (turn, then step)",
     )
     p.add_argument(
@@ -180,7 +231,9 @@ def add_learning_parsers(sub: Any) -> None:
         default=None,
         help="grid time limit in steps (default: the registered 200)",
     )
-    p.add_argument("--episodes", type=int, default=15_000, help="training episodes (grid)")
+    p.add_argument(
+        "--episodes", type=int, default=None, help="training episodes (grid; default 15000)"
+    )
     p.add_argument(
         "--lr", type=float, default=None, help="Q-learning rate (grid; default the seed's 0.9)"
     )
@@ -218,9 +271,15 @@ def add_learning_parsers(sub: Any) -> None:
         help="train behind the predictive safety shield (continuous; shield_options in --config)",
     )
     p.add_argument("--config", default=None, help="TOML/YAML config file (continuous)")
-    p.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
+    p.add_argument("--seed", type=non_negative_int, default=None, help="random seed (default 0)")
     p.add_argument("--out", required=True, help="run directory (created if missing)")
-    p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run in --out: from its last checkpoint, or, if it is finished, from "
+        "its final model up to the new --steps (continuous) or --episodes (Q-learning); "
+        "not for --algo dqn",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     p.set_defaults(func=_cmd_train)
 
@@ -235,7 +294,9 @@ def add_learning_parsers(sub: Any) -> None:
         default=None,
         help="evaluation episodes (default 200 grid, 100 continuous)",
     )
-    p.add_argument("--seed", type=int, default=10_000, help="seed of the first episode")
+    p.add_argument(
+        "--seed", type=non_negative_int, default=10_000, help="seed of the first episode"
+    )
     p.add_argument(
         "--shield",
         action="store_true",
@@ -260,7 +321,9 @@ def add_learning_parsers(sub: Any) -> None:
     )
     p.add_argument("task", help="continuous task, e.g. Goal3")
     p.add_argument("--episodes", type=int, default=100, help="evaluation episodes")
-    p.add_argument("--seed", type=int, default=10_000, help="seed of the first episode")
+    p.add_argument(
+        "--seed", type=non_negative_int, default=10_000, help="seed of the first episode"
+    )
     p.add_argument("--num-envs", type=int, default=16, help="worlds planned together")
     p.add_argument(
         "--num-pedestrians", type=int, default=None, help="Gremlins per world (task default)"

@@ -21,7 +21,10 @@ file                  content
 
 ``--resume`` loads ``checkpoint.*`` and continues the global step count (at most one checkpoint
 interval is lost; the env's episodes restart; SAC's replay buffer is not checkpointed, so it
-refills). The config must be unchanged except ``steps``.
+refills). On a finished run (no checkpoint) it loads the final ``model.*`` instead and trains
+on up to the new ``steps`` (an error if the run already has that many). The config must be
+unchanged except ``steps``. Without ``--resume`` a directory holding a checkpoint or a finished
+run is refused, never overwritten.
 
 Curriculum (``--curriculum``, TASK one of Goal1-Goal3): stages Goal0, Goal1, ... up to TASK.
 **Promotion rule**: leave a stage when the last ``promote_window`` (100) training episodes
@@ -42,7 +45,6 @@ from __future__ import annotations
 
 import io
 import json
-import os
 import time
 import tomllib
 import zipfile
@@ -53,6 +55,7 @@ from typing import Any
 
 import numpy as np
 
+from crowdpilot.learning.common import save_model_atomic
 from crowdpilot.navigation.config import OBS_DIM, OBS_SLICES
 
 ALGOS = ("reinforce", "ppo", "sac", "ppo-lag")
@@ -148,19 +151,23 @@ class ContinuousTrainConfig:
 
     def __post_init__(self) -> None:
         """Validate the fields, raising ValueError naming the field."""
+        for name in ("task", "algo", "lagrangian"):
+            if not isinstance(getattr(self, name), str):
+                raise ValueError(f"{name} must be a string, got {getattr(self, name)!r}")
         if self.algo not in ALGOS:
             raise ValueError(f"algo must be one of {ALGOS} for continuous tasks, got {self.algo!r}")
-        for name in ("steps", "num_envs", "checkpoint_every", "n_steps", "batch_size", "n_epochs"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.cost_limit < 0:
-            raise ValueError(f"cost_limit must be >= 0, got {self.cost_limit}")
-        if self.max_wall_s is not None and not self.max_wall_s > 0:
-            raise ValueError(f"max_wall_s must be > 0 seconds, got {self.max_wall_s}")
+        _check_numbers(self)
+        for name in ("curriculum", "tensorboard", "shield"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
         if self.lagrangian not in ("plain", "pid"):
             raise ValueError(f"lagrangian must be 'plain' or 'pid', got {self.lagrangian!r}")
-        if not 0 < self.promote_success <= 1:
-            raise ValueError(f"promote_success must be in (0, 1], got {self.promote_success}")
+        if not isinstance(self.net_arch, (list, tuple)) or not all(
+            _is_int(w) and w >= 1 for w in self.net_arch
+        ):
+            raise ValueError(
+                f"net_arch must be a list of layer widths (integers >= 1), got {self.net_arch!r}"
+            )
         if not isinstance(self.env_options, dict):
             raise ValueError("env_options must be a table/mapping of task options")
         if not isinstance(self.shield_options, dict):
@@ -168,6 +175,70 @@ class ContinuousTrainConfig:
         if self.shield or self.shield_options:
             make_shield(self.shield_options)  # raises ValueError naming a bad option
         object.__setattr__(self, "net_arch", tuple(int(w) for w in self.net_arch))
+
+
+#: Integer fields of :class:`ContinuousTrainConfig` and their lower bounds
+#: (``sac_gradient_steps`` may also be -1: SB3's "as many as env steps").
+_INT_FIELDS = {
+    "steps": 1,
+    "num_envs": 1,
+    "seed": 0,
+    "checkpoint_every": 1,
+    "n_steps": 1,
+    "batch_size": 1,
+    "n_epochs": 1,
+    "sac_buffer_size": 1,
+    "sac_learning_starts": 0,
+    "sac_gradient_steps": 1,
+    "promote_window": 1,
+    "torch_threads": 1,
+}
+#: Real fields: (lower bound, upper bound or None, lower bound excluded).
+_FLOAT_FIELDS: dict[str, tuple[float, float | None, bool]] = {
+    "cost_limit": (0.0, None, False),
+    "learning_rate": (0.0, None, True),
+    "gamma": (0.0, 1.0, True),
+    "gae_lambda": (0.0, 1.0, False),
+    "clip_range": (0.0, None, True),
+    "ent_coef": (0.0, None, False),
+    "target_kl": (0.0, None, True),
+    "lambda_init": (0.0, None, False),
+    "lambda_lr": (0.0, None, True),
+    "pid_kp": (0.0, None, False),
+    "pid_ki": (0.0, None, False),
+    "pid_kd": (0.0, None, False),
+    "reinforce_lr": (0.0, None, True),
+    "promote_success": (0.0, 1.0, True),
+    "max_wall_s": (0.0, None, True),
+}
+
+
+def _check_numbers(cfg: ContinuousTrainConfig) -> None:
+    """Type and range of the numeric fields; ValueError naming the field."""
+    for name, least in _INT_FIELDS.items():
+        n = getattr(cfg, name)
+        if not _is_int(n):
+            raise ValueError(f"{name} must be an integer, got {n!r}")
+        if n < least and not (name == "sac_gradient_steps" and n == -1):
+            raise ValueError(f"{name} must be >= {least}, got {n}")
+    for name, (low, high, low_open) in _FLOAT_FIELDS.items():
+        v = getattr(cfg, name)
+        if v is None and name in ("target_kl", "max_wall_s"):
+            continue
+        if not _is_real(v) or not np.isfinite(v):
+            raise ValueError(f"{name} must be a finite number, got {v!r}")
+        if (v <= low if low_open else v < low) or (high is not None and v > high):
+            lo = f"> {low:g}" if low_open else f">= {low:g}"
+            hi = "" if high is None else f" and <= {high:g}"
+            raise ValueError(f"{name} must be {lo}{hi}, got {v}")
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
+
+
+def _is_real(v: Any) -> bool:
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
 
 
 def config_keys() -> tuple[str, ...]:
@@ -475,13 +546,6 @@ def _ext(algo: str) -> str:
     return ".pt" if algo == "reinforce" else ".zip"
 
 
-def _save_model(model: Any, path: Path) -> None:
-    """Save atomically: write ``path``'s temp sibling then rename."""
-    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
-    model.save(str(tmp))
-    os.replace(tmp, path)
-
-
 def _load_model(cfg: ContinuousTrainConfig, path: Path, env: Any, out: Path) -> Any:
     if cfg.algo == "reinforce":
         from crowdpilot.learning.reinforce import Reinforce
@@ -490,8 +554,8 @@ def _load_model(cfg: ContinuousTrainConfig, path: Path, env: Any, out: Path) -> 
     tb = str(out / "tb") if cfg.tensorboard and _have_tensorboard() else None
     try:
         model = _algo_class(cfg.algo).load(str(path), env=env, device="cpu", tensorboard_log=tb)
-    except (zipfile.BadZipFile, KeyError, RuntimeError, EOFError) as exc:
-        raise ValueError(f"{path}: corrupt or unreadable checkpoint ({exc})") from exc
+    except (zipfile.BadZipFile, KeyError, RuntimeError, EOFError, ValueError) as exc:
+        raise ValueError(f"{path}: corrupt or unreadable model file ({exc})") from exc
     model._last_obs = None  # a fresh env: learn() resets it
     return model
 
@@ -533,22 +597,15 @@ def _stages(cfg: ContinuousTrainConfig) -> list[str]:
 # -- training --------------------------------------------------------------------------------
 
 
-def train_continuous(
-    cfg: ContinuousTrainConfig, out: str | Path, resume: bool = False, progress: bool = True
+def _previous_state(
+    cfg_json: dict[str, Any], out: Path, resume: bool, ckpt: Path, final: Path
 ) -> dict[str, Any]:
-    """Train on a continuous task and write the run directory; returns the training metrics.
+    """The ``state.json`` a resumed run continues from (a fresh state otherwise).
 
     Raises:
-        ValueError: invalid config, ``--resume`` with another config, a corrupt checkpoint.
+        ValueError: ``resume`` with another config; an interrupted or finished run in ``out``
+            without ``resume``.
     """
-    import torch as th
-
-    th.set_num_threads(max(1, int(cfg.torch_threads)))
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    cfg_json = _config_json(cfg)
-    ext = _ext(cfg.algo)
-    ckpt = out / f"checkpoint{ext}"
     state: dict[str, Any] = {"num_timesteps": 0, "wall_time_s": 0.0, "stage": 0, "curve": []}
     if resume and (out / "config.json").is_file():
         old = json.loads((out / "config.json").read_text())
@@ -561,15 +618,51 @@ def train_continuous(
             state = json.loads((out / "state.json").read_text())
     elif not resume and ckpt.exists():
         raise ValueError(f"{out} already holds a run; use --resume or another --out")
-    _write_json(out / "config.json", cfg_json)
+    elif not resume and (final.is_file() or (out / "metrics.json").is_file()):
+        raise ValueError(
+            f"{out} already holds a finished run; use --resume (with a larger --steps) to "
+            "continue it, or another --out"
+        )
+    return state
+
+
+def train_continuous(
+    cfg: ContinuousTrainConfig, out: str | Path, resume: bool = False, progress: bool = True
+) -> dict[str, Any]:
+    """Train on a continuous task and write the run directory; returns the training metrics.
+
+    Raises:
+        ValueError: invalid config, ``--resume`` with another config, a corrupt checkpoint or
+            final model, a finished run resumed without more ``steps``, an existing run in
+            ``out`` without ``resume``.
+    """
+    import torch as th
+
+    th.set_num_threads(max(1, int(cfg.torch_threads)))
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg_json = _config_json(cfg)
+    ext = _ext(cfg.algo)
+    ckpt = out / f"checkpoint{ext}"
+    final = out / f"model{ext}"
+    state = _previous_state(cfg_json, out, resume, ckpt, final)
     stages = _stages(cfg)
     stage = int(state.get("stage", 0))
     model: Any = None
     env: Any = None
-    if resume and ckpt.is_file():
+    source = ckpt if ckpt.is_file() else final if final.is_file() else None
+    if resume and source is not None:
+        # An interrupted run continues from its checkpoint, a finished one from its final
+        # model (the same file format), up to the new ``steps``.
         env = _make_env(cfg, stages[stage], cfg.seed + 1000 * stage)
-        model = _load_model(cfg, ckpt, env, out)
+        model = _load_model(cfg, source, env, out)
         state["num_timesteps"] = int(model.num_timesteps)
+        if source == final and model.num_timesteps >= cfg.steps:
+            raise ValueError(
+                f"{out}: the run is already complete ({model.num_timesteps} steps >= steps "
+                f"{cfg.steps}); give a larger --steps to continue it"
+            )
+    _write_json(out / "config.json", cfg_json)
     start = int(state["num_timesteps"])
     curve = [r for r in state.get("curve", []) if r["steps"] <= start]
 
@@ -577,7 +670,7 @@ def train_continuous(
 
     def save(steps: int) -> None:
         m = holder["model"]
-        _save_model(m, ckpt)
+        save_model_atomic(m, ckpt)
         _write_json(
             out / "state.json",
             {
@@ -615,13 +708,13 @@ def train_continuous(
             break
         if not last:
             path = out / f"stage_{k}{ext}"
-            _save_model(model, path)
+            save_model_atomic(model, path)
             holder["stage"] = k + 1
             env = _make_env(cfg, stages[k + 1], cfg.seed + 1000 * (k + 1))
             model = _load_model(cfg, path, env, out)
             holder["model"] = model
     tracker.bar.close()
-    _save_model(model, out / f"model{ext}")
+    save_model_atomic(model, out / f"model{ext}")
     ckpt.unlink(missing_ok=True)
     wall = tracker.wall()
     _write_json(out / "curve.json", tracker.curve)

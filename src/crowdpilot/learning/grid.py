@@ -12,7 +12,8 @@ file               content
 ``curve.npz``      per-episode training return, success and length
 ``metrics.json``   training summary (episodes, wall time, last-1000 success, ...)
 ``checkpoint.npz`` Q-learning checkpoint, written atomically every ``checkpoint_every``
-                   episodes; ``resume=True`` continues from it
+                   episodes; ``resume=True`` continues from it (a finished run from
+                   ``qtable.npz``, up to a larger ``episodes``; DQN cannot resume)
 =================  ===============================================================
 
 ``evaluate_run`` plays the greedy policy for N seeded episodes and returns
@@ -30,6 +31,7 @@ from __future__ import annotations
 import json
 import os
 import time
+import zipfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -40,6 +42,7 @@ from numpy.typing import NDArray
 
 from crowdpilot.envs import resolve_env_id
 from crowdpilot.envs.grid import ACTION_MODES, GridNavEnv, decode_state
+from crowdpilot.learning.common import save_model_atomic
 from crowdpilot.learning.qlearning import (
     QLearningConfig,
     QLearningResult,
@@ -175,26 +178,88 @@ def make_grid_env(env_id: str, env_kwargs: dict[str, Any], algo: str) -> gym.Env
 def train_grid(
     config: GridTrainConfig, out: str | Path, resume: bool = False, progress: bool = True
 ) -> dict[str, Any]:
-    """Train on a grid task and write the run directory; returns the training metrics."""
+    """Train on a grid task and write the run directory; returns the training metrics.
+
+    ``resume`` (Q-learning only) continues an interrupted run from ``checkpoint.npz``, or a
+    finished one from ``qtable.npz``, up to ``config.episodes``; the config must be unchanged
+    except ``episodes``.
+
+    Raises:
+        ValueError: not a grid task; ``resume`` with DQN, with another config, or of a run
+            that already has ``episodes``; a run in ``out`` without ``resume``.
+    """
     env_id = resolve_env_id(config.task)
     if not env_id.startswith("crowdpilot/Grid"):
         raise ValueError(f"{env_id} is not a grid task")
+    if resume and config.algo == "dqn":
+        raise ValueError(
+            "--resume is not supported for --algo dqn (DQN runs are not checkpointed); "
+            "train into another --out"
+        )
     out = Path(out)
+    held = [
+        n
+        for n in ("checkpoint.npz", "qtable.npz", "model.zip", "metrics.json")
+        if (out / n).exists()
+    ]
+    if held and not resume:
+        how = "use another --out" if config.algo == "dqn" else "use --resume or another --out"
+        raise ValueError(f"{out} already holds a run ({held[0]}); {how}")
     out.mkdir(parents=True, exist_ok=True)
     env_kwargs = config.env_kwargs()
     cfg_json = {**asdict(config), "task": env_id, "env_kwargs": env_kwargs}
     if resume and (out / "config.json").exists():
         old = json.loads((out / "config.json").read_text())
-        if old != cfg_json:
-            raise ValueError(f"{out}: --resume with a different config than the run's")
-    _write_json(out / "config.json", cfg_json)
+        a = {k: v for k, v in old.items() if k != "episodes"}
+        b = {k: v for k, v in cfg_json.items() if k != "episodes"}
+        if a != b:
+            diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+            raise ValueError(f"{out}: --resume with a different config than the run's ({diff})")
     env = make_grid_env(env_id, env_kwargs, config.algo)
+    start = _resume_point(config, env, env_id, out) if resume else None
+    _write_json(out / "config.json", cfg_json)
     if config.algo == "qlearning":
-        metrics = _train_q(config, env, env_id, env_kwargs, out, resume, progress)
+        metrics = _train_q(config, env, env_id, env_kwargs, out, start, progress)
     else:
         metrics = _train_dqn(config, env, out, progress, make_grid_env(env_id, env_kwargs, "dqn"))
     _write_json(out / "metrics.json", metrics)
     return metrics
+
+
+def _resume_point(
+    config: GridTrainConfig, env: gym.Env[Any, Any], env_id: str, out: Path
+) -> tuple[NDArray[np.float64], int] | None:
+    """Q-table and episodes done of the run in ``out`` (checkpoint, else final table).
+
+    Raises:
+        ValueError: unreadable table or curve, or a finished run with ``episodes`` done.
+    """
+    ckpt = out / "checkpoint.npz"
+    src = ckpt if ckpt.exists() else out / "qtable.npz"
+    if not src.exists():
+        return None
+    q, header = load_qtable(src, env_id=env_id, env=env)
+    done = int(header["episodes_done"])
+    if src != ckpt and done >= config.episodes:
+        raise ValueError(
+            f"{out}: the run is already complete ({done} episodes >= episodes "
+            f"{config.episodes}); give a larger --episodes to continue it"
+        )
+    return q, done
+
+
+def _load_curve(out: Path) -> QLearningResult:
+    """The learning curve saved in ``out/curve.npz``."""
+    path = out / "curve.npz"
+    prev = QLearningResult(q=np.zeros(0))
+    try:
+        with np.load(path) as z:
+            prev.episode_returns = z["returns"].tolist()
+            prev.episode_success = z["success"].astype(bool).tolist()
+            prev.episode_lengths = z["lengths"].tolist()
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as exc:
+        raise ValueError(f"{path}: missing or corrupt learning curve ({exc})") from exc
+    return prev
 
 
 def _curve_metrics(res: QLearningResult, wall: float, episodes: int) -> dict[str, Any]:
@@ -217,7 +282,7 @@ def _train_q(
     env_id: str,
     env_kwargs: dict[str, Any],
     out: Path,
-    resume: bool,
+    start_from: tuple[NDArray[np.float64], int] | None,
     progress: bool,
 ) -> dict[str, Any]:
     from tqdm import tqdm
@@ -233,13 +298,9 @@ def _train_q(
     start, q0 = 0, None
     prev = QLearningResult(q=np.zeros(0))
     ckpt = out / "checkpoint.npz"
-    if resume and ckpt.exists():
-        q0, header = load_qtable(ckpt, env_id=env_id, env=env)
-        start = int(header["episodes_done"])
-        with np.load(out / "curve.npz") as z:
-            prev.episode_returns = z["returns"].tolist()
-            prev.episode_success = z["success"].astype(bool).tolist()
-            prev.episode_lengths = z["lengths"].tolist()
+    if start_from is not None:
+        q0, start = start_from
+        prev = _load_curve(out)
     bar = tqdm(
         total=config.episodes,
         initial=start,
@@ -359,7 +420,7 @@ def _train_dqn(
                 v = validate()
                 if v > self.best:
                     self.best, self.best_step = v, int(self.num_timesteps)
-                    model.save(out / "best.zip")
+                    save_model_atomic(model, out / "best.zip")
             return True
 
     curve = Curve()
@@ -372,7 +433,7 @@ def _train_dqn(
     )
     wall = time.perf_counter() - t0
     final = validate()
-    model.save(out / "model.zip")
+    save_model_atomic(model, out / "model.zip")
     chosen = int(model.num_timesteps)
     if select.best > final:
         os.replace(out / "best.zip", out / "model.zip")
@@ -389,7 +450,13 @@ def _train_dqn(
 
 
 def evaluate_run(run: str | Path, episodes: int = 200, seed: int = 10_000) -> dict[str, Any]:
-    """Greedy evaluation of a grid run over ``episodes`` episodes seeded ``seed + i``."""
+    """Greedy evaluation of a grid run over ``episodes`` episodes seeded ``seed + i``.
+
+    Raises:
+        ValueError: ``episodes`` < 1, not a run directory, missing or corrupt files.
+    """
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
     run = Path(run)
     cfg_path = run / "config.json"
     if not cfg_path.is_file():
