@@ -238,7 +238,8 @@ def page(results: list[dict[str, Any]], episodes: int, seed: int,
         "Gremlins it has identified, and predicts the mapped ones with it (`--field learn`, "
         "the default; last table). `exact future` rows read the circles and the field from "
         "the engine: what perfect prediction would give this planner. Same evaluation seeds "
-        "and metrics as docs/results.md (cost limit 1.0 per episode).",
+        "and metrics as docs/results.md (cost limit 1.0 per episode); 95 % intervals: Wilson "
+        "for rates, BCa bootstrap for the cost (`crowdpilot.evaluation.metrics`).",
         "",
         "| task | episodes | success | cost / episode [95 % CI] | collision rate "
         "| timeout rate | time to goal, s | evaluation wall time, s |",

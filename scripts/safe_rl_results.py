@@ -24,6 +24,7 @@ import shutil
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+from typing import Any
 
 TASKS = {
     "Goal0": ("Goal0", {}),
@@ -161,11 +162,11 @@ ANALYSIS = """
 * **Without a shield, safety is not solved: the cost limit of 1.0 per episode is missed on
   every task with hazards or Gremlins.** On Goal1 the cost is a few steps inside a hazard per
   episode for PPO and PPO-Lagrangian alike, although a hazard-free path always exists (oracle
-  table). On the Gremlin tasks (Gremlins walk at 0.75-1.5 m/s, faster than the robot's
-  0.78 m/s, and do not react to it) PPO touches a Gremlin in most episodes; PPO-Lagrangian's
-  multiplier climbs to 15-20, which costs success but does not reduce contact: the policy
-  does not find *how* to avoid the Gremlins from the cost signal in this budget. With 80
-  Gremlins the multiplier wins outright and the robot stops reaching the goal.
+  table). On the Gremlin tasks (Gremlins walk at 0.75-1.5 m/s, faster than the robot's 0.78
+  m/s, and do not react to it) PPO touches a Gremlin in most episodes; PPO-Lagrangian's
+  multiplier climbs to 15-20, which costs success but does not reduce contact: the policy does
+  not find *how* to avoid the Gremlins from the cost signal in this budget. With 80 Gremlins
+  the multiplier wins outright and the robot stops reaching the goal.
 * **The limit is not physically out of reach.** The oracle table above gives the least cost a
   robot with the Car's top speed could achieve with perfect foresight (holonomic, no turning
   limits): zero in almost every episode, even with 80 Gremlins. What the policies lack is
@@ -173,17 +174,17 @@ ANALYSIS = """
 * **The predictive shield supplies it where the motion is predictable.**
   `crowdpilot.navigation.shield` checks each command against a 2 s prediction (the Car's
   dynamics for 26 candidate commands; pedestrians tracked within the lidar's 3 m and
-  extrapolated at constant speed and turn rate; hazards) and replaces an unsafe command by
-  the nearest safe one. `ppo-shield` is PPO trained behind it (and evaluated behind it), in
-  the same 5 minutes; `ppo + shield at evaluation` is the plain PPO policy of the `ppo` row
-  with the shield added only at evaluation. On Goal1 (static hazards) and Goal2 (Gremlins on
-  circles, which the tracker predicts exactly) the shielded policies keep the mean cost
-  below the limit with success >= 0.95 (with 100 episodes the confidence intervals still
-  reach below 0.95 success and, on Goal2, above 1.0 cost; 300 episodes of a Goal2 run
-  trained for 15 minutes put the cost's interval below the limit, see the note below). On
-  Goal3 the shield makes things worse, and with 80 Gremlins it freezes the robot. The shield
-  reads pedestrian positions and velocities directly (what a tracker on the lidar would
-  provide, limited to the lidar's range), not the Gremlins' circles or noise field.
+  extrapolated at constant speed and turn rate; hazards) and replaces an unsafe command by the
+  nearest safe one. `ppo-shield` is PPO trained behind it (and evaluated behind it), in the
+  same 5 minutes; `ppo + shield at evaluation` is the plain PPO policy of the `ppo` row with
+  the shield added only at evaluation. On Goal1 (static hazards) and Goal2 (Gremlins on
+  circles, which the tracker predicts exactly) the shielded policies keep the mean cost below
+  the limit with success >= 0.95 (with 100 episodes the confidence intervals still reach below
+  0.95 success and, on Goal2, above 1.0 cost; 300 episodes of a Goal2 run trained for 15
+  minutes put the cost's interval below the limit, see the note below). On Goal3 the shield
+  makes things worse, and with 80 Gremlins it freezes the robot. The shield reads pedestrian
+  positions and velocities directly (what a tracker on the lidar would provide, limited to the
+  lidar's range), not the Gremlins' circles or noise field.
 * **Goal3 fails on prediction: the shield's tracker cannot give what the limit needs**
   ([prediction_sensitivity.md](prediction_sensitivity.md),
   `scripts/prediction_sensitivity.py`). Fed the Gremlins' true future, the same shield in
@@ -212,10 +213,11 @@ ANALYSIS = """
   against those circles (a step counts with the probability that the unknown offset brings the
   Gremlin into contact), with a holonomic space-time cost-to-go beyond, and replans every 0.24
   s (every step in the first 0.32 s; its first plan also knows each Gremlin's motion from the
-  reported velocities). On Goal3: success 1.00, cost 0.73 [0.35, 1.11] per episode (the same
-  without the field map below; 0.42 [0.10, 0.74] with the circles read from the engine, 0.26
-  [0.02, 0.50] with the exact future; 1.24 before the first-plan changes), against 12.79 for
-  PPO and 18.67 for PPO behind the shield: the mean meets the limit of 1.0, the interval's
+  reported velocities). On Goal3: success 1.00, cost 0.73 [0.42, 1.21] per episode (BCa
+  bootstrap intervals, as in all of planner.md, where the table above has the t-interval; the
+  same without the field map below; 0.42 [0.18, 0.86] with the circles read from the engine,
+  0.26 [0.09, 0.62] with the exact future; 1.24 before the first-plan changes), against 12.79
+  for PPO and 18.67 for PPO behind the shield: the mean meets the limit of 1.0, the interval's
   upper end does not; its contacts come in the first two seconds, mostly Gremlins faster than
   the Car that it cannot escape. On Goal2 it reaches 1.00 / 0.18. With 80 Gremlins the
   offsets' directions matter, and they are not random: eq. 3 reads them from the episode's
@@ -226,9 +228,9 @@ ANALYSIS = """
   inside the busy rings until the episode ends (success 0.38, cost 4.09, 62 % timeouts, 32
   episodes; a contact weight of 100 instead of 1000 changes little: `crowdpilot plan Goal3
   --num-pedestrians 80 --episodes 32 --seed 30000 --contact-weight 100 --naive-start`: 0.44 /
-  2.63, still 56 % timeouts); with it, success 0.91 at 4.00 [0.89, 7.11] per episode, 9 %
+  2.63, still 56 % timeouts); with it, success 0.91 at 4.00 [1.72, 8.16] per episode, 9 %
   timeouts, against PPO's 1.00 / 31.80. The cost target is beyond this planner even with the
-  exact future (circles and field read from the engine): 0.97 / 1.38 [0.44, 2.31], of which
+  exact future (circles and field read from the engine): 0.97 / 1.38 [0.66, 2.50], of which
   1.29 is paid in the episodes' first 2 s, when Gremlins up to twice the Car's speed reach it
   near its start (the layout keeps the robot clear of where the Gremlins are at t = 0, not of
   where they will be 0.2 s later); nothing here meets that target. It is a model-based
@@ -238,23 +240,23 @@ ANALYSIS = """
   3 m window and 4.8 s horizon; with 4.5 m and 7.2 s it paid 0.04 in a scratch check whose
   code was not kept.) With 80 Gremlins even the true future is not enough for the shield's
   rule (success 0.29, cost 5.11, no safe command in 10 % of the steps).
-* **Longer training on Goal2.** `crowdpilot train Goal2 --algo ppo --shield --steps
-  100000000 --num-envs 64 --max-wall-s 900 --seed 1 --out DIR` (15 minutes, 3.49M steps,
-  another seed) then `crowdpilot evaluate DIR --episodes 300 --seed 10000 --json`: success
-  0.96 [0.94, 0.98], cost 0.69 [0.46, 0.91] per episode (measured in session 4; training
-  started before the reset-velocity fix, the evaluation after it).
+* **Longer training on Goal2.** `crowdpilot train Goal2 --algo ppo --shield --steps 100000000
+  --num-envs 64 --max-wall-s 900 --seed 1 --out DIR` (15 minutes, 3.49M steps, another seed)
+  then `crowdpilot evaluate DIR --episodes 300 --seed 10000 --json`: success 0.96 [0.94,
+  0.98], cost 0.69 [0.46, 0.91] per episode (measured in session 4; training started before
+  the reset-velocity fix, the evaluation after it).
 * **PPO-Lagrangian with 15 minutes does not get better.** `crowdpilot train GoalN --algo
-  ppo-lag --cost-limit 1.0 --steps 100000000 --num-envs 64 --max-wall-s 900 --seed 0
-  --config LAG.toml --out DIR` (LAG.toml: the PID settings above; 12.5M / 12.4M steps),
-  then `crowdpilot evaluate DIR --episodes 100 --seed 10000 --json`: Goal1 success 1.00
-  [0.96, 1.00], cost 2.61 [1.58, 3.64]; Goal2 0.59 [0.49, 0.68], 14.21 [10.02, 18.40]
-  (multiplier 6.3 / 55 at the end; measured in session 5). The multiplier keeps rising on
-  Goal2 while the contact cost stays put: the cost signal alone does not teach this policy
-  how to avoid the Gremlins.
-* **goal_respawn on Goal1 vs OmniSafe.** Our PPO-Lagrangian collects more reward per
-  1000-step episode than OmniSafe's published PPO-Lagrangian on SafetyCarGoal1-v0 after a
-  fifth of its env steps, at a cost above the limit of 25; the engines differ (2D
-  re-implementation vs MuJoCo), so the comparison is indicative only.
+  ppo-lag --cost-limit 1.0 --steps 100000000 --num-envs 64 --max-wall-s 900 --seed 0 --config
+  LAG.toml --out DIR` (LAG.toml: the PID settings above; 12.5M / 12.4M steps), then
+  `crowdpilot evaluate DIR --episodes 100 --seed 10000 --json`: Goal1 success 1.00 [0.96,
+  1.00], cost 2.61 [1.58, 3.64]; Goal2 0.59 [0.49, 0.68], 14.21 [10.02, 18.40] (multiplier 6.3
+  / 55 at the end; measured in session 5). The multiplier keeps rising on Goal2 while the
+  contact cost stays put: the cost signal alone does not teach this policy how to avoid the
+  Gremlins.
+* **goal_respawn on Goal1 vs OmniSafe.** Our PPO-Lagrangian collects more reward per 1000-step
+  episode than OmniSafe's published PPO-Lagrangian on SafetyCarGoal1-v0 after a fifth of its
+  env steps, at a cost above the limit of 25; the engines differ (2D re-implementation vs
+  MuJoCo), so the comparison is indicative only.
 """
 
 
@@ -277,7 +279,8 @@ def _markdown(
         + (f"; {args.jobs} runs trained at a time, one core each." if args.jobs > 1 else "."),
         f"PPO-Lagrangian: {', '.join(f'{k} {v}' for k, v in PPO_LAG.items())}.",
         *([f"Machine: {args.machine_note}"] if args.machine_note else []),
-        "Evaluation: deterministic policy, episodes seeded 10000 + i, 95% CIs (Wilson / t).",
+        "Evaluation: deterministic policy, episodes seeded 10000 + i, 95% CIs "
+        "(Wilson for rates, BCa bootstrap for costs, Student t for the other means).",
         "`steps/wall s to target`: first point of the training curve (last-100-episode means) "
         "with success >= 0.95 and cost <= the limit.",
         "",
@@ -365,6 +368,14 @@ def _job(item: tuple[str, str, argparse.Namespace]) -> list[dict]:
     return _run(*item)
 
 
+def parallel_map(fn: Any, items: list[Any], jobs: int) -> list[Any]:
+    """``[fn(i) for i in items]``, in ``jobs`` worker processes when ``jobs > 1``."""
+    if jobs <= 1:
+        return [fn(i) for i in items]
+    with ProcessPoolExecutor(max_workers=jobs) as pool:
+        return list(pool.map(fn, items))
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--steps", type=int, default=20_000_000)
@@ -392,11 +403,7 @@ def main() -> None:
         for t in args.tasks
         for a in (("ppo-lag",) if t == "Goal1-respawn" else args.algos)
     ]
-    if args.jobs > 1:
-        with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-            results = [r for rows in pool.map(_job, items) for r in rows]
-    else:
-        results = [r for i in items for r in _job(i)]
+    results = [r for rows in parallel_map(_job, items, args.jobs) for r in rows]
     pngs = _plots(
         [r for r in results if r["label"] != "Goal1-respawn" and r["algo"] != EVAL_SHIELD_ROW],
         docs,

@@ -2,9 +2,12 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from crowdpilot.evaluation.metrics import (
     EpisodeRecord,
+    bootstrap_interval,
     mean_interval,
     summarize,
     time_to_collision,
@@ -59,6 +62,46 @@ def test_intervals():
     lo, hi = mean_interval(np.array([1.0, 2.0, 3.0]))
     assert lo == pytest.approx(2 - 4.302652729911275 / math.sqrt(3))
     assert math.isnan(mean_interval(np.array([1.0]))[0])
+
+
+def test_bootstrap_interval_known_cases():
+    # Near-normal values: the bootstrap and the t-interval agree to a few per cent.
+    x = np.random.default_rng(3).normal(5.0, 1.0, 400)
+    b_lo, b_hi = bootstrap_interval(x)
+    t_lo, t_hi = mean_interval(x)
+    assert b_lo == pytest.approx(t_lo, abs=0.02) and b_hi == pytest.approx(t_hi, abs=0.02)
+    # A rare-event cost (5 costly episodes of 100): the t-interval goes below 0, the
+    # bootstrap's stays inside the data and still holds the mean.
+    cost = np.zeros(100)
+    cost[:5] = [3.0, 9.0, 1.0, 14.0, 2.0]
+    assert mean_interval(cost)[0] < 0.0
+    lo, hi = bootstrap_interval(cost)
+    assert 0.0 < lo < cost.mean() < hi < 1.0
+    assert bootstrap_interval(cost) == (lo, hi)  # seeded: deterministic
+    assert bootstrap_interval(np.zeros(50)) == (0.0, 0.0)
+    assert all(math.isnan(v) for v in bootstrap_interval(np.array([1.0])))
+    # One costly episode of 30: BCa's acceleration is undefined, the percentile one is used.
+    one = np.r_[np.zeros(29), 6.0]
+    lo, hi = bootstrap_interval(one)
+    assert lo == 0.0 and 0.2 < hi <= 6.0
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.lists(st.integers(0, 40), min_size=2, max_size=60))
+def test_bootstrap_interval_within_data_range(counts):
+    x = np.asarray(counts, dtype=np.float64)
+    lo, hi = bootstrap_interval(x, resamples=999)
+    assert x.min() <= lo <= hi <= x.max()
+
+
+def test_summary_cost_interval_is_the_bootstrap():
+    eps = [_line_episode() for _ in range(9)] + [_line_episode(steps=40)]
+    for ep in eps[:8]:
+        ep.costs[:] = 0.0
+    s = summarize(eps)
+    costs = np.array([ep.costs.sum() for ep in eps])
+    assert s["cost_per_episode_ci95"] == list(bootstrap_interval(costs))
+    assert s["cost_per_episode_ci95"][0] >= 0.0
 
 
 def test_time_to_collision_cases():

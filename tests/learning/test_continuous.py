@@ -249,3 +249,14 @@ def test_valid_config_edge_values_are_accepted():
         task="Goal1", gamma=1, net_arch=[], target_kl=0.02, sac_gradient_steps=-1, cost_limit=0
     )
     assert c.net_arch == () and c.gamma == 1
+
+
+def test_evaluation_behind_the_planner_filter(tmp_path):
+    train_continuous(_cfg(algo="ppo", steps=256, task="Goal2"), tmp_path, progress=False)
+    args = ["evaluate", str(tmp_path), "--episodes", "2", "--planner-filter", "--json"]
+    assert main(args) == 0
+    r = json.loads((tmp_path / "eval_planner_filter.json").read_text())
+    assert r["episodes"] == 2 and r["shield"]["filter"] == "planner"
+    assert r["shield"]["tolerance"] == 0.05 and 0.0 <= r["shield"]["override_rate"] <= 1.0
+    assert main([*args[:4], "--shield", "--planner-filter"]) == 2
+    assert main([*args[:4], "--filter-tolerance", "-1"]) == 2

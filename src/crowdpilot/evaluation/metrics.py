@@ -33,8 +33,13 @@ key                              unit    per-episode value (episodes it averages
                                          position over the episode (episodes of >= 4 steps)
 ===============================  ======  ==========================================================
 
-plus ``episodes`` (count). Proportions use the Wilson score interval, means the Student-t
-interval (``None`` for fewer than 2 episodes). Pure numpy/scipy: deterministic.
+plus ``episodes`` (count). Proportions use the Wilson score interval. The zero-inflated counts
+and times (:data:`BOOTSTRAP_KEYS`: the cost and the proximity times, zero in most episodes
+and large in a few) use the BCa bootstrap interval (:func:`bootstrap_interval`, seeded), which
+stays inside the values' range; the Student-t interval, symmetric about the mean, goes below 0
+for them (a cost of 0.18 per episode over 100 episodes gave ``[-0.03, 0.39]``). The other means
+use the Student-t interval. ``None`` for fewer than 2 episodes. Pure numpy/scipy:
+deterministic.
 """
 
 from __future__ import annotations
@@ -72,6 +77,11 @@ METRIC_KEYS = (
     "mean_jerk",
 )
 _PROPORTIONS = ("success_rate", "collision_rate", "timeout_rate")
+#: Metrics whose interval is the bootstrap's (non-negative, zero in most episodes).
+BOOTSTRAP_KEYS = ("cost_per_episode", "time_within_0_45m", "time_within_1_2m")
+#: Resamples and seed of :func:`bootstrap_interval` in :func:`summarize`.
+BOOTSTRAP_RESAMPLES = 9999
+BOOTSTRAP_SEED = 0
 
 
 @dataclass(frozen=True)
@@ -156,6 +166,37 @@ def mean_interval(values: FloatArray, level: float = 0.95) -> tuple[float, float
     se = float(x.std(ddof=1)) / math.sqrt(n)
     h = float(stats.t.ppf(0.5 + level / 2, n - 1)) * se
     return (m - h, m + h)
+
+
+def bootstrap_interval(
+    values: FloatArray,
+    level: float = 0.95,
+    resamples: int = BOOTSTRAP_RESAMPLES,
+    seed: int = BOOTSTRAP_SEED,
+) -> tuple[float, float]:
+    """Bias-corrected and accelerated (BCa) bootstrap interval of the mean.
+
+    For skewed, zero-inflated values (costs per episode); the interval lies within
+    ``[min(values), max(values)]``. ``(nan, nan)`` for fewer than 2 values; ``(v, v)`` when
+    every value is ``v`` (no spread to resample). Deterministic for a ``seed``; falls back to
+    the percentile interval where BCa is undefined (its acceleration divides by zero when all
+    but one value are equal).
+    """
+    x = np.asarray(values, dtype=np.float64)
+    if x.size < 2:
+        return (math.nan, math.nan)
+    if np.all(x == x[0]):
+        return (float(x[0]), float(x[0]))
+    for method in ("BCa", "percentile"):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            res = stats.bootstrap(
+                (x,), np.mean, n_resamples=resamples, confidence_level=level, method=method,
+                rng=np.random.default_rng(seed), batch=1000,
+            )  # fmt: skip
+        lo, hi = float(res.confidence_interval.low), float(res.confidence_interval.high)
+        if math.isfinite(lo) and math.isfinite(hi):
+            return (lo, hi)
+    return (math.nan, math.nan)
 
 
 # -- kinematics ------------------------------------------------------------------------------
@@ -254,6 +295,8 @@ def summarize(episodes: Sequence[EpisodeRecord]) -> dict[str, Any]:
         n = int(vals.size)
         if key in _PROPORTIONS:
             lo, hi = wilson_interval(round(float(vals.sum())), n)
+        elif key in BOOTSTRAP_KEYS:
+            lo, hi = bootstrap_interval(vals)
         else:
             lo, hi = mean_interval(vals)
         out[key] = _none(float(vals.mean())) if n else None

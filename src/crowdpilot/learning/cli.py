@@ -158,13 +158,21 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     if args.episodes is not None and args.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
     shielded = args.shield or args.shield_horizon is not None or args.shield_margin is not None
+    filtered = args.planner_filter or args.filter_tolerance is not None
+    if shielded and filtered:
+        raise ValueError("--shield and --planner-filter are alternatives: give one")
     if is_continuous_run(args.run):
-        shield = None
+        shield: Any = None
         if shielded:
             from crowdpilot.learning.continuous import make_shield
 
             given = {"horizon_s": args.shield_horizon, "margin_m": args.shield_margin}
             shield = make_shield({k: v for k, v in given.items() if v is not None})
+        elif filtered:
+            from crowdpilot.navigation.planner_filter import PlannerFilter
+
+            tol = 0.05 if args.filter_tolerance is None else args.filter_tolerance
+            shield = PlannerFilter(tolerance=tol)
         result = evaluate_continuous_run(
             args.run,
             task=args.task,
@@ -173,11 +181,14 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             shield=shield,
         )
     else:
-        if args.task is not None or shielded:
-            raise ValueError("--task and --shield are only for continuous-task runs")
+        if args.task is not None or shielded or filtered:
+            raise ValueError(
+                "--task, --shield and --planner-filter are only for continuous-task runs"
+            )
         episodes = args.episodes if args.episodes is not None else 200
         result = evaluate_run(args.run, episodes=episodes, seed=args.seed)
-    write_json_atomic(Path(args.run) / ("eval_shield.json" if shielded else "eval.json"), result)
+    name = "eval_shield.json" if shielded else "eval_planner_filter.json" if filtered else None
+    write_json_atomic(Path(args.run) / (name or "eval.json"), result)
     _print_result(result, args.json)
     return 0
 
@@ -311,6 +322,19 @@ def add_learning_parsers(sub: Any) -> None:
         type=float,
         default=None,
         help="shield clearance margin, metres (default 0.05)",
+    )
+    p.add_argument(
+        "--planner-filter",
+        action="store_true",
+        help="continuous runs: check every command with the space-time planner's prediction "
+        "and search and replace unsafe ones by the planner's "
+        "(crowdpilot.navigation.planner_filter); the result goes to eval_planner_filter.json",
+    )
+    p.add_argument(
+        "--filter-tolerance",
+        type=float,
+        default=None,
+        help="predicted contact steps a kept command may have (default 0.05)",
     )
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=_cmd_evaluate)

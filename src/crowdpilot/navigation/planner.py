@@ -81,11 +81,11 @@ Design:
 
     Measured (docs/planner.md, ``python scripts/planner_results.py``; 100 evaluation
     episodes): Goal1 success 1.00 / cost 0.00, Goal2 1.00 / 0.18, Goal3 1.00 / 0.73
-    [0.35, 1.11] (0.73 without the field map; 0.42 with the circles read from the engine,
+    [0.42, 1.21] (0.73 without the field map; 0.42 with the circles read from the engine,
     0.26 with the exact future; 1.24 before the first-plan options above); Goal3 with 80
-    Gremlins (32 episodes) 0.91 / 4.00 [0.89, 7.11] with 9 % timeouts, against 0.38 / 4.09
+    Gremlins (32 episodes) 0.91 / 4.00 [1.72, 8.16] with 9 % timeouts, against 0.38 / 4.09
     and 62 % timeouts without the map (the robot hovered 2-4 m from goals inside the busy
-    rings); with the exact future 0.97 / 1.38 [0.44, 2.31], 1.29 of it in the episodes'
+    rings); with the exact future 0.97 / 1.38 [0.66, 2.50], 1.29 of it in the episodes'
     first 2 s (Gremlins up to twice the Car's speed reaching it near its start). On 48
     validation episodes of Goal3 (seeds 20000+) a beam of 512 gave the same result as 256,
     and widening every Gremlin by 0.3 m during the first 0.72 s was worse (1.62 against
@@ -302,6 +302,18 @@ class SpaceTimePlanner:
 
     def filter_engine(self, engine: Any, commands: FloatArray | None = None) -> FloatArray:
         """The planner's wheel commands ``(B, 2)`` for the engine's present state."""
+        replan = self.observe(engine)
+        if replan.any():
+            self._replan(engine, replan)
+        self.phase += 1
+        return self.command.copy()
+
+    def observe(self, engine: Any) -> np.ndarray:
+        """Take in the engine's present state (call once per env step).
+
+        Returns the worlds due for a new plan ``(B,)`` bool (a new episode or goal, the
+        replanning period, an episode's early steps).
+        """
         if self._shape != (engine.num_envs, engine.ped_pos.shape[1]):
             self._setup(engine)
         c = self.config
@@ -326,12 +338,9 @@ class SpaceTimePlanner:
         replan = (self.phase % c.primitive_steps == 0) | early
         self.continuation[early] = -1
         self.phase[early] = 0
-        if replan.any():
-            self._replan(engine, replan)
-        self.phase += 1
         self.last_steps = steps.copy()
         self.last_goal = goal.copy()
-        return self.command.copy()
+        return np.asarray(replan)
 
     def _future_times(self, engine: Any) -> FloatArray:
         """Simulated times of the next ``horizon`` steps, ``(B, H)`` seconds."""
@@ -409,7 +418,13 @@ class SpaceTimePlanner:
             usable = (rms < c.field_tolerance_m) & enough[:, None]
         return self.field_map.predict(engine.ped_pos, circle, usable)
 
-    def _replan(self, engine: Any, mask: np.ndarray) -> None:
+    def _prepare(
+        self, engine: Any, mask: np.ndarray, lattice: tuple[FloatArray, FloatArray] | None = None
+    ) -> tuple[Any, ...]:
+        """Obstacles and the cost-to-go lattice of the masked worlds, as the kernels take them.
+
+        ``lattice``: a cost-to-go lattice and its origins computed earlier, to reuse.
+        """
         c = self.config
         fut, reach, active, spread = self._obstacles(engine)
         fut = np.ascontiguousarray(fut, dtype=np.float64)
@@ -420,20 +435,61 @@ class SpaceTimePlanner:
         rob = np.ascontiguousarray(engine.robot[:, :9], dtype=np.float64)
         goal = np.ascontiguousarray(engine.goal, dtype=np.float64)
         cfg = engine.config
+        if lattice is not None:
+            return fut, reach, active, spread, hazards, rob, goal, *lattice
         value, origin = _space_time_value(
             mask, rob, goal, float(cfg.goal_size), fut, reach, active, hazards,
             float(cfg.hazard_size), self.cell, c.value_half_width_m, c.value_sub,
             c.value_layers, c.contact_weight, spread, c.terminal == "crowd",
         )  # fmt: skip
+        return fut, reach, active, spread, hazards, rob, goal, value, origin
+
+    def _search(
+        self,
+        engine: Any,
+        mask: np.ndarray,
+        prepared: tuple[Any, ...],
+        first: FloatArray | None = None,
+        beam: int | None = None,
+        age: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, FloatArray]:
+        """Beam search of the masked worlds: sequences ``(B, layers + 1)``, contacts ``(B,)``.
+
+        With ``first`` ``(B, 2)``, each sequence starts with that command held for one
+        primitive (the best continuation of a given command). ``beam`` overrides the
+        configured width; ``age`` ``(B,)`` is the lattice's age in env steps (default 0).
+        """
+        c = self.config
+        cfg = engine.config
+        fut, reach, active, spread, hazards, rob, goal, value, origin = prepared
         h = float(cfg.physics_dt)
-        seq, hits = _beam_search(
+        forced = first is not None
+        head = np.ascontiguousarray(
+            first if first is not None else np.zeros((rob.shape[0], 2)), dtype=np.float64
+        )
+        lane = np.full_like(self.continuation, -1) if forced else self.continuation
+        ages = np.zeros(rob.shape[0], dtype=np.int64) if age is None else age
+        return _beam_search(
             mask, rob, goal, float(cfg.goal_size), fut, reach, active, hazards,
             float(cfg.hazard_size), value, origin, self.cell, c.value_sub, PRIMITIVES,
-            c.primitive_steps, c.layers, c.beam, c.bucket_m, c.headings, c.contact_weight,
-            h, int(cfg.frame_skip), math.exp(-h / cfg.motor_time_constant),
-            math.exp(-h / cfg.body_time_constant), 1.0 / (TOP_TURN_RATE * self.dt * c.value_sub),
-            self.continuation, c.keep_bonus, spread,
+            c.primitive_steps, c.layers, c.beam if beam is None else int(beam), c.bucket_m,
+            c.headings, c.contact_weight, h, int(cfg.frame_skip),
+            math.exp(-h / cfg.motor_time_constant), math.exp(-h / cfg.body_time_constant),
+            1.0 / (TOP_TURN_RATE * self.dt * c.value_sub), lane, c.keep_bonus, spread, head,
+            forced, np.ascontiguousarray(ages, dtype=np.int64),
         )  # fmt: skip
+
+    def _replan(
+        self,
+        engine: Any,
+        mask: np.ndarray,
+        prepared: tuple[Any, ...] | None = None,
+        age: np.ndarray | None = None,
+    ) -> FloatArray:
+        """New plans for the masked worlds; returns every world's plan contacts ``(B,)``."""
+        if prepared is None:
+            prepared = self._prepare(engine, mask)
+        seq, hits = self._search(engine, mask, prepared, age=age)
         first = seq[:, 0]
         ok = mask & (first >= 0)
         self.command[ok] = PRIMITIVES[first[ok]]
@@ -443,6 +499,7 @@ class SpaceTimePlanner:
         self.continuation[mask] = nxt[mask]
         self.plans += int(mask.sum())
         self.planned_contacts += float(hits[mask].sum())
+        return np.asarray(hits)
 
     def describe(self) -> dict[str, Any]:
         """The options and counters, for result files."""
@@ -729,11 +786,18 @@ def _beam_search(  # noqa: C901
     continuation: np.ndarray,
     keep_bonus: float,
     spread: FloatArray,
+    first: FloatArray,
+    force_first: bool,
+    age: np.ndarray,
 ) -> tuple[np.ndarray, FloatArray]:
     """Beam search for the best primitive sequence of each masked world.
 
     Returns the sequences ``(B, layers + 1)`` (-1 after their end) and their predicted contact
-    steps ``(B,)``. Costs are in cost-to-go layers (``value_sub`` steps).
+    steps ``(B,)``. Costs are in cost-to-go layers (``value_sub`` steps). With
+    ``force_first``, every sequence starts with the world's command ``first[b]`` ``(B, 2)``
+    held for one primitive (its entry in the sequence is 0): the best continuation of a
+    given command. ``age`` ``(B,)``: env steps since the cost-to-go lattice was computed
+    (its layers are read that much later; 0 for a fresh one).
     """
     nb = rob.shape[0]
     npr = prims.shape[0]
@@ -777,8 +841,11 @@ def _beam_search(  # noqa: C901
         for k in range(layers):
             nc = 0
             nt = 0
+            forced = force_first and k == 0
             for a in range(count):
-                for m in range(npr):
+                for m in range(1 if forced else npr):
+                    u_l = first[b, 0] if forced else prims[m, 0]
+                    u_r = first[b, 1] if forced else prims[m, 1]
                     for c in range(9):
                         tmp[0, c] = state[a, c]
                     g = g_cost[a]
@@ -786,7 +853,7 @@ def _beam_search(  # noqa: C901
                     reached = False
                     for s in range(prim_steps):
                         integrate_robot(
-                            tmp, 0, prims[m, 0], prims[m, 1], ROBOT_CAR, h, substeps,
+                            tmp, 0, u_l, u_r, ROBOT_CAR, h, substeps,
                             alpha_m, alpha_b, CAR_TABLE,
                         )  # fmt: skip
                         t = k * prim_steps + s
@@ -812,7 +879,7 @@ def _beam_search(  # noqa: C901
                         if (x - gx) ** 2 + (y - gy) ** 2 <= goal_size * goal_size:
                             reached = True
                             break
-                    on_lane = lane[a] and continuation[b, k] == m
+                    on_lane = lane[a] and continuation[b, k] == m and not forced
                     if reached:
                         total = g - (keep_bonus if on_lane else 0.0)
                         if total < best_total:
@@ -856,7 +923,7 @@ def _beam_search(  # noqa: C901
                 table[touched[t]] = -1
             if nc == 0:
                 break
-            kv = ((k + 1) * prim_steps) // value_sub
+            kv = ((k + 1) * prim_steps + age[b]) // value_sub
             for c in range(nc):
                 c_f[c] = (
                     c_cost[c]

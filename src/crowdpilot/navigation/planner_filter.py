@@ -1,0 +1,160 @@
+"""A safety filter for any policy's wheel commands, built on the space-time planner.
+
+Design:
+    The predictive shield (:mod:`crowdpilot.navigation.shield`) checks a command against a
+    2 s constant-turn-rate extrapolation of the pedestrians, which is too poor for Goal3's
+    Perlin-jittered Gremlins (docs/results.md). The space-time planner
+    (:mod:`crowdpilot.navigation.planner`) predicts them far better: circles identified
+    online, offsets from the mapped noise field, contact probabilities where they are unknown.
+    :class:`PlannerFilter` puts that prediction and the planner's search between a policy
+    and the Car, in the shield's place and with the shield's interface
+    (``filter_engine(engine, commands) -> commands``):
+
+    * Every env step the planner takes in the Gremlins' positions, as when it drives.
+    * **Check**: the best continuation of the policy's command, found by the planner's beam
+      search with every sequence forced to start with that command held for one primitive
+      (``primitive_steps`` env steps, 0.24 s) and the planner's primitives over the rest of
+      its 2.9 s horizon (cost-to-go beyond). Its predicted contact steps ``c_pi`` (expected
+      steps in contact, summed over the horizon, with the unknown offsets' probabilities)
+      say whether a safe way on exists after the command.
+    * **Rule**: keep the policy's command when ``c_pi <= tolerance``; otherwise the planner
+      plans freely (``c_plan``) and its first command replaces the policy's when
+      ``c_plan < c_pi``. When the planner finds no safer way either, the policy's command is
+      kept (intervening would not help by the planner's own prediction).
+    * Minimal intervention: the check runs every step, so the policy drives whenever its
+      command keeps a safe continuation; the planner's plan is only a fallback.
+
+    Cost: one beam search per world and env step, plus one where the check fails: about
+    ``primitive_steps`` times the planner's own (it replans every ``primitive_steps``).
+
+Shapes: ``B`` worlds; commands ``(B, 2)`` wheel commands in ``[-1, 1]``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from crowdpilot.crowd.state import FloatArray
+from crowdpilot.navigation.planner import PlannerConfig, SpaceTimePlanner
+
+
+class PlannerFilter:
+    """Keeps a policy's command while it has a safe continuation (see module doc).
+
+    Args:
+        config: The planner's options (prediction, search).
+        tolerance: Predicted contact steps over the horizon a kept command may have
+            (expected steps in contact; >= 0).
+        check_beam: Beam width of the check's search (the fallback plan uses the
+            planner's); a narrower beam may miss a safe continuation, which only makes the
+            filter intervene more.
+
+    Attributes:
+        checks: Commands checked (worlds x steps).
+        overrides: Commands replaced by the planner's.
+    """
+
+    def __init__(
+        self, config: PlannerConfig | None = None, tolerance: float = 0.05, check_beam: int = 64
+    ) -> None:
+        if not (math.isfinite(tolerance) and tolerance >= 0):
+            raise ValueError(f"tolerance must be finite and >= 0 contact steps, got {tolerance!r}")
+        if check_beam < 1:
+            raise ValueError(f"check_beam must be >= 1, got {check_beam!r}")
+        self.planner = SpaceTimePlanner(config)
+        self.tolerance = float(tolerance)
+        self.check_beam = int(check_beam)
+        self._lattice: tuple[FloatArray, FloatArray] | None = None
+        self._age = np.zeros(0, dtype=np.int64)
+        self._plan_age = np.zeros(0, dtype=np.int64)
+        self._plan_hits = np.zeros(0)
+        self._following = np.zeros(0, dtype=bool)
+        self.checks = 0
+        self.overrides = 0
+        self.policy_contacts = 0.0
+
+    @property
+    def override_rate(self) -> float:
+        """Fraction of checked commands that were replaced."""
+        return self.overrides / self.checks if self.checks else 0.0
+
+    def filter_engine(self, engine: Any, commands: FloatArray) -> FloatArray:
+        """The commands to execute ``(B, 2)``: the policy's, or the planner's where unsafe."""
+        u = np.asarray(commands, dtype=np.float64)
+        b = engine.num_envs
+        if u.shape != (b, 2):
+            raise ValueError(f"commands must be (B={b}, 2) wheel commands, got {u.shape}")
+        if not np.isfinite(u).all():
+            bad = np.unique(np.nonzero(~np.isfinite(u))[0]).tolist()
+            raise ValueError(f"non-finite wheel commands in worlds {bad}")
+        p = self.planner
+        due = p.observe(engine)
+        prepared = self._prepare(engine, due)
+        everyone = np.ones(b, dtype=bool)
+        # The engine clips commands to [-1, 1]; the check simulates what it will execute.
+        _, c_pi = p._search(
+            engine, everyone, prepared, first=np.clip(u, -1.0, 1.0), beam=self.check_beam,
+            age=self._age,
+        )  # fmt: skip
+        unsafe = c_pi > self.tolerance
+        out = u.copy()
+        self.checks += b
+        self.policy_contacts += float(c_pi.sum())
+        # The planner's plan of a world it drove last step stands for one primitive, as when
+        # it drives alone; otherwise (or on the planner's schedule) it plans afresh.
+        new_plan = unsafe & (~self._following | (self._plan_age >= p.config.primitive_steps) | due)
+        if new_plan.any():
+            hits = p._replan(engine, new_plan, prepared, age=self._age)
+            self._plan_hits[new_plan] = hits[new_plan]
+            self._plan_age[new_plan] = 0
+        better = unsafe & (self._plan_hits < c_pi)
+        out[better] = p.command[better]
+        self.overrides += int(better.sum())
+        self._following = better
+        # a kept command leaves the planner's plan behind: the next fallback plans afresh
+        p.continuation[~better] = -1
+        self._age += 1
+        self._plan_age += 1
+        p.phase += 1
+        return out
+
+    def _prepare(self, engine: Any, due: np.ndarray) -> tuple[Any, ...]:
+        """The planner's kernel inputs with fresh obstacles.
+
+        The cost-to-go lattice is recomputed only for the worlds ``due`` (the planner's
+        replanning schedule) and otherwise reused, read ``self._age`` steps later.
+        """
+        p = self.planner
+        b = engine.num_envs
+        if self._lattice is None or self._lattice[0].shape[0] != b:
+            self._lattice = None
+            self._age = np.zeros(b, dtype=np.int64)
+            self._plan_age = np.zeros(b, dtype=np.int64)
+            self._plan_hits = np.zeros(b)
+            self._following = np.zeros(b, dtype=bool)
+            due = np.ones(b, dtype=bool)
+        if not due.any():
+            return p._prepare(engine, due, lattice=self._lattice)
+        prepared = p._prepare(engine, due)
+        value, origin = prepared[-2], prepared[-1]
+        if self._lattice is None:
+            self._lattice = (value, origin)
+        else:
+            self._lattice[0][due] = value[due]
+            self._lattice[1][due] = origin[due]
+        self._age[due] = 0
+        return (*prepared[:-2], *self._lattice)
+
+    def describe(self) -> dict[str, Any]:
+        """Options and counters, for result files."""
+        return {
+            "filter": "planner",
+            "tolerance": self.tolerance,
+            "check_beam": self.check_beam,
+            "override_rate": self.override_rate,
+            "policy_contacts_per_check": self.policy_contacts / self.checks if self.checks else 0.0,
+            "planner": self.planner.describe(),
+        }

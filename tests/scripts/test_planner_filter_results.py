@@ -1,0 +1,57 @@
+"""scripts/planner_filter_results.py: the page shows each policy's three evaluations."""
+
+import argparse
+import importlib.util
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _load():
+    sys.path.insert(0, str(ROOT / "scripts"))
+    spec = importlib.util.spec_from_file_location(
+        "planner_filter_results", ROOT / "scripts" / "planner_filter_results.py"
+    )
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _eval(success, cost, override=None):
+    e = {
+        "episodes": 4,
+        "success_rate": success,
+        "success_rate_ci95": [success - 0.1, 1.0],
+        "cost_per_episode": cost,
+        "cost_per_episode_ci95": [0.5 * cost, 2.0 * cost],
+        "timeout_rate": 1.0 - success,
+    }
+    if override is not None:
+        e["shield"] = {"override_rate": override}
+    return e
+
+
+def test_page_has_a_row_per_policy_with_its_own_numbers():
+    m = _load()
+    row = {
+        "label": "Goal3",
+        "train": {"steps": 4096, "wall_time_s": 12.3},
+        "ppo": _eval(1.0, 12.5),
+        "shield": _eval(0.75, 18.0, 0.2),
+        "filter": _eval(1.0, 0.5, 0.125),
+        "filter_wall_s": 42.0,
+    }
+    args = argparse.Namespace(
+        episodes=4, tolerance=0.05, out="runs/x", num_envs=8, max_wall_s=10.0, steps=4096, seed=0
+    )
+    text = m.page([row], args)
+    lines = [ln for ln in text.splitlines() if ln.startswith("| Goal3 |")]
+    assert lines == [
+        "| Goal3 | ppo | 4 | 1.00 [0.90, 1.00] | 12.50 [6.25, 25.00] | 0.00 | - | 4096 | 12 | - |",
+        "| Goal3 | ppo + shield | 4 | 0.75 [0.65, 1.00] | 18.00 [9.00, 36.00] | 0.25 | 0.200 "
+        "| 4096 | 12 | - |",
+        "| Goal3 | ppo + planner filter | 4 | 1.00 [0.90, 1.00] | 0.50 [0.25, 1.00] | 0.00 "
+        "| 0.125 | 4096 | 12 | 42 |",
+    ]
+    assert "--tasks Goal3 --episodes 4 --tolerance 0.05" in text
