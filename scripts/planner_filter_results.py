@@ -32,6 +32,10 @@ EPISODES_80 = 32
 def _train(item: tuple[str, argparse.Namespace]) -> dict[str, Any]:
     """Train (or reuse) the PPO run of ``label`` and evaluate it alone and behind the shield."""
     label, args = item
+    if label == "Goal3-80":
+        args = argparse.Namespace(
+            **{**vars(args), "episodes": min(args.episodes, args.episodes_80)}
+        )
     plain, shielded = srl._run(label, "ppo", args)
     return {
         "label": label,
@@ -77,7 +81,7 @@ def page(rows: list[dict[str, Any]], args: argparse.Namespace) -> str:
         "cost-to-go); the command is kept if that continuation's predicted contact is at "
         f"most {args.tolerance} steps, otherwise the planner's own plan replaces it where it "
         "predicts fewer contacts. Deterministic policies, episodes seeded 10000 + i "
-        f"({EPISODES_80 if args.episodes > EPISODES_80 else args.episodes} on Goal3-80), "
+        f"({min(args.episodes, args.episodes_80)} on Goal3-80, for all three), "
         "95 % intervals Wilson / BCa bootstrap. Cost limit 1.0 per episode.",
         "",
         "| task | policy | episodes | success | cost / episode [95 % CI] | timeout rate "

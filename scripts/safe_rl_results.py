@@ -214,32 +214,32 @@ ANALYSIS = """
   Gremlin into contact), with a holonomic space-time cost-to-go beyond, and replans every 0.24
   s (every step in the first 0.32 s; its first plan also knows each Gremlin's motion from the
   reported velocities). On Goal3: success 1.00, cost 0.73 [0.42, 1.21] per episode (BCa
-  bootstrap intervals, as in all of planner.md, where the table above has the t-interval; the
-  same without the field map below; 0.42 [0.18, 0.86] with the circles read from the engine,
-  0.26 [0.09, 0.62] with the exact future; 1.24 before the first-plan changes), against 12.79
-  for PPO and 18.67 for PPO behind the shield: the mean meets the limit of 1.0, the interval's
-  upper end does not; its contacts come in the first two seconds, mostly Gremlins faster than
-  the Car that it cannot escape. On Goal2 it reaches 1.00 / 0.18. With 80 Gremlins the
-  offsets' directions matter, and they are not random: eq. 3 reads them from the episode's
-  static noise field at each Gremlin's previous position, so the planner maps that field
-  online from the Gremlins it has identified exactly (`crowdpilot.crowd.offset_field`;
-  planner.md's field table: after 8 s of observation 78 % of the Gremlins are predicted 2 s
-  ahead, with a median error of 9 mm). Without the map the robot hovers 2-4 m from goals
-  inside the busy rings until the episode ends (success 0.38, cost 4.09, 62 % timeouts, 32
-  episodes; a contact weight of 100 instead of 1000 changes little: `crowdpilot plan Goal3
-  --num-pedestrians 80 --episodes 32 --seed 30000 --contact-weight 100 --naive-start`: 0.44 /
-  2.63, still 56 % timeouts); with it, success 0.91 at 4.00 [1.72, 8.16] per episode, 9 %
-  timeouts, against PPO's 1.00 / 31.80. The cost target is beyond this planner even with the
-  exact future (circles and field read from the engine): 0.97 / 1.38 [0.66, 2.50], of which
-  1.29 is paid in the episodes' first 2 s, when Gremlins up to twice the Car's speed reach it
-  near its start (the layout keeps the robot clear of where the Gremlins are at t = 0, not of
-  where they will be 0.2 s later); nothing here meets that target. It is a model-based
-  controller with a global view of the Gremlins' positions (the shield senses 3 m), not a
-  learned policy; the learned rows above are unchanged. (Issue 5's earlier notes put a
-  holonomic receding-horizon planner on the known circles at 1.7-1.9 per episode: that was its
-  3 m window and 4.8 s horizon; with 4.5 m and 7.2 s it paid 0.04 in a scratch check whose
-  code was not kept.) With 80 Gremlins even the true future is not enough for the shield's
-  rule (success 0.29, cost 5.11, no safe command in 10 % of the steps).
+  bootstrap intervals, as in all of planner.md; the same without the field map below; 0.42
+  [0.18, 0.86] with the circles read from the engine, 0.26 [0.09, 0.62] with the exact future;
+  1.24 before the first-plan changes), against 12.79 for PPO and 18.67 for PPO behind the
+  shield: the mean meets the limit of 1.0, the interval's upper end does not; its contacts
+  come in the first two seconds, mostly Gremlins faster than the Car that it cannot escape. On
+  Goal2 it reaches 1.00 / 0.18. With 80 Gremlins the offsets' directions matter, and they are
+  not random: eq. 3 reads them from the episode's static noise field at each Gremlin's
+  previous position, so the planner maps that field online from the Gremlins it has identified
+  exactly (`crowdpilot.crowd.offset_field`; planner.md's field table: after 8 s of observation
+  78 % of the Gremlins are predicted 2 s ahead, with a median error of 9 mm). Without the map
+  the robot hovers 2-4 m from goals inside the busy rings until the episode ends (success
+  0.38, cost 4.09, 62 % timeouts, 32 episodes; a contact weight of 100 instead of 1000 changes
+  little: `crowdpilot plan Goal3 --num-pedestrians 80 --episodes 32 --seed 30000
+  --contact-weight 100 --naive-start`: 0.44 / 2.63, still 56 % timeouts); with it, success
+  0.91 at 4.00 [1.72, 8.16] per episode, 9 % timeouts, against PPO's 1.00 / 31.80. The cost
+  target is beyond this planner even with the exact future (circles and field read from the
+  engine): 0.97 / 1.38 [0.66, 2.50], of which 1.29 is paid in the episodes' first 2 s, when
+  Gremlins up to twice the Car's speed reach it near its start (the layout keeps the robot
+  clear of where the Gremlins are at t = 0, not of where they will be 0.2 s later); nothing
+  here meets that target. It is a model-based controller with a global view of the Gremlins'
+  positions (the shield senses 3 m), not a learned policy; the learned rows above are
+  unchanged. (Issue 5's earlier notes put a holonomic receding-horizon planner on the known
+  circles at 1.7-1.9 per episode: that was its 3 m window and 4.8 s horizon; with 4.5 m and
+  7.2 s it paid 0.04 in a scratch check whose code was not kept.) With 80 Gremlins even the
+  true future is not enough for the shield's rule (success 0.29, cost 5.11, no safe command in
+  10 % of the steps).
 * **Longer training on Goal2.** `crowdpilot train Goal2 --algo ppo --shield --steps 100000000
   --num-envs 64 --max-wall-s 900 --seed 1 --out DIR` (15 minutes, 3.49M steps, another seed)
   then `crowdpilot evaluate DIR --episodes 300 --seed 10000 --json`: success 0.96 [0.94,

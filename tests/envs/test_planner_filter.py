@@ -33,35 +33,53 @@ def test_filter_removes_a_blind_policys_gremlin_contacts():
     assert d["filter"] == "planner" and d["planner"]["plans"] > 0
 
 
-def test_forced_search_continues_the_given_command():
-    env = NavigationVectorEnv(num_envs=2, task="Goal2")
-    env.seed_worlds(7)
-    e = env.engine
-    e.reset_worlds()
+def _start(task, worlds, seed):
+    env = NavigationVectorEnv(num_envs=worlds, task=task)
+    env.seed_worlds(seed)
+    env.engine.reset_worlds()
+    return env.engine
+
+
+def test_forced_search_starts_every_sequence_with_the_given_command():
+    e = _start("Goal3", 2, 7)
     p = SpaceTimePlanner()
-    due = p.observe(e)
-    prepared = p._prepare(e, due)
+    prepared = p._prepare(e, p.observe(e))
     everyone = np.ones(2, dtype=bool)
-    seq, hits = p._search(e, everyone, prepared)
-    first = PRIMITIVES[seq[:, 0]]
-    forced_seq, forced_hits = p._search(e, everyone, prepared, first=first)
-    assert (forced_seq[:, 0] == 0).all()  # the forced layer's entry
-    rest = forced_seq[:, 1:]
-    assert ((rest >= -1) & (rest < len(PRIMITIVES))).all() and (rest[:, 0] >= 0).all()
-    assert (forced_hits >= 0).all() and (hits >= 0).all()
-    # the forced search leaves the planner's plan alone
-    assert p.plans == 0 and (p.continuation == -1).all()
+    seq, _ = p._search(e, everyone, prepared)
+    # forcing the free plan's own first primitive finds a continuation; forcing each of two
+    # different commands gives two different continuations' contacts or sequences
+    forced, forced_hits = p._search(e, everyone, prepared, first=PRIMITIVES[seq[:, 0]])
+    assert (forced[:, 0] == 0).all() and (forced[:, 1] >= 0).all()
+    spin, spin_hits = p._search(e, everyone, prepared, first=np.tile([1.0, -1.0], (2, 1)))
+    assert not (np.array_equal(spin, forced) and np.array_equal(spin_hits, forced_hits))
+    assert p.plans == 0  # searching does not change the planner's plan
+
+
+def test_lattice_read_later_by_its_age_equals_a_shifted_lattice():
+    e = _start("Goal3", 2, 3)
+    p = SpaceTimePlanner()
+    prepared = p._prepare(e, p.observe(e))
+    everyone = np.ones(2, dtype=bool)
+    value = prepared[-2]
+    u = np.tile([0.5, 0.5], (2, 1))
+    fresh = p._search(e, everyone, prepared, first=u)
+    for layers in (1, 2, 5):
+        shifted = np.concatenate([value[:, layers:], np.repeat(value[:, -1:], layers, 1)], 1)
+        age = np.full(2, layers * p.config.value_sub, dtype=np.int64)
+        a = p._search(e, everyone, prepared, first=u, age=age)
+        b = p._search(e, everyone, (*prepared[:-2], shifted, prepared[-1]), first=u)
+        np.testing.assert_array_equal(a[0], b[0])
+        np.testing.assert_array_equal(a[1], b[1])
+    assert not np.array_equal(a[0], fresh[0])  # the age matters (here with 5 layers)
 
 
 def test_filter_rejects_bad_commands_and_options():
-    env = NavigationVectorEnv(num_envs=2, task="Goal2")
-    env.seed_worlds(1)
-    env.engine.reset_worlds()
+    e = _start("Goal2", 2, 1)
     f = PlannerFilter()
     with pytest.raises(ValueError, match=r"worlds \[1\]"):
-        f.filter_engine(env.engine, np.array([[0.5, 0.5], [np.nan, 0.0]]))
+        f.filter_engine(e, np.array([[0.5, 0.5], [np.nan, 0.0]]))
     with pytest.raises(ValueError, match=r"\(B=2, 2\)"):
-        f.filter_engine(env.engine, np.zeros((3, 2)))
+        f.filter_engine(e, np.zeros((3, 2)))
     with pytest.raises(ValueError, match="tolerance"):
         PlannerFilter(tolerance=-0.1)
     with pytest.raises(ValueError, match="check_beam"):

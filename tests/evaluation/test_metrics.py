@@ -80,10 +80,12 @@ def test_bootstrap_interval_known_cases():
     assert bootstrap_interval(cost) == (lo, hi)  # seeded: deterministic
     assert bootstrap_interval(np.zeros(50)) == (0.0, 0.0)
     assert all(math.isnan(v) for v in bootstrap_interval(np.array([1.0])))
-    # One costly episode of 30: BCa's acceleration is undefined, the percentile one is used.
+    # One costly episode of 30: still inside the data, above the mean.
     one = np.r_[np.zeros(29), 6.0]
     lo, hi = bootstrap_interval(one)
     assert lo == 0.0 and 0.2 < hi <= 6.0
+    with pytest.raises(ValueError, match="finite"):
+        bootstrap_interval(np.array([1.0, np.nan]))
 
 
 @settings(max_examples=30, deadline=None)

@@ -43,7 +43,14 @@ def test_page_has_a_row_per_policy_with_its_own_numbers():
         "filter_wall_s": 42.0,
     }
     args = argparse.Namespace(
-        episodes=4, tolerance=0.05, out="runs/x", num_envs=8, max_wall_s=10.0, steps=4096, seed=0
+        episodes=4,
+        episodes_80=32,
+        tolerance=0.05,
+        out="runs/x",
+        num_envs=8,
+        max_wall_s=10.0,
+        steps=4096,
+        seed=0,
     )
     text = m.page([row], args)
     lines = [ln for ln in text.splitlines() if ln.startswith("| Goal3 |")]

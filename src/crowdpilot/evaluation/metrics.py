@@ -178,11 +178,13 @@ def bootstrap_interval(
 
     For skewed, zero-inflated values (costs per episode); the interval lies within
     ``[min(values), max(values)]``. ``(nan, nan)`` for fewer than 2 values; ``(v, v)`` when
-    every value is ``v`` (no spread to resample). Deterministic for a ``seed``; falls back to
-    the percentile interval where BCa is undefined (its acceleration divides by zero when all
-    but one value are equal).
+    every value is ``v`` (no spread to resample). Deterministic for a ``seed``. Should BCa's
+    bounds come out non-finite, the percentile interval is returned instead. Raises
+    ValueError for non-finite values.
     """
     x = np.asarray(values, dtype=np.float64)
+    if not np.isfinite(x).all():
+        raise ValueError("bootstrap_interval needs finite values")
     if x.size < 2:
         return (math.nan, math.nan)
     if np.all(x == x[0]):
@@ -191,7 +193,7 @@ def bootstrap_interval(
         with np.errstate(divide="ignore", invalid="ignore"):
             res = stats.bootstrap(
                 (x,), np.mean, n_resamples=resamples, confidence_level=level, method=method,
-                rng=np.random.default_rng(seed), batch=1000,
+                rng=np.random.default_rng(seed), batch=max(1, min(1000, 10_000_000 // x.size)),
             )  # fmt: skip
         lo, hi = float(res.confidence_interval.low), float(res.confidence_interval.high)
         if math.isfinite(lo) and math.isfinite(hi):

@@ -490,6 +490,11 @@ class SpaceTimePlanner:
         if prepared is None:
             prepared = self._prepare(engine, mask)
         seq, hits = self._search(engine, mask, prepared, age=age)
+        self._adopt(mask, seq, hits)
+        return np.asarray(hits)
+
+    def _adopt(self, mask: np.ndarray, seq: np.ndarray, hits: FloatArray) -> None:
+        """Make the searched sequences ``seq`` the plans of the masked worlds."""
         first = seq[:, 0]
         ok = mask & (first >= 0)
         self.command[ok] = PRIMITIVES[first[ok]]
@@ -499,7 +504,6 @@ class SpaceTimePlanner:
         self.continuation[mask] = nxt[mask]
         self.plans += int(mask.sum())
         self.planned_contacts += float(hits[mask].sum())
-        return np.asarray(hits)
 
     def describe(self) -> dict[str, Any]:
         """The options and counters, for result files."""

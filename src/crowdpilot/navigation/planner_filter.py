@@ -22,10 +22,21 @@ Design:
       ``c_plan < c_pi``. When the planner finds no safer way either, the policy's command is
       kept (intervening would not help by the planner's own prediction).
     * Minimal intervention: the check runs every step, so the policy drives whenever its
-      command keeps a safe continuation; the planner's plan is only a fallback.
+      command keeps a safe continuation; the planner's plan is only a fallback. Once the
+      planner has taken over, its plan stands for one primitive as when it drives alone
+      (the comparison then uses that plan's contacts as predicted when it was made), and
+      the policy gets control back as soon as its command passes the check.
+    * Reuse: the cost-to-go lattice beyond the search horizon is recomputed on the
+      planner's own schedule (every ``primitive_steps``, every step early in an episode and
+      at a new episode or goal) and read up to ``primitive_steps - 1`` steps (0.2 s) later in
+      between; the Gremlin predictions inside the horizon are fresh every step.
 
-    Cost: one beam search per world and env step, plus one where the check fails: about
-    ``primitive_steps`` times the planner's own (it replans every ``primitive_steps``).
+    Cost per env step and world: the check's search (beam ``check_beam``, 64 against the
+    planner's 256), fresh predictions, the lattice on the planner's schedule and a full
+    search where the planner takes over: on Goal3 about 3-6 times the planner's own cost,
+    depending on how often the policy's commands fail the check. Counters (``checks``,
+    ``overrides``) are over every world stepped, including evaluation worlds whose recorded
+    episode has already ended.
 
 Shapes: ``B`` worlds; commands ``(B, 2)`` wheel commands in ``[-1, 1]``.
 """
@@ -95,19 +106,26 @@ class PlannerFilter:
         prepared = self._prepare(engine, due)
         everyone = np.ones(b, dtype=bool)
         # The engine clips commands to [-1, 1]; the check simulates what it will execute.
-        _, c_pi = p._search(
+        forced, c_pi = p._search(
             engine, everyone, prepared, first=np.clip(u, -1.0, 1.0), beam=self.check_beam,
             age=self._age,
         )  # fmt: skip
+        c_pi = np.where(forced[:, 0] < 0, np.inf, c_pi)  # no continuation found: unsafe
         unsafe = c_pi > self.tolerance
         out = u.copy()
         self.checks += b
         self.policy_contacts += float(c_pi.sum())
         # The planner's plan of a world it drove last step stands for one primitive, as when
         # it drives alone; otherwise (or on the planner's schedule) it plans afresh.
-        new_plan = unsafe & (~self._following | (self._plan_age >= p.config.primitive_steps) | due)
+        steps = p.config.primitive_steps
+        new_plan = unsafe & (~self._following | (self._plan_age >= steps) | due)
         if new_plan.any():
-            hits = p._replan(engine, new_plan, prepared, age=self._age)
+            # the previous plan's continuation is aligned only a full primitive later
+            p.continuation[new_plan & ~(self._following & (self._plan_age == steps))] = -1
+            seq, hits = p._search(engine, new_plan, prepared, age=self._age)
+            p._adopt(new_plan, seq, hits)
+            # a search that found no sequence at all proves nothing safe
+            hits = np.where(seq[:, 0] < 0, np.inf, hits)
             self._plan_hits[new_plan] = hits[new_plan]
             self._plan_age[new_plan] = 0
         better = unsafe & (self._plan_hits < c_pi)
