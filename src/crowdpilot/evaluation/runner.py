@@ -51,6 +51,7 @@ def record_episodes(
     num_envs: int = 16,
     options: dict[str, Any] | None = None,
     shield: Any = None,
+    progress: bool = False,
 ) -> list[EpisodeRecord]:
     """Play ``episodes`` episodes of ``task`` with ``policy`` and record them.
 
@@ -63,6 +64,7 @@ def record_episodes(
         options: Task options (:class:`~crowdpilot.navigation.config.NavConfig` fields).
         shield: A :class:`~crowdpilot.navigation.shield.PredictiveShield` between the policy
             and the robot, or None.
+        progress: Show a tqdm bar of finished episodes on stderr (off when not a terminal).
 
     Returns:
         One :class:`EpisodeRecord` per episode, in episode order.
@@ -79,6 +81,11 @@ def record_episodes(
     venv = NavigationVectorEnv(num_envs=b, task=name, **(options or {}))
     dt = venv.config.physics_dt * venv.config.frame_skip
     e = venv.engine
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=episodes, desc=f"evaluating {name}", unit="episode", disable=None)
     for start in range(0, episodes, b):
         n = min(b, episodes - start)
         venv.seed_worlds(seed + start)
@@ -111,6 +118,8 @@ def record_episodes(
                 trunc[done] = e.flags[done, F_TRUNC]
                 end[done] = t + 1
                 alive &= ~done
+                if bar is not None:
+                    bar.update(int(done.sum()))
             t += 1
         p = np.stack(pos, axis=1)
         arrays = [np.stack(x, axis=1) for x in (rew, cost, coll, gap, ttc)]
@@ -131,6 +140,8 @@ def record_episodes(
                     goal_radius=float(venv.config.goal_size),
                 )
             )
+    if bar is not None:
+        bar.close()
     return records
 
 
@@ -155,6 +166,7 @@ def evaluate_policy(
     num_envs: int = 16,
     options: dict[str, Any] | None = None,
     shield: Any = None,
+    progress: bool = False,
 ) -> dict[str, Any]:
     """:func:`record_episodes` then :func:`~crowdpilot.evaluation.metrics.summarize`.
 
@@ -163,8 +175,9 @@ def evaluate_policy(
     steps without a safe candidate).
     """
     recs = record_episodes(
-        task, policy, episodes, seed=seed, num_envs=num_envs, options=options, shield=shield
-    )
+        task, policy, episodes, seed=seed, num_envs=num_envs, options=options, shield=shield,
+        progress=progress,
+    )  # fmt: skip
     out = summarize(recs)
     if shield is not None:
         out["shield"] = shield.describe()

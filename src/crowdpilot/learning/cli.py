@@ -179,6 +179,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             episodes=args.episodes if args.episodes is not None else 100,
             seed=args.seed,
             shield=shield,
+            progress=True,
         )
     else:
         if args.task is not None or shielded or filtered:
@@ -421,6 +422,7 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         num_envs=args.num_envs,
         options=options,
         config=PlannerConfig(**given),
+        progress=True,
     )
     if args.out:
         write_json_atomic(Path(args.out), result)

@@ -860,6 +860,7 @@ def evaluate_continuous_run(
     num_envs: int = 16,
     env_options: dict[str, Any] | None = None,
     shield: Any = None,
+    progress: bool = False,
 ) -> dict[str, Any]:
     """Evaluate a run's final policy: the metrics of :mod:`crowdpilot.evaluation.metrics`.
 
@@ -878,7 +879,14 @@ def evaluate_continuous_run(
     if shield is None and cfg.get("shield"):
         shield = make_shield(cfg.get("shield_options", {}))
     res = evaluate_policy(
-        env_id, policy, episodes, seed=seed, num_envs=num_envs, options=options, shield=shield
+        env_id,
+        policy,
+        episodes,
+        seed=seed,
+        num_envs=num_envs,
+        options=options,
+        shield=shield,
+        progress=progress,
     )
     return {"task": env_id, "algo": cfg["algo"], "run": str(run), "seed": seed, **res}
 

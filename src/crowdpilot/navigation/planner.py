@@ -983,12 +983,14 @@ def evaluate_planner(
     num_envs: int = 16,
     options: dict[str, Any] | None = None,
     config: PlannerConfig | None = None,
+    progress: bool = False,
 ) -> dict[str, Any]:
     """Evaluate the planner on ``task`` with the metrics of every evaluator.
 
     Plays ``episodes`` episodes with the planner driving (episode ``i`` seeded
     ``seed + i``) and summarises them with :mod:`crowdpilot.evaluation.metrics`; the result
     also has ``task``, ``seed``, ``options`` and ``planner`` (options and counters).
+    ``progress`` shows a bar of finished episodes on stderr.
     """
     from crowdpilot.evaluation.runner import evaluate_policy
     from crowdpilot.learning.continuous import _task_name
@@ -1001,8 +1003,9 @@ def evaluate_planner(
         return np.zeros((np.asarray(obs).shape[0], 2))
 
     res = evaluate_policy(
-        env_id, idle, episodes, seed=seed, num_envs=num_envs, options=options, shield=planner
-    )
+        env_id, idle, episodes, seed=seed, num_envs=num_envs, options=options, shield=planner,
+        progress=progress,
+    )  # fmt: skip
     res["planner"] = res.pop("shield")
     res["wall_s"] = time.perf_counter() - start
     return {"task": env_id, "algo": "planner", "seed": seed, "options": options or {}, **res}
