@@ -119,3 +119,23 @@ def test_duplicate_group_names():
     group = GOOD[GOOD.index("[[groups]]") : GOOD.index("[robot]")]
     with pytest.raises(ScenarioError, match="duplicate group name"):
         parse_scenario(GOOD.replace("[robot]", textwrap.dedent(group) + "[robot]"))
+
+
+def _with_wall(gap_lo: float, gap_hi: float, robot_radius: float = 0.3) -> str:
+    """GOOD with a wall across the map at x in [6, 6.5], open only for y in [gap_lo, gap_hi]."""
+    walls = ""
+    for lo, hi in ((0.0, gap_lo), (gap_hi, 6.0)):
+        if hi > lo:
+            walls += f'[[obstacles]]\ntype = "rect"\nmin = [6.0, {lo}]\nmax = [6.5, {hi}]\n'
+    text = GOOD.replace("[[groups]]", walls + "[[groups]]", 1)
+    return text.replace("goal = [9.0, 3.0]", f"goal = [9.0, 3.0]\nradius = {robot_radius}")
+
+
+def test_unreachable_goals_are_errors_naming_who_cannot_get_there():
+    with pytest.raises(ScenarioError, match=r"groups\[0\]\.goal: cannot be reached"):
+        parse_scenario(_with_wall(6.0, 6.0), source="wall.toml")
+    # a 0.75 m gap: 0.25 m pedestrians and a 0.3 m robot pass, a 0.4 m robot does not
+    with pytest.raises(ScenarioError, match=r"robot\.goal: \[9\.0, 3\.0\] cannot be reached"):
+        parse_scenario(_with_wall(2.625, 3.375, robot_radius=0.4), source="gap.toml")
+    sc = parse_scenario(_with_wall(2.625, 3.375, robot_radius=0.3), source="gap.toml")
+    assert sc.robot is not None and sc.robot.radius == 0.3

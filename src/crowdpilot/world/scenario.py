@@ -2,7 +2,9 @@
 
 A scenario is a TOML file (format below). :func:`load_scenario` accepts a built-in name
 (see :func:`builtin_scenarios`, files in ``crowdpilot/scenarios/``) or a path, validates every
-field and raises :class:`ScenarioError` naming the file, the field and the problem.
+field and raises :class:`ScenarioError` naming the file, the field and the problem, including
+a goal that cannot be reached: every group's goal region from its spawn region (for its
+smallest radius) and the robot's goal from its start (flood fill on a fine grid).
 
 .. code-block:: toml
 
@@ -33,7 +35,7 @@ field and raises :class:`ScenarioError` naming the file, the field and the probl
     radius = 0.25                     # body radius, metres: a number or [lo, hi]
 
     [robot]                           # optional
-    start = [1.0, 3.0]                # metres, free of obstacles
+    start = [1.0, 3.0]                # metres, free of obstacles; goal reachable from it
     goal = [29.0, 3.0]                # metres, free of obstacles, != start
     radius = 0.3                      # metres
 """
@@ -50,7 +52,7 @@ from typing import Any
 import numpy as np
 
 from crowdpilot.world.geometry import Circle, FloatArray, Polygon, Rect, Shape
-from crowdpilot.world.map import Map
+from crowdpilot.world.map import Grid, Map
 
 
 class ScenarioError(ValueError):
@@ -276,6 +278,23 @@ class _Parser:
         if dup:
             raise self.fail("groups", f"duplicate group name(s) {', '.join(dup)}")
         robot = self.robot(data["robot"], world) if "robot" in data else None
+        radii = [g.radius[0] for g in groups] + ([robot.radius] if robot else [])
+        paths = _Reachability(world, min(radii))
+        for i, g in enumerate(groups):
+            if not paths.connected(g.radius[0], _cells_in(g.spawn), _cells_in(g.goal)):
+                raise self.fail(
+                    f"groups[{i}].goal",
+                    f"cannot be reached from the spawn region: obstacles close every path for "
+                    f"agents of radius {g.radius[0]} m",
+                )
+        if robot is not None and not paths.connected(
+            robot.radius, np.asarray([robot.start]), np.asarray([robot.goal])
+        ):
+            raise self.fail(
+                "robot.goal",
+                f"{list(robot.goal)} cannot be reached from robot.start {list(robot.start)}: "
+                f"obstacles close every path for the robot's radius {robot.radius} m",
+            )
         return Scenario(
             name=name,
             map=world,
@@ -330,10 +349,7 @@ class _Parser:
                 f"region {list(lo)}-{list(hi)} lies outside the map [{x0}, {x1}] x [{y0}, {y1}]",
             )
         region = Region(lo, hi)
-        xs = np.linspace(lo[0], hi[0], 9)
-        ys = np.linspace(lo[1], hi[1], 9)
-        probe = np.stack(np.meshgrid(xs, ys), axis=-1).reshape(-1, 2)
-        if not np.any(world.obstacle_distance(probe) > 0):
+        if not np.any(world.obstacle_distance(_cells_in(region)) > 0):
             raise self.fail(field, "region lies inside an obstacle (no free space)")
         return region
 
@@ -391,3 +407,48 @@ class _Parser:
         if math.dist(start, goal) < 1e-9:
             raise self.fail("robot.goal", f"equals robot.start {list(start)}")
         return RobotSpec(start=start, goal=goal, radius=radius)
+
+
+def _cells_in(region: Region, per_axis: int = 9) -> FloatArray:
+    """A ``per_axis`` x ``per_axis`` lattice of points covering ``region``, ``(K, 2)`` metres."""
+    xs = np.linspace(region.lo[0], region.hi[0], per_axis)
+    ys = np.linspace(region.lo[1], region.hi[1], per_axis)
+    return np.stack(np.meshgrid(xs, ys), axis=-1).reshape(-1, 2)
+
+
+class _Reachability:
+    """Which points a disc can move between on ``world`` (8-connected flood fill).
+
+    The clearance is sampled once on a grid of ``h = min_radius / 3`` (0.02-0.1 m) over the
+    map; for a disc of radius ``r`` the free cells are those whose centres keep ``r`` clear of
+    obstacles and the map's edge, and a point joins the free cells within one cell of it. The
+    answer is exact up to about one cell: a passage at least ``1.5 h`` wider than the disc is
+    always found.
+    """
+
+    def __init__(self, world: Map, min_radius: float) -> None:
+        self.h = min(0.1, max(0.02, min_radius / 3.0))
+        nx = math.ceil(world.width / self.h - 1e-9)
+        ny = math.ceil(world.height / self.h - 1e-9)
+        self.grid = Grid(world.origin, self.h, np.zeros((ny, nx), dtype=bool))
+        self.clearance = world.clearance(self.grid.centers())
+        self._labels: dict[float, np.ndarray] = {}
+
+    def connected(self, radius: float, starts: FloatArray, goals: FloatArray) -> bool:
+        """Whether a disc of ``radius`` metres can go from some start to some goal point."""
+        from scipy import ndimage
+
+        if radius not in self._labels:
+            free = self.clearance >= radius
+            self._labels[radius] = ndimage.label(free, structure=np.ones((3, 3), dtype=bool))[0]
+        labels = self._labels[radius]
+        ny, nx = labels.shape
+
+        def reached(points: FloatArray) -> set[int]:
+            found: set[int] = set()
+            for iy, ix in self.grid.cell_of(points):
+                patch = labels[max(0, iy - 1) : min(ny, iy + 2), max(0, ix - 1) : min(nx, ix + 2)]
+                found.update(int(v) for v in np.unique(patch) if v > 0)
+            return found
+
+        return bool(reached(starts) & reached(goals))
