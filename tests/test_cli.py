@@ -108,6 +108,32 @@ def test_corrupt_trajectory_file_is_named(tmp_path):
 
 
 @pytest.mark.parametrize(
+    ("column", "values", "match"),
+    [
+        ("frame", [0, 1, 1, 0], r"column frame must be sorted .* row 3 has frame 0 after 1"),
+        ("frame", [-1, 0, 0, 1], r"column frame must be >= 0, row 0"),
+        ("group", [0, 1, 2, 0], r"column group must index group_names \(0\.\.1\), row 2 has 2"),
+        ("group", [0, -1, 1, 0], r"column group must index group_names .* row 1 has -1"),
+        ("radius", [0.25, -0.25, 0.25, 0.25], r"column radius must be > 0 m, row 1 has -0\.25"),
+        ("radius", [0.25, 0.25, 0.0, 0.25], r"column radius must be > 0 m, row 2"),
+    ],
+)
+def test_inconsistent_trajectory_rows_are_named(tmp_path, column, values, match):
+    from crowdpilot.trajectories import _COLUMNS, Trajectories, save_trajectories
+
+    cols = {k: np.zeros(4, dtype) for k, dtype in _COLUMNS.items()}
+    cols.update(frame=np.array([0, 0, 1, 1]), group=np.array([0, 1, 0, 1]), radius=np.full(4, 0.25))
+    good = Trajectories(cols, ["east", "west"], {"model": "m"})
+    p = save_trajectories(good, tmp_path / "t.npz")
+    assert load_trajectories(p).num_frames == 2
+    cols[column] = np.asarray(values, dtype=_COLUMNS[column])
+    save_trajectories(Trajectories(cols, ["east", "west"], {"model": "m"}), p)
+    with pytest.raises(TrajectoryFileError, match=match) as info:
+        load_trajectories(p)
+    assert str(info.value).startswith(f"{p}: ")
+
+
+@pytest.mark.parametrize(
     "command",
     [
         ["simulate", "lanes", "--steps", "5", "--out", "{d}"],

@@ -16,8 +16,9 @@ group_names     str      -      (G,) group names of the scenario
 meta            str      -      () JSON: schema_version, scenario, model, seed, dt
 ==============  =======  =====  ===============================================
 
-Rows are sorted by ``frame`` then slot. :func:`load_trajectories` validates all of it and
-raises :class:`TrajectoryFileError` naming the file and the problem.
+Rows are sorted by ``frame`` then slot; ``frame`` >= 0, ``group`` indexes ``group_names``,
+``radius`` > 0. :func:`load_trajectories` validates all of it and raises
+:class:`TrajectoryFileError` naming the file, the column and the problem.
 """
 
 from __future__ import annotations
@@ -153,7 +154,8 @@ def load_trajectories(path: str | Path) -> Trajectories:
 
     Raises:
         TrajectoryFileError: the file is missing, not an npz archive, lacks a column, has
-            columns of different lengths or wrong dtypes, or a different schema version.
+            columns of different lengths or wrong dtypes, unsorted or negative frames, group
+            indices outside ``group_names``, radii <= 0, or a different schema version.
     """
     path = Path(path)
     if not path.is_file():
@@ -167,6 +169,8 @@ def load_trajectories(path: str | Path) -> Trajectories:
         meta = json.loads(str(data["meta"]))
     except (KeyError, json.JSONDecodeError) as exc:
         raise TrajectoryFileError(f"{path}: missing or corrupt 'meta' entry") from exc
+    if not isinstance(meta, dict):
+        raise TrajectoryFileError(f"{path}: 'meta' must be a JSON object")
     if meta.get("schema_version") != SCHEMA_VERSION:
         raise TrajectoryFileError(
             f"{path}: schema_version {meta.get('schema_version')!r}, expected {SCHEMA_VERSION}"
@@ -186,4 +190,39 @@ def load_trajectories(path: str | Path) -> Trajectories:
     for k in ("t", "x", "y", "vx", "vy", "radius"):
         if not np.all(np.isfinite(cols[k])):
             raise TrajectoryFileError(f"{path}: column {k} contains NaN or inf")
-    return Trajectories(cols, [str(g) for g in data["group_names"]], meta)
+    names = data["group_names"]
+    if names.ndim != 1 or names.dtype.kind != "U":
+        raise TrajectoryFileError(
+            f"{path}: group_names must be a 1-D array of strings, got shape {names.shape} "
+            f"dtype {names.dtype}"
+        )
+    _check_rows(path, cols, len(names))
+    return Trajectories(cols, [str(g) for g in names], meta)
+
+
+def _check_rows(path: Path, cols: dict[str, NDArray[Any]], num_groups: int) -> None:
+    """Row invariants of the format; :class:`TrajectoryFileError` naming the column and row."""
+
+    def first(bad: NDArray[np.bool_]) -> int:
+        return int(np.flatnonzero(bad)[0])
+
+    frame, group, radius = cols["frame"], cols["group"], cols["radius"]
+    if np.any(frame < 0):
+        i = first(frame < 0)
+        raise TrajectoryFileError(f"{path}: column frame must be >= 0, row {i} has {frame[i]}")
+    if np.any(np.diff(frame) < 0):
+        i = first(np.diff(frame) < 0) + 1
+        raise TrajectoryFileError(
+            f"{path}: column frame must be sorted (non-decreasing), row {i} has frame "
+            f"{frame[i]} after {frame[i - 1]}"
+        )
+    outside = (group < 0) | (group >= num_groups)
+    if np.any(outside):
+        i = first(outside)
+        raise TrajectoryFileError(
+            f"{path}: column group must index group_names (0..{num_groups - 1}), row {i} has "
+            f"{group[i]}"
+        )
+    if np.any(radius <= 0):
+        i = first(radius <= 0)
+        raise TrajectoryFileError(f"{path}: column radius must be > 0 m, row {i} has {radius[i]}")

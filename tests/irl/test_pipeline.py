@@ -170,6 +170,10 @@ def test_cli_end_to_end(tmp_path, capsys) -> None:
         "4",
     )
     assert r.returncode == 0, r.stderr
+    config = json.loads((run / "config.json").read_text())
+    documented = {"epochs": 1, "lr": 0.02, "average": 0.0, "max_iter": 30, "seed": 0}
+    assert {k: config[k] for k in documented} == documented  # defaults of flags not given
+    assert (config["terminal"], config["stride"], config["horizon"]) == ("octile", 3, 4)
     weights = json.loads((run / "weights.json").read_text())["weights"]
     assert set(weights) == set(FeatureSet().labels) and min(weights.values()) > 0
     # Error paths in-process (same parser and error handling as the console script).
@@ -318,3 +322,32 @@ def test_mean_prior_is_the_average_crowd_and_travels_with_the_run(tmp_path) -> N
     np.savez(run / "prior.npz", density=dens[:-1], velocity=vel[:-1])
     with pytest.raises(ValueError, match="do not match"):
         load_prior(run, tr.lattice.shape)
+
+
+@pytest.mark.parametrize(
+    ("flags", "named"),
+    [
+        (["--epochs", "0"], "--epochs must be >= 1"),
+        (["--epochs", "-2"], "--epochs must be >= 1"),
+        (["--method", "maxent", "--max-iter", "0"], "--max-iter must be >= 1"),
+        (["--max-iter", "5"], "--max-iter: only for --method maxent"),
+        (["--method", "maxent", "--epochs", "3"], "--epochs: only for --method local"),
+        (["--method", "maxent", "--lr", "0.1", "--horizon", "4"], "--horizon, --lr: only for"),
+        (["--method", "maxent", "--average", "0.5"], "--average: only for --method local"),
+        (["--method", "maxent", "--seed", "3"], "--seed: only for --method local"),
+    ],
+)
+def test_learn_cli_refuses_useless_or_other_method_flags(tmp_path, capsys, flags, named) -> None:
+    run = tmp_path / "run"
+    assert main(["irl", "learn", "--traces", str(tmp_path), "--out", str(run), *flags]) == 2
+    assert named in capsys.readouterr().err
+    assert not run.exists()
+
+
+def test_learn_needs_at_least_one_epoch_or_iteration(tmp_path) -> None:
+    empty = record_traces(parse_scenario(CORRIDOR), episodes=1, seed=0, steps=3)
+    with pytest.raises(ValueError, match="epochs must be >= 1"):
+        learn(empty, tmp_path / "run", epochs=0)
+    with pytest.raises(ValueError, match="max_iter must be >= 1"):
+        learn(empty, tmp_path / "run", method="maxent", max_iter=0)
+    assert not (tmp_path / "run").exists()

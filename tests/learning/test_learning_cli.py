@@ -168,3 +168,85 @@ def test_nan_cost_limit_flag_is_an_error(tmp_path, capsys):
     args = ["train", "Goal1", "--algo", "ppo-lag", "--steps", "256", "--cost-limit", "nan"]
     assert main([*args, "--out", str(out), "--quiet"]) == 2
     assert "cost_limit" in capsys.readouterr().err and not out.exists()
+
+
+def _damage(run, name, content):
+    if content is None:
+        (run / name).unlink()
+    else:
+        (run / name).write_bytes(content)
+
+
+@pytest.mark.parametrize(
+    ("name", "content", "problem"),
+    [
+        ("curve.npz", None, "learning curve missing"),
+        ("curve.npz", b"garbage", "not an .npz archive"),
+        ("config.json", b"{not json", "not valid JSON"),
+        ("config.json", b"[]", "expected a JSON object"),
+        ("config.json", b"\xff\xfe", "not UTF-8"),
+        ("checkpoint.npz", b"garbage", "not an .npz archive"),
+    ],
+)
+def test_damaged_grid_run_resume_names_the_file(tmp_path, capsys, name, content, problem):
+    run = tmp_path / "g"
+    base = ["train", "GridGoal0", "--out", str(run), "--quiet"]
+    assert main([*base, "--episodes", "5"]) == 0
+    (run / "qtable.npz").rename(run / "checkpoint.npz")  # as if interrupted
+    _damage(run, name, content)
+    capsys.readouterr()
+    assert main([*base, "--episodes", "8", "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert f"{run / name}: " in err and problem in err
+    assert "pickled" not in err and "allow_pickle" not in err
+    if name == "config.json":
+        capsys.readouterr()
+        assert main(["evaluate", str(run), "--episodes", "1"]) == 2
+        err = capsys.readouterr().err
+        assert f"{run / name}: corrupt run config" in err and problem in err
+
+
+def test_grid_curve_shorter_than_its_checkpoint_is_an_error(tmp_path, capsys):
+    import numpy as np
+
+    run = tmp_path / "g"
+    base = ["train", "GridGoal0", "--out", str(run), "--quiet"]
+    assert main([*base, "--episodes", "5"]) == 0
+    (run / "qtable.npz").rename(run / "checkpoint.npz")
+    np.savez(run / "curve.npz", returns=np.zeros(3), success=np.zeros(3), lengths=np.ones(3))
+    assert main([*base, "--episodes", "8", "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert "curve.npz" in err and "the run has 5" in err
+
+
+def test_damaged_continuous_run_resume_and_evaluate_name_the_file(tmp_path, capsys):
+    base = ["train", "Goal1", "--num-envs", "2", "--config", str(_conf(tmp_path)), "--quiet"]
+    run = tmp_path / "c"
+    assert main([*base, "--steps", "256", "--out", str(run)]) == 0
+    good = json.loads((run / "state.json").read_text())
+    config = (run / "config.json").read_bytes()
+    resume = [*base, "--steps", "512", "--out", str(run), "--resume"]
+    for name, content, problem in [
+        ("state.json", b"[]", "expected a JSON object"),
+        ("state.json", b"{bad", "not valid JSON"),
+        ("state.json", json.dumps({**good, "num_timesteps": "abc"}).encode(), "num_timesteps"),
+        ("state.json", json.dumps({**good, "stage": 4}).encode(), "stage"),
+        ("state.json", json.dumps({**good, "curve": [3]}).encode(), "curve[0]"),
+        ("state.json", None, "missing"),
+        ("config.json", b"{bad", "not valid JSON"),
+        ("config.json", b"\xff", "not UTF-8"),
+    ]:
+        _damage(run, name, content)
+        capsys.readouterr()
+        assert main(resume) == 2, name
+        err = capsys.readouterr().err
+        assert f"{run / name}: " in err and problem in err, err
+        assert "invalid literal" not in err and "Traceback" not in err
+        if name == "config.json":
+            for extra in ([], ["--task", "Goal1"]):
+                assert main(["evaluate", str(run), "--episodes", "1", *extra]) == 2
+                err = capsys.readouterr().err
+                assert f"{run / name}: corrupt run config" in err and problem in err, err
+        (run / "state.json").write_text(json.dumps(good))
+        (run / "config.json").write_bytes(config)
+    assert json.loads((run / "metrics.json").read_text())["steps"] == 256

@@ -100,12 +100,35 @@ def _replace(old: str, new: str) -> str:
         (_replace("[robot]", "[robot]\nspeed = 1"), r"robot: unknown key\(s\) speed"),
         ("name = 'x'\n[map\n", r"not valid TOML"),
         (_replace("[[groups]]", "[[groups]]\nmax_agents = 1"), r"max_agents: must be >= count"),
+        (
+            _replace("count = 3", "count = 3\nradius = 5.0"),
+            r"groups\[0\]\.radius: 5\.0 m does not fit in the spawn region",
+        ),
+        (
+            _replace(
+                "spawn = { min = [0.5, 0.5], max = [2.0, 5.5] }",
+                "spawn = { min = [0.0, 0.5], max = [0.2, 5.5] }",
+            ),
+            r"groups\[0\]\.radius: 0\.25 m does not fit .* more than 0\.2 m clear",
+        ),
     ],
 )
 def test_malformed_scenarios_name_file_field_problem(text, match):
     with pytest.raises(ScenarioError, match=match) as info:
         parse_scenario(text, source="bad.toml")
     assert str(info.value).startswith("bad.toml: ")
+
+
+def test_radius_range_fits_when_its_smallest_radius_fits():
+    sc = parse_scenario(_replace("count = 3", "count = 3\nradius = [0.2, 5.0]"))
+    assert sc.groups[0].radius == (0.2, 5.0)
+
+
+def test_non_utf8_scenario_file_is_named(tmp_path):
+    p = tmp_path / "latin1.toml"
+    p.write_bytes(GOOD.replace('name = "t"', 'name = "caf\xe9"').encode("latin-1"))
+    with pytest.raises(ScenarioError, match=r"latin1\.toml: not a UTF-8 text file"):
+        load_scenario(p)
 
 
 def test_unknown_builtin_and_missing_file(tmp_path):

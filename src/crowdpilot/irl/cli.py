@@ -4,6 +4,9 @@
   records pedestrian traces (:mod:`crowdpilot.irl.traces`) into ``DIR/traces.npz``.
 * ``crowdpilot irl learn --traces DIR --out RUN`` learns weights (:func:`~crowdpilot.irl.
   pipeline.learn`) into ``RUN/weights.json`` and ``RUN/config.json`` and prints them.
+  Flags of one method only (local: ``--horizon --terminal --epochs --stride --lr --average
+  --seed``; maxent: ``--max-iter``) are errors with the other ``--method``; ``--epochs`` and
+  ``--max-iter`` must be >= 1.
 * ``crowdpilot irl evaluate RUN --scenario S --seed S [--json]`` runs the held-out
   comparison against the shortest path and prints/saves the table
   (``RUN/eval_<scenario>_seed<seed>.json``; keys in :mod:`crowdpilot.irl.pipeline`).
@@ -40,10 +43,50 @@ def _traces(args: argparse.Namespace) -> int:
     return 0
 
 
+#: ``irl learn`` flags of one method only: argparse dest -> (flag, documented default).
+#: Their argparse defaults are ``None`` so that giving one for the other method is an error.
+_METHOD_FLAGS: dict[str, dict[str, tuple[str, Any]]] = {
+    "local": {
+        "horizon": ("--horizon", 10),
+        "terminal": ("--terminal", "octile"),
+        "epochs": ("--epochs", 1),
+        "stride": ("--stride", 2),
+        "lr": ("--lr", 0.02),
+        "average": ("--average", 0.0),
+        "seed": ("--seed", 0),
+    },
+    "maxent": {"max_iter": ("--max-iter", 30)},
+}
+
+
+def _method_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The method-specific ``learn`` arguments, defaults filled in.
+
+    Raises:
+        ValueError: a flag of the other method given, or ``--epochs`` / ``--max-iter`` < 1.
+    """
+    for method, flags in _METHOD_FLAGS.items():
+        given = [flag for dest, (flag, _) in flags.items() if getattr(args, dest) is not None]
+        if given and method != args.method:
+            raise ValueError(
+                f"{', '.join(given)}: only for --method {method}, not --method {args.method}"
+            )
+    values = {
+        dest: default if getattr(args, dest) is None else getattr(args, dest)
+        for flags in _METHOD_FLAGS.values()
+        for dest, (_, default) in flags.items()
+    }
+    for dest, flag in (("epochs", "--epochs"), ("max_iter", "--max-iter")):
+        if values[dest] < 1:
+            raise ValueError(f"{flag} must be >= 1, got {values[dest]}")
+    return values
+
+
 def _learn(args: argparse.Namespace) -> int:
     from crowdpilot.irl.features import DEFAULT_FEATURES
     from crowdpilot.irl.pipeline import learn
 
+    options = _method_options(args)
     feats = (
         DEFAULT_FEATURES
         if args.features is None
@@ -54,17 +97,10 @@ def _learn(args: argparse.Namespace) -> int:
         args.out,
         method=args.method,
         radius=args.radius,
-        horizon=args.horizon,
-        terminal=args.terminal,
-        epochs=args.epochs,
-        stride=args.stride,
-        lr=args.lr,
         max_traces=args.max_traces,
-        max_iter=args.max_iter,
-        seed=args.seed,
         features=feats,
-        average=args.average,
         prior=args.prior,
+        **options,
     )
     if not args.quiet:
         print(json.dumps(result, indent=2))
@@ -136,19 +172,31 @@ def add_irl_parser(subparsers: Any) -> None:
     p.add_argument("--out", required=True, help="run directory")
     p.add_argument("--method", choices=("local", "maxent"), default="local")
     p.add_argument("--radius", type=float, default=10.0, help="sensing radius, cells")
-    p.add_argument("--horizon", type=int, default=10, help="local horizon, steps")
+    # Method-specific flags default to None (see _METHOD_FLAGS for the documented defaults).
+    p.add_argument("--horizon", type=int, default=None, help="horizon, steps (local; default 10)")
     p.add_argument(
         "--terminal",
         choices=("octile", "geodesic"),
-        default="octile",
-        help="terminal prior of the local learner (distance to the goal beyond the window)",
+        default=None,
+        help="terminal prior of the local learner (distance to the goal beyond the window; "
+        "default octile)",
     )
-    p.add_argument("--epochs", type=int, default=1, help="passes over the data (local)")
-    p.add_argument("--stride", type=int, default=2, help="use every k-th step (local)")
-    p.add_argument("--lr", type=float, default=0.02, help="Adam step on log-weights (local)")
+    p.add_argument(
+        "--epochs", type=int, default=None, help="passes over the data, >= 1 (local; default 1)"
+    )
+    p.add_argument(
+        "--stride", type=int, default=None, help="use every k-th step (local; default 2)"
+    )
+    p.add_argument(
+        "--lr", type=float, default=None, help="Adam step on log-weights (local; default 0.02)"
+    )
     p.add_argument("--max-traces", type=int, default=None, help="use at most N traces")
-    p.add_argument("--max-iter", type=int, default=30, help="L-BFGS iterations (maxent)")
-    p.add_argument("--seed", type=non_negative_int, default=0, help="shuffling seed")
+    p.add_argument(
+        "--max-iter", type=int, default=None, help="L-BFGS iterations, >= 1 (maxent; default 30)"
+    )
+    p.add_argument(
+        "--seed", type=non_negative_int, default=None, help="shuffling seed (local; default 0)"
+    )
     p.add_argument(
         "--prior",
         choices=("empty", "mean"),  # crowdpilot.irl.pipeline.PRIORS (imported lazily)
@@ -158,8 +206,9 @@ def add_irl_parser(subparsers: Any) -> None:
     p.add_argument(
         "--average",
         type=float,
-        default=0.0,
-        help="iterate averaging: mean log-weights over the last fraction of the steps (local)",
+        default=None,
+        help="iterate averaging: mean log-weights over the last fraction of the steps "
+        "(local; default 0)",
     )
     p.add_argument(
         "--features",

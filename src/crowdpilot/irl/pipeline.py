@@ -149,11 +149,11 @@ def learn(
         method: ``"local"`` (locally observable dynamic IRL) or ``"maxent"``.
         radius: Sensing radius, cells.
         horizon: Local horizon ``H``, steps.
-        epochs: Passes over all local demonstrations (local).
+        epochs: Passes over all local demonstrations (local), >= 1.
         stride: Use every ``stride``-th step of each trace (local).
         lr: Adam step size on log-weights (local).
         max_traces: Use at most this many traces (the first ones), None = all.
-        max_iter: L-BFGS iterations (maxent).
+        max_iter: L-BFGS iterations (maxent), >= 1.
         seed: Shuffling seed.
         features: Feature group names.
         terminal: Terminal prior of the local learner: ``"octile"`` or ``"geodesic"``
@@ -175,6 +175,10 @@ def learn(
         raise ValueError(f"method must be 'local' or 'maxent', got {method!r}")
     if max_traces is not None and max_traces < 1:
         raise ValueError(f"max_traces must be >= 1, got {max_traces}")
+    if epochs < 1:
+        raise ValueError(f"epochs must be >= 1, got {epochs}")
+    if max_iter < 1:
+        raise ValueError(f"max_iter must be >= 1, got {max_iter}")
     demos = src.demonstrations()
     if max_traces is not None:
         demos = demos[:max_traces]

@@ -44,7 +44,6 @@ REINFORCE files are torch state dicts read with ``weights_only=True``.
 from __future__ import annotations
 
 import io
-import json
 import time
 import tomllib
 import zipfile
@@ -55,7 +54,7 @@ from typing import Any
 
 import numpy as np
 
-from crowdpilot.learning.common import save_model_atomic
+from crowdpilot.learning.common import read_json_object, save_model_atomic
 from crowdpilot.navigation.config import OBS_DIM, OBS_SLICES
 
 ALGOS = ("reinforce", "ppo", "sac", "ppo-lag")
@@ -598,24 +597,42 @@ def _stages(cfg: ContinuousTrainConfig) -> list[str]:
 
 
 def _previous_state(
-    cfg_json: dict[str, Any], out: Path, resume: bool, ckpt: Path, final: Path
+    cfg_json: dict[str, Any], out: Path, resume: bool, ckpt: Path, final: Path, n_stages: int
 ) -> dict[str, Any]:
     """The ``state.json`` a resumed run continues from (a fresh state otherwise).
 
     Raises:
-        ValueError: ``resume`` with another config; an interrupted or finished run in ``out``
+        ValueError: ``resume`` with another config; a damaged run (``config.json`` or
+            ``state.json`` corrupt, or missing beside a checkpoint or final model, a stage
+            beyond the run's ``n_stages``); an interrupted or finished run in ``out``
             without ``resume``.
     """
     state: dict[str, Any] = {"num_timesteps": 0, "wall_time_s": 0.0, "stage": 0, "curve": []}
+    held = ckpt.is_file() or final.is_file()
     if resume and (out / "config.json").is_file():
-        old = json.loads((out / "config.json").read_text())
+        old = read_json_object(out / "config.json", "run config")
         a = {k: v for k, v in old.items() if k != "steps"}
         b = {k: v for k, v in cfg_json.items() if k != "steps"}
         if a != b:
             diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
             raise ValueError(f"{out}: --resume with a different config than the run's ({diff})")
         if (out / "state.json").is_file():
-            state = json.loads((out / "state.json").read_text())
+            state = _read_state(out / "state.json", n_stages)
+        elif held:
+            raise ValueError(
+                f"{out / 'state.json'}: missing beside {(ckpt if ckpt.is_file() else final).name}"
+                " (step count, stage and learning curve unknown); train into another --out"
+            )
+        if state["num_timesteps"] > 0 and not held:
+            raise ValueError(
+                f"{out}: state.json records {state['num_timesteps']} steps but neither "
+                f"{ckpt.name} nor {final.name} is there; train into another --out"
+            )
+    elif resume and held:
+        raise ValueError(
+            f"{out / 'config.json'}: missing, so the run's config cannot be checked for "
+            "--resume; train into another --out"
+        )
     elif not resume and ckpt.exists():
         raise ValueError(f"{out} already holds a run; use --resume or another --out")
     elif not resume and (final.is_file() or (out / "metrics.json").is_file()):
@@ -626,6 +643,30 @@ def _previous_state(
     return state
 
 
+def _read_state(path: Path, n_stages: int) -> dict[str, Any]:
+    """``state.json`` (see :func:`train_continuous`), checked; ValueError naming the file."""
+    state = read_json_object(
+        path, "training state", required=("num_timesteps", "wall_time_s", "stage", "curve")
+    )
+
+    def bad(problem: str) -> ValueError:
+        return ValueError(f"{path}: corrupt training state: {problem}")
+
+    n, wall, stage, curve = (state[k] for k in ("num_timesteps", "wall_time_s", "stage", "curve"))
+    if not _is_int(n) or n < 0:
+        raise bad(f"num_timesteps must be an integer >= 0, got {n!r}")
+    if not _is_real(wall) or not np.isfinite(wall) or wall < 0:
+        raise bad(f"wall_time_s must be a finite number >= 0, got {wall!r}")
+    if not _is_int(stage) or not 0 <= stage < n_stages:
+        raise bad(f"stage must be an integer in [0, {n_stages - 1}] for this run, got {stage!r}")
+    if not isinstance(curve, list):
+        raise bad(f"curve must be a list of rows, got {type(curve).__name__}")
+    for i, row in enumerate(curve):
+        if not isinstance(row, dict) or not _is_int(row.get("steps")):
+            raise bad(f"curve[{i}] must be an object with an integer 'steps', got {row!r}")
+    return state
+
+
 def train_continuous(
     cfg: ContinuousTrainConfig, out: str | Path, resume: bool = False, progress: bool = True
 ) -> dict[str, Any]:
@@ -633,8 +674,9 @@ def train_continuous(
 
     Raises:
         ValueError: invalid config, ``--resume`` with another config, a corrupt checkpoint or
-            final model, a finished run resumed without more ``steps``, an existing run in
-            ``out`` without ``resume``.
+            final model, a missing or corrupt ``config.json`` / ``state.json`` (named), a
+            finished run resumed without more ``steps``, an existing run in ``out`` without
+            ``resume``.
     """
     import torch as th
 
@@ -645,9 +687,9 @@ def train_continuous(
     ext = _ext(cfg.algo)
     ckpt = out / f"checkpoint{ext}"
     final = out / f"model{ext}"
-    state = _previous_state(cfg_json, out, resume, ckpt, final)
     stages = _stages(cfg)
-    stage = int(state.get("stage", 0))
+    state = _previous_state(cfg_json, out, resume, ckpt, final, len(stages))
+    stage = int(state["stage"])
     model: Any = None
     env: Any = None
     source = ckpt if ckpt.is_file() else final if final.is_file() else None
@@ -664,7 +706,7 @@ def train_continuous(
             )
     _write_json(out / "config.json", cfg_json)
     start = int(state["num_timesteps"])
-    curve = [r for r in state.get("curve", []) if r["steps"] <= start]
+    curve = [r for r in state["curve"] if r["steps"] <= start]
 
     holder: dict[str, Any] = {}
 
@@ -682,7 +724,7 @@ def train_continuous(
         )
 
     tracker = Tracker(
-        cfg, out, save, cfg.steps, start, float(state.get("wall_time_s", 0.0)), curve, progress
+        cfg, out, save, cfg.steps, start, float(state["wall_time_s"]), curve, progress
     )
     for k in range(stage, len(stages)):
         task = stages[k]
@@ -759,23 +801,25 @@ def read_run_config(run: str | Path) -> dict[str, Any]:
     path = Path(run) / "config.json"
     if not path.is_file():
         raise ValueError(f"{run}: not a run directory (no config.json)")
-    try:
-        cfg = json.loads(path.read_text())
-        cfg["algo"], cfg["task"]
-    except (json.JSONDecodeError, KeyError, TypeError) as exc:
-        raise ValueError(f"{path}: corrupt run config ({exc})") from exc
+    cfg = read_json_object(path, "run config")
     if cfg.get("kind") != "continuous":
         raise ValueError(f"{run}: not a continuous-task run")
-    return dict(cfg)
+    missing = [k for k in ("algo", "task") if not isinstance(cfg.get(k), str)]
+    if missing:
+        raise ValueError(f"{path}: corrupt run config: {', '.join(missing)} must be a string")
+    return cfg
 
 
 def is_continuous_run(run: str | Path) -> bool:
-    """True if ``run`` is a directory with a continuous-task ``config.json``."""
-    try:
-        read_run_config(run)
-    except ValueError:
+    """True if ``run`` is a directory with a continuous-task ``config.json``.
+
+    Raises:
+        ValueError: ``run`` has a corrupt ``config.json`` (not a JSON object), named.
+    """
+    path = Path(run) / "config.json"
+    if not path.is_file():
         return False
-    return True
+    return read_json_object(path, "run config").get("kind") == "continuous"
 
 
 def _check_layout(cfg: dict[str, Any], env_id: str) -> None:

@@ -28,10 +28,8 @@ one-hot encodes per component (52 inputs on 20 x 20) instead of 25,600.
 
 from __future__ import annotations
 
-import json
 import os
 import time
-import zipfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -42,7 +40,7 @@ from numpy.typing import NDArray
 
 from crowdpilot.envs import resolve_env_id
 from crowdpilot.envs.grid import ACTION_MODES, GridNavEnv, decode_state
-from crowdpilot.learning.common import save_model_atomic
+from crowdpilot.learning.common import load_npz, read_json_object, save_model_atomic
 from crowdpilot.learning.qlearning import (
     QLearningConfig,
     QLearningResult,
@@ -186,7 +184,9 @@ def train_grid(
 
     Raises:
         ValueError: not a grid task; ``resume`` with DQN, with another config, or of a run
-            that already has ``episodes``; a run in ``out`` without ``resume``.
+            that already has ``episodes``; ``resume`` of a damaged run (``config.json``,
+            table or ``curve.npz`` missing or corrupt; the message names the file); a run in
+            ``out`` without ``resume``.
     """
     env_id = resolve_env_id(config.task)
     if not env_id.startswith("crowdpilot/Grid"):
@@ -209,12 +209,17 @@ def train_grid(
     env_kwargs = config.env_kwargs()
     cfg_json = {**asdict(config), "task": env_id, "env_kwargs": env_kwargs}
     if resume and (out / "config.json").exists():
-        old = json.loads((out / "config.json").read_text())
+        old = read_json_object(out / "config.json", "run config")
         a = {k: v for k, v in old.items() if k != "episodes"}
         b = {k: v for k, v in cfg_json.items() if k != "episodes"}
         if a != b:
             diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
             raise ValueError(f"{out}: --resume with a different config than the run's ({diff})")
+    elif resume and held:
+        raise ValueError(
+            f"{out / 'config.json'}: missing, so the run's config cannot be checked for "
+            f"--resume ({held[0]} is there); train into another --out"
+        )
     env = make_grid_env(env_id, env_kwargs, config.algo)
     start = _resume_point(config, env, env_id, out) if resume else None
     _write_json(out / "config.json", cfg_json)
@@ -232,15 +237,25 @@ def _resume_point(
     """Q-table and episodes done of the run in ``out`` (checkpoint, else final table).
 
     Raises:
-        ValueError: unreadable table or curve, or a finished run with ``episodes`` done.
+        ValueError: unreadable table (or its ``episodes_done``), or a run with ``episodes``
+            done.
     """
     ckpt = out / "checkpoint.npz"
     src = ckpt if ckpt.exists() else out / "qtable.npz"
     if not src.exists():
         return None
     q, header = load_qtable(src, env_id=env_id, env=env)
-    done = int(header["episodes_done"])
-    if src != ckpt and done >= config.episodes:
+    done = header.get("episodes_done")
+    if not isinstance(done, int) or isinstance(done, bool) or done < 0:
+        raise ValueError(
+            f"{src}: corrupt Q-table file (episodes_done must be an integer >= 0, got {done!r})"
+        )
+    if done >= config.episodes:
+        if src == ckpt:
+            raise ValueError(
+                f"{src}: the checkpoint already has {done} episodes >= episodes "
+                f"{config.episodes}; give a larger --episodes to continue it"
+            )
         raise ValueError(
             f"{out}: the run is already complete ({done} episodes >= episodes "
             f"{config.episodes}); give a larger --episodes to continue it"
@@ -248,17 +263,40 @@ def _resume_point(
     return q, done
 
 
-def _load_curve(out: Path) -> QLearningResult:
-    """The learning curve saved in ``out/curve.npz``."""
+def _load_curve(out: Path, done: int) -> QLearningResult:
+    """The first ``done`` episodes of the learning curve saved in ``out/curve.npz``.
+
+    A curve may be longer than its checkpoint (saved just before it), never shorter.
+
+    Raises:
+        ValueError: naming the file: missing, not an ``.npz`` archive, a missing or
+            non-numeric column, columns of other lengths or fewer than ``done`` episodes.
+    """
     path = out / "curve.npz"
+    if not path.is_file():
+        raise ValueError(
+            f"{path}: learning curve missing; the run's {done} episodes cannot be continued "
+            "without it (train into another --out)"
+        )
+    z = load_npz(path, "learning curve")
+    missing = [k for k in ("returns", "success", "lengths") if k not in z]
+    if missing:
+        raise ValueError(f"{path}: corrupt learning curve: missing column(s) {', '.join(missing)}")
+    for k in ("returns", "success", "lengths"):
+        if z[k].ndim != 1 or z[k].dtype.kind not in "biuf":
+            raise ValueError(
+                f"{path}: corrupt learning curve: {k} must be a 1-D numeric array, got "
+                f"shape {z[k].shape} dtype {z[k].dtype}"
+            )
+    sizes = {k: len(z[k]) for k in ("returns", "success", "lengths")}
+    if len(set(sizes.values())) != 1 or sizes["returns"] < done:
+        raise ValueError(
+            f"{path}: corrupt learning curve: columns of {sizes} episodes, the run has {done}"
+        )
     prev = QLearningResult(q=np.zeros(0))
-    try:
-        with np.load(path) as z:
-            prev.episode_returns = z["returns"].tolist()
-            prev.episode_success = z["success"].astype(bool).tolist()
-            prev.episode_lengths = z["lengths"].tolist()
-    except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as exc:
-        raise ValueError(f"{path}: missing or corrupt learning curve ({exc})") from exc
+    prev.episode_returns = z["returns"][:done].tolist()
+    prev.episode_success = z["success"][:done].astype(bool).tolist()
+    prev.episode_lengths = z["lengths"][:done].tolist()
     return prev
 
 
@@ -300,7 +338,7 @@ def _train_q(
     ckpt = out / "checkpoint.npz"
     if start_from is not None:
         q0, start = start_from
-        prev = _load_curve(out)
+        prev = _load_curve(out, start)
     bar = tqdm(
         total=config.episodes,
         initial=start,
@@ -461,11 +499,13 @@ def evaluate_run(run: str | Path, episodes: int = 200, seed: int = 10_000) -> di
     cfg_path = run / "config.json"
     if not cfg_path.is_file():
         raise ValueError(f"{run}: not a run directory (no config.json)")
-    try:
-        cfg = json.loads(cfg_path.read_text())
-        env_id, algo, env_kwargs = cfg["task"], cfg["algo"], cfg["env_kwargs"]
-    except (json.JSONDecodeError, KeyError) as exc:
-        raise ValueError(f"{cfg_path}: corrupt run config ({exc})") from exc
+    cfg = read_json_object(cfg_path, "run config", required=("task", "algo", "env_kwargs"))
+    env_id, algo, env_kwargs = cfg["task"], cfg["algo"], cfg["env_kwargs"]
+    if not isinstance(env_id, str) or algo not in ALGOS or not isinstance(env_kwargs, dict):
+        raise ValueError(
+            f"{cfg_path}: corrupt run config: task must be a string, algo one of {ALGOS} and "
+            f"env_kwargs an object, got {env_id!r}, {algo!r}, {env_kwargs!r}"
+        )
     env = make_grid_env(env_id, env_kwargs, algo)
     rng = np.random.default_rng(seed)
     if algo == "qlearning":

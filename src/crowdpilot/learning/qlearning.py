@@ -23,7 +23,6 @@ import json
 import os
 import tempfile
 import time
-import zipfile
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -32,6 +31,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from numpy.typing import NDArray
+
+from crowdpilot.learning.common import load_npz
 
 QTABLE_FORMAT = "crowdpilot.qtable/1"
 
@@ -187,14 +188,14 @@ def load_qtable(
             shape does not match the env's spaces.
     """
     path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"{path}: Q-table file not found")
+    arrays = load_npz(path, "Q-table file")
     try:
-        with np.load(path, allow_pickle=False) as z:
-            q = np.asarray(z["q"], dtype=np.float64)
-            header = json.loads(str(z["header"]))
-    except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as exc:
+        q = np.asarray(arrays["q"], dtype=np.float64)
+        header = json.loads(str(arrays["header"]))
+    except (ValueError, TypeError, KeyError) as exc:
         raise ValueError(f"{path}: corrupt Q-table file ({exc})") from exc
+    if not isinstance(header, dict):
+        raise ValueError(f"{path}: corrupt Q-table file (its header is not a JSON object)")
     if header.get("format") != QTABLE_FORMAT:
         raise ValueError(f"{path}: not a crowdpilot Q-table (format {header.get('format')!r})")
     if q.ndim != 2 or not np.all(np.isfinite(q)):

@@ -172,6 +172,11 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
             text = path.read_text(encoding="utf-8")
         except OSError as exc:
             raise ScenarioError(f"{path}: cannot read scenario file: {exc}") from exc
+        except UnicodeDecodeError as exc:
+            raise ScenarioError(
+                f"{path}: not a UTF-8 text file ({exc.reason} at byte {exc.start}); "
+                "scenario files are UTF-8 TOML"
+            ) from exc
         return parse_scenario(text, source=str(path))
     builtins = builtin_scenarios()
     if text_name not in builtins:
@@ -381,6 +386,15 @@ class _Parser:
         goal = self.region(g["goal"], f"{field}.goal", world)
         if spawn == goal:
             raise self.fail(f"{field}.goal", "is the same region as spawn")
+        radius = self.range(g.get("radius", 0.25), f"{field}.radius")
+        room = float(np.max(world.clearance(_cells_in(spawn))))
+        if room < radius[0]:
+            raise self.fail(
+                f"{field}.radius",
+                f"{radius[0]} m does not fit in the spawn region {list(spawn.lo)}-"
+                f"{list(spawn.hi)}: no point of it keeps more than {room:.3g} m clear of "
+                "obstacles and the map's edge, so no agent could be placed",
+            )
         return GroupSpec(
             name=name,
             spawn=spawn,
@@ -389,7 +403,7 @@ class _Parser:
             inflow=inflow,
             max_agents=max_agents,
             speed=self.range(g["speed"], f"{field}.speed"),
-            radius=self.range(g.get("radius", 0.25), f"{field}.radius"),
+            radius=radius,
         )
 
     def robot(self, r: Any, world: Map) -> RobotSpec:

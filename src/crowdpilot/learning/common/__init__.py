@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+import json
 import os
+import zipfile
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
 
 
 def save_model_atomic(model: Any, path: str | Path) -> None:
@@ -21,3 +27,45 @@ def save_model_atomic(model: Any, path: str | Path) -> None:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def read_json_object(path: Path, what: str, required: Iterable[str] = ()) -> dict[str, Any]:
+    """The JSON object (with the ``required`` keys) in the file ``path``, a ``what``.
+
+    Raises:
+        ValueError: naming ``path``: not UTF-8 text, not JSON, not an object, a key missing.
+        OSError: the file cannot be read.
+    """
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except UnicodeDecodeError as exc:
+        raise ValueError(
+            f"{path}: corrupt {what}: not UTF-8 text ({exc.reason} at byte {exc.start})"
+        ) from exc
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: corrupt {what}: not valid JSON ({exc})") from exc
+    if not isinstance(data, dict):
+        raise ValueError(
+            f"{path}: corrupt {what}: expected a JSON object, got {type(data).__name__}"
+        )
+    missing = [k for k in required if k not in data]
+    if missing:
+        raise ValueError(f"{path}: corrupt {what}: missing key(s) {', '.join(missing)}")
+    return data
+
+
+def load_npz(path: Path, what: str) -> dict[str, NDArray[Any]]:
+    """Every array of the ``.npz`` archive ``path``, a ``what`` (never unpickles).
+
+    Raises:
+        ValueError: naming ``path``: missing, not an ``.npz`` archive, unreadable entries.
+    """
+    if not Path(path).is_file():
+        raise ValueError(f"{path}: {what} not found")
+    if not zipfile.is_zipfile(path):
+        raise ValueError(f"{path}: corrupt {what}: not an .npz archive")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+        raise ValueError(f"{path}: corrupt {what} ({exc})") from exc
