@@ -41,11 +41,6 @@ speed = [1.2, 1.3]
 radius = 0.25
 """
 
-WALLED = CORRIDOR.replace(
-    "[[groups]]",
-    '[[obstacles]]\ntype = "rect"\nmin = [3.6, 0.0]\nmax = [4.4, 3.0]\n\n[[groups]]',
-    1,
-)
 
 
 def _setup(text: str, seed: int = 0):
@@ -116,7 +111,12 @@ def test_learned_cost_matches_full_feature_computation() -> None:
 
 
 def test_invalid_goal_and_unreachable_goal() -> None:
-    _, grid, lat, model, state = _setup(WALLED)
+    # The robot's map has a wall across the corridor at x in [3.5, 4.5] (lattice columns 7-8)
+    # that the crowd does not have: a scenario file with it is refused as unreachable.
+    _, grid, _, model, state = _setup(CORRIDOR)
+    blocked = grid.blocked.copy()
+    blocked[:, 7:9] = True
+    lat = Lattice(blocked, 0.5)
     shortest = ShortestCost(lat)
     with pytest.raises(ValueError, match="obstacle"):
         run_robot(model, state, lat, grid.origin, (0.75, 1.75), (3, 8), 1.2, shortest, 0.1, 10)
