@@ -46,16 +46,30 @@ def _train(item: tuple[str, argparse.Namespace]) -> dict[str, Any]:
 
 
 def _filtered(label: str, args: argparse.Namespace) -> tuple[dict[str, Any], float]:
+    """The run's evaluation behind the planner filter, reusing the run's
+    ``eval_planner_filter.json`` (what ``crowdpilot evaluate RUN --planner-filter`` writes)
+    when it has the same episodes, seed and tolerance."""
+    from crowdpilot.cli import write_json_atomic
     from crowdpilot.learning.continuous import evaluate_continuous_run
     from crowdpilot.navigation.planner_filter import PlannerFilter
 
+    run = Path(args.out) / f"{label}_ppo"
     episodes = min(args.episodes, args.episodes_80) if label == "Goal3-80" else args.episodes
+    cached = run / "eval_planner_filter.json"
+    if cached.is_file():
+        res = json.loads(cached.read_text())
+        same = (res.get("episodes"), res.get("seed")) == (episodes, 10_000)
+        if same and res.get("shield", {}).get("tolerance") == args.tolerance:
+            return res, float(res.get("wall_s", float("nan")))
     t0 = time.perf_counter()
     res = evaluate_continuous_run(
-        Path(args.out) / f"{label}_ppo", episodes=episodes, seed=10_000,
-        shield=PlannerFilter(tolerance=args.tolerance),
+        run, episodes=episodes, seed=10_000, shield=PlannerFilter(tolerance=args.tolerance),
+        progress=True,
     )  # fmt: skip
-    return res, time.perf_counter() - t0
+    res["wall_s"] = time.perf_counter() - t0
+    res["seed"] = 10_000
+    write_json_atomic(cached, res)
+    return res, res["wall_s"]
 
 
 def _cell(e: dict[str, Any], key: str) -> str:
@@ -126,11 +140,11 @@ def main() -> None:
     args = p.parse_args()
     args.fresh = False
     rows = srl.parallel_map(_train, [(t, args) for t in args.tasks], args.jobs)
+    docs = Path(args.docs)
+    docs.mkdir(parents=True, exist_ok=True)
     for r in rows:
         print(f"planner filter: {r['label']}", flush=True)
         r["filter"], r["filter_wall_s"] = _filtered(r["label"], args)
-    docs = Path(args.docs)
-    docs.mkdir(parents=True, exist_ok=True)
     (docs / "planner_filter.md").write_text(page(rows, args), encoding="utf-8")
     (Path(args.out) / "planner_filter.json").write_text(json.dumps(rows, indent=2))
     print(f"wrote {docs / 'planner_filter.md'}")

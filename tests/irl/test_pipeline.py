@@ -42,7 +42,6 @@ radius = 0.25
 """
 
 
-
 def _setup(text: str, seed: int = 0):
     sc = parse_scenario(text)
     grid = sc.map.rasterize(0.5)
