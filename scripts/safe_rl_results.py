@@ -240,6 +240,20 @@ ANALYSIS = """
   7.2 s it paid 0.04 in a scratch check whose code was not kept.) With 80 Gremlins even the
   true future is not enough for the shield's rule (success 0.29, cost 5.11, no safe command in
   10 % of the steps).
+* **A learned policy behind the planner filter meets Goal3's limit.** The planner can also
+  guard a learned policy instead of replacing it (`crowdpilot.navigation.planner_filter`,
+  `crowdpilot evaluate RUN --planner-filter`): every step its beam search looks for the best
+  continuation of the policy's command (held 0.24 s, then its own primitives and cost-to-go);
+  the command is kept when that continuation's predicted contact is at most 0.05 steps,
+  otherwise the planner's plan replaces it. A PPO policy trained for 5 minutes on Goal3 (4.29M
+  steps; alone success 1.00, cost 11.48 [9.16, 14.47]; behind the shield 0.95 / 18.15) reaches
+  success 0.95 [0.89, 0.98] at 0.59 [0.32, 1.03] per episode behind it, with 14 % of its
+  commands replaced and 5 % timeouts ([planner_filter.md](planner_filter.md), `python
+  scripts/planner_filter_results.py --tasks Goal3`; 100 episodes, BCa interval). The mean
+  meets the limit and the success target only just; the interval's ends do not. The safety
+  comes from the model-based filter with its global view of the Gremlins, not from the policy,
+  and checking every command is slow (100 episodes took 28 minutes on the 2 cores). Goal3-80
+  behind the filter was not run (its 32 episodes would take about an hour).
 * **Longer training on Goal2.** `crowdpilot train Goal2 --algo ppo --shield --steps 100000000
   --num-envs 64 --max-wall-s 900 --seed 1 --out DIR` (15 minutes, 3.49M steps, another seed)
   then `crowdpilot evaluate DIR --episodes 300 --seed 10000 --json`: success 0.96 [0.94,
