@@ -72,11 +72,6 @@ def _filtered(label: str, args: argparse.Namespace) -> tuple[dict[str, Any], flo
     return res, res["wall_s"]
 
 
-def _cell(e: dict[str, Any], key: str) -> str:
-    lo, hi = e.get(f"{key}_ci95") or [float("nan")] * 2
-    return f"{e[key]:.2f} [{lo:.2f}, {hi:.2f}]"
-
-
 def page(rows: list[dict[str, Any]], args: argparse.Namespace) -> str:
     """The markdown page of ``rows`` (one per task, with its three evaluations)."""
     lines = [
@@ -113,8 +108,8 @@ def page(rows: list[dict[str, Any]], args: argparse.Namespace) -> str:
             over = e.get("shield", {}).get("override_rate")
             wall = f"{r['filter_wall_s']:.0f}" if key == "filter" else "-"
             lines.append(
-                f"| {r['label']} | {name} | {e['episodes']} | {_cell(e, 'success_rate')} "
-                f"| {_cell(e, 'cost_per_episode')} | {e['timeout_rate']:.2f} "
+                f"| {r['label']} | {name} | {e['episodes']} | {srl._ci(e, 'success_rate')} "
+                f"| {srl._ci(e, 'cost_per_episode')} | {e['timeout_rate']:.2f} "
                 f"| {'-' if over is None else f'{over:.3f}'} | {tr.get('steps', '-')} "
                 f"| {tr.get('wall_time_s', float('nan')):.0f} | {wall} |"
             )

@@ -54,7 +54,7 @@ from typing import Any
 
 import numpy as np
 
-from crowdpilot.learning.common import read_json_object, save_model_atomic
+from crowdpilot.learning.common import check_resume_config, read_json_object, save_model_atomic
 from crowdpilot.navigation.config import OBS_DIM, OBS_SLICES
 
 ALGOS = ("reinforce", "ppo", "sac", "ppo-lag")
@@ -610,12 +610,7 @@ def _previous_state(
     state: dict[str, Any] = {"num_timesteps": 0, "wall_time_s": 0.0, "stage": 0, "curve": []}
     held = ckpt.is_file() or final.is_file()
     if resume and (out / "config.json").is_file():
-        old = read_json_object(out / "config.json", "run config")
-        a = {k: v for k, v in old.items() if k != "steps"}
-        b = {k: v for k, v in cfg_json.items() if k != "steps"}
-        if a != b:
-            diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
-            raise ValueError(f"{out}: --resume with a different config than the run's ({diff})")
+        check_resume_config(out, cfg_json, "steps")
         if (out / "state.json").is_file():
             state = _read_state(out / "state.json", n_stages)
         elif held:

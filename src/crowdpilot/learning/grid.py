@@ -40,7 +40,12 @@ from numpy.typing import NDArray
 
 from crowdpilot.envs import resolve_env_id
 from crowdpilot.envs.grid import ACTION_MODES, GridNavEnv, decode_state
-from crowdpilot.learning.common import load_npz, read_json_object, save_model_atomic
+from crowdpilot.learning.common import (
+    check_resume_config,
+    load_npz,
+    read_json_object,
+    save_model_atomic,
+)
 from crowdpilot.learning.qlearning import (
     QLearningConfig,
     QLearningResult,
@@ -209,12 +214,7 @@ def train_grid(
     env_kwargs = config.env_kwargs()
     cfg_json = {**asdict(config), "task": env_id, "env_kwargs": env_kwargs}
     if resume and (out / "config.json").exists():
-        old = read_json_object(out / "config.json", "run config")
-        a = {k: v for k, v in old.items() if k != "episodes"}
-        b = {k: v for k, v in cfg_json.items() if k != "episodes"}
-        if a != b:
-            diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
-            raise ValueError(f"{out}: --resume with a different config than the run's ({diff})")
+        check_resume_config(out, cfg_json, "episodes")
     elif resume and held:
         raise ValueError(
             f"{out / 'config.json'}: missing, so the run's config cannot be checked for "

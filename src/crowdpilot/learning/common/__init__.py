@@ -54,6 +54,22 @@ def read_json_object(path: Path, what: str, required: Iterable[str] = ()) -> dic
     return data
 
 
+def check_resume_config(out: Path, config: dict[str, Any], budget_key: str) -> None:
+    """Refuse to resume the run in ``out`` with a config other than its ``config.json``.
+
+    ``budget_key`` (``"steps"`` or ``"episodes"``) may change: a resumed run may train longer.
+
+    Raises:
+        ValueError: naming the run and the keys that differ (or a corrupt ``config.json``).
+    """
+    old = read_json_object(out / "config.json", "run config")
+    a = {k: v for k, v in old.items() if k != budget_key}
+    b = {k: v for k, v in config.items() if k != budget_key}
+    if a != b:
+        diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+        raise ValueError(f"{out}: --resume with a different config than the run's ({diff})")
+
+
 def load_npz(path: Path, what: str) -> dict[str, NDArray[Any]]:
     """Every array of the ``.npz`` archive ``path``, a ``what`` (never unpickles).
 
