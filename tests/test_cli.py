@@ -173,6 +173,127 @@ def test_simulate_checks_max_frames_and_dt_before_writing(tmp_path, capsys, flag
     assert not out.exists()
 
 
+@pytest.mark.parametrize("value", ["1e6", "0.2"])
+def test_simulate_rejects_a_dt_above_one_radius_per_step(tmp_path, capsys, value):
+    from crowdpilot.cli import main
+
+    out = tmp_path / "o"
+    assert main(["simulate", "crossing", "--steps", "5", "--dt", value, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("crowdpilot: error: --dt must be in (0, 0.1667] seconds")
+    assert "group 'eastbound' (radius 0.25 m)" in err and "more than its radius" in err
+    assert len(err.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+def test_simulate_accepts_a_dt_at_the_printed_bound(tmp_path):
+    from crowdpilot.cli import main
+
+    out = tmp_path / "o"
+    args = ["simulate", "crossing", "--steps", "2", "--dt", "0.1667", "--no-gif", "--quiet"]
+    assert main([*args, "--out", str(out)]) == 0
+    assert json.loads((out / "summary.json").read_text())["dt"] == 0.1667
+
+
+def test_simulate_rejects_a_scenario_time_step_above_one_radius_per_step(tmp_path, capsys):
+    from crowdpilot.cli import main
+
+    sc = tmp_path / "big_step.toml"
+    sc.write_text(
+        'name = "big_step"\ntime_step = 5.0\n[map]\nwidth = 10\nheight = 4\n[[groups]]\n'
+        'name = "east"\nspawn = { min = [0, 0.5], max = [2, 3.5] }\n'
+        "goal = { min = [8, 0.5], max = [10, 3.5] }\ncount = 3\nspeed = [1.0, 1.2]\n"
+    )
+    out = tmp_path / "o"
+    assert main(["simulate", str(sc), "--steps", "5", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert f"{sc}: time_step must be in (0, 0.2083] seconds" in err and "'east'" in err
+    assert not out.exists()
+
+
+def test_run_simulation_rejects_a_dt_above_one_radius_per_step():
+    from crowdpilot.crowd.registry import make_model
+    from crowdpilot.simulation import max_time_step, run_simulation
+    from crowdpilot.world.scenario import load_scenario
+
+    sc = load_scenario("lanes")
+    assert max_time_step(sc) == pytest.approx(0.25 / 1.4)
+    with pytest.raises(ValueError, match=r"dt must be in \(0, 0.1786\] seconds .* got 1e\+06"):
+        run_simulation(sc, make_model("social-force"), steps=1, seed=0, dt=1e6)
+    assert run_simulation(sc, make_model("social-force"), steps=1, seed=0, dt=0.178).summary
+
+
+PENDING = """
+name = "pending"
+[map]
+width = 10.0
+height = 4.0
+[[groups]]
+name = "crowded"
+spawn = { min = [0.0, 1.5], max = [1.0, 2.5] }
+goal = { min = [8.0, 0.5], max = [10.0, 3.5] }
+count = 40
+speed = [1.0, 1.2]
+[[groups]]
+name = "late"
+spawn = { min = [9.0, 0.5], max = [10.0, 3.5] }
+goal = { min = [0.0, 0.5], max = [2.0, 3.5] }
+count = 0
+inflow = 0.05
+speed = [1.0, 1.2]
+[[groups]]
+name = "fine"
+spawn = { min = [4.0, 0.5], max = [6.0, 3.5] }
+goal = { min = [8.0, 0.5], max = [10.0, 3.5] }
+count = 2
+speed = [1.0, 1.2]
+"""
+
+
+def test_run_simulation_warns_per_group_about_agents_that_never_entered():
+    from crowdpilot.crowd.registry import make_model
+    from crowdpilot.simulation import PendingAgentsWarning, run_simulation
+    from crowdpilot.world.scenario import parse_scenario
+
+    sc = parse_scenario(PENDING)
+    with pytest.warns(PendingAgentsWarning) as record:
+        result = run_simulation(sc, make_model("social-force"), steps=20, seed=0)
+    messages = [str(w.message) for w in record if w.category is PendingAgentsWarning]
+    assert len(messages) == 2
+    crowded, late = messages
+    pending = result.summary["pending"]
+    assert pending > 0
+    assert crowded.startswith(f"group 'crowded': {pending} agent(s) never entered")
+    assert "spawn region [0.0, 1.5]-[1.0, 2.5] had no room" in crowded
+    assert late.startswith("group 'late': no agent entered")
+    assert "first agent is due at t = 20 s, after the simulated 2 s" in late
+
+
+def test_run_simulation_does_not_warn_when_every_agent_entered(recwarn):
+    from crowdpilot.crowd.registry import make_model
+    from crowdpilot.simulation import PendingAgentsWarning, run_simulation
+    from crowdpilot.world.scenario import load_scenario
+
+    run_simulation(load_scenario("lanes"), make_model("social-force"), steps=5, seed=0)
+    assert not [w for w in recwarn if w.category is PendingAgentsWarning]
+
+
+def test_simulate_prints_one_warning_line_per_group_that_never_entered(tmp_path, capsys):
+    from crowdpilot.cli import main
+
+    sc = tmp_path / "pending.toml"
+    sc.write_text(PENDING)
+    out = tmp_path / "o"
+    assert (
+        main(["simulate", str(sc), "--steps", "20", "--no-gif", "--quiet", "--out", str(out)]) == 0
+    )
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 2
+    assert lines[0].startswith("crowdpilot: warning: group 'crowded': ")
+    assert lines[1].startswith("crowdpilot: warning: group 'late': no agent entered")
+    assert (out / "summary.json").exists()
+
+
 def test_unwritable_out_is_a_one_line_error():
     proc = cli("simulate", "lanes", "--steps", "5", "--out", "/proc/nope", "--quiet", check=False)
     assert proc.returncode == 1

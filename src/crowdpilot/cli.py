@@ -8,6 +8,8 @@
   one episode of a continuous navigation task (``Goal0`` .. ``Goal3``, ``Crowd``) and writes
   a top-down GIF (policies: :mod:`crowdpilot.navigation.policies`; trained runs later).
 
+Agents of a scenario group that never entered the run (still pending at the end, or due
+after it) are reported as ``crowdpilot: warning: group ...`` lines on stderr.
 Invalid input ends with ``crowdpilot: error: ...`` on stderr and exit status 2; a file that
 cannot be written (an ``OSError``) with exit status 1; Ctrl-C with ``crowdpilot: interrupted``
 and exit status 130 (no traceback in any of these).
@@ -21,6 +23,7 @@ import math
 import os
 import sys
 import tempfile
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -72,7 +75,7 @@ def _cmd_scenarios(args: argparse.Namespace) -> int:
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from crowdpilot.crowd.registry import make_model
     from crowdpilot.render import render_gif
-    from crowdpilot.simulation import run_simulation
+    from crowdpilot.simulation import PendingAgentsWarning, check_time_step, run_simulation
     from crowdpilot.trajectories import save_trajectories
     from crowdpilot.world.scenario import load_scenario
 
@@ -83,12 +86,24 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     if args.dt is not None and not (math.isfinite(args.dt) and args.dt > 0):
         raise CliError(f"--dt must be a finite number > 0 seconds, got {args.dt}")
     scenario = load_scenario(args.scenario)
+    # Before anything is written: at most one agent radius per step (see max_time_step).
+    if args.dt is None:
+        check_time_step(scenario, scenario.time_step, f"{scenario.source}: time_step")
+    else:
+        check_time_step(scenario, args.dt, "--dt")
     model = make_model(args.model)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    result = run_simulation(
-        scenario, model, steps=args.steps, seed=args.seed, dt=args.dt, progress=not args.quiet
-    )
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", PendingAgentsWarning)
+        result = run_simulation(
+            scenario, model, steps=args.steps, seed=args.seed, dt=args.dt, progress=not args.quiet
+        )
+    for w in caught:  # agents that never entered: one line per group, even with --quiet
+        if issubclass(w.category, PendingAgentsWarning):
+            print(f"crowdpilot: warning: {w.message}", file=sys.stderr)
+        else:
+            warnings.showwarning(w.message, w.category, w.filename, w.lineno)
     save_trajectories(result.trajectories, out / "trajectories.npz")
     files = ["trajectories.npz", "summary.json"]
     if not args.no_gif:
@@ -130,7 +145,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--dt",
         type=float,
         default=None,
-        help="time step in seconds (default: the scenario's time_step)",
+        help="time step in seconds (default: the scenario's time_step); at most the "
+        "smallest radius_lo / speed_hi over the scenario's groups (an agent moves at most its "
+        "radius per step; 0.167-0.179 s on the built-in scenarios)",
     )
     p.add_argument("--out", required=True, help="output directory (created if missing)")
     p.add_argument("--no-gif", action="store_true", help="skip the animation")

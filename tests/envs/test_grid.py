@@ -170,6 +170,24 @@ def test_bad_actions_raise():
             env.step(bad)
 
 
+@pytest.mark.parametrize(
+    "bad", [True, False, np.True_, np.array(True), 3.0, np.float64(1.0), np.int64(4), np.array([3])]
+)
+def test_bool_float_and_out_of_range_actions_raise(bad):
+    env = _empty()
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"action must be an integer in \[0, 3\], got "):
+        env.step(bad)
+
+
+@pytest.mark.parametrize("good", [0, 3, np.int64(3), np.int32(1), np.uint8(2), np.array(3)])
+def test_integer_and_numpy_integer_actions_accepted(good):
+    env = _empty()
+    env.reset(seed=0)
+    env.step(good)
+    assert env._last_action == int(good)
+
+
 def test_render_modes():
     env = _empty(size=5, render_mode="ansi")
     env.reset(seed=0)

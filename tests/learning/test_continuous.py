@@ -260,3 +260,80 @@ def test_evaluation_behind_the_planner_filter(tmp_path):
     assert r["shield"]["tolerance"] == 0.05 and 0.0 <= r["shield"]["override_rate"] <= 1.0
     assert main([*args[:4], "--shield", "--planner-filter"]) == 2
     assert main([*args[:4], "--filter-tolerance", "-1"]) == 2
+
+
+@pytest.fixture(scope="module")
+def trained_runs(tmp_path_factory):
+    """A tiny PPO run, a tiny REINFORCE run (Goal0) and a Q-learning grid run."""
+    root = tmp_path_factory.mktemp("runs")
+    train_continuous(_cfg(algo="ppo", steps=256), root / "ppo", progress=False)
+    train_continuous(_cfg(algo="reinforce", steps=256), root / "reinforce", progress=False)
+    grid = ["train", "GridGoal0", "--episodes", "3", "--out", str(root / "grid"), "--quiet"]
+    assert main(grid) == 0
+    return root
+
+
+def _broken_run(root, tmp_path, case):
+    """A run directory (or path) broken in the way ``case`` names."""
+    import shutil
+    import zipfile
+
+    if case == "missing":
+        return tmp_path / "no_such_run"
+    if case == "model_file":
+        return root / "ppo" / "model.zip"
+    if case == "grid_run":
+        return root / "grid"
+    run = tmp_path / case
+    if case == "empty_dir":
+        run.mkdir()
+        return run
+    src = root / ("reinforce" if case == "corrupt_pt" else "ppo")
+    shutil.copytree(src, run)
+    if case == "no_model":
+        (run / "model.zip").unlink()
+    elif case == "other_layout":
+        cfg = json.loads((run / "config.json").read_text())
+        cfg["observation"]["dim"] = 60
+        del cfg["observation"]["slices"]["gyro"]
+        (run / "config.json").write_text(json.dumps(cfg))
+    elif case == "other_arch":
+        cfg = json.loads((run / "config.json").read_text())
+        cfg["net_arch"] = [32]
+        (run / "config.json").write_text(json.dumps(cfg))
+    elif case == "corrupt_zip":
+        (run / "model.zip").write_bytes(b"not a zip")
+    elif case == "corrupt_weights":
+        with zipfile.ZipFile(run / "model.zip", "w") as z:
+            z.writestr("policy.pth", b"garbage" * 10)
+    elif case == "corrupt_pt":
+        (run / "model.pt").write_bytes(b"garbage" * 10)
+    return run
+
+
+@pytest.mark.parametrize(
+    ("case", "expected"),
+    [
+        ("missing", "unknown policy '{run}': not 'random' or 'seek', and no run directory"),
+        ("model_file", "--policy '{run}' is a file, not a run directory"),
+        ("empty_dir", "{run}: not a run directory (no config.json)"),
+        ("no_model", "{run}/model.zip: model file not found"),
+        ("grid_run", "{run}: not a continuous-task run (its config.json names task "),
+        ("other_layout", "{run}/config.json: the run was trained with another observation layout"),
+        ("other_arch", "{run}/model.zip: weights do not fit a policy for crowdpilot/Goal0-v0"),
+        ("corrupt_zip", "{run}/model.zip: corrupt or unreadable model file (File is not a zip"),
+        ("corrupt_weights", "{run}/model.zip: corrupt or unreadable model file (not a torch"),
+        ("corrupt_pt", "{run}/model.pt: not a readable REINFORCE model (not a torch weights"),
+    ],
+)
+def test_render_policy_dir_problems_are_one_line_errors(
+    trained_runs, tmp_path, capsys, case, expected
+):
+    run = _broken_run(trained_runs, tmp_path, case)
+    gif = tmp_path / "out.gif"
+    args = ["render", "--task", "Goal0", "--policy", str(run), "--gif", str(gif), "--quiet"]
+    assert main([*args, "--steps", "3"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("crowdpilot: error: " + expected.format(run=run)), err
+    assert len(err.strip().splitlines()) == 1 and len(err) < 400, err
+    assert not gif.exists()

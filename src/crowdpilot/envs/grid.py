@@ -457,13 +457,21 @@ class GridNavEnv(gym.Env[Any, np.int64]):
         return self._obs(), {"distance": self._distance(), "cost": 0.0}
 
     def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
-        """Apply one action; see the module docstring for rewards, costs and termination."""
-        try:
-            a = int(action)
-        except (TypeError, ValueError):
-            raise ValueError(f"action must be an integer in [0, 3], got {action!r}") from None
-        if a != action or not 0 <= a <= 3:
-            raise ValueError(f"action must be an integer in [0, 3], got {action!r}")
+        """Apply one action; see the module docstring for rewards, costs and termination.
+
+        ``action`` is an ``int`` or numpy integer (a 0-d integer array too) in [0, 3]; a bool,
+        float or anything else raises ``ValueError`` (``True`` is not the action 1).
+        """
+        integral = (isinstance(action, int) and not isinstance(action, bool)) or (
+            isinstance(action, np.integer | np.ndarray)
+            and action.shape == ()
+            and np.issubdtype(action.dtype, np.integer)
+        )
+        if not integral or not 0 <= int(action) <= 3:
+            raise ValueError(
+                f"action must be an integer in [0, 3], got {action!r} ({type(action).__name__})"
+            )
+        a = int(action)
         before = self._distance()
         collision = False
         self._last_action = a

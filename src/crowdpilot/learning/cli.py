@@ -435,9 +435,9 @@ def _register_render_loader() -> None:
     from crowdpilot.navigation.policies import POLICY_LOADERS, register_policy_loader
 
     def matches(spec: str) -> bool:
-        from crowdpilot.learning.continuous import is_continuous_run
-
-        return is_continuous_run(spec)
+        # Every directory: the loader names what is wrong with one that is not a
+        # continuous-task run (no config.json, a grid-task run, no or a corrupt model).
+        return Path(spec).is_dir()
 
     def loader(spec: str, env: Any, seed: int) -> Any:
         from crowdpilot.learning.continuous import single_obs_policy

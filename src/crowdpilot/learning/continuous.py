@@ -44,6 +44,7 @@ REINFORCE files are torch state dicts read with ``weights_only=True``.
 from __future__ import annotations
 
 import io
+import pickle
 import time
 import tomllib
 import zipfile
@@ -54,7 +55,12 @@ from typing import Any
 
 import numpy as np
 
-from crowdpilot.learning.common import check_resume_config, read_json_object, save_model_atomic
+from crowdpilot.learning.common import (
+    check_resume_config,
+    load_error_reason,
+    read_json_object,
+    save_model_atomic,
+)
 from crowdpilot.navigation.config import OBS_DIM, OBS_SLICES
 
 ALGOS = ("reinforce", "ppo", "sac", "ppo-lag")
@@ -798,7 +804,10 @@ def read_run_config(run: str | Path) -> dict[str, Any]:
         raise ValueError(f"{run}: not a run directory (no config.json)")
     cfg = read_json_object(path, "run config")
     if cfg.get("kind") != "continuous":
-        raise ValueError(f"{run}: not a continuous-task run")
+        raise ValueError(
+            f"{run}: not a continuous-task run (its config.json names task "
+            f"{cfg.get('task')!r}); grid-task runs are played by `crowdpilot evaluate`"
+        )
     missing = [k for k in ("algo", "task") if not isinstance(cfg.get(k), str)]
     if missing:
         raise ValueError(f"{path}: corrupt run config: {', '.join(missing)} must be a string")
@@ -817,13 +826,19 @@ def is_continuous_run(run: str | Path) -> bool:
     return read_json_object(path, "run config").get("kind") == "continuous"
 
 
-def _check_layout(cfg: dict[str, Any], env_id: str) -> None:
+def _check_layout(cfg: dict[str, Any], env_id: str, path: Path) -> None:
+    """Refuse a run (config file ``path``) trained on another observation layout."""
     obs = cfg.get("observation", {})
+    obs = obs if isinstance(obs, dict) else {}
     want = {k: list(v) for k, v in OBS_SLICES.items()}
-    if obs.get("dim") != OBS_DIM or obs.get("slices") != want:
+    raw = obs.get("slices")
+    slices: dict[str, Any] = raw if isinstance(raw, dict) else {}
+    if obs.get("dim") != OBS_DIM or slices != want:
+        diff = sorted(k for k in set(want) | set(slices) if slices.get(k) != want.get(k))
+        what = f"dim {obs.get('dim')}" + (f", slices {', '.join(diff)} differ" if diff else "")
         raise ValueError(
-            f"the run was trained with observation layout {obs} which differs from the "
-            f"layout of {env_id} (dim {OBS_DIM}, {want}); it cannot be evaluated there"
+            f"{path}: the run was trained with another observation layout ({what}) than "
+            f"{env_id} (dim {OBS_DIM}); it cannot be evaluated there"
         )
 
 
@@ -840,7 +855,7 @@ def load_policy(run: str | Path, task: str | None = None) -> Any:
     run = Path(run)
     cfg = read_run_config(run)
     env_id, _ = _task_name(task or cfg["task"])
-    _check_layout(cfg, env_id)
+    _check_layout(cfg, env_id, run / "config.json")
     algo = cfg["algo"]
     path = run / f"model{_ext(algo)}"
     if not path.is_file():
@@ -862,8 +877,17 @@ def load_policy(run: str | Path, task: str | None = None) -> Any:
         with zipfile.ZipFile(path) as z:
             raw = z.read("policy.pth")
         state = th.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
-    except (zipfile.BadZipFile, KeyError, RuntimeError, EOFError, OSError) as exc:
-        raise ValueError(f"{path}: corrupt or unreadable model file ({exc})") from exc
+    except (
+        zipfile.BadZipFile,
+        KeyError,
+        RuntimeError,
+        EOFError,
+        OSError,
+        pickle.UnpicklingError,
+    ) as exc:
+        raise ValueError(
+            f"{path}: corrupt or unreadable model file ({load_error_reason(exc)})"
+        ) from exc
     _, name = _task_name(cfg["task"])
     acts = action_space(task_config(name, **cfg.get("env_options", {})))
     obs_space = observation_space()
@@ -880,7 +904,8 @@ def load_policy(run: str | Path, task: str | None = None) -> Any:
         policy.load_state_dict(state)
     except RuntimeError as exc:
         raise ValueError(
-            f"{path}: weights do not fit a policy for {env_id} (observation {OBS_DIM}): {exc}"
+            f"{path}: weights do not fit a policy for {env_id} (observation {OBS_DIM}, "
+            f"net_arch {net['net_arch']} of config.json): {load_error_reason(exc, 160)}"
         ) from exc
     policy.set_training_mode(False)
 

@@ -28,6 +28,8 @@ import numpy as np
 import torch as th
 from torch import nn
 
+from crowdpilot.learning.common import load_error_reason
+
 #: Hidden widths of the seed's network.
 SEED_HIDDEN = (132, 100, 64, 32)
 
@@ -220,7 +222,9 @@ class Reinforce:
             ValueError,
             pickle.UnpicklingError,
         ) as exc:
-            raise ValueError(f"{path}: not a readable REINFORCE model ({exc})") from exc
+            raise ValueError(
+                f"{path}: not a readable REINFORCE model ({load_error_reason(exc)})"
+            ) from exc
         model.num_timesteps = int(d["num_timesteps"])
         model.updates = int(d["updates"])
         return model

@@ -68,7 +68,14 @@ def make_policy(spec: str, env: gym.Env[Any, Any], seed: int = 0) -> Policy:
             return loader(spec, env, seed)
     if Path(spec).is_dir():
         raise ValueError(
-            f"--policy {spec!r} is a directory, but loading trained policies from a run "
-            "directory is not available yet; use --policy random"
+            f"--policy {spec!r} is a directory, but no run-directory loader is registered "
+            "(crowdpilot.learning.cli registers it); use --policy random or seek"
         )
-    raise ValueError(f"unknown policy {spec!r}; use 'random' (or a run directory, later)")
+    if Path(spec).exists():
+        raise ValueError(
+            f"--policy {spec!r} is a file, not a run directory; give the directory that "
+            "`crowdpilot train --out` wrote"
+        )
+    raise ValueError(
+        f"unknown policy {spec!r}: not 'random' or 'seek', and no run directory of that name exists"
+    )

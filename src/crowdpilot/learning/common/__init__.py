@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import pickle
 import zipfile
 from collections.abc import Iterable
 from pathlib import Path
@@ -27,6 +28,18 @@ def save_model_atomic(model: Any, path: str | Path) -> None:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def load_error_reason(exc: BaseException, limit: int = 300) -> str:
+    """Why a model file did not load, on one line (at most ``limit`` characters).
+
+    torch's multi-line ``weights_only`` refusal (which suggests unpickling the file) becomes a
+    short statement; any other message has its whitespace collapsed and is cut.
+    """
+    if isinstance(exc, pickle.UnpicklingError):
+        return "not a torch weights file that loads with weights_only=True"
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def read_json_object(path: Path, what: str, required: Iterable[str] = ()) -> dict[str, Any]:
