@@ -21,7 +21,8 @@ Design:
     of the Gremlins keep a residual above 2 cm, a local minimum or a wrong centre).
 
 Shapes: ``B`` worlds, ``N`` Gremlins, ``K`` = ``window`` samples, ``T`` query times.
-Everything is numpy over ``(K, B, N)``; no per-Gremlin Python loop.
+Everything is numpy over ``(K, B, N)``; no per-Gremlin Python loop; the fit kernel runs its worlds
+in parallel (``numba.prange``; results do not depend on the thread count).
 """
 
 from __future__ import annotations
@@ -255,7 +256,7 @@ class CircleIdentifier:
         return np.asarray(pts), rms
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, parallel=True)
 def _fit_circles(  # noqa: C901
     positions: FloatArray,
     times: FloatArray,
@@ -282,8 +283,8 @@ def _fit_circles(  # noqa: C901
     nc = centres.shape[0]
     rms_out = np.zeros((nb, nn, nc))
     par_out = np.zeros((nb, nn, nc, 3))
-    theta = np.zeros(nk)
-    for b in range(nb):
+    for b in numba.prange(nb):  # worlds are independent: the result is thread-count free
+        theta = np.zeros(nk)
         k0 = first[b]
         m = nk - k0
         lam = smooth if (sigma > 0.0 and m < smooth_samples) else 0.0
