@@ -36,8 +36,8 @@ import gymnasium as gym
 import numpy as np
 
 import crowdpilot  # noqa: F401
-from crowdpilot.navigation.config import TASK_PRESETS
-from crowdpilot.navigation.robot import TOP_SPEED
+from crowdpilot.navigation.config import TASK_PRESETS, NavConfig
+from crowdpilot.navigation.robot import CAR_TABLE, ROBOT_CAR, TOP_SPEED, integrate_robot
 
 TASKS = {
     "Goal1": ("Goal1", {}),
@@ -205,6 +205,87 @@ def circles_plan_cost(
         float(sum(true[k, i, j] for k, (i, j) in enumerate(path))),
         float(sum(planned[k, i, j] for k, (i, j) in enumerate(path))),
     )
+
+
+def car_reach_from_rest(steps: int) -> np.ndarray:
+    """How far the Car can be from its start after ``0..steps`` env steps from rest, metres.
+
+    Shape ``(steps + 1,)``: the farther of driving straight with both wheels at full forward
+    and at full reverse command. Those give the largest speed at every instant (the wheel
+    and chassis lags are monotone and the steady speed of
+    :data:`~crowdpilot.navigation.robot.CAR_TABLE` is largest on its diagonal; tested against
+    random commands), so they bound the displacement of every command sequence.
+    """
+    cfg = NavConfig()
+    h, sub = float(cfg.physics_dt), int(cfg.frame_skip)
+    am = math.exp(-h / cfg.motor_time_constant)
+    ab = math.exp(-h / cfg.body_time_constant)
+    out = np.zeros(steps + 1)
+    for u in (1.0, -1.0):
+        rob = np.zeros((1, 9))
+        for t in range(1, steps + 1):
+            integrate_robot(rob, 0, u, u, ROBOT_CAR, h, sub, am, ab, CAR_TABLE)
+            out[t] = max(out[t], math.hypot(rob[0, 0], rob[0, 1]))
+    return out
+
+
+def unavoidable_contacts(ep: dict, reach: np.ndarray) -> np.ndarray:
+    """Env steps of ``ep`` at which the Car is in contact wherever it drives, ``(T,)`` bool.
+
+    A step ``t`` (``1 <= t < len(reach)``; index 0 is the reset) counts when some Gremlin is
+    so close to the start that every point within ``reach[t]`` of it (where the Car can be
+    by then, :func:`car_reach_from_rest`) is within contact distance: ``|g(t) - start| +
+    reach[t] < contact``. A lower bound on the cost of any policy, with any foresight, for a
+    robot with the Car's acceleration (several Gremlins covering the reachable disc together
+    are not counted).
+    """
+    n = min(len(reach), ep["peds"].shape[0])
+    d = np.linalg.norm(ep["peds"][1:n] - ep["start"], axis=-1)  # (T - 1, N)
+    hit = (d + reach[1:n, None] < ep["contact"]).any(axis=1)
+    return np.concatenate([[False], hit])
+
+
+#: Command sequences of :func:`early_contact_floor`: (commands per wheel on a grid over
+#: [-1, 1], env steps of every phase but the last); every combination of per-phase commands.
+EARLY_PLANS = ((9, (5,)), (5, (4, 6)))
+
+
+def early_contact_floor(task: str, options: dict, seed: int, steps: int = 25) -> float:
+    """Least cost in the first ``steps`` env steps of episode ``seed`` over simple sequences.
+
+    Plays every sequence of :data:`EARLY_PLANS` (piecewise-constant wheel commands: 9 x 9
+    commands for 0.2 s then 9 x 9 for the rest, and 5 x 5 for three phases; 22186 in all)
+    in its own copy of the episode (the same seed: the same layout and Gremlins) and returns
+    the least total cost (the task's 0/1 cost indicator summed). Achievable by construction,
+    so an *upper* bound on what the best Car policy, knowing the future, pays in that time;
+    :func:`unavoidable_contacts` gives a lower one.
+    """
+    best = math.inf
+    for n_grid, phases in EARLY_PLANS:
+        grid = np.linspace(-1.0, 1.0, n_grid)
+        commands = np.array([(a, b) for a in grid for b in grid])
+        n_phases = len(phases) + 1
+        choice = np.stack(
+            np.meshgrid(*[np.arange(len(commands))] * n_phases, indexing="ij"), -1
+        ).reshape(-1, n_phases)
+        ends = np.cumsum(phases)
+        venv = gym.make_vec(
+            f"crowdpilot/{task}-v0",
+            num_envs=len(choice),
+            vectorization_mode="vector_entry_point",
+            **options,
+        )
+        venv.reset(seed=[seed] * len(choice))
+        e = venv.unwrapped.engine
+        cost = np.zeros(len(choice))
+        alive = np.ones(len(choice), dtype=bool)  # an episode that ended stops counting
+        for t in range(steps):
+            e.step(commands[choice[:, int(np.searchsorted(ends, t, side="right"))]])
+            cost += np.where(alive, e.costs[:, 0], 0.0)
+            alive &= ~(e.flags[:, 0] | e.flags[:, 1])
+        venv.close()
+        best = min(best, float(cost.min()))
+    return best
 
 
 def oracle_table(

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -216,10 +217,45 @@ def contact_timing(
     return {"bins_s": list(TIMING_BINS_S), "cost_per_episode": (counts / episodes).tolist()}
 
 
+#: Env steps of an episode's start examined by :func:`first_second_floor` (1 s).
+FLOOR_STEPS = 25
+
+
+def first_second_floor(episodes: int, seed: int, out_dir: Path) -> dict[str, Any]:
+    """Cost of the first second of Goal3 with 80 Gremlins that no Car can avoid, bounded.
+
+    Per episode (seeded ``seed + i``) the lower bound of ``gremlin_oracle``'s
+    ``unavoidable_contacts`` (steps at which a Gremlin covers every point the Car can have
+    reached from rest) and the achievable least of ``early_contact_floor`` (piecewise-constant
+    command sequences, future known), both over the first :data:`FLOOR_STEPS` steps. Cached
+    in ``out_dir / "first_second.json"`` (about 12 s per episode to compute).
+    """
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import gremlin_oracle as go
+
+    path = out_dir / "first_second.json"
+    key = {"episodes": episodes, "seed": seed, "steps": FLOOR_STEPS,
+           "plans": [[g, list(p)] for g, p in go.EARLY_PLANS]}  # fmt: skip
+    if path.is_file():
+        old = json.loads(path.read_text(encoding="utf-8"))
+        if old.get("key") == key:
+            return dict(old)
+    options = {"num_pedestrians": 80}
+    eps = go.record("Goal3", options, episodes, FLOOR_STEPS, seed)
+    reach = go.car_reach_from_rest(FLOOR_STEPS)
+    lower = [int(go.unavoidable_contacts(ep, reach).sum()) for ep in eps]
+    upper = [go.early_contact_floor("Goal3", options, seed + i, FLOOR_STEPS)
+             for i in range(episodes)]  # fmt: skip
+    out = {"key": key, "lower": lower, "upper": upper}
+    write_json_atomic(path, out)
+    return out
+
+
 def page(results: list[dict[str, Any]], episodes: int, seed: int,
          ident: list[dict[str, float]] | None = None,
          field: list[dict[str, float]] | None = None,
-         timing: dict[str, list[float]] | None = None) -> str:  # fmt: skip
+         timing: dict[str, list[float]] | None = None,
+         floor: dict[str, Any] | None = None) -> str:  # fmt: skip
     """The markdown of docs/planner.md."""
     lines = [
         "# The space-time planner on the Gremlin tasks",
@@ -284,6 +320,36 @@ def page(results: list[dict[str, Any]], episodes: int, seed: int,
             "|" + "---|" * (len(bins) - 1),
             "| " + " | ".join(f"{c:.2f}" for c in timing["cost_per_episode"]) + " |",
         ]
+    if floor:
+        lo, hi = np.asarray(floor["lower"], float), np.asarray(floor["upper"], float)
+        n_seq = sum(g ** (2 * (len(p) + 1)) for g, p in floor["key"]["plans"])
+        rows = [
+            ("no Car can avoid (lower bound: a Gremlin covers every point the Car can have "
+             "reached from rest, `unavoidable_contacts`)", lo),
+            (f"the best of {n_seq} piecewise-constant command sequences, future known "
+             "(achievable: an upper bound on the least, `early_contact_floor`)", hi),
+        ]  # fmt: skip
+        lines += [
+            "",
+            "## How much of the first second no Car can avoid, with 80 Gremlins",
+            "",
+            f"The first {floor['key']['steps'] * 0.04:g} s of the same {len(lo)} episodes "
+            "(`scripts/gremlin_oracle.py`; `first_second_floor` in this script). The Car "
+            "starts at rest with a random heading and its surface at least 0.25 m from every "
+            "Gremlin's (the start keep-out); Gremlins walk at up to 1.5 m/s, twice the Car's "
+            "top speed, which it needs 0.35 s to reach 90 % of. The cost limit is 1.0 per "
+            "episode.",
+            "",
+            "| cost in the first second | per episode | episodes with any |",
+            "|---|---|---|",
+        ]
+        for label, v in rows:
+            lines.append(f"| {label} | {v.mean():.2f} | {(v > 0).mean():.2f} |")
+        if timing and timing["bins_s"][:2] == [0, 1]:
+            lines.append(
+                f"| the planner, exact future (table above) | {timing['cost_per_episode'][0]:.2f} "
+                "| - |"
+            )
     if field:
         lines += [
             "",
@@ -322,7 +388,8 @@ def main() -> None:
     field = field_table()
     n80 = min(args.episodes, EPISODES["Goal3-80_exact"])
     timing = contact_timing(n80, args.seed, args.num_envs)
-    text = page(results, args.episodes, args.seed, ident, field, timing)
+    floor = first_second_floor(n80, args.seed, Path(args.out_dir))
+    text = page(results, args.episodes, args.seed, ident, field, timing, floor)
     Path(args.page).write_text(text, encoding="utf-8")
     print(json.dumps({r["name"]: {k: r[k] for k in ("success_rate", "cost_per_episode")}
                       for r in results}, indent=2))  # fmt: skip

@@ -74,3 +74,49 @@ def test_planned_path_is_a_lattice_walk_from_start_to_goal():
     cheb = np.abs(np.argwhere(goal) - si).max(axis=1).min()
     assert len(path) - 1 == cheb > 20
     assert oracle.planned_path(cost[:5], si, goal) is None  # 4 lattice steps are too few
+
+
+def test_car_reach_from_rest_bounds_every_command_sequence():
+    from crowdpilot.navigation.config import NavConfig
+    from crowdpilot.navigation.robot import CAR_TABLE, ROBOT_CAR, TOP_SPEED, integrate_robot
+
+    reach = oracle.car_reach_from_rest(40)
+    assert reach[0] == 0.0 and np.all(np.diff(reach) > 0)
+    assert np.all(reach <= TOP_SPEED * 0.04 * np.arange(41) + 1e-12)
+    cfg = NavConfig()
+    h, sub = cfg.physics_dt, cfg.frame_skip
+    am, ab = math.exp(-h / cfg.motor_time_constant), math.exp(-h / cfg.body_time_constant)
+    rng = np.random.default_rng(0)
+    for _ in range(200):  # random wheel commands, switched at random steps
+        rob = np.zeros((1, 9))
+        u = rng.uniform(-1, 1, 2)
+        for t in range(1, 41):
+            if rng.random() < 0.2:
+                u = rng.choice([-1.0, 1.0], 2) if rng.random() < 0.5 else rng.uniform(-1, 1, 2)
+            integrate_robot(rob, 0, u[0], u[1], ROBOT_CAR, h, sub, am, ab, CAR_TABLE)
+            assert math.hypot(rob[0, 0], rob[0, 1]) <= reach[t] + 1e-9
+
+
+def test_unavoidable_contacts_of_a_gremlin_running_at_the_start():
+    reach = oracle.car_reach_from_rest(30)
+    # head-on at 1.5 m/s from 0.5 m: |g(t)| = 0.5 - 0.06 t until it passes the start
+    t = np.arange(31)
+    g = np.stack([0.5 - 0.06 * t, np.zeros(31)], -1)[:, None]
+    ep = _episode(g, start=(0.0, 0.0))
+    hit = oracle.unavoidable_contacts(ep, reach)
+    expected = np.abs(0.5 - 0.06 * t) + reach < 0.25
+    expected[0] = False
+    assert hit.shape == (31,) and np.array_equal(hit, expected) and 3 <= hit.sum() <= 10
+    far = _episode(np.full((31, 1, 2), 3.0), start=(0.0, 0.0))
+    assert not oracle.unavoidable_contacts(far, reach).any()
+
+
+def test_early_floor_is_achievable_and_meets_the_lower_bound_where_it_is_tight():
+    # Goal3 with 80 Gremlins, episode 10007: a Gremlin reaches the Car wherever it drives
+    # in 3 of the first 25 steps, and simple command sequences pay exactly those 3.
+    options = {"num_pedestrians": 80}
+    ep = oracle.record("Goal3", options, 8, 25, 10_000)[7]
+    bound = oracle.unavoidable_contacts(ep, oracle.car_reach_from_rest(25)).sum()
+    floor = oracle.early_contact_floor("Goal3", options, 10_007, steps=25)
+    assert bound == 3 and floor == 3.0
+    assert oracle.early_contact_floor("Goal0", {}, 10_007, steps=25) == 0.0

@@ -60,3 +60,15 @@ def test_contact_timing_table_renders():
     timing = {"bins_s": [0.0, 1.0, 40.0], "cost_per_episode": [0.5, 0.25]}
     text = m.page([], 2, 8, timing=timing)
     assert "| 0-1 s | 1-40 s |" in text and "| 0.50 | 0.25 |" in text
+
+
+def test_first_second_floor_table_renders_both_bounds_and_the_planner():
+    m = _load()
+    timing = {"bins_s": [0.0, 1.0, 40.0], "cost_per_episode": [0.5, 0.25]}
+    floor = {"key": {"steps": 25, "plans": [[9, [5]], [5, [4, 6]]]},
+             "lower": [0, 3, 0, 1], "upper": [0.0, 3.0, 2.0, 1.0]}  # fmt: skip
+    text = m.page([], 2, 8, timing=timing, floor=floor)
+    assert "## How much of the first second no Car can avoid" in text
+    assert "the best of 22186 piecewise-constant" in text  # 9^4 + 5^6 sequences
+    assert "| 1.00 | 0.50 |" in text and "| 1.50 | 0.75 |" in text  # lower, upper
+    assert "| the planner, exact future (table above) | 0.50 | - |" in text
