@@ -101,6 +101,63 @@ def test_smoothness_identifies_a_circle_with_a_steady_offset_from_two_samples():
     assert rms[0, 0].argmin() == 1
 
 
+def _watch_pair(task, steps, **warm_options):
+    """A warm-starting and a refit-everything identifier fed the same Gremlins."""
+    v = NavigationVectorEnv(num_envs=4, task=task)
+    v.reset(seed=3)
+    e = v.engine
+    n = e.ped_pos.shape[1]
+    warm = CircleIdentifier.for_task(e.config, 4, n, **warm_options)
+    cold = CircleIdentifier.for_task(e.config, 4, n, exact_tolerance=0.0)
+    for _ in range(steps):
+        for idf in (warm, cold):
+            idf.observe(e.ped_pos, e.steps * DT)
+        warm.fit_all(), cold.fit_all()
+        e.robot[:, 0] = 50.0
+        e.step(np.zeros((4, 2)))
+    return e, warm, cold
+
+
+@pytest.mark.parametrize("task", ["Goal2", "Goal3"])
+def test_warm_start_keeps_exact_fits_and_predicts_like_a_refit(task):
+    e, warm, cold = _watch_pair(task, 60)
+    times = (e.steps * DT)[:, None] + np.array([0.0, 1.0, 2.0])[None]
+    (pw, rw), (pc, rc) = warm.predict(times), cold.predict(times)
+    exact = (rc < 1e-6) & (rw < 1e-6)
+    assert exact.mean() > 0.8
+    # the kept fits are exact on the present history and predict the refit's circle points
+    assert np.linalg.norm(pw - pc, axis=-1).max(axis=1)[exact].max() < 1e-3
+    assert np.abs(pw - e.circle_points(times)).max(axis=(1, 3))[exact].max() < 1e-3
+    assert (warm.fit()[0] == cold.fit()[0])[exact].all()
+    assert warm.kept_fraction > 0.5 and cold.kept_fraction == 0.0  # and it saved the refits
+
+
+def test_warm_start_refits_after_a_reset_and_every_refit_every_observations():
+    v = NavigationVectorEnv(num_envs=2, task="Goal2")
+    v.reset(seed=4)
+    e = v.engine
+    idf = CircleIdentifier.for_task(e.config, 2, e.ped_pos.shape[1], refit_every=10)
+    full = []
+    for k in range(60):
+        idf.observe(e.ped_pos, e.steps * DT)
+        idf.fit_all()
+        full.append(idf._since_full.copy())
+        if k == 40:
+            idf.reset(np.array([True, False]))
+        e.robot[:, 0] = 50.0
+        e.step(np.zeros((2, 2)))
+    since = np.array(full)
+    # refitted every observation while the history is short, then every 10
+    assert (since[:24] == 0).all() and since[24:40].max() == 9 and (since[24:40] == 0).any()
+    assert (since[41:60, 0] == 0).all() and since[41:, 1].max() == 9
+    with pytest.raises(ValueError, match="warm_history"):
+        CircleIdentifier(1, 1, warm_history=1)
+    with pytest.raises(ValueError, match="exact_tolerance"):
+        CircleIdentifier(1, 1, exact_tolerance=float("nan"))
+    with pytest.raises(ValueError, match="refit_every"):
+        CircleIdentifier(1, 1, refit_every=0)
+
+
 def test_identifier_rejects_bad_positions():
     idf = CircleIdentifier(2, 3)
     with pytest.raises(ValueError, match="NaN"):

@@ -20,6 +20,14 @@ Design:
     circle point 1 s ahead 0 from 0.3 s of history; p90 0.68 m with 1 s, 0 with 2 s; about 6 %
     of the Gremlins keep a residual above 2 cm, a local minimum or a wrong centre).
 
+    Refits are warm (``exact_tolerance``): once a world has 1 s of history, a Gremlin whose
+    last fit still matches its present history within 1e-6 m RMS keeps it, and so do its
+    centres that fitted 0.1 m or worse; every world is refitted from scratch each 25
+    observations. On Goal3 with 80 Gremlins (16 worlds, 150 steps) that made the fits 3.4
+    times faster with the same best centre everywhere and predictions of the exact fits
+    within 0.02 mm of a refit's; 0.03 % of the (Gremlin, centre) plausibility flags differed,
+    mostly where a refit of the true centre came out just outside the speed range.
+
 Shapes: ``B`` worlds, ``N`` Gremlins, ``K`` = ``window`` samples, ``T`` query times.
 Everything is numpy over ``(K, B, N)``; no per-Gremlin Python loop; the fit kernel runs its worlds
 in parallel (``numba.prange``; results do not depend on the thread count).
@@ -58,6 +66,18 @@ class CircleIdentifier:
             few samples every centre fits the radial residuals exactly, and smoothness says
             which circle moves like the Gremlin. 0 disables it.
         smooth_samples: History length below which the smoothness residuals are used.
+        exact_tolerance: Warm start, metres: a Gremlin whose last fit still matches the
+            present history within this RMS residual keeps it without a refit, and so do its
+            other centres whose last RMS was at least ``stale_rms`` metres (they are refitted
+            anyway after ``refit_every`` observations). Exact fits (Goal2, and Goal3's
+            offsets of exactly ``sigma``) have residuals near 1e-9 m, so the fits are those of
+            a refit to within that; most Gremlins are exact after 1 s of history (module
+            docstring), which makes a fit about N times cheaper. 0 refits everything.
+        stale_rms: See ``exact_tolerance``, metres.
+        refit_every: Observations after which a world is refitted from scratch.
+        warm_history: Least history (samples) of a world whose fits are kept: a short one
+            fits several circles exactly (0.3 s of history still leaves 17 % of Goal3's
+            Gremlins ambiguous, docs/planner.md).
     """
 
     def __init__(
@@ -74,6 +94,10 @@ class CircleIdentifier:
         starts: int = 4,
         smooth: float = 0.5,
         smooth_samples: int = 3,
+        exact_tolerance: float = 1e-6,
+        stale_rms: float = 0.1,
+        refit_every: int = 25,
+        warm_history: int = 25,
     ) -> None:
         if num_envs < 1 or num_gremlins < 0:
             raise ValueError(
@@ -97,6 +121,24 @@ class CircleIdentifier:
             raise ValueError(f"smooth must be a finite weight >= 0, got {smooth!r}")
         self.smooth = float(smooth)
         self.smooth_samples = int(smooth_samples)
+        for name, v in (("exact_tolerance", exact_tolerance), ("stale_rms", stale_rms)):
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a finite length >= 0 metres, got {v!r}")
+        if refit_every < 1:
+            raise ValueError(f"refit_every must be >= 1 observation, got {refit_every!r}")
+        if warm_history < max(2, smooth_samples):
+            raise ValueError(
+                f"warm_history must be >= max(2, smooth_samples) samples, got {warm_history!r}"
+            )
+        self.warm_history = int(warm_history)
+        self.exact_tolerance = float(exact_tolerance)
+        self.stale_rms = float(stale_rms)
+        self.refit_every = int(refit_every)
+        # observations since each world's last fit from scratch (a large number: none yet)
+        self._since_full = np.full(num_envs, np.iinfo(np.int64).max // 2, dtype=np.int64)
+        self._last: tuple[FloatArray, FloatArray] | None = None
+        #: Fraction of the last fit's (Gremlin, centre) fits kept without a refit.
+        self.kept_fraction = 0.0
         self.positions = np.zeros((window, num_envs, num_gremlins, 2))
         self.times = np.zeros((window, num_envs))
         self.count = np.zeros(num_envs, dtype=np.int64)
@@ -135,6 +177,7 @@ class CircleIdentifier:
         worlds = np.asarray(worlds, dtype=bool)
         if worlds.any():
             self.count[worlds] = 0
+            self._since_full[worlds] = np.iinfo(np.int64).max // 2  # the last fit is stale
             self._version += 1
 
     def observe(
@@ -156,6 +199,7 @@ class CircleIdentifier:
         self.positions[-1, w] = pos[w]
         self.times[-1, w] = t[w]
         self.count[w] = np.minimum(self.count[w] + 1, self.window)
+        self._since_full[w] += 1
         self._version += 1
 
     def fit(self) -> tuple[IntArray, FloatArray, FloatArray]:
@@ -178,6 +222,7 @@ class CircleIdentifier:
         of range) and parameters ``(B, N, 4, 3)``, read-only: they are kept until the next
         :meth:`observe` or :meth:`reset`, so asking again costs nothing (the cache knows the
         history only: change no fit setting such as ``sigma`` or ``smooth`` after a fit).
+        Fits still exact are kept rather than refitted (``exact_tolerance``).
         """
         if self._fits is not None and self._fits[0] == self._version:
             return self._fits[1], self._fits[2]
@@ -186,11 +231,23 @@ class CircleIdentifier:
         speeds = np.linspace(self.speed_range[0], self.speed_range[1], self.starts)
         lo = np.array([self.radius_range[0] - 0.1, self.speed_range[0] - 0.1])
         hi = np.array([self.radius_range[1] + 0.1, self.speed_range[1] + 0.1])
-        rms, params = _fit_circles(
+        shape = (self.count.shape[0], self.positions.shape[2], self.centres.shape[0])
+        if self._last is None or self._last[0].shape != shape or self.exact_tolerance <= 0:
+            warm = np.zeros(shape[0], dtype=bool)
+            prev_rms, prev_par = np.zeros(shape), np.zeros((*shape, 3))
+        else:
+            prev_rms, prev_par = self._last
+            # a short history fits several circles exactly: only long ones are kept
+            warm = (self._since_full < self.refit_every) & (self.count >= self.warm_history)
+        rms, params, kept = _fit_circles(
             self.positions, self.times, first, self.centres, self.sigma, speeds,
             self.gamma_units == "m/s", self.iterations, lo, hi, self.smooth,
-            self.smooth_samples,
+            self.smooth_samples, warm, prev_rms, prev_par, self.exact_tolerance,
+            self.stale_rms,
         )  # fmt: skip
+        self._since_full[~warm] = 0
+        self.kept_fraction = float(kept.mean()) if kept.size else 0.0
+        self._last = (rms.copy(), params.copy())
         params[self.count < 2, :, :, 2] = 0.0
         rms.flags.writeable = False
         params.flags.writeable = False
@@ -270,23 +327,36 @@ def _fit_circles(  # noqa: C901
     hi: FloatArray,
     smooth: float,
     smooth_samples: int,
-) -> tuple[FloatArray, FloatArray]:
+    warm: np.ndarray,
+    prev_rms: FloatArray,
+    prev_par: FloatArray,
+    exact_tolerance: float,
+    stale_rms: float,
+) -> tuple[FloatArray, FloatArray, np.ndarray]:
     """Gauss-Newton fits of ``(r, a, omega)`` for every world, Gremlin and centre.
 
     ``positions`` ``(K, B, N, 2)`` and ``times`` ``(K, B)``, of which samples ``first[b]:``
     are valid. Each fit starts from the angle regression's rate and from ``speeds`` (with the
     regression's sign) and keeps the lowest RMS residual; out-of-range fits (``lo``/``hi``
-    bounds on radius and speed) get 10 m added. Returns ``(B, N, 4)`` RMS and
-    ``(B, N, 4, 3)`` parameters.
+    bounds on radius and speed) get 10 m added. Returns ``(B, N, 4)`` RMS,
+    ``(B, N, 4, 3)`` parameters and which fits were kept ``(B, N, 4)`` (below).
+
+    Warm worlds (``warm`` ``(B,)``; their previous fits ``prev_rms``, ``prev_par`` are of the
+    same episode): a Gremlin whose previous best centre's parameters still fit the present
+    window within ``exact_tolerance`` metres RMS keeps them, and its other centres whose
+    previous RMS (without the out-of-range 10 m) was at least ``stale_rms`` keep theirs too,
+    unrefitted.
     """
     nk, nb, nn = positions.shape[0], positions.shape[1], positions.shape[2]
     nc = centres.shape[0]
     rms_out = np.zeros((nb, nn, nc))
     par_out = np.zeros((nb, nn, nc, 3))
+    kept = np.zeros((nb, nn, nc), dtype=np.bool_)
     for b in numba.prange(nb):  # worlds are independent: the result is thread-count free
         theta = np.zeros(nk)
         k0 = first[b]
         m = nk - k0
+        keep = np.zeros(nc, dtype=np.bool_)
         lam = smooth if (sigma > 0.0 and m < smooth_samples) else 0.0
         tm = 0.0
         for k in range(k0, nk):
@@ -297,7 +367,31 @@ def _fit_circles(  # noqa: C901
             den += (times[k, b] - tm) ** 2
         den = max(den, 1e-12)
         for q in range(nn):
+            keep[:] = False
+            if warm[b]:
+                cb = 0
+                for c in range(1, nc):
+                    if prev_rms[b, q, c] < prev_rms[b, q, cb]:
+                        cb = c
+                now = _window_rms(
+                    positions, times, b, q, k0, centres[cb, 0], centres[cb, 1],
+                    prev_par[b, q, cb, 0], prev_par[b, q, cb, 1], prev_par[b, q, cb, 2], sigma,
+                )  # fmt: skip
+                if prev_rms[b, q, cb] < 10.0 and now <= exact_tolerance:
+                    for c in range(nc):  # the residual without the out-of-range 10 m
+                        raw = prev_rms[b, q, c] - (10.0 if prev_rms[b, q, c] >= 10.0 else 0.0)
+                        keep[c] = c == cb or raw >= stale_rms
+                    rms_out[b, q, cb] = now
+                    for c in range(nc):
+                        if keep[c] and c != cb:
+                            rms_out[b, q, c] = prev_rms[b, q, c]
+                        if keep[c]:
+                            for j in range(3):
+                                par_out[b, q, c, j] = prev_par[b, q, c, j]
             for c in range(nc):
+                kept[b, q, c] = keep[c]
+                if keep[c]:
+                    continue
                 cx, cy = centres[c, 0], centres[c, 1]
                 r0 = 0.0
                 prev = 0.0
@@ -418,4 +512,33 @@ def _fit_circles(  # noqa: C901
                 par_out[b, q, c, 0] = bx0
                 par_out[b, q, c, 1] = bx1
                 par_out[b, q, c, 2] = bx2
-    return rms_out, par_out
+    return rms_out, par_out, kept
+
+
+@numba.njit(cache=True, inline="always")
+def _window_rms(
+    positions: FloatArray,
+    times: FloatArray,
+    b: int,
+    q: int,
+    k0: int,
+    cx: float,
+    cy: float,
+    r: float,
+    a: float,
+    om: float,
+    sigma: float,
+) -> float:
+    """RMS residual (metres) of circle ``(r, a, om)`` about ``(cx, cy)`` on samples ``k0:``."""
+    nk = positions.shape[0]
+    ss = 0.0
+    for k in range(k0, nk):
+        the = a + om * times[k, b]
+        dx = positions[k, b, q, 0] - cx - r * math.cos(the)
+        dy = positions[k, b, q, 1] - cy - r * math.sin(the)
+        if sigma > 0.0:
+            f = math.sqrt(dx * dx + dy * dy) + 1e-9 - sigma
+            ss += f * f
+        else:
+            ss += dx * dx + dy * dy
+    return math.sqrt(ss / (nk - k0))
