@@ -16,9 +16,9 @@ Design:
     through the unwrapped angles. The centre with the smallest RMS residual among the fits
     whose radius and speed are in range wins. On noise-free circles (Goal2) or with the offset
     of exactly ``sigma`` (Goal3) the residual of the true parameters is zero, so the fit is
-    exact once the history disambiguates the centre (measured on Goal3: median error of the
-    circle point 1 s ahead 0 from 0.3 s of history; p90 0.68 m with 1 s, 0 with 2 s; about 6 %
-    of the Gremlins keep a residual above 2 cm, a local minimum or a wrong centre).
+    exact once the history disambiguates the centre (docs/planner.md, 32 Goal3 worlds: the
+    circle point 1 s ahead exact for 83 % of the Gremlins after 0.32 s of history, 96 % after
+    1 s, 98 % after 2 s; the others are local minima or wrong centres).
 
     Refits are warm (``exact_tolerance``): once a world has 1 s of history, a Gremlin whose
     last fit still matches its present history within 1e-6 m RMS keeps it, and so do its
