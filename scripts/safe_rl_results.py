@@ -225,35 +225,44 @@ ANALYSIS = """
   exactly (`crowdpilot.crowd.offset_field`; planner.md's field table: after 8 s of observation
   78 % of the Gremlins are predicted 2 s ahead, with a median error of 9 mm). Without the map
   the robot hovers 2-4 m from goals inside the busy rings until the episode ends (success
-  0.38, cost 4.09, 62 % timeouts, 32 episodes; a contact weight of 100 instead of 1000 changes
+  0.41, cost 4.09, 59 % timeouts, 32 episodes; a contact weight of 100 instead of 1000 changes
   little: `crowdpilot plan Goal3 --num-pedestrians 80 --episodes 32 --seed 30000
   --contact-weight 100 --naive-start`: 0.44 / 2.63, still 56 % timeouts); with it, success
-  0.91 at 4.00 [1.72, 8.16] per episode, 9 % timeouts, against PPO's 1.00 / 31.80. The cost
+  0.91 at 3.97 [1.69, 8.06] per episode, 9 % timeouts, against PPO's 1.00 / 31.80. The cost
   target is beyond this planner even with the exact future (circles and field read from the
   engine): 0.97 / 1.38 [0.66, 2.50], of which 1.29 is paid in the episodes' first 2 s, when
   Gremlins up to twice the Car's speed reach it near its start (the layout keeps the robot
   clear of where the Gremlins are at t = 0, not of where they will be 0.2 s later); nothing
-  here meets that target. It is a model-based controller with a global view of the Gremlins'
-  positions (the shield senses 3 m), not a learned policy; the learned rows above are
-  unchanged. (Issue 5's earlier notes put a holonomic receding-horizon planner on the known
-  circles at 1.7-1.9 per episode: that was its 3 m window and 4.8 s horizon; with 4.5 m and
-  7.2 s it paid 0.04 in a scratch check whose code was not kept.) With 80 Gremlins even the
-  true future is not enough for the shield's rule (success 0.29, cost 5.11, no safe command in
-  10 % of the steps).
-* **A learned policy behind the planner filter meets Goal3's limit.** The planner can also
-  guard a learned policy instead of replacing it (`crowdpilot.navigation.planner_filter`,
-  `crowdpilot evaluate RUN --planner-filter`): every step its beam search looks for the best
-  continuation of the policy's command (held 0.24 s, then its own primitives and cost-to-go);
-  the command is kept when that continuation's predicted contact is at most 0.05 steps,
-  otherwise the planner's plan replaces it. A PPO policy trained for 5 minutes on Goal3 (4.29M
-  steps; alone success 1.00, cost 11.48 [9.16, 14.47]; behind the shield 0.95 / 18.15) reaches
-  success 0.95 [0.89, 0.98] at 0.59 [0.32, 1.03] per episode behind it, with 14 % of its
-  commands replaced and 5 % timeouts ([planner_filter.md](planner_filter.md), `python
-  scripts/planner_filter_results.py --tasks Goal3`; 100 episodes, BCa interval). The mean
-  meets the limit and the success target only just; the interval's ends do not. The safety
-  comes from the model-based filter with its global view of the Gremlins, not from the policy,
-  and checking every command is slow (100 episodes took 28 minutes on the 2 cores). Goal3-80
-  behind the filter was not run (its 32 episodes would take about an hour).
+  here meets that target. How much of the first second no Car can avoid is bounded in
+  planner.md: at least 0.09 per episode (a Gremlin covers every point the Car can have reached
+  from rest), at most 0.66 (the best of 22186 piecewise-constant command sequences knowing the
+  future), so the limit of 1.0 leaves between 0.34 and 0.91 for the rest of an episode. It is
+  a model-based controller with a global view of the Gremlins' positions (the shield senses 3
+  m), not a learned policy; the learned rows above are unchanged. (Issue 5's earlier notes put
+  a holonomic receding-horizon planner on the known circles at 1.7-1.9 per episode: that was
+  its 3 m window and 4.8 s horizon; with 4.5 m and 7.2 s it paid 0.04 in a scratch check whose
+  code was not kept.) With 80 Gremlins even the true future is not enough for the shield's
+  rule (success 0.29, cost 5.11, no safe command in 10 % of the steps).
+* **A learned policy behind the planner filter meets Goal3's cost limit, not quite its success
+  target.** The planner can also guard a learned policy instead of replacing it
+  (`crowdpilot.navigation.planner_filter`, `crowdpilot evaluate RUN --planner-filter`): every
+  step its beam search looks for the best continuation of the policy's command (held 0.24 s,
+  then its own primitives and cost-to-go); the command is kept when that continuation's
+  predicted contact is at most 0.05 steps, otherwise the planner's plan replaces it. A PPO
+  policy trained for 5 minutes on Goal3 (4.29M steps; alone success 1.00, cost 11.48 [9.16,
+  14.47]; behind the shield 0.95 / 18.15) reaches success 0.94 [0.88, 0.97] at 0.61 [0.34,
+  1.05] per episode behind it, with 13 % of its commands replaced and 6 % timeouts
+  ([planner_filter.md](planner_filter.md), `python scripts/planner_filter_results.py --tasks
+  Goal3 Goal3-80`; 100 episodes, BCa interval; 0.95 / 0.59 before the identification's warm
+  start, the same filter). The mean meets the cost limit; success misses 0.95 by one episode.
+  With 80 Gremlins (32 episodes) the filter cuts PPO's 35.22 per episode to 3.53 [1.47, 7.72]
+  but success falls to 0.44 with 56 % timeouts, where the planner alone reaches 0.91 / 3.97.
+  On Goal3's validation episodes (seed 30000) the filter's two timed-out robots drove 6.5 and
+  9.8 m in 40 s without coming within 2.4 m of the goal: the policy's command and the
+  planner's fallback seem to undo each other's progress (not examined further yet). The safety
+  comes from the model-based filter with its global view of the Gremlins, not from the policy;
+  checking every command costs 12 minutes per 100 Goal3 episodes and 18 minutes per 32
+  Goal3-80 episodes on the 2 cores.
 * **Longer training on Goal2.** `crowdpilot train Goal2 --algo ppo --shield --steps 100000000
   --num-envs 64 --max-wall-s 900 --seed 1 --out DIR` (15 minutes, 3.49M steps, another seed)
   then `crowdpilot evaluate DIR --episodes 300 --seed 10000 --json`: success 0.96 [0.94,

@@ -83,12 +83,16 @@ Design:
     episodes): Goal1 success 1.00 / cost 0.00, Goal2 1.00 / 0.18, Goal3 1.00 / 0.73
     [0.42, 1.21] (0.73 without the field map; 0.42 with the circles read from the engine,
     0.26 with the exact future; 1.24 before the first-plan options above); Goal3 with 80
-    Gremlins (32 episodes) 0.91 / 4.00 [1.72, 8.16] with 9 % timeouts, against 0.38 / 4.09
-    and 62 % timeouts without the map (the robot hovered 2-4 m from goals inside the busy
+    Gremlins (32 episodes) 0.91 / 3.97 [1.69, 8.06] with 9 % timeouts, against 0.41 / 4.09
+    and 59 % timeouts without the map (the robot hovered 2-4 m from goals inside the busy
     rings); with the exact future 0.97 / 1.38 [0.66, 2.50], 1.29 of it in the episodes'
-    first 2 s (Gremlins up to twice the Car's speed reaching it near its start). On 48
-    validation episodes of Goal3 (seeds 20000+) a beam of 512 gave the same result as 256,
-    and widening every Gremlin by 0.3 m during the first 0.72 s was worse (1.62 against
+    first 2 s (Gremlins up to twice the Car's speed reaching it near its start; in the
+    first second it pays 0.88, where no Car can pay less than 0.09 and the best of 22186
+    piecewise-constant command sequences knowing the future pays 0.66: docs/planner.md,
+    ``scripts/gremlin_oracle.py``). Identification is warm-started (``CircleIdentifier``'s
+    ``exact_tolerance``): the same rows, but Goal3-80's 3.97 for 4.00, 1.2-2.6 times faster.
+    On 48 validation episodes of Goal3 (seeds 20000+) a beam of 512 gave the same result as
+    256, and widening every Gremlin by 0.3 m during the first 0.72 s was worse (1.62 against
     0.73). With the circles known, the remaining contacts are mostly Gremlins faster than
     the Car (up to 1.5 m/s against 0.75 m/s) reaching it in the first 2 s, where the search
     already predicts them from the first plan.

@@ -33,8 +33,8 @@ Design:
 
     Cost per env step and world: the check's search (beam ``check_beam``, 64 against the
     planner's 256), fresh predictions, the lattice on the planner's schedule and a full
-    search where the planner takes over: on Goal3 about 6 times the planner's own cost
-    (100 episodes behind a PPO policy took 1660 s, the planner alone 265 s; it depends on
+    search where the planner takes over: on Goal3 about 3.5 times the planner's own cost
+    (100 episodes behind a PPO policy took 733 s, the planner alone 211 s; it depends on
     how often the policy's commands fail the check). Counters (``checks``,
     ``overrides``) are over every world stepped, including evaluation worlds whose recorded
     episode has already ended.
