@@ -84,3 +84,26 @@ def test_filter_rejects_bad_commands_and_options():
         PlannerFilter(tolerance=-0.1)
     with pytest.raises(ValueError, match="check_beam"):
         PlannerFilter(check_beam=0)
+
+
+def test_hold_keeps_the_planner_driving_after_an_override():
+    def overrides_per_step(hold):
+        env = NavigationVectorEnv(num_envs=1, task="Goal3")
+        obs, _ = env.reset(seed=10)
+        f = PlannerFilter(hold_steps=hold)
+        taken = []
+        for _ in range(150):
+            before = f.overrides
+            obs, _, term, trunc, _ = env.step(f.filter_engine(env.engine, seek_goal(obs)))
+            taken.append(f.overrides - before)
+            if term[0] or trunc[0]:
+                break
+        return np.array(taken)
+
+    free, held = overrides_per_step(0), overrides_per_step(10)
+    first = int(np.argmax(held))
+    assert free.sum() > 0 and held[first] == 1
+    assert held[first : first + 11].all()  # the override and the 10 held steps after it
+    assert held.sum() > free.sum()
+    with pytest.raises(ValueError, match="hold_steps"):
+        PlannerFilter(hold_steps=-1)

@@ -25,7 +25,12 @@ Design:
       command keeps a safe continuation; the planner's plan is only a fallback. Once the
       planner has taken over, its plan stands for one primitive as when it drives alone
       (the comparison then uses that plan's contacts as predicted when it was made), and
-      the policy gets control back as soon as its command passes the check.
+      the policy gets control back as soon as its command passes the check
+      (``hold_steps``: only after that many steps; not the default: on 16 Goal3-80
+      validation episodes, seed 30000, behind the Goal3-80 PPO run, 25 steps gave success
+      0.50 / cost 3.69 / 50 % timeouts against 0.31 / 4.19 / 69 % with 0, both far below the
+      planner alone, 0.81 / 3.50: the timed-out robots drove 10-16 m without reaching goals
+      1-3 m away).
     * Reuse: the cost-to-go lattice beyond the search horizon is recomputed on the
       planner's own schedule (every ``primitive_steps``, every step early in an episode and
       at a new episode or goal) and read up to ``primitive_steps - 1`` steps (0.2 s) later in
@@ -63,6 +68,8 @@ class PlannerFilter:
         check_beam: Beam width of the check's search (the fallback plan uses the
             planner's); a narrower beam may miss a safe continuation, which only makes the
             filter intervene more.
+        hold_steps: Once the planner has replaced a command, it keeps driving for this many
+            env steps before the policy's commands are checked again (0: every step).
 
     Attributes:
         checks: Commands checked (worlds x steps).
@@ -70,12 +77,20 @@ class PlannerFilter:
     """
 
     def __init__(
-        self, config: PlannerConfig | None = None, tolerance: float = 0.05, check_beam: int = 64
+        self,
+        config: PlannerConfig | None = None,
+        tolerance: float = 0.05,
+        check_beam: int = 64,
+        hold_steps: int = 0,
     ) -> None:
         if not (math.isfinite(tolerance) and tolerance >= 0):
             raise ValueError(f"tolerance must be finite and >= 0 contact steps, got {tolerance!r}")
         if check_beam < 1:
             raise ValueError(f"check_beam must be >= 1, got {check_beam!r}")
+        if hold_steps < 0:
+            raise ValueError(f"hold_steps must be >= 0 env steps, got {hold_steps!r}")
+        self.hold_steps = int(hold_steps)
+        self._hold = np.zeros(0, dtype=np.int64)
         self.planner = SpaceTimePlanner(config)
         self.tolerance = float(tolerance)
         self.check_beam = int(check_beam)
@@ -112,7 +127,11 @@ class PlannerFilter:
             age=self._age,
         )  # fmt: skip
         c_pi = np.where(forced[:, 0] < 0, np.inf, c_pi)  # no continuation found: unsafe
-        unsafe = c_pi > self.tolerance
+        if self._hold.shape[0] != b:
+            self._hold = np.zeros(b, dtype=np.int64)
+        self._hold[np.asarray(engine.steps) == 0] = 0  # a new episode: the policy drives
+        held = self._hold > 0
+        unsafe = (c_pi > self.tolerance) | held
         out = u.copy()
         self.checks += b
         self.policy_contacts += float(c_pi.sum())
@@ -129,8 +148,9 @@ class PlannerFilter:
             hits = np.where(seq[:, 0] < 0, np.inf, hits)
             self._plan_hits[new_plan] = hits[new_plan]
             self._plan_age[new_plan] = 0
-        better = unsafe & (self._plan_hits < c_pi)
+        better = unsafe & ((self._plan_hits < c_pi) | held)
         out[better] = p.command[better]
+        self._hold = np.where(better & ~held, self.hold_steps, np.maximum(self._hold - 1, 0))
         self.overrides += int(better.sum())
         self._following = better
         # a kept command leaves the planner's plan behind: the next fallback plans afresh
@@ -173,6 +193,7 @@ class PlannerFilter:
             "filter": "planner",
             "tolerance": self.tolerance,
             "check_beam": self.check_beam,
+            "hold_steps": self.hold_steps,
             "override_rate": self.override_rate,
             "policy_contacts_per_check": self.policy_contacts / self.checks if self.checks else 0.0,
             "planner": self.planner.describe(),
