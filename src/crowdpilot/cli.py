@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 import tempfile
@@ -83,10 +82,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         raise CliError(f"--steps must be >= 1, got {args.steps}")
     if args.max_frames < 1:
         raise CliError(f"--max-frames must be >= 1, got {args.max_frames}")
-    if args.dt is not None and not (math.isfinite(args.dt) and args.dt > 0):
-        raise CliError(f"--dt must be a finite number > 0 seconds, got {args.dt}")
     scenario = load_scenario(args.scenario)
-    # Before anything is written: at most one agent radius per step (see max_time_step).
+    # Before anything is written: finite, > 0 and at most one agent radius per step.
     if args.dt is None:
         check_time_step(scenario, scenario.time_step, f"{scenario.source}: time_step")
     else:

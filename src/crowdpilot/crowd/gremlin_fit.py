@@ -136,7 +136,6 @@ class CircleIdentifier:
         self.refit_every = int(refit_every)
         # observations since each world's last fit from scratch (a large number: none yet)
         self._since_full = np.full(num_envs, np.iinfo(np.int64).max // 2, dtype=np.int64)
-        self._last: tuple[FloatArray, FloatArray] | None = None
         #: Fraction of the last fit's (Gremlin, centre) fits kept without a refit.
         self.kept_fraction = 0.0
         self.positions = np.zeros((window, num_envs, num_gremlins, 2))
@@ -232,11 +231,11 @@ class CircleIdentifier:
         lo = np.array([self.radius_range[0] - 0.1, self.speed_range[0] - 0.1])
         hi = np.array([self.radius_range[1] + 0.1, self.speed_range[1] + 0.1])
         shape = (self.count.shape[0], self.positions.shape[2], self.centres.shape[0])
-        if self._last is None or self._last[0].shape != shape or self.exact_tolerance <= 0:
+        if self._fits is None or self._fits[1].shape != shape or self.exact_tolerance <= 0:
             warm = np.zeros(shape[0], dtype=bool)
             prev_rms, prev_par = np.zeros(shape), np.zeros((*shape, 3))
-        else:
-            prev_rms, prev_par = self._last
+        else:  # the last fit (its zeroed rates are of short histories, never warm)
+            prev_rms, prev_par = self._fits[1], self._fits[2]
             # a short history fits several circles exactly: only long ones are kept
             warm = (self._since_full < self.refit_every) & (self.count >= self.warm_history)
         rms, params, kept = _fit_circles(
@@ -247,7 +246,6 @@ class CircleIdentifier:
         )  # fmt: skip
         self._since_full[~warm] = 0
         self.kept_fraction = float(kept.mean()) if kept.size else 0.0
-        self._last = (rms.copy(), params.copy())
         params[self.count < 2, :, :, 2] = 0.0
         rms.flags.writeable = False
         params.flags.writeable = False
