@@ -193,13 +193,15 @@ EXPLANATION = """
   50000+, checked every 20,000 env steps; the evaluation seeds are 10000+). Each episode
   costs more wall time than the table's (a gradient step every 4 env steps; the wall times
   here were measured on a machine shared with other jobs).
-* **GridGoal2** (the same grid with the `crossing` crowd walking through it, social force,
-  the robot seen by the crowd; a crowd step per env step makes it about 10x slower per step,
-  so these rows use 3,000 episodes and an epsilon decay of 4e-4 per episode, greedy for
-  the last 500): the seed's table fails as on GridGoal1, while the local state with the
-  progress reward reaches the goal in every evaluation episode. Its collision rate is not 0
-  (episodes with at least one contact with a moving pedestrian), which the static GridGoal1
-  cannot show: its state says where obstacles are now, not where pedestrians are going.
+* **GridGoal2** (the same grid with the `crossing` crowd walking through it, social force, the
+  robot seen by the crowd; 0.5 s of crowd motion per env step, in three sub-steps of at most
+  one pedestrian radius each, makes an env step about 90x slower than GridGoal1's (0.73
+  against 0.008 ms, measured side by side), so these rows use 3,000 episodes and an epsilon
+  decay of 4e-4 per episode, greedy for the last 500): the seed's table fails as on GridGoal1,
+  while the local state with the progress reward reaches the goal in every evaluation episode.
+  Its collision rate is not 0 (episodes with at least one contact with a moving pedestrian),
+  which the static GridGoal1 cannot show: its state says where obstacles are now, not where
+  pedestrians are going.
 """
 
 

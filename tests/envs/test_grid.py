@@ -143,6 +143,46 @@ def test_gridgoal2_pedestrians_move_and_see_the_robot():
     assert env._crowd_state is not None and env._crowd_state.num_active > 10
 
 
+def test_gridgoal2_reset_keeps_everyone_off_the_start_and_goal_cells():
+    env = gym.make("crowdpilot/GridGoal2-v0", disable_env_checker=True).unwrapped
+    for seed in range(40):
+        env.reset(seed=seed)
+        st = env._crowd_state
+        cells = np.floor(st.positions[st.active]).astype(np.int64)
+        assert not np.all(cells == env.cell, axis=-1).any()
+        assert not np.all(cells == env.goal, axis=-1).any()
+        # nobody is lost: every initial member is in the world or waiting to enter
+        count = sum(g.count for g in env._crowd_scenario.groups)
+        assert st.num_active + st.spawn_credit.sum() == pytest.approx(count)
+    # an agent put on the robot's cell is placed again elsewhere, or waits when no room
+    rng = np.random.default_rng(0)
+    for attempts, stays in ((64, True), (0, False)):
+        st = env._crowd.reset(env._crowd_scenario, rng)
+        k = int(np.flatnonzero(st.active)[0])
+        st.positions[k] = env.cell + 0.5
+        credit, spawned = st.spawn_credit.sum(), int(st.spawned)
+        env._clear_start_cells(st, env._crowd_scenario, rng, attempts=attempts)
+        assert bool(st.active[k]) == stays
+        assert not np.array_equal(np.floor(st.positions[k]), env.cell) or not stays
+        assert st.spawn_credit.sum() == credit + (0 if stays else 1)
+        assert int(st.spawned) == spawned - (0 if stays else 1)
+
+
+def test_gridgoal2_crowd_moves_in_sub_steps_of_at_most_one_radius():
+    from crowdpilot.simulation import max_time_step
+
+    env = gym.make("crowdpilot/GridGoal2-v0", disable_env_checker=True).unwrapped
+    limit = max_time_step(env._crowd_scenario)
+    assert env._crowd_substeps == int(np.ceil(0.5 / limit)) and 0.5 / env._crowd_substeps <= limit
+    env.reset(seed=3)
+    start = env._crowd_state.copy()
+    env.step(TURN_LEFT)
+    manual = start
+    for _ in range(env._crowd_substeps):
+        manual = env._crowd.step(manual, 0.5 / env._crowd_substeps, env._robot_external())
+    np.testing.assert_array_equal(manual.positions, env._crowd_state.positions)
+
+
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
@@ -155,6 +195,10 @@ def test_gridgoal2_pedestrians_move_and_see_the_robot():
         ({"render_mode": "human"}, "render_mode"),
         ({"layout": "lanes"}, "must be 20 x 20"),
         ({"layout": "atlantis"}, "unknown scenario"),
+        ({"moving": True, "crowd_dt": float("inf")}, "crowd_dt must be a finite number"),
+        ({"moving": True, "crowd_dt": float("nan")}, "crowd_dt must be a finite number"),
+        ({"moving": True, "crowd_dt": 0.0}, "crowd_dt must be a finite number"),
+        ({"moving": True, "crowd_dt": "0.5"}, "crowd_dt must be a finite number"),
     ],
 )
 def test_invalid_options_fail_clearly(kwargs, match):

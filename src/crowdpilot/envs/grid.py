@@ -75,6 +75,15 @@ Starting State:
     metre. Start, goal and the cells next to the start are kept free, and the goal is always
     reachable (layouts are redrawn until a path exists).
 
+Moving crowd (GridGoal2):
+    The crowd model runs on its scenario in metres (1 cell = 1 m) and advances
+    ``crowd_dt`` seconds (0.5 s) per env step, in equal sub-steps no longer than the
+    scenario's :func:`~crowdpilot.simulation.max_time_step` (one radius per sub-step, so
+    agents do not pass through each other). Collisions are read at the end of the env step.
+    Agents that the crowd places on the robot's start cell or the goal cell at reset are
+    placed again elsewhere in their group's spawn region; one for which no free place is
+    found waits as a pending member and enters when there is room.
+
 Episode End:
     Terminated on reaching the goal; also on a collision if ``terminate_on_collision`` (default
     False: the episode goes on). Truncated after ``max_episode_steps`` (200, registry).
@@ -104,7 +113,10 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
+from crowdpilot.crowd.population import Population
 from crowdpilot.crowd.state import CrowdState, ExternalAgents
+from crowdpilot.simulation import max_time_step
+from crowdpilot.world.scenario import Scenario
 
 # Heading unit steps (dx, dy) for N, E, S, W; y grows north.
 _HEADINGS = np.array([[0, 1], [1, 0], [0, -1], [-1, 0]], dtype=np.int64)
@@ -196,8 +208,8 @@ class GridNavEnv(gym.Env[Any, np.int64]):
             raise ValueError(
                 f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}"
             )
-        if not crowd_dt > 0:
-            raise ValueError(f"crowd_dt must be > 0 seconds, got {crowd_dt!r}")
+        if not (isinstance(crowd_dt, int | float) and math.isfinite(crowd_dt) and crowd_dt > 0):
+            raise ValueError(f"crowd_dt must be a finite number > 0 seconds, got {crowd_dt!r}")
         self.size = size
         self.num_obstacles = num_obstacles
         self.layout = layout
@@ -227,6 +239,7 @@ class GridNavEnv(gym.Env[Any, np.int64]):
             self._fixed_layout = True
         self._crowd = None
         self._crowd_scenario = None
+        self._crowd_substeps = 1
         if self.moving:
             from crowdpilot.crowd.registry import make_model
             from crowdpilot.world.scenario import load_scenario
@@ -239,6 +252,7 @@ class GridNavEnv(gym.Env[Any, np.int64]):
                 )
             self._crowd = make_model(crowd_model)
             self._crowd_scenario = sc
+            self._crowd_substeps = math.ceil(self.crowd_dt / max_time_step(sc) - 1e-9)
         self._crowd_state: CrowdState | None = None
 
         self.action_space = spaces.Discrete(4)
@@ -357,6 +371,39 @@ class GridNavEnv(gym.Env[Any, np.int64]):
         centre = self.cell.astype(np.float64) + 0.5
         return ExternalAgents.single(centre, (0.0, 0.0), 0.35)
 
+    def _clear_start_cells(
+        self, st: CrowdState, scenario: Scenario, rng: np.random.Generator, attempts: int = 64
+    ) -> None:
+        """Move the agents the crowd placed on the robot's or the goal cell (in place).
+
+        Each is placed again uniformly in its group's spawn region, away from those two
+        cells, obstacles and the other agents (the population's gap rule); one for which
+        ``attempts`` candidates find no room becomes a pending member of its group (it enters
+        when there is room), so nobody is lost. A Python loop over these few agents, once per
+        reset.
+        """
+        cells = np.floor(st.positions).astype(np.int64)
+        on = st.active & (np.all(cells == self.cell, axis=-1) | np.all(cells == self.goal, axis=-1))
+        for k in np.flatnonzero(on):
+            g = int(st.groups[k])
+            cand = scenario.groups[g].spawn.sample(rng, (attempts,))
+            c = np.floor(cand).astype(np.int64)
+            ok = scenario.map.is_free(cand, np.full(attempts, st.radii[k]))
+            ok &= ~(np.all(c == self.cell, axis=-1) | np.all(c == self.goal, axis=-1))
+            others = st.active.copy()
+            others[k] = False
+            gap = np.linalg.norm(cand[:, None, :] - st.positions[None, others], axis=-1)
+            reach = st.radii[others] + st.radii[k] + Population.spawn_margin
+            ok &= np.all(gap >= reach, axis=1)
+            if ok.any():
+                st.positions[k] = cand[int(np.argmax(ok))]
+                st.velocities[k] = 0.0
+            else:
+                st.active[k] = False
+                st.ids[k] = -1
+                st.spawned -= 1
+                st.spawn_credit[g] += 1.0
+
     def _crowd_cells(self) -> NDArray[np.bool_]:
         occ = np.zeros((self.size, self.size), dtype=bool)
         st = self._crowd_state
@@ -445,15 +492,7 @@ class GridNavEnv(gym.Env[Any, np.int64]):
         self._last_action = FORWARD
         if self._crowd is not None and self._crowd_scenario is not None:
             self._crowd_state = self._crowd.reset(self._crowd_scenario, self.np_random)
-            st = self._crowd_state
-            # Nobody starts on the robot's cell or the goal cell: those agents wait (inactive).
-            cells = np.floor(st.positions).astype(np.int64)
-            on = st.active & (
-                np.all(cells == self.cell, axis=-1) | np.all(cells == self.goal, axis=-1)
-            )
-            st.active[on] = False
-            st.ids[on] = -1
-            st.spawned -= int(on.sum())
+            self._clear_start_cells(self._crowd_state, self._crowd_scenario, self.np_random)
         return self._obs(), {"distance": self._distance(), "cost": 0.0}
 
     def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
@@ -485,9 +524,10 @@ class GridNavEnv(gym.Env[Any, np.int64]):
                 else:
                     self.cell = np.array([tx, ty], dtype=np.int64)
         if self._crowd is not None and self._crowd_state is not None:
-            self._crowd_state = self._crowd.step(
-                self._crowd_state, self.crowd_dt, self._robot_external()
-            )
+            robot = self._robot_external()
+            dt = self.crowd_dt / self._crowd_substeps
+            for _ in range(self._crowd_substeps):
+                self._crowd_state = self._crowd.step(self._crowd_state, dt, robot)
             if self._crowd_cells()[self.cell[0], self.cell[1]]:
                 collision = True
         self._steps += 1
