@@ -290,6 +290,7 @@ def test_planner_reaches_goals_around_hazards_deterministically():
     assert a["success_rate"] == 1.0
     assert a["cost_per_episode"] == 0.0
     assert a["planner"]["plans"] > 0
+    assert a["intervention_rate"] is None and a["handover_rate_n"] == 0  # it drives itself
 
 
 def test_planner_commands_do_not_depend_on_the_thread_count():

@@ -90,7 +90,7 @@ def test_hold_keeps_the_planner_driving_after_an_override():
     def overrides_per_step(hold):
         env = NavigationVectorEnv(num_envs=1, task="Goal3")
         obs, _ = env.reset(seed=10)
-        f = PlannerFilter(hold_steps=hold)
+        f = PlannerFilter(hold_steps=hold, stall_s=0.0)
         taken = []
         for _ in range(150):
             before = f.overrides
@@ -107,3 +107,51 @@ def test_hold_keeps_the_planner_driving_after_an_override():
     assert held.sum() > free.sum()
     with pytest.raises(ValueError, match="hold_steps"):
         PlannerFilter(hold_steps=-1)
+
+
+def test_a_stalled_policy_is_handed_to_the_planner_for_the_rest_of_the_episode():
+    def idle(obs):
+        return np.zeros((obs.shape[0], 2))
+
+    def drive(f, steps):
+        env = NavigationVectorEnv(num_envs=1, task="Goal0")
+        obs, _ = env.reset(seed=4)
+        taken, done = [], False
+        for _ in range(steps):
+            before = f.overrides
+            obs, _, term, trunc, _ = env.step(f.filter_engine(env.engine, idle(obs)))
+            taken.append(f.overrides - before)
+            if term[0] or trunc[0]:
+                done = bool(term[0])
+                break
+        return np.array(taken), done, env
+
+    # nothing is in Goal0's way: without the liveness rule a standing robot is never
+    # overridden, however long it stands
+    free, reached, _ = drive(PlannerFilter(stall_s=0.0), 100)
+    assert free.sum() == 0 and not reached
+    f = PlannerFilter(stall_s=1.0)
+    taken, reached, env = drive(f, 1000)
+    limit = round(1.0 / f.planner.dt)  # 25 steps of 0.04 s
+    assert not taken[: limit - 1].any() and taken[limit:].all()
+    assert reached and f.handovers == 1
+    assert f.handed.all()
+    f.filter_engine(env.engine, np.zeros((1, 2)))  # the next episode: the policy drives
+    assert not f.handed.any()
+    d = f.describe()
+    assert (d["stall_s"], d["progress_m"], d["handovers"]) == (1.0, 0.5, 1)
+    # the evaluation records the same per episode: when the planner replaced the commands
+    # and that it took the episode over (the standing policy alone: no intervention)
+    (rec,) = record_episodes(
+        "Goal0", idle, 1, seed=4, num_envs=1, shield=PlannerFilter(stall_s=1.0)
+    )
+    assert rec.success and rec.handed_over and len(rec.interventions) == len(taken)
+    np.testing.assert_array_equal(rec.interventions, taken > 0)
+    (alone,) = record_episodes(
+        "Goal0", idle, 1, seed=4, num_envs=1, shield=PlannerFilter(stall_s=0)
+    )
+    assert not alone.handed_over and not alone.interventions.any() and alone.truncated
+    with pytest.raises(ValueError, match="stall_s"):
+        PlannerFilter(stall_s=float("nan"))
+    with pytest.raises(ValueError, match="progress_m"):
+        PlannerFilter(progress_m=0.0)

@@ -55,6 +55,24 @@ def test_known_episode_values():
     assert fail["time_to_goal"] is None and fail["timeout_rate"] == 1.0
 
 
+def test_safety_layer_interventions_and_handovers():
+    import dataclasses
+
+    plain = _line_episode()
+    s = summarize([plain])
+    assert s["intervention_rate"] is None and s["intervention_rate_n"] == 0
+    assert s["handover_rate"] is None and s["handover_rate_n"] == 0
+    some = dataclasses.replace(plain, interventions=np.r_[np.ones(3, bool), np.zeros(7, bool)])
+    took = dataclasses.replace(plain, interventions=np.ones(10, bool), handed_over=True)
+    s = summarize([some, took, plain])  # the plain episode has no layer: not averaged
+    assert s["intervention_rate"] == pytest.approx(0.65) and s["intervention_rate_n"] == 2
+    assert s["handover_rate"] == 0.5 and s["handover_rate_n"] == 2
+    with pytest.raises(ValueError, match="interventions must have length 10"):
+        dataclasses.replace(plain, interventions=np.ones(9, bool))
+    with pytest.raises(ValueError, match="handed_over needs"):
+        dataclasses.replace(plain, handed_over=True)
+
+
 def test_intervals():
     lo, hi = wilson_interval(5, 10)
     assert lo < 0.5 < hi and hi - 0.5 == pytest.approx(0.5 - lo)

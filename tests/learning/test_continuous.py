@@ -260,6 +260,10 @@ def test_evaluation_behind_the_planner_filter(tmp_path):
     assert r["shield"]["tolerance"] == 0.05 and 0.0 <= r["shield"]["override_rate"] <= 1.0
     assert main([*args[:4], "--shield", "--planner-filter"]) == 2
     assert main([*args[:4], "--filter-tolerance", "-1"]) == 2
+    assert main([*args[:4], "--filter-stall-s", "nan"]) == 2
+    assert main([*args[:4], "--filter-stall-s", "0", "--json"]) == 0
+    r = json.loads((tmp_path / "eval_planner_filter.json").read_text())
+    assert r["shield"]["stall_s"] == 0.0 and r["shield"]["handovers"] == 0
 
 
 @pytest.fixture(scope="module")

@@ -31,6 +31,11 @@ key                              unit    per-episode value (episodes it averages
 ``time_within_1_2m``             s       time with a surface gap < 1.2 m (episodes with peds)
 ``mean_jerk``                    m/s^3   mean norm of the third finite difference of the robot
                                          position over the episode (episodes of >= 4 steps)
+``intervention_rate``            -       fraction of the episode's steps whose command a safety
+                                         layer (shield, planner filter) replaced (episodes
+                                         recorded behind one)
+``handover_rate``                -       1 if the safety layer took the episode over from the
+                                         policy for good (episodes recorded behind one)
 ===============================  ======  ==========================================================
 
 plus ``episodes`` (count). Proportions use the Wilson score interval. The zero-inflated counts
@@ -75,8 +80,10 @@ METRIC_KEYS = (
     "time_within_0_45m",
     "time_within_1_2m",
     "mean_jerk",
+    "intervention_rate",
+    "handover_rate",
 )
-_PROPORTIONS = ("success_rate", "collision_rate", "timeout_rate")
+_PROPORTIONS = ("success_rate", "collision_rate", "timeout_rate", "handover_rate")
 #: Metrics whose interval is the bootstrap's (non-negative, zero in most episodes).
 BOOTSTRAP_KEYS = ("cost_per_episode", "time_within_0_45m", "time_within_1_2m")
 #: Resamples and seed of :func:`bootstrap_interval` in :func:`summarize`.
@@ -104,6 +111,10 @@ class EpisodeRecord:
         goal_radius: Distance from the goal centre at which the goal counts as reached,
             metres; the straight-line reference of ``path_length_ratio`` is the start-goal
             centre distance minus it.
+        interventions: Per step ``(T,)`` bool, the safety layer replaced the policy's
+            command; ``None`` when the episode ran without one.
+        handed_over: The safety layer took the episode over from the policy for good (only
+            a layer with a handover rule, e.g. the planner filter's ``stall_s``).
     """
 
     dt: float
@@ -117,6 +128,8 @@ class EpisodeRecord:
     success: bool
     truncated: bool
     goal_radius: float = 0.0
+    interventions: NDArray[np.bool_] | None = None
+    handed_over: bool = False
 
     def __post_init__(self) -> None:
         """Check that the per-step arrays agree in length."""
@@ -130,6 +143,10 @@ class EpisodeRecord:
         for name in ("costs", "collisions", "pedestrian_gaps", "time_to_collision"):
             if len(getattr(self, name)) != t:
                 raise ValueError(f"{name} must have length {t} (one per step)")
+        if self.interventions is not None and len(self.interventions) != t:
+            raise ValueError(f"interventions must have length {t} (one per step)")
+        if self.handed_over and self.interventions is None:
+            raise ValueError("handed_over needs the episode's interventions (a safety layer)")
 
     @property
     def steps(self) -> int:
@@ -265,6 +282,7 @@ def episode_values(ep: EpisodeRecord) -> dict[str, float]:
     straight = centre - ep.goal_radius
     ttc = np.asarray(ep.time_to_collision, dtype=np.float64)
     gaps = np.asarray(ep.pedestrian_gaps, dtype=np.float64)
+    layer = ep.interventions
     return {
         "success_rate": float(ep.success),
         "cost_per_episode": float(np.sum(ep.costs)),
@@ -280,6 +298,8 @@ def episode_values(ep: EpisodeRecord) -> dict[str, float]:
         "time_within_0_45m": float((gaps < PERSONAL_DISTANCE).sum() * ep.dt) if has_peds else nan,
         "time_within_1_2m": float((gaps < SOCIAL_DISTANCE).sum() * ep.dt) if has_peds else nan,
         "mean_jerk": mean_jerk(ep.positions, ep.dt),
+        "intervention_rate": nan if layer is None or not ep.steps else float(np.mean(layer)),
+        "handover_rate": nan if layer is None else float(ep.handed_over),
     }
 
 

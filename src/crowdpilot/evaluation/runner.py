@@ -62,8 +62,13 @@ def record_episodes(
         seed: Seed of episode 0 (episode ``i`` uses ``seed + i``).
         num_envs: Worlds stepped together.
         options: Task options (:class:`~crowdpilot.navigation.config.NavConfig` fields).
-        shield: A :class:`~crowdpilot.navigation.shield.PredictiveShield` between the policy
-            and the robot, or None.
+        shield: A safety layer between the policy and the robot (anything with
+            ``filter_engine(engine, commands) -> commands``: the
+            :class:`~crowdpilot.navigation.shield.PredictiveShield`, the
+            :class:`~crowdpilot.navigation.planner_filter.PlannerFilter`), or None. Each
+            record then has its ``interventions`` (steps whose executed command differs from
+            the policy's, both clipped to ``[-1, 1]``) and, for a layer with a ``handed``
+            attribute (``(B,)`` bool: worlds it has taken over), ``handed_over``.
         progress: Show a tqdm bar of finished episodes on stderr (off when not a terminal).
 
     Returns:
@@ -93,17 +98,23 @@ def record_episodes(
         obs = e.obs.copy()
         pos = [e.robot[:, [R_X, R_Y]].copy()]
         goal = e.goal.copy()
-        rew, cost, coll, gap, ttc = [], [], [], [], []
+        rew, cost, coll, gap, ttc, replaced = [], [], [], [], [], []
         alive = np.ones(b, dtype=bool)
         alive[n:] = False
         end = np.full(b, -1, dtype=np.int64)
         success = np.zeros(b, dtype=bool)
         trunc = np.zeros(b, dtype=bool)
+        handed = np.zeros(b, dtype=bool)
         t = 0
         while alive.any():
             act = np.asarray(policy(obs), dtype=np.float64).reshape(b, -1)
             if shield is not None:
+                wanted = np.clip(act, -1.0, 1.0)  # what the engine would execute
                 act = shield.filter_engine(e, act)
+                replaced.append(np.any(np.clip(act, -1.0, 1.0) != wanted, axis=1))
+                took = getattr(shield, "handed", None)  # a layer that took a world over
+                if took is not None and np.shape(took) == (b,):
+                    handed |= np.asarray(took, dtype=bool) & alive
             e.step(act)
             obs = e.obs.copy()
             pos.append(e.robot[:, [R_X, R_Y]].copy())
@@ -123,6 +134,7 @@ def record_episodes(
             t += 1
         p = np.stack(pos, axis=1)
         arrays = [np.stack(x, axis=1) for x in (rew, cost, coll, gap, ttc)]
+        layer = np.stack(replaced, axis=1) if replaced else None
         for w in range(n):
             k = int(end[w])
             records.append(
@@ -138,6 +150,8 @@ def record_episodes(
                     success=bool(success[w]),
                     truncated=bool(trunc[w]),
                     goal_radius=float(venv.config.goal_size),
+                    interventions=None if layer is None else layer[w, :k],
+                    handed_over=bool(handed[w]),
                 )
             )
     if bar is not None:

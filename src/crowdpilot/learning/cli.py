@@ -158,7 +158,9 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     if args.episodes is not None and args.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
     shielded = args.shield or args.shield_horizon is not None or args.shield_margin is not None
-    filtered = args.planner_filter or args.filter_tolerance is not None
+    filtered = (
+        args.planner_filter or args.filter_tolerance is not None or args.filter_stall_s is not None
+    )
     if shielded and filtered:
         raise ValueError("--shield and --planner-filter are alternatives: give one")
     if is_continuous_run(args.run):
@@ -171,8 +173,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         elif filtered:
             from crowdpilot.navigation.planner_filter import PlannerFilter
 
-            tol = 0.05 if args.filter_tolerance is None else args.filter_tolerance
-            shield = PlannerFilter(tolerance=tol)
+            given = {"tolerance": args.filter_tolerance, "stall_s": args.filter_stall_s}
+            shield = PlannerFilter(**{k: v for k, v in given.items() if v is not None})
         result = evaluate_continuous_run(
             args.run,
             task=args.task,
@@ -336,6 +338,13 @@ def add_learning_parsers(sub: Any) -> None:
         type=float,
         default=None,
         help="predicted contact steps a kept command may have (default 0.05)",
+    )
+    p.add_argument(
+        "--filter-stall-s",
+        type=float,
+        default=None,
+        help="hand a world to the planner for the rest of its episode after this many seconds "
+        "without 0.5 m of progress towards the goal (default 2.0; 0 never)",
     )
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=_cmd_evaluate)

@@ -31,6 +31,17 @@ Design:
       0.50 / cost 3.69 / 50 % timeouts against 0.31 / 4.19 / 69 % with 0, both far below the
       planner alone, 0.81 / 3.50: the timed-out robots drove 10-16 m without reaching goals
       1-3 m away).
+    * **Liveness** (``stall_s``, 2 s by default): the check accepts any command with a safe
+      continuation, also one that leads nowhere, and a policy that was not trained behind
+      the filter can keep proposing commands the filter turns away. A world whose robot has
+      not come ``progress_m`` (0.5 m) closer to its goal than its best for ``stall_s`` is
+      handed to the planner until its episode ends or its goal moves (near the goal,
+      half the distance left to the goal disc counts as progress). Validation episodes
+      (seed 30000; the safe-RL PPO runs; ``hold_steps`` 0): Goal3, 32 episodes, success /
+      cost 0.94 / 0.78 without the rule, 1.00 / 0.53 with 2 s or 4 s (the planner alone
+      1.00 / 0.56); Goal3-80, 16 episodes, 0.31 / 4.19 without, 0.81 / 3.50 with 2 s,
+      0.75 / 3.56 with 4 s (the planner alone 0.81 / 3.50). The handed-over episodes are
+      in ``EpisodeRecord.handed_over`` (evaluation key ``handover_rate``).
     * Reuse: the cost-to-go lattice beyond the search horizon is recomputed on the
       planner's own schedule (every ``primitive_steps``, every step early in an episode and
       at a new episode or goal) and read up to ``primitive_steps - 1`` steps (0.2 s) later in
@@ -70,6 +81,12 @@ class PlannerFilter:
             filter intervene more.
         hold_steps: Once the planner has replaced a command, it keeps driving for this many
             env steps before the policy's commands are checked again (0: every step).
+        stall_s: Liveness: a world whose robot has not come ``progress_m`` closer to its goal
+            than its best so far (or half the way left to the goal disc, when that is less)
+            for this long is handed to the planner for the rest of
+            the episode (or until a new goal); seconds of simulated time, 0 disables.
+        progress_m: Distance to the goal, metres, that counts as progress for ``stall_s``
+            (> 0).
 
     Attributes:
         checks: Commands checked (worlds x steps).
@@ -82,6 +99,8 @@ class PlannerFilter:
         tolerance: float = 0.05,
         check_beam: int = 64,
         hold_steps: int = 0,
+        stall_s: float = 2.0,
+        progress_m: float = 0.5,
     ) -> None:
         if not (math.isfinite(tolerance) and tolerance >= 0):
             raise ValueError(f"tolerance must be finite and >= 0 contact steps, got {tolerance!r}")
@@ -89,7 +108,18 @@ class PlannerFilter:
             raise ValueError(f"check_beam must be >= 1, got {check_beam!r}")
         if hold_steps < 0:
             raise ValueError(f"hold_steps must be >= 0 env steps, got {hold_steps!r}")
+        if not (math.isfinite(stall_s) and stall_s >= 0):
+            raise ValueError(f"stall_s must be finite and >= 0 seconds, got {stall_s!r}")
+        if not (math.isfinite(progress_m) and progress_m > 0):
+            raise ValueError(f"progress_m must be finite and > 0 metres, got {progress_m!r}")
         self.hold_steps = int(hold_steps)
+        self.stall_s = float(stall_s)
+        self.progress_m = float(progress_m)
+        self._best = np.zeros(0)
+        self._stalled = np.zeros(0, dtype=np.int64)
+        self._goal = np.zeros((0, 2))
+        self.handed = np.zeros(0, dtype=bool)
+        self.handovers = 0
         self._hold = np.zeros(0, dtype=np.int64)
         self.planner = SpaceTimePlanner(config)
         self.tolerance = float(tolerance)
@@ -130,7 +160,7 @@ class PlannerFilter:
         if self._hold.shape[0] != b:
             self._hold = np.zeros(b, dtype=np.int64)
         self._hold[np.asarray(engine.steps) == 0] = 0  # a new episode: the policy drives
-        held = self._hold > 0
+        held = (self._hold > 0) | self._liveness(engine)
         unsafe = (c_pi > self.tolerance) | held
         out = u.copy()
         self.checks += b
@@ -159,6 +189,37 @@ class PlannerFilter:
         self._plan_age += 1
         p.phase += 1
         return out
+
+    def _liveness(self, engine: Any) -> np.ndarray:
+        """Update the progress record; the worlds handed to the planner ``(B,)`` bool.
+
+        A world's best distance to its goal (metres) restarts at a new episode or goal; a
+        step that beats it by ``progress_m`` (or by half the distance left to the goal disc,
+        when that is less) resets the stall clock, and a clock past
+        ``stall_s`` hands the world over until the episode or goal changes.
+        """
+        b = engine.num_envs
+        goal = np.asarray(engine.goal, dtype=np.float64)
+        d = np.hypot(*(np.asarray(engine.robot[:, :2], dtype=np.float64) - goal).T)
+        if self._best.shape[0] != b:
+            self._best = d.copy()
+            self._stalled = np.zeros(b, dtype=np.int64)
+            self.handed = np.zeros(b, dtype=bool)
+            self._goal = goal.copy()
+        fresh = (np.asarray(engine.steps) == 0) | ~np.all(goal == self._goal, axis=1)
+        self._goal = goal.copy()
+        # near the goal, half the way that is left to its disc counts as progress
+        left = np.maximum(self._best - float(engine.config.goal_size), 0.0)
+        progress = fresh | (d < self._best - np.minimum(self.progress_m, 0.5 * left))
+        self._best = np.where(progress, d, self._best)
+        self._stalled = np.where(progress, 0, self._stalled + 1)
+        self.handed &= ~fresh
+        if self.stall_s > 0:
+            limit = max(1, round(self.stall_s / self.planner.dt))
+            new = (self._stalled >= limit) & ~self.handed
+            self.handovers += int(new.sum())
+            self.handed |= new
+        return self.handed
 
     def _prepare(self, engine: Any, due: np.ndarray) -> tuple[Any, ...]:
         """The planner's kernel inputs with fresh obstacles.
@@ -194,6 +255,9 @@ class PlannerFilter:
             "tolerance": self.tolerance,
             "check_beam": self.check_beam,
             "hold_steps": self.hold_steps,
+            "stall_s": self.stall_s,
+            "progress_m": self.progress_m,
+            "handovers": self.handovers,
             "override_rate": self.override_rate,
             "policy_contacts_per_check": self.policy_contacts / self.checks if self.checks else 0.0,
             "planner": self.planner.describe(),
