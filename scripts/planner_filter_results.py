@@ -48,7 +48,7 @@ def _train(item: tuple[str, argparse.Namespace]) -> dict[str, Any]:
 def _filtered(label: str, args: argparse.Namespace) -> tuple[dict[str, Any], float]:
     """The run's evaluation behind the planner filter, reusing the run's
     ``eval_planner_filter.json`` (what ``crowdpilot evaluate RUN --planner-filter`` writes)
-    when it has the same episodes, seed and tolerance."""
+    when it has the same episodes, seed, tolerance and stall time."""
     from crowdpilot.cli import write_json_atomic
     from crowdpilot.learning.continuous import evaluate_continuous_run
     from crowdpilot.navigation.planner_filter import PlannerFilter

@@ -144,9 +144,17 @@ def test_gridgoal2_pedestrians_move_and_see_the_robot():
 
 
 def test_gridgoal2_reset_keeps_everyone_off_the_start_and_goal_cells():
-    env = gym.make("crowdpilot/GridGoal2-v0", disable_env_checker=True).unwrapped
-    for seed in range(40):
+    # random placement: the fixed start and goal corners lie outside crossing's spawn regions
+    env = gym.make(
+        "crowdpilot/GridGoal2-v0",
+        start_placement="random",
+        goal_placement="random",
+        disable_env_checker=True,
+    ).unwrapped
+    placed_on = 0
+    for seed in range(100):
         env.reset(seed=seed)
+        placed_on += env.replaced_at_reset
         st = env._crowd_state
         cells = np.floor(st.positions[st.active]).astype(np.int64)
         assert not np.all(cells == env.cell, axis=-1).any()
@@ -154,6 +162,7 @@ def test_gridgoal2_reset_keeps_everyone_off_the_start_and_goal_cells():
         # nobody is lost: every initial member is in the world or waiting to enter
         count = sum(g.count for g in env._crowd_scenario.groups)
         assert st.num_active + st.spawn_credit.sum() == pytest.approx(count)
+    assert placed_on > 5  # the rule was exercised (about 19 per 100 resets)
     # an agent put on the robot's cell is placed again elsewhere, or waits when no room
     rng = np.random.default_rng(0)
     for attempts, stays in ((64, True), (0, False)):
@@ -199,6 +208,7 @@ def test_gridgoal2_crowd_moves_in_sub_steps_of_at_most_one_radius():
         ({"moving": True, "crowd_dt": float("nan")}, "crowd_dt must be a finite number"),
         ({"moving": True, "crowd_dt": 0.0}, "crowd_dt must be a finite number"),
         ({"moving": True, "crowd_dt": "0.5"}, "crowd_dt must be a finite number"),
+        ({"moving": True, "crowd_dt": True}, "crowd_dt must be a finite number"),
     ],
 )
 def test_invalid_options_fail_clearly(kwargs, match):

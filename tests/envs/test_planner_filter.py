@@ -133,7 +133,7 @@ def test_a_stalled_policy_is_handed_to_the_planner_for_the_rest_of_the_episode()
     f = PlannerFilter(stall_s=1.0)
     taken, reached, env = drive(f, 1000)
     limit = round(1.0 / f.planner.dt)  # 25 steps of 0.04 s
-    assert not taken[: limit - 1].any() and taken[limit:].all()
+    assert not taken[:limit].any() and taken[limit:].all()
     assert reached and f.handovers == 1
     assert f.handed.all()
     f.filter_engine(env.engine, np.zeros((1, 2)))  # the next episode: the policy drives

@@ -63,6 +63,7 @@ def test_safety_layer_interventions_and_handovers():
     assert s["intervention_rate"] is None and s["intervention_rate_n"] == 0
     assert s["handover_rate"] is None and s["handover_rate_n"] == 0
     some = dataclasses.replace(plain, interventions=np.r_[np.ones(3, bool), np.zeros(7, bool)])
+    some = dataclasses.replace(some, handed_over=False)
     took = dataclasses.replace(plain, interventions=np.ones(10, bool), handed_over=True)
     s = summarize([some, took, plain])  # the plain episode has no layer: not averaged
     assert s["intervention_rate"] == pytest.approx(0.65) and s["intervention_rate_n"] == 2
@@ -71,6 +72,11 @@ def test_safety_layer_interventions_and_handovers():
         dataclasses.replace(plain, interventions=np.ones(9, bool))
     with pytest.raises(ValueError, match="handed_over needs"):
         dataclasses.replace(plain, handed_over=True)
+    # a layer without a handover rule (the shield) has interventions but no handover rate
+    shielded = dataclasses.replace(plain, interventions=np.zeros(10, bool))
+    s = summarize([shielded, shielded])
+    assert s["intervention_rate"] == 0.0 and s["intervention_rate_ci95"] == [0.0, 0.0]
+    assert s["handover_rate"] is None and s["handover_rate_n"] == 0
 
 
 def test_intervals():

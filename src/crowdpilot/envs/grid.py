@@ -105,6 +105,7 @@ Version History:
 from __future__ import annotations
 
 import math
+import numbers
 from collections import deque
 from typing import Any
 
@@ -208,7 +209,8 @@ class GridNavEnv(gym.Env[Any, np.int64]):
             raise ValueError(
                 f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}"
             )
-        if not (isinstance(crowd_dt, int | float) and math.isfinite(crowd_dt) and crowd_dt > 0):
+        real = isinstance(crowd_dt, numbers.Real) and not isinstance(crowd_dt, bool | np.bool_)
+        if not (real and math.isfinite(crowd_dt) and crowd_dt > 0):
             raise ValueError(f"crowd_dt must be a finite number > 0 seconds, got {crowd_dt!r}")
         self.size = size
         self.num_obstacles = num_obstacles
@@ -240,6 +242,7 @@ class GridNavEnv(gym.Env[Any, np.int64]):
         self._crowd = None
         self._crowd_scenario = None
         self._crowd_substeps = 1
+        self.replaced_at_reset = 0
         if self.moving:
             from crowdpilot.crowd.registry import make_model
             from crowdpilot.world.scenario import load_scenario
@@ -252,7 +255,8 @@ class GridNavEnv(gym.Env[Any, np.int64]):
                 )
             self._crowd = make_model(crowd_model)
             self._crowd_scenario = sc
-            self._crowd_substeps = math.ceil(self.crowd_dt / max_time_step(sc) - 1e-9)
+            # the relative slack keeps an exact multiple of the bound at that many sub-steps
+            self._crowd_substeps = max(1, math.ceil(self.crowd_dt / max_time_step(sc) * (1 - 1e-9)))
         self._crowd_state: CrowdState | None = None
 
         self.action_space = spaces.Discrete(4)
@@ -340,6 +344,8 @@ class GridNavEnv(gym.Env[Any, np.int64]):
             start, heading = rng.integers(0, s, 2), int(rng.integers(0, 4))
         if self.goal_placement == "fixed":
             goal = np.array([s - 1, s - 1], dtype=np.int64)
+            while self.start_placement == "random" and np.array_equal(goal, start):
+                start = rng.integers(0, s, 2)
         else:
             goal = rng.integers(0, s, 2)
             while np.array_equal(goal, start):
@@ -377,13 +383,17 @@ class GridNavEnv(gym.Env[Any, np.int64]):
         """Move the agents the crowd placed on the robot's or the goal cell (in place).
 
         Each is placed again uniformly in its group's spawn region, away from those two
-        cells, obstacles and the other agents (the population's gap rule); one for which
-        ``attempts`` candidates find no room becomes a pending member of its group (it enters
-        when there is room), so nobody is lost. A Python loop over these few agents, once per
-        reset.
+        cells, obstacles, the robot's disc and the other agents (the population's default gap
+        rule); one for which ``attempts`` candidates find no room becomes a pending member of
+        its group, so nobody is lost. A pending member enters by the population's own rule,
+        which does not know the robot: it may appear on the robot's cell (rare: it needs a
+        crowded spawn region at reset). Sets ``replaced_at_reset`` (agents found on those
+        cells). A Python loop over these few agents, once per reset.
         """
         cells = np.floor(st.positions).astype(np.int64)
         on = st.active & (np.all(cells == self.cell, axis=-1) | np.all(cells == self.goal, axis=-1))
+        self.replaced_at_reset = int(on.sum())
+        robot = self._robot_external()
         for k in np.flatnonzero(on):
             g = int(st.groups[k])
             cand = scenario.groups[g].spawn.sample(rng, (attempts,))
@@ -395,6 +405,8 @@ class GridNavEnv(gym.Env[Any, np.int64]):
             gap = np.linalg.norm(cand[:, None, :] - st.positions[None, others], axis=-1)
             reach = st.radii[others] + st.radii[k] + Population.spawn_margin
             ok &= np.all(gap >= reach, axis=1)
+            to_robot = np.linalg.norm(cand - robot.positions[0], axis=-1)
+            ok &= to_robot >= robot.radii[0] + st.radii[k] + Population.spawn_margin
             if ok.any():
                 st.positions[k] = cand[int(np.argmax(ok))]
                 st.velocities[k] = 0.0

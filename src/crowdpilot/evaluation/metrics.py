@@ -35,7 +35,8 @@ key                              unit    per-episode value (episodes it averages
                                          layer (shield, planner filter) replaced (episodes
                                          recorded behind one)
 ``handover_rate``                -       1 if the safety layer took the episode over from the
-                                         policy for good (episodes recorded behind one)
+                                         policy at some point (episodes recorded behind a
+                                         layer with a handover rule: the planner filter)
 ===============================  ======  ==========================================================
 
 plus ``episodes`` (count). Proportions use the Wilson score interval. The zero-inflated counts
@@ -84,8 +85,13 @@ METRIC_KEYS = (
     "handover_rate",
 )
 _PROPORTIONS = ("success_rate", "collision_rate", "timeout_rate", "handover_rate")
-#: Metrics whose interval is the bootstrap's (non-negative, zero in most episodes).
-BOOTSTRAP_KEYS = ("cost_per_episode", "time_within_0_45m", "time_within_1_2m")
+#: Metrics whose interval is the bootstrap's (bounded below, often zero in most episodes).
+BOOTSTRAP_KEYS = (
+    "cost_per_episode",
+    "time_within_0_45m",
+    "time_within_1_2m",
+    "intervention_rate",
+)
 #: Resamples and seed of :func:`bootstrap_interval` in :func:`summarize`.
 BOOTSTRAP_RESAMPLES = 9999
 BOOTSTRAP_SEED = 0
@@ -113,8 +119,9 @@ class EpisodeRecord:
             centre distance minus it.
         interventions: Per step ``(T,)`` bool, the safety layer replaced the policy's
             command; ``None`` when the episode ran without one.
-        handed_over: The safety layer took the episode over from the policy for good (only
-            a layer with a handover rule, e.g. the planner filter's ``stall_s``).
+        handed_over: The safety layer took the episode over from the policy at some point;
+            ``None`` without a layer that has a handover rule (the planner filter's
+            ``stall_s`` is one; the predictive shield has none).
     """
 
     dt: float
@@ -129,7 +136,7 @@ class EpisodeRecord:
     truncated: bool
     goal_radius: float = 0.0
     interventions: NDArray[np.bool_] | None = None
-    handed_over: bool = False
+    handed_over: bool | None = None
 
     def __post_init__(self) -> None:
         """Check that the per-step arrays agree in length."""
@@ -145,7 +152,7 @@ class EpisodeRecord:
                 raise ValueError(f"{name} must have length {t} (one per step)")
         if self.interventions is not None and len(self.interventions) != t:
             raise ValueError(f"interventions must have length {t} (one per step)")
-        if self.handed_over and self.interventions is None:
+        if self.handed_over is not None and self.interventions is None:
             raise ValueError("handed_over needs the episode's interventions (a safety layer)")
 
     @property
@@ -299,7 +306,7 @@ def episode_values(ep: EpisodeRecord) -> dict[str, float]:
         "time_within_1_2m": float((gaps < SOCIAL_DISTANCE).sum() * ep.dt) if has_peds else nan,
         "mean_jerk": mean_jerk(ep.positions, ep.dt),
         "intervention_rate": nan if layer is None or not ep.steps else float(np.mean(layer)),
-        "handover_rate": nan if layer is None else float(ep.handed_over),
+        "handover_rate": nan if ep.handed_over is None else float(ep.handed_over),
     }
 
 

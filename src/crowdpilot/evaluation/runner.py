@@ -23,6 +23,8 @@ from crowdpilot.navigation.engine import (
     F_GOAL,
     F_TERM,
     F_TRUNC,
+    P_AMAX,
+    P_AMIN,
     R_PSI,
     R_V,
     R_X,
@@ -67,7 +69,8 @@ def record_episodes(
             :class:`~crowdpilot.navigation.shield.PredictiveShield`, the
             :class:`~crowdpilot.navigation.planner_filter.PlannerFilter`), or None. Each
             record then has its ``interventions`` (steps whose executed command differs from
-            the policy's, both clipped to ``[-1, 1]``) and, for a layer with a ``handed``
+            the policy's, both clipped to the engine's command range) and, for a layer with a
+            ``handed``
             attribute (``(B,)`` bool: worlds it has taken over), ``handed_over``.
         progress: Show a tqdm bar of finished episodes on stderr (off when not a terminal).
 
@@ -91,6 +94,7 @@ def record_episodes(
         from tqdm import tqdm
 
         bar = tqdm(total=episodes, desc=f"evaluating {name}", unit="episode", disable=None)
+    lo, hi = float(e.params[P_AMIN]), float(e.params[P_AMAX])  # the executed command range
     for start in range(0, episodes, b):
         n = min(b, episodes - start)
         venv.seed_worlds(seed + start)
@@ -105,15 +109,17 @@ def record_episodes(
         success = np.zeros(b, dtype=bool)
         trunc = np.zeros(b, dtype=bool)
         handed = np.zeros(b, dtype=bool)
+        rule = False  # the layer has a handover rule
         t = 0
         while alive.any():
             act = np.asarray(policy(obs), dtype=np.float64).reshape(b, -1)
             if shield is not None:
-                wanted = np.clip(act, -1.0, 1.0)  # what the engine would execute
+                wanted = np.clip(act, lo, hi)  # what the engine would execute
                 act = shield.filter_engine(e, act)
-                replaced.append(np.any(np.clip(act, -1.0, 1.0) != wanted, axis=1))
+                replaced.append(np.any(np.clip(act, lo, hi) != wanted, axis=1))
                 took = getattr(shield, "handed", None)  # a layer that took a world over
-                if took is not None and np.shape(took) == (b,):
+                if took is not None:
+                    rule = True
                     handed |= np.asarray(took, dtype=bool) & alive
             e.step(act)
             obs = e.obs.copy()
@@ -151,7 +157,7 @@ def record_episodes(
                     truncated=bool(trunc[w]),
                     goal_radius=float(venv.config.goal_size),
                     interventions=None if layer is None else layer[w, :k],
-                    handed_over=bool(handed[w]),
+                    handed_over=bool(handed[w]) if rule else None,
                 )
             )
     if bar is not None:

@@ -51,9 +51,12 @@ Design:
     planner's 256), fresh predictions, the lattice on the planner's schedule and a full
     search where the planner takes over: on Goal3 about 3.5 times the planner's own cost
     (100 episodes behind a PPO policy took 733 s, the planner alone 211 s; it depends on
-    how often the policy's commands fail the check). Counters (``checks``,
-    ``overrides``) are over every world stepped, including evaluation worlds whose recorded
-    episode has already ended.
+    how often the policy's commands fail the check). Counters (``commands``,
+    ``checks``, ``overrides``, ``handovers``) are over every world stepped, including
+    evaluation worlds whose recorded episode has already ended (they stand still, so they
+    are handed over too); the evaluation's ``intervention_rate`` and ``handover_rate``
+    (:mod:`crowdpilot.evaluation.metrics`) count the recorded episodes only. A world handed
+    over is no longer checked.
 
 Shapes: ``B`` worlds; commands ``(B, 2)`` wheel commands in ``[-1, 1]``.
 """
@@ -66,6 +69,7 @@ from typing import Any
 import numpy as np
 
 from crowdpilot.crowd.state import FloatArray
+from crowdpilot.navigation.engine import P_AMAX, P_AMIN
 from crowdpilot.navigation.planner import PlannerConfig, SpaceTimePlanner
 
 
@@ -89,8 +93,11 @@ class PlannerFilter:
             (> 0).
 
     Attributes:
-        checks: Commands checked (worlds x steps).
+        commands: The policy's commands seen (worlds x steps).
+        checks: Commands checked (those of worlds not handed over).
         overrides: Commands replaced by the planner's.
+        handovers: Worlds handed to the planner by the liveness rule.
+        handed: The worlds handed over now ``(B,)`` bool.
     """
 
     def __init__(
@@ -129,14 +136,15 @@ class PlannerFilter:
         self._plan_age = np.zeros(0, dtype=np.int64)
         self._plan_hits = np.zeros(0)
         self._following = np.zeros(0, dtype=bool)
+        self.commands = 0
         self.checks = 0
         self.overrides = 0
         self.policy_contacts = 0.0
 
     @property
     def override_rate(self) -> float:
-        """Fraction of checked commands that were replaced."""
-        return self.overrides / self.checks if self.checks else 0.0
+        """Fraction of the policy's commands that were replaced."""
+        return self.overrides / self.commands if self.commands else 0.0
 
     def filter_engine(self, engine: Any, commands: FloatArray) -> FloatArray:
         """The commands to execute ``(B, 2)``: the policy's, or the planner's where unsafe."""
@@ -150,21 +158,26 @@ class PlannerFilter:
         p = self.planner
         due = p.observe(engine)
         prepared = self._prepare(engine, due)
-        everyone = np.ones(b, dtype=bool)
-        # The engine clips commands to [-1, 1]; the check simulates what it will execute.
-        forced, c_pi = p._search(
-            engine, everyone, prepared, first=np.clip(u, -1.0, 1.0), beam=self.check_beam,
-            age=self._age,
-        )  # fmt: skip
-        c_pi = np.where(forced[:, 0] < 0, np.inf, c_pi)  # no continuation found: unsafe
         if self._hold.shape[0] != b:
             self._hold = np.zeros(b, dtype=np.int64)
         self._hold[np.asarray(engine.steps) == 0] = 0  # a new episode: the policy drives
-        held = (self._hold > 0) | self._liveness(engine)
+        check = ~self._liveness(engine)  # a world handed over is not checked
+        held = (self._hold > 0) | ~check
+        # The engine clips commands to its range; the check simulates what it will execute.
+        lo, hi = float(engine.params[P_AMIN]), float(engine.params[P_AMAX])
+        c_pi = np.full(b, np.inf)
+        if check.any():
+            forced, hits = p._search(
+                engine, check, prepared, first=np.clip(u, lo, hi), beam=self.check_beam,
+                age=self._age,
+            )  # fmt: skip
+            # no continuation found: unsafe
+            c_pi = np.where(check & (forced[:, 0] >= 0), hits, np.inf)
         unsafe = (c_pi > self.tolerance) | held
         out = u.copy()
-        self.checks += b
-        self.policy_contacts += float(c_pi.sum())
+        self.commands += b
+        self.checks += int(check.sum())
+        self.policy_contacts += float(c_pi[check].sum())
         # The planner's plan of a world it drove last step stands for one primitive, as when
         # it drives alone; otherwise (or on the planner's schedule) it plans afresh.
         steps = p.config.primitive_steps
@@ -260,5 +273,7 @@ class PlannerFilter:
             "handovers": self.handovers,
             "override_rate": self.override_rate,
             "policy_contacts_per_check": self.policy_contacts / self.checks if self.checks else 0.0,
+            "commands": self.commands,
+            "checks": self.checks,
             "planner": self.planner.describe(),
         }
