@@ -18,7 +18,7 @@ def _load():
     return mod
 
 
-def _eval(success, cost, override=None):
+def _eval(success, cost, override=None, handed=None):
     e = {
         "episodes": 4,
         "success_rate": success,
@@ -28,7 +28,7 @@ def _eval(success, cost, override=None):
         "timeout_rate": 1.0 - success,
     }
     if override is not None:
-        e["shield"] = {"override_rate": override}
+        e["intervention_rate"], e["handover_rate"] = override, handed
     return e
 
 
@@ -39,13 +39,14 @@ def test_page_has_a_row_per_policy_with_its_own_numbers():
         "train": {"steps": 4096, "wall_time_s": 12.3},
         "ppo": _eval(1.0, 12.5),
         "shield": _eval(0.75, 18.0, 0.2),
-        "filter": _eval(1.0, 0.5, 0.125),
+        "filter": _eval(1.0, 0.5, 0.125, 0.5),
         "filter_wall_s": 42.0,
     }
     args = argparse.Namespace(
         episodes=4,
         episodes_80=32,
         tolerance=0.05,
+        stall_s=2.0,
         out="runs/x",
         num_envs=8,
         max_wall_s=10.0,
@@ -55,10 +56,11 @@ def test_page_has_a_row_per_policy_with_its_own_numbers():
     text = m.page([row], args)
     lines = [ln for ln in text.splitlines() if ln.startswith("| Goal3 |")]
     assert lines == [
-        "| Goal3 | ppo | 4 | 1.00 [0.90, 1.00] | 12.50 [6.25, 25.00] | 0.00 | - | 4096 | 12 | - |",
+        "| Goal3 | ppo | 4 | 1.00 [0.90, 1.00] | 12.50 [6.25, 25.00] | 0.00 | - | - | 4096 | 12 "
+        "| - |",
         "| Goal3 | ppo + shield | 4 | 0.75 [0.65, 1.00] | 18.00 [9.00, 36.00] | 0.25 | 0.200 "
-        "| 4096 | 12 | - |",
+        "| - | 4096 | 12 | - |",
         "| Goal3 | ppo + planner filter | 4 | 1.00 [0.90, 1.00] | 0.50 [0.25, 1.00] | 0.00 "
-        "| 0.125 | 4096 | 12 | 42 |",
+        "| 0.125 | 0.50 | 4096 | 12 | 42 |",
     ]
-    assert "--tasks Goal3 --episodes 4 --tolerance 0.05" in text
+    assert "--tasks Goal3 --episodes 4 --tolerance 0.05 --stall-s 2.0" in text

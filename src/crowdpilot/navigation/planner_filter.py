@@ -49,9 +49,11 @@ Design:
 
     Cost per env step and world: the check's search (beam ``check_beam``, 64 against the
     planner's 256), fresh predictions, the lattice on the planner's schedule and a full
-    search where the planner takes over: on Goal3 about 3.5 times the planner's own cost
-    (100 episodes behind a PPO policy took 733 s, the planner alone 211 s; it depends on
-    how often the policy's commands fail the check). Counters (``commands``,
+    search where the planner takes over (a world handed over needs no check): on Goal3
+    about 4 times the planner's own cost (100 episodes behind a PPO policy took 810 s with
+    the liveness rule, measured before handed-over worlds skipped the check, and 733 s
+    without it; the planner alone 211 s; it depends on how often the policy's commands fail
+    the check). Counters (``commands``,
     ``checks``, ``overrides``, ``handovers``) are over every world stepped, including
     evaluation worlds whose recorded episode has already ended (they stand still, so they
     are handed over too); the evaluation's ``intervention_rate`` and ``handover_rate``
