@@ -40,8 +40,10 @@ Design:
       (seed 30000; the safe-RL PPO runs; ``hold_steps`` 0): Goal3, 32 episodes, success /
       cost 0.94 / 0.78 without the rule, 1.00 / 0.53 with 2 s or 4 s (the planner alone
       1.00 / 0.56); Goal3-80, 16 episodes, 0.31 / 4.19 without, 0.81 / 3.50 with 2 s,
-      0.75 / 3.56 with 4 s (the planner alone 0.81 / 3.50). The handed-over episodes are
-      in ``EpisodeRecord.handed_over`` (evaluation key ``handover_rate``).
+      0.75 / 3.56 with 4 s (the planner alone 0.81 / 3.50); measured with a plain 0.5 m,
+      and 2 s again with the near-goal rule: the same. The handed-over episodes are in
+      ``EpisodeRecord.handed_over`` (evaluation key ``handover_rate``): on the evaluation
+      episodes 77 % of Goal3's and 88 % of Goal3-80's (docs/planner_filter.md).
     * Reuse: the cost-to-go lattice beyond the search horizon is recomputed on the
       planner's own schedule (every ``primitive_steps``, every step early in an episode and
       at a new episode or goal) and read up to ``primitive_steps - 1`` steps (0.2 s) later in
