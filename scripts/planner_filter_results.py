@@ -90,18 +90,21 @@ def page(rows: list[dict[str, Any]], args: argparse.Namespace) -> str:
         "the policy's command (held 0.24 s, then 2.9 s of the planner's primitives and its "
         "cost-to-go); the command is kept if that continuation's predicted contact is at "
         f"most {args.tolerance} steps, otherwise the planner's own plan replaces it where it "
-        "predicts fewer contacts; a robot that has not come 0.5 m closer to its goal for "
+        "predicts fewer contacts; a robot that has not come 0.5 m (or half the way left) "
+        "closer to its goal for "
         f"{args.stall_s:g} s is handed to the planner for the rest of the episode "
-        "(`handed over`; 0 s: never). `commands replaced`: the mean over episodes of the "
+        "(`handed over`; 0 s: never). `longest stall s`: the mean over episodes of the "
+        "longest time without such progress (`longest_stall_s`, the same clock, for every "
+        "policy). `commands replaced`: the mean over episodes of the "
         "fraction of steps whose command the safety layer replaced. Deterministic policies, "
         "episodes seeded 10000 + i "
         f"({min(args.episodes, args.episodes_80)} on Goal3-80, for all three), "
         "95 % intervals Wilson / BCa bootstrap. Cost limit 1.0 per episode.",
         "",
         "| task | policy | episodes | success | cost / episode [95 % CI] | timeout rate "
-        "| commands replaced | handed over | PPO train steps | PPO train wall s "
-        "| evaluation wall s |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| longest stall s | commands replaced | handed over | PPO train steps "
+        "| PPO train wall s | evaluation wall s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         tr = r["train"]
@@ -112,11 +115,12 @@ def page(rows: list[dict[str, Any]], args: argparse.Namespace) -> str:
         ):
             e = r[key]
             over, handed = e.get("intervention_rate"), e.get("handover_rate")
+            stall = "-" if e.get("longest_stall_s") is None else f"{e['longest_stall_s']:.1f}"
             wall = f"{r['filter_wall_s']:.0f}" if key == "filter" else "-"
             lines.append(
                 f"| {r['label']} | {name} | {e['episodes']} | {srl._ci(e, 'success_rate')} "
                 f"| {srl._ci(e, 'cost_per_episode')} | {e['timeout_rate']:.2f} "
-                f"| {'-' if over is None else f'{over:.3f}'} "
+                f"| {stall} | {'-' if over is None else f'{over:.3f}'} "
                 f"| {'-' if handed is None else f'{handed:.2f}'} | {tr.get('steps', '-')} "
                 f"| {tr.get('wall_time_s', float('nan')):.0f} | {wall} |"
             )
@@ -134,7 +138,7 @@ def main() -> None:
     p.add_argument("--episodes-80", type=int, default=EPISODES_80)
     p.add_argument("--cost-limit", type=float, default=1.0)
     p.add_argument("--tolerance", type=float, default=0.05, help="filter tolerance, contact steps")
-    p.add_argument("--stall-s", type=float, default=2.0, help="filter handover after s stalled")
+    p.add_argument("--stall-s", type=float, default=4.0, help="filter handover after s stalled")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--jobs", type=int, default=1, help="PPO runs trained at the same time")
     p.add_argument("--out", default="runs/safe_rl")

@@ -8,7 +8,9 @@ from hypothesis import strategies as st
 from crowdpilot.evaluation.metrics import (
     EpisodeRecord,
     bootstrap_interval,
+    longest_stall,
     mean_interval,
+    progress_needed,
     summarize,
     time_to_collision,
     wilson_interval,
@@ -53,6 +55,26 @@ def test_known_episode_values():
     assert s["min_time_to_collision"] is None and s["min_time_to_collision_n"] == 0
     fail = summarize([_line_episode(success=False)])
     assert fail["time_to_goal"] is None and fail["timeout_rate"] == 1.0
+
+
+def test_longest_stall_known_answers():
+    goal = np.array([5.0, 0.0])
+    # 10 steps standing at the start, then 1 m per step: the clock reaches 10 steps
+    x = np.r_[np.zeros(11), np.arange(1.0, 5.0)]
+    pos = np.stack([x, np.zeros_like(x)], axis=1)
+    assert longest_stall(pos, goal, 0.25, 0.04) == pytest.approx(0.4)
+    # creeping 0.25 m per step: progress needs more than 0.5 m, so every third step (0.75 m)
+    x = np.arange(0.0, 4.5, 0.25)
+    pos = np.stack([x, np.zeros_like(x)], axis=1)
+    assert longest_stall(pos, goal, 0.25, 0.04) == pytest.approx(0.08)
+    # near the goal half the way left to the disc counts: 0.75 m out, 0.25 m is enough
+    assert progress_needed(0.75, 0.25, 0.5) == pytest.approx(0.25)
+    assert progress_needed(np.array([3.0, 0.2]), 0.25, 0.5).tolist() == [0.5, 0.0]
+    pos = np.array([[4.25, 0.0], [4.5, 0.0], [4.625, 0.0], [4.75, 0.0]])
+    # 0.75 m out: 0.5 m is not closer by more than 0.25 m, 0.375 m is
+    assert longest_stall(pos, goal, 0.25, 0.04) == pytest.approx(0.04)
+    s = summarize([_line_episode()])
+    assert s["longest_stall_s"] is not None and s["longest_stall_s_n"] == 1
 
 
 def test_safety_layer_interventions_and_handovers():

@@ -26,6 +26,7 @@ def _eval(success, cost, override=None, handed=None):
         "cost_per_episode": cost,
         "cost_per_episode_ci95": [0.5 * cost, 2.0 * cost],
         "timeout_rate": 1.0 - success,
+        "longest_stall_s": 1.5,
     }
     if override is not None:
         e["intervention_rate"], e["handover_rate"] = override, handed
@@ -46,7 +47,7 @@ def test_page_has_a_row_per_policy_with_its_own_numbers():
         episodes=4,
         episodes_80=32,
         tolerance=0.05,
-        stall_s=2.0,
+        stall_s=4.0,
         out="runs/x",
         num_envs=8,
         max_wall_s=10.0,
@@ -56,11 +57,11 @@ def test_page_has_a_row_per_policy_with_its_own_numbers():
     text = m.page([row], args)
     lines = [ln for ln in text.splitlines() if ln.startswith("| Goal3 |")]
     assert lines == [
-        "| Goal3 | ppo | 4 | 1.00 [0.90, 1.00] | 12.50 [6.25, 25.00] | 0.00 | - | - | 4096 | 12 "
-        "| - |",
-        "| Goal3 | ppo + shield | 4 | 0.75 [0.65, 1.00] | 18.00 [9.00, 36.00] | 0.25 | 0.200 "
-        "| - | 4096 | 12 | - |",
-        "| Goal3 | ppo + planner filter | 4 | 1.00 [0.90, 1.00] | 0.50 [0.25, 1.00] | 0.00 "
+        "| Goal3 | ppo | 4 | 1.00 [0.90, 1.00] | 12.50 [6.25, 25.00] | 0.00 | 1.5 | - | - | 4096 "
+        "| 12 | - |",
+        "| Goal3 | ppo + shield | 4 | 0.75 [0.65, 1.00] | 18.00 [9.00, 36.00] | 0.25 | 1.5 "
+        "| 0.200 | - | 4096 | 12 | - |",
+        "| Goal3 | ppo + planner filter | 4 | 1.00 [0.90, 1.00] | 0.50 [0.25, 1.00] | 0.00 | 1.5 "
         "| 0.125 | 0.50 | 4096 | 12 | 42 |",
     ]
-    assert "--tasks Goal3 --episodes 4 --tolerance 0.05 --stall-s 2.0" in text
+    assert "--tasks Goal3 --episodes 4 --tolerance 0.05 --stall-s 4.0" in text

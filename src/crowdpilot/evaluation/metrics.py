@@ -31,6 +31,10 @@ key                              unit    per-episode value (episodes it averages
 ``time_within_1_2m``             s       time with a surface gap < 1.2 m (episodes with peds)
 ``mean_jerk``                    m/s^3   mean norm of the third finite difference of the robot
                                          position over the episode (episodes of >= 4 steps)
+``longest_stall_s``              s       longest time without progress towards the goal: without
+                                         coming 0.5 m (or half the way left to the goal disc)
+                                         closer to it than the best so far (all; the "freezing
+                                         robot"; the planner filter's liveness rule)
 ``intervention_rate``            -       fraction of the episode's steps whose command a safety
                                          layer (shield, planner filter) replaced (episodes
                                          recorded behind one)
@@ -81,6 +85,7 @@ METRIC_KEYS = (
     "time_within_0_45m",
     "time_within_1_2m",
     "mean_jerk",
+    "longest_stall_s",
     "intervention_rate",
     "handover_rate",
 )
@@ -90,8 +95,11 @@ BOOTSTRAP_KEYS = (
     "cost_per_episode",
     "time_within_0_45m",
     "time_within_1_2m",
+    "longest_stall_s",
     "intervention_rate",
 )
+#: Progress towards the goal that restarts the stall clock of ``longest_stall_s``, metres.
+STALL_PROGRESS_M = 0.5
 #: Resamples and seed of :func:`bootstrap_interval` in :func:`summarize`.
 BOOTSTRAP_RESAMPLES = 9999
 BOOTSTRAP_SEED = 0
@@ -277,6 +285,43 @@ def mean_jerk(positions: FloatArray, dt: float) -> float:
     return float(np.linalg.norm(j, axis=1).mean())
 
 
+def progress_needed(best: FloatArray | float, goal_radius: float, progress_m: float) -> FloatArray:
+    """Distance gain (m) that counts as progress towards the goal.
+
+    For a robot whose best distance to the goal centre so far is ``best`` (m, any shape):
+    ``progress_m``, or half the way left to the goal disc of radius ``goal_radius`` when that
+    is less (a goal closer than ``progress_m`` can be reached without gaining ``progress_m``).
+    """
+    left = np.maximum(np.asarray(best, dtype=np.float64) - goal_radius, 0.0)
+    return np.asarray(np.minimum(progress_m, 0.5 * left))
+
+
+def longest_stall(
+    positions: FloatArray,
+    goal: FloatArray,
+    goal_radius: float,
+    dt: float,
+    progress_m: float = STALL_PROGRESS_M,
+) -> float:
+    """Longest time without progress towards the goal, seconds.
+
+    A stall clock counts the steps since the robot (``positions`` ``(T + 1, 2)`` metres,
+    the start included) last came :func:`progress_needed` closer to ``goal`` ``(2,)`` than
+    its best distance so far; the result is its maximum times ``dt``. The planner filter's
+    liveness rule (``PlannerFilter(stall_s)``) hands an episode over when this clock
+    reaches ``stall_s``. A sequential scan of the episode (``T`` steps).
+    """
+    d = np.linalg.norm(np.asarray(positions, dtype=np.float64) - np.asarray(goal), axis=1)
+    best, since, longest = float(d[0]), 0, 0
+    for x in d[1:]:
+        if x < best - float(progress_needed(best, goal_radius, progress_m)):
+            best, since = float(x), 0
+        else:
+            since += 1
+            longest = max(longest, since)
+    return longest * dt
+
+
 # -- per-episode values ----------------------------------------------------------------------
 
 
@@ -305,6 +350,7 @@ def episode_values(ep: EpisodeRecord) -> dict[str, float]:
         "time_within_0_45m": float((gaps < PERSONAL_DISTANCE).sum() * ep.dt) if has_peds else nan,
         "time_within_1_2m": float((gaps < SOCIAL_DISTANCE).sum() * ep.dt) if has_peds else nan,
         "mean_jerk": mean_jerk(ep.positions, ep.dt),
+        "longest_stall_s": longest_stall(ep.positions, ep.goal, ep.goal_radius, ep.dt),
         "intervention_rate": nan if layer is None or not ep.steps else float(np.mean(layer)),
         "handover_rate": nan if ep.handed_over is None else float(ep.handed_over),
     }

@@ -344,7 +344,7 @@ def add_learning_parsers(sub: Any) -> None:
         type=float,
         default=None,
         help="hand a world to the planner for the rest of its episode after this many seconds "
-        "without 0.5 m of progress towards the goal (default 2.0; 0 never)",
+        "without 0.5 m of progress towards the goal (default 4.0; 0 never)",
     )
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=_cmd_evaluate)

@@ -31,19 +31,20 @@ Design:
       0.50 / cost 3.69 / 50 % timeouts against 0.31 / 4.19 / 69 % with 0, both far below the
       planner alone, 0.81 / 3.50: the timed-out robots drove 10-16 m without reaching goals
       1-3 m away).
-    * **Liveness** (``stall_s``, 2 s by default): the check accepts any command with a safe
+    * **Liveness** (``stall_s``, 4 s by default): the check accepts any command with a safe
       continuation, also one that leads nowhere, and a policy that was not trained behind
       the filter can keep proposing commands the filter turns away. A world whose robot has
       not come ``progress_m`` (0.5 m) closer to its goal than its best for ``stall_s`` is
       handed to the planner until its episode ends or its goal moves (near the goal,
       half the distance left to the goal disc counts as progress). Validation episodes
       (seed 30000; the safe-RL PPO runs; ``hold_steps`` 0): Goal3, 32 episodes, success /
-      cost 0.94 / 0.78 without the rule, 1.00 / 0.53 with 2 s or 4 s (the planner alone
-      1.00 / 0.56); Goal3-80, 16 episodes, 0.31 / 4.19 without, 0.81 / 3.50 with 2 s,
-      0.75 / 3.56 with 4 s (the planner alone 0.81 / 3.50); measured with a plain 0.5 m,
-      and 2 s again with the near-goal rule: the same. The handed-over episodes are in
-      ``EpisodeRecord.handed_over`` (evaluation key ``handover_rate``): on the evaluation
-      episodes 77 % of Goal3's and 88 % of Goal3-80's (docs/planner_filter.md).
+      cost 0.94 / 0.78 without the rule, 1.00 / 0.53 with 2 s and with 4 s, 1.00 / 0.78
+      with 8 s (the planner alone 1.00 / 0.56); with 4 s the planner took over 41 % of the
+      episodes, with 8 s 22 % (with 2 s, 77 % of the evaluation episodes); Goal3-80, 16
+      episodes, 0.31 / 4.19 without, 0.81 / 3.50 with 2 s, 0.75 / 3.56 with 4 s (the planner
+      alone 0.81 / 3.50). 4 s is the default: the same Goal3 outcome as 2 s with half the
+      handovers (Goal3-80's difference is one episode). The handed-over episodes are in
+      ``EpisodeRecord.handed_over`` (evaluation key ``handover_rate``).
     * Reuse: the cost-to-go lattice beyond the search horizon is recomputed on the
       planner's own schedule (every ``primitive_steps``, every step early in an episode and
       at a new episode or goal) and read up to ``primitive_steps - 1`` steps (0.2 s) later in
@@ -73,6 +74,7 @@ from typing import Any
 import numpy as np
 
 from crowdpilot.crowd.state import FloatArray
+from crowdpilot.evaluation.metrics import STALL_PROGRESS_M, progress_needed
 from crowdpilot.navigation.engine import P_AMAX, P_AMIN
 from crowdpilot.navigation.planner import PlannerConfig, SpaceTimePlanner
 
@@ -110,8 +112,8 @@ class PlannerFilter:
         tolerance: float = 0.05,
         check_beam: int = 64,
         hold_steps: int = 0,
-        stall_s: float = 2.0,
-        progress_m: float = 0.5,
+        stall_s: float = 4.0,
+        progress_m: float = STALL_PROGRESS_M,
     ) -> None:
         if not (math.isfinite(tolerance) and tolerance >= 0):
             raise ValueError(f"tolerance must be finite and >= 0 contact steps, got {tolerance!r}")
@@ -226,8 +228,8 @@ class PlannerFilter:
         fresh = (np.asarray(engine.steps) == 0) | ~np.all(goal == self._goal, axis=1)
         self._goal = goal.copy()
         # near the goal, half the way that is left to its disc counts as progress
-        left = np.maximum(self._best - float(engine.config.goal_size), 0.0)
-        progress = fresh | (d < self._best - np.minimum(self.progress_m, 0.5 * left))
+        need = progress_needed(self._best, float(engine.config.goal_size), self.progress_m)
+        progress = fresh | (d < self._best - need)
         self._best = np.where(progress, d, self._best)
         self._stalled = np.where(progress, 0, self._stalled + 1)
         self.handed &= ~fresh
