@@ -243,27 +243,30 @@ ANALYSIS = """
   its 3 m window and 4.8 s horizon; with 4.5 m and 7.2 s it paid 0.04 in a scratch check whose
   code was not kept.) With 80 Gremlins even the true future is not enough for the shield's
   rule (success 0.29, cost 5.11, no safe command in 10 % of the steps).
-* **A learned policy behind the planner filter meets both Goal3 targets, mostly because the
-  planner takes over.** The planner can also guard a learned policy instead of replacing it
-  (`crowdpilot.navigation.planner_filter`, `crowdpilot evaluate RUN --planner-filter`): every
-  step its beam search looks for the best continuation of the policy's command (held 0.24 s,
-  then its own primitives and cost-to-go); the command is kept when that continuation's
-  predicted contact is at most 0.05 steps, otherwise the planner's plan replaces it; and a
-  robot that has not come 0.5 m closer to its goal for 2 s is handed to the planner for the
-  rest of the episode (the liveness rule; without it the policy and the fallback undid each
-  other's progress: 6 % timeouts on Goal3, 56 % with 80 Gremlins). A PPO policy trained for 5
-  minutes on Goal3 (4.29M steps; alone success 1.00, cost 11.48 [9.16, 14.47]; behind the
-  shield 0.95 / 18.15) reaches success 1.00 [0.96, 1.00] at 0.53 [0.27, 0.98] per episode
-  behind it, no timeouts ([planner_filter.md](planner_filter.md), `python
-  scripts/planner_filter_results.py --tasks Goal3 Goal3-80`; 100 episodes, BCa interval; the
-  planner alone 1.00 / 0.73): the 0.95 success target and the cost limit, the interval's upper
-  end included. But the planner took over 77 % of the episodes and replaced 47 % of the
-  commands, so this is the planner's safety with the policy driving the easy stretches, not a
-  safe learned policy. With 80 Gremlins (32 episodes) the filter cuts PPO's 35.22 per episode
-  to 3.28 [1.38, 7.34] at success 0.84 [0.68, 0.93] (88 % of the episodes handed over; the
-  planner alone 0.91 / 3.97). The safety comes from the model-based filter with its global
-  view of the Gremlins, not from the policy; checking every command costs 14 minutes per 100
-  Goal3 episodes and 17 minutes per 32 Goal3-80 episodes on the 2 cores.
+* **A learned policy behind the planner filter meets both Goal3 targets, with the planner
+  taking over half of the episodes.** The planner can also guard a learned policy instead of
+  replacing it (`crowdpilot.navigation.planner_filter`, `crowdpilot evaluate RUN
+  --planner-filter`): every step its beam search looks for the best continuation of the
+  policy's command (held 0.24 s, then its own primitives and cost-to-go); the command is kept
+  when that continuation's predicted contact is at most 0.05 steps, otherwise the planner's
+  plan replaces it; and a robot that has not come 0.5 m closer to its goal for 4 s is handed
+  to the planner for the rest of the episode (the liveness rule; without it the policy and
+  the fallback undid each other's progress: 6 % timeouts on Goal3, 56 % with 80 Gremlins). A
+  PPO policy trained for 5 minutes on Goal3 (4.29M steps; alone success 1.00, cost 11.48
+  [9.16, 14.47]; behind the shield 0.95 / 18.15) reaches success 1.00 [0.96, 1.00] at 0.57
+  [0.31, 1.02] per episode behind it, no timeouts ([planner_filter.md](planner_filter.md),
+  `python scripts/planner_filter_results.py --tasks Goal3 Goal3-80`; 100 episodes, BCa
+  interval; the planner alone 1.00 / 0.73): the 0.95 success target and, in the mean, the
+  cost limit. But the planner took over 50 % of the episodes and replaced 39 % of the
+  commands, so the safety is the planner's with the policy driving the easy stretches, not a
+  safe learned policy. The evaluation's `longest_stall_s` (the longest time without such
+  progress) shows why the liveness rule is needed: 1.5 s per episode for PPO alone, 5.0 s
+  behind the filter, 5.8 s behind the shield. With 80 Gremlins (32 episodes) the filter
+  cuts PPO's 35.22 per episode to 3.28 [1.38, 7.34] at success 0.91 [0.76, 0.97] (84 % of
+  the episodes handed over; the planner alone 0.91 / 3.97): the success target, not the cost
+  limit. The safety comes from the model-based filter with its global view of the Gremlins,
+  not from the policy; the filter's evaluation took 6 minutes for 100 Goal3 episodes and 10
+  minutes for 32 Goal3-80 episodes on the 2 cores.
 * **Longer training on Goal2.** `crowdpilot train Goal2 --algo ppo --shield --steps 100000000
   --num-envs 64 --max-wall-s 900 --seed 1 --out DIR` (15 minutes, 3.49M steps, another seed)
   then `crowdpilot evaluate DIR --episodes 300 --seed 10000 --json`: success 0.96 [0.94,

@@ -44,7 +44,8 @@ Design:
       episodes, 0.31 / 4.19 without, 0.81 / 3.50 with 2 s, 0.75 / 3.56 with 4 s (the planner
       alone 0.81 / 3.50). 4 s is the default: the same Goal3 outcome as 2 s with half the
       handovers (Goal3-80's difference is one episode). The handed-over episodes are in
-      ``EpisodeRecord.handed_over`` (evaluation key ``handover_rate``).
+      ``EpisodeRecord.handed_over`` (evaluation key ``handover_rate``): 50 % of Goal3's
+      and 84 % of Goal3-80's evaluation episodes (docs/planner_filter.md).
     * Reuse: the cost-to-go lattice beyond the search horizon is recomputed on the
       planner's own schedule (every ``primitive_steps``, every step early in an episode and
       at a new episode or goal) and read up to ``primitive_steps - 1`` steps (0.2 s) later in
@@ -53,10 +54,9 @@ Design:
     Cost per env step and world: the check's search (beam ``check_beam``, 64 against the
     planner's 256), fresh predictions, the lattice on the planner's schedule and a full
     search where the planner takes over (a world handed over needs no check): on Goal3
-    about 4 times the planner's own cost (100 episodes behind a PPO policy took 810 s with
-    the liveness rule, measured before handed-over worlds skipped the check, and 733 s
-    without it; the planner alone 211 s; it depends on how often the policy's commands fail
-    the check). Counters (``commands``,
+    100 episodes behind a PPO policy took 357 s with the 4 s liveness rule (733 s without
+    it; the planner alone 211 s; it depends on how often the policy's commands fail the
+    check and how many worlds are handed over). Counters (``commands``,
     ``checks``, ``overrides``, ``handovers``) are over every world stepped, including
     evaluation worlds whose recorded episode has already ended (they stand still, so they
     are handed over too); the evaluation's ``intervention_rate`` and ``handover_rate``
