@@ -190,9 +190,12 @@ EXPLANATION = """
   50,000 env steps) learns in far fewer episodes than the table (rolling training success 0.9
   after about 200 episodes), but its greedy policy fluctuates from one update to the next, so
   the run keeps the parameters with the best greedy success on 50 validation layouts (seeds
-  50000+, checked every 20,000 env steps; the evaluation seeds are 10000+). Each episode
-  costs more wall time than the table's (a gradient step every 4 env steps; the wall times
-  here were measured on a machine shared with other jobs).
+  50000+, checked every 20,000 env steps; the evaluation seeds are 10000+). Each episode costs
+  more wall time than the table's (a gradient step every 4 env steps; the wall times here were
+  measured on a machine shared with other jobs). Training is deterministic here (two runs give
+  the same returns), but the row is not reproducible across set-ups: commit beddd12's doc
+  reports 0.93, and that commit's code gives 0.86 on this machine, with the same seed, so read
+  the DQN row as one sample of its spread.
 * **GridGoal2** (the same grid with the `crossing` crowd walking through it, social force, the
   robot seen by the crowd; 0.5 s of crowd motion per env step, in three sub-steps of at most
   one pedestrian radius each, makes an env step about 90x slower than GridGoal1's (0.73
