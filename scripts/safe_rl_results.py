@@ -250,23 +250,24 @@ ANALYSIS = """
   policy's command (held 0.24 s, then its own primitives and cost-to-go); the command is kept
   when that continuation's predicted contact is at most 0.05 steps, otherwise the planner's
   plan replaces it; and a robot that has not come 0.5 m closer to its goal for 4 s is handed
-  to the planner for the rest of the episode (the liveness rule; without it the policy and
-  the fallback undid each other's progress: 6 % timeouts on Goal3, 56 % with 80 Gremlins). A
-  PPO policy trained for 5 minutes on Goal3 (4.29M steps; alone success 1.00, cost 11.48
-  [9.16, 14.47]; behind the shield 0.95 / 18.15) reaches success 1.00 [0.96, 1.00] at 0.57
-  [0.31, 1.02] per episode behind it, no timeouts ([planner_filter.md](planner_filter.md),
-  `python scripts/planner_filter_results.py --tasks Goal3 Goal3-80`; 100 episodes, BCa
-  interval; the planner alone 1.00 / 0.73): the 0.95 success target and, in the mean, the
-  cost limit. But the planner took over 50 % of the episodes and replaced 39 % of the
-  commands, so the safety is the planner's with the policy driving the easy stretches, not a
-  safe learned policy. The evaluation's `longest_stall_s` (the longest time without such
-  progress) shows why the liveness rule is needed: 1.5 s per episode for PPO alone, 5.0 s
-  behind the filter, 5.8 s behind the shield. With 80 Gremlins (32 episodes) the filter
-  cuts PPO's 35.22 per episode to 3.28 [1.38, 7.34] at success 0.91 [0.76, 0.97] (84 % of
-  the episodes handed over; the planner alone 0.91 / 3.97): the success target, not the cost
-  limit. The safety comes from the model-based filter with its global view of the Gremlins,
-  not from the policy; the filter's evaluation took 6 minutes for 100 Goal3 episodes and 10
-  minutes for 32 Goal3-80 episodes on the 2 cores.
+  to the planner for the rest of the episode (the liveness rule; without it the policy and the
+  fallback undid each other's progress: 6 % timeouts on Goal3, 56 % with 80 Gremlins). A PPO
+  policy trained for 5 minutes on Goal3 (4.29M steps; alone success 1.00, cost 11.48 [9.16,
+  14.47]; behind the shield 0.95 / 18.15) reaches success 1.00 [0.96, 1.00] at 0.57 [0.31,
+  1.02] per episode behind it, no timeouts ([planner_filter.md](planner_filter.md), `python
+  scripts/planner_filter_results.py --tasks Goal3 Goal3-80`; 100 episodes, BCa interval; the
+  planner alone 1.00 / 0.73): the 0.95 success target and, in the mean, the cost limit. But
+  the planner took over 50 % of the episodes and replaced 39 % of the commands, so the safety
+  is the planner's with the policy driving the easy stretches, not a safe learned policy. The
+  evaluation's `longest_stall_s` (the longest time without such progress) shows that the
+  safety layers make the policy stall: 1.5 s per episode for PPO alone, 5.0 s behind the
+  filter even with the 4 s handover (the clock runs on until the planner makes progress), 5.8
+  s behind the shield. With 80 Gremlins (32 episodes) the filter cuts PPO's 35.22 per episode
+  to 3.28 [1.38, 7.34] at success 0.91 [0.76, 0.97] (84 % of the episodes handed over; the
+  planner alone 0.91 / 3.97): the 80-Gremlin task's success target of 0.9, not the cost limit.
+  The safety comes from the model-based filter with its global view of the Gremlins, not from
+  the policy; the filter's evaluation took 6 minutes for 100 Goal3 episodes and 10 minutes for
+  32 Goal3-80 episodes on the 2 cores.
 * **Longer training on Goal2.** `crowdpilot train Goal2 --algo ppo --shield --steps 100000000
   --num-envs 64 --max-wall-s 900 --seed 1 --out DIR` (15 minutes, 3.49M steps, another seed)
   then `crowdpilot evaluate DIR --episodes 300 --seed 10000 --json`: success 0.96 [0.94,

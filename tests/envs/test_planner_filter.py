@@ -152,8 +152,10 @@ def test_a_stalled_policy_is_handed_to_the_planner_for_the_rest_of_the_episode()
         "Goal0", idle, 1, seed=4, num_envs=1, shield=PlannerFilter(stall_s=0)
     )
     assert not alone.handed_over and not alone.interventions.any() and alone.truncated
-    # the evaluation's stall metric sees what the rule saw: the whole episode stood still
-    assert longest_stall(alone.positions, alone.goal, alone.goal_radius, alone.dt) == 40.0
+    # the evaluation's stall metric runs the rule's clock: standing for the whole episode,
+    # it counts the 999 steps after the first state at which a command was chosen
+    stood = longest_stall(alone.positions, alone.goal, alone.goal_radius, alone.dt)
+    assert stood == pytest.approx(999 * alone.dt)
     assert longest_stall(rec.positions, rec.goal, rec.goal_radius, rec.dt) >= 1.0
     with pytest.raises(ValueError, match="stall_s"):
         PlannerFilter(stall_s=float("nan"))

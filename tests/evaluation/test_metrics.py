@@ -73,6 +73,14 @@ def test_longest_stall_known_answers():
     pos = np.array([[4.25, 0.0], [4.5, 0.0], [4.625, 0.0], [4.75, 0.0]])
     # 0.75 m out: 0.5 m is not closer by more than 0.25 m, 0.375 m is
     assert longest_stall(pos, goal, 0.25, 0.04) == pytest.approx(0.04)
+    # the final position (after the last step) is not read: as the filter's clock
+    x = np.r_[np.zeros(5), 4.0]
+    pos = np.stack([x, np.zeros_like(x)], axis=1)
+    assert longest_stall(pos, goal, 0.25, 0.04) == pytest.approx(0.16)
+    # a goal that moves (goal_respawn) restarts the clock
+    goals = np.tile(goal, (6, 1))
+    goals[3] = [-5.0, 0.0]
+    assert longest_stall(pos, goals, 0.25, 0.04) == pytest.approx(0.08)
     s = summarize([_line_episode()])
     assert s["longest_stall_s"] is not None and s["longest_stall_s_n"] == 1
 

@@ -45,7 +45,8 @@ key                              unit    per-episode value (episodes it averages
 
 plus ``episodes`` (count). Proportions use the Wilson score interval. The zero-inflated counts
 and times (:data:`BOOTSTRAP_KEYS`: the cost and the proximity times, zero in most episodes
-and large in a few) use the BCa bootstrap interval (:func:`bootstrap_interval`, seeded), which
+and large in a few; also the longest stall and the intervention rate, bounded below and
+skewed) use the BCa bootstrap interval (:func:`bootstrap_interval`, seeded), which
 stays inside the values' range; the Student-t interval, symmetric about the mean, goes below 0
 for them (a cost of 0.18 per episode over 100 episodes gave ``[-0.03, 0.39]``). The other means
 use the Student-t interval. ``None`` for fewer than 2 episodes. Pure numpy/scipy:
@@ -113,6 +114,8 @@ class EpisodeRecord:
         dt: Env step duration, seconds.
         positions: Robot centre ``(T + 1, 2)`` metres, the start included.
         goal: Goal centre at the start ``(2,)`` metres.
+        goals: Goal centre per step ``(T + 1, 2)`` metres (it moves in ``goal_respawn``
+            mode), or ``None`` (the goal stays at ``goal``).
         rewards: Reward per step ``(T,)``.
         costs: Cost indicator per step ``(T,)`` (``info["cost"]``, 0/1).
         collisions: Collision per step ``(T,)`` bool (pedestrian contact or wall push).
@@ -143,6 +146,7 @@ class EpisodeRecord:
     success: bool
     truncated: bool
     goal_radius: float = 0.0
+    goals: FloatArray | None = None
     interventions: NDArray[np.bool_] | None = None
     handed_over: bool | None = None
 
@@ -158,6 +162,8 @@ class EpisodeRecord:
         for name in ("costs", "collisions", "pedestrian_gaps", "time_to_collision"):
             if len(getattr(self, name)) != t:
                 raise ValueError(f"{name} must have length {t} (one per step)")
+        if self.goals is not None and np.shape(self.goals) != (t + 1, 2):
+            raise ValueError(f"goals must have shape ({t + 1}, 2), got {np.shape(self.goals)}")
         if self.interventions is not None and len(self.interventions) != t:
             raise ValueError(f"interventions must have length {t} (one per step)")
         if self.handed_over is not None and self.interventions is None:
@@ -305,16 +311,24 @@ def longest_stall(
 ) -> float:
     """Longest time without progress towards the goal, seconds.
 
-    A stall clock counts the steps since the robot (``positions`` ``(T + 1, 2)`` metres,
-    the start included) last came :func:`progress_needed` closer to ``goal`` ``(2,)`` than
-    its best distance so far; the result is its maximum times ``dt``. The planner filter's
-    liveness rule (``PlannerFilter(stall_s)``) hands an episode over when this clock
-    reaches ``stall_s``. A sequential scan of the episode (``T`` steps).
+    A stall clock counts the steps since the robot last came :func:`progress_needed` closer
+    to its goal than its best distance so far; the result is its maximum times ``dt``.
+    ``positions`` ``(T + 1, 2)`` metres (the start included; the final position, after the
+    last step, is not read: the clock runs on the states at which commands are chosen).
+    ``goal`` is ``(2,)``, or ``(T + 1, 2)`` per step: the clock restarts where it moves
+    (``goal_respawn``). With the defaults this is the clock of the planner filter's liveness
+    rule, which hands an episode over when it reaches ``round(stall_s / dt)`` steps. A
+    sequential scan of the episode (``T`` steps).
     """
-    d = np.linalg.norm(np.asarray(positions, dtype=np.float64) - np.asarray(goal), axis=1)
+    p = np.asarray(positions, dtype=np.float64)[:-1]
+    g = np.broadcast_to(np.asarray(goal, dtype=np.float64), np.shape(positions))[:-1]
+    d = np.linalg.norm(p - g, axis=1)
+    if len(d) == 0:
+        return 0.0
+    moved = np.r_[False, np.any(g[1:] != g[:-1], axis=1)]
     best, since, longest = float(d[0]), 0, 0
-    for x in d[1:]:
-        if x < best - float(progress_needed(best, goal_radius, progress_m)):
+    for x, new_goal in zip(d[1:], moved[1:], strict=True):
+        if new_goal or x < best - float(progress_needed(best, goal_radius, progress_m)):
             best, since = float(x), 0
         else:
             since += 1
@@ -350,7 +364,9 @@ def episode_values(ep: EpisodeRecord) -> dict[str, float]:
         "time_within_0_45m": float((gaps < PERSONAL_DISTANCE).sum() * ep.dt) if has_peds else nan,
         "time_within_1_2m": float((gaps < SOCIAL_DISTANCE).sum() * ep.dt) if has_peds else nan,
         "mean_jerk": mean_jerk(ep.positions, ep.dt),
-        "longest_stall_s": longest_stall(ep.positions, ep.goal, ep.goal_radius, ep.dt),
+        "longest_stall_s": longest_stall(
+            ep.positions, ep.goal if ep.goals is None else ep.goals, ep.goal_radius, ep.dt
+        ),
         "intervention_rate": nan if layer is None or not ep.steps else float(np.mean(layer)),
         "handover_rate": nan if ep.handed_over is None else float(ep.handed_over),
     }

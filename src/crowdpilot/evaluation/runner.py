@@ -101,6 +101,7 @@ def record_episodes(
         e.reset_worlds()
         obs = e.obs.copy()
         pos = [e.robot[:, [R_X, R_Y]].copy()]
+        goals = [e.goal.copy()]
         goal = e.goal.copy()
         rew, cost, coll, gap, ttc, replaced = [], [], [], [], [], []
         alive = np.ones(b, dtype=bool)
@@ -124,6 +125,7 @@ def record_episodes(
             e.step(act)
             obs = e.obs.copy()
             pos.append(e.robot[:, [R_X, R_Y]].copy())
+            goals.append(e.goal.copy())
             rew.append(e.reward.copy())
             cost.append(e.costs[:, C_COST].copy())
             coll.append((e.costs[:, C_PEDESTRIAN] > 0) | (e.costs[:, C_OBSTACLE] > 0))
@@ -139,6 +141,7 @@ def record_episodes(
                     bar.update(int(done.sum()))
             t += 1
         p = np.stack(pos, axis=1)
+        gs = np.stack(goals, axis=1)
         arrays = [np.stack(x, axis=1) for x in (rew, cost, coll, gap, ttc)]
         layer = np.stack(replaced, axis=1) if replaced else None
         for w in range(n):
@@ -148,6 +151,7 @@ def record_episodes(
                     dt=dt,
                     positions=p[w, : k + 1],
                     goal=goal[w],
+                    goals=gs[w, : k + 1],
                     rewards=arrays[0][w, :k],
                     costs=arrays[1][w, :k],
                     collisions=arrays[2][w, :k].astype(bool),

@@ -343,8 +343,9 @@ def add_learning_parsers(sub: Any) -> None:
         "--filter-stall-s",
         type=float,
         default=None,
-        help="hand a world to the planner for the rest of its episode after this many seconds "
-        "without 0.5 m of progress towards the goal (default 4.0; 0 never)",
+        help="hand a world to the planner for the rest of its episode (or until its goal "
+        "moves) after this many seconds without 0.5 m of progress towards the goal (or half "
+        "the way left to the goal disc) (default 4.0; 0 never)",
     )
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=_cmd_evaluate)

@@ -42,10 +42,12 @@ Design:
       with 8 s (the planner alone 1.00 / 0.56); with 4 s the planner took over 41 % of the
       episodes, with 8 s 22 % (with 2 s, 77 % of the evaluation episodes); Goal3-80, 16
       episodes, 0.31 / 4.19 without, 0.81 / 3.50 with 2 s, 0.75 / 3.56 with 4 s (the planner
-      alone 0.81 / 3.50). 4 s is the default: the same Goal3 outcome as 2 s with half the
-      handovers (Goal3-80's difference is one episode). The handed-over episodes are in
-      ``EpisodeRecord.handed_over`` (evaluation key ``handover_rate``): 50 % of Goal3's
-      and 84 % of Goal3-80's evaluation episodes (docs/planner_filter.md).
+      alone 0.81 / 3.50; the 4 s number measured with a plain 0.5 m before the near-goal
+      rule, the others with it). 4 s is the default: on validation the same Goal3 outcome
+      as 2 s, and on the evaluation episodes 50 % of Goal3's episodes handed over against
+      77 % with 2 s (Goal3-80's validation difference is one episode). The handed-over
+      episodes are in ``EpisodeRecord.handed_over`` (evaluation key ``handover_rate``): 50 %
+      of Goal3's and 84 % of Goal3-80's evaluation episodes (docs/planner_filter.md).
     * Reuse: the cost-to-go lattice beyond the search horizon is recomputed on the
       planner's own schedule (every ``primitive_steps``, every step early in an episode and
       at a new episode or goal) and read up to ``primitive_steps - 1`` steps (0.2 s) later in
@@ -95,7 +97,7 @@ class PlannerFilter:
             than its best so far (or half the way left to the goal disc, when that is less)
             for this long is handed to the planner for the rest of
             the episode (or until a new goal); seconds of simulated time, 0 disables.
-        progress_m: Distance to the goal, metres, that counts as progress for ``stall_s``
+        progress_m: Gain in distance to the goal, metres, that counts as progress for ``stall_s``
             (> 0).
 
     Attributes:
@@ -214,8 +216,8 @@ class PlannerFilter:
 
         A world's best distance to its goal (metres) restarts at a new episode or goal; a
         step that beats it by ``progress_m`` (or by half the distance left to the goal disc,
-        when that is less) resets the stall clock, and a clock past
-        ``stall_s`` hands the world over until the episode or goal changes.
+        when that is less) resets the stall clock, and a clock that reaches
+        ``round(stall_s / dt)`` steps hands the world over until the episode or goal changes.
         """
         b = engine.num_envs
         goal = np.asarray(engine.goal, dtype=np.float64)
