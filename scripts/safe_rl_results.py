@@ -266,7 +266,7 @@ ANALYSIS = """
   to 3.28 [1.38, 7.34] at success 0.91 [0.76, 0.97] (84 % of the episodes handed over; the
   planner alone 0.91 / 3.97): the 80-Gremlin task's success target of 0.9, not the cost limit.
   The safety comes from the model-based filter with its global view of the Gremlins, not from
-  the policy; the filter's evaluation took 6 minutes for 100 Goal3 episodes and 10 minutes for
+  the policy; the filter's evaluation took 6-7 minutes for 100 Goal3 episodes and 10 minutes for
   32 Goal3-80 episodes on the 2 cores.
 * **Longer training on Goal2.** `crowdpilot train Goal2 --algo ppo --shield --steps 100000000
   --num-envs 64 --max-wall-s 900 --seed 1 --out DIR` (15 minutes, 3.49M steps, another seed)
