@@ -83,6 +83,26 @@ class Population:
                 state.spawn_credit[..., g] += spec.inflow * dt
         self._spawn_pending(state, rng)
 
+    def room_for(
+        self,
+        cand: FloatArray,
+        radius: FloatArray,
+        positions: FloatArray,
+        radii: FloatArray,
+        active: BoolArray,
+    ) -> BoolArray:
+        """Which candidate placements touch no obstacle, map edge or active agent.
+
+        ``cand`` ``(W, A, 2)`` metres and ``radius`` ``(W, A)`` metres: ``A`` candidates in
+        each of ``W`` worlds; ``positions`` ``(W, N, 2)``, ``radii`` ``(W, N)`` and ``active``
+        ``(W, N)``: the agents there. A candidate is free when its centre distance to every
+        active agent is at least the two radii plus ``spawn_margin``. Returns ``(W, A)``.
+        """
+        ok = self.scenario.map.is_free(cand, radius)
+        gap = np.linalg.norm(cand[:, :, None, :] - positions[:, None, :, :], axis=-1)
+        clear = gap >= radii[:, None, :] + radius[:, :, None] + self.spawn_margin
+        return np.asarray(ok & np.all(clear | ~active[:, None, :], axis=-1))
+
     def _spawn_pending(self, state: CrowdState, rng: np.random.Generator) -> None:
         """Place members while a world has credit >= 1 and a free slot in the group."""
         batch = state.batch_shape
@@ -100,11 +120,9 @@ class Population:
                 # that touches no obstacle, map edge or agent; place at most one per world.
                 cand = spec.spawn.sample(rng, (worlds.size, self.attempts))
                 radius = rng.uniform(spec.radius[0], spec.radius[1], (worlds.size, self.attempts))
-                ok = world_map.is_free(cand, radius)
-                pos, rad, act = flat.positions[worlds], flat.radii[worlds], flat.active[worlds]
-                gap = np.linalg.norm(cand[:, :, None, :] - pos[:, None, :, :], axis=-1)
-                clear = gap >= rad[:, None, :] + radius[:, :, None] + self.spawn_margin
-                ok &= np.all(clear | ~act[:, None, :], axis=-1)
+                ok = self.room_for(
+                    cand, radius, flat.positions[worlds], flat.radii[worlds], flat.active[worlds]
+                )
                 placed = ok.any(axis=1)
                 if not np.any(placed):
                     break  # no room this step; credit stays pending

@@ -394,19 +394,20 @@ class GridNavEnv(gym.Env[Any, np.int64]):
         on = st.active & (np.all(cells == self.cell, axis=-1) | np.all(cells == self.goal, axis=-1))
         self.replaced_at_reset = int(on.sum())
         robot = self._robot_external()
+        population = Population(scenario)  # the crowd's default placement rule
         for k in np.flatnonzero(on):
             g = int(st.groups[k])
             cand = scenario.groups[g].spawn.sample(rng, (attempts,))
             c = np.floor(cand).astype(np.int64)
-            ok = scenario.map.is_free(cand, np.full(attempts, st.radii[k]))
-            ok &= ~(np.all(c == self.cell, axis=-1) | np.all(c == self.goal, axis=-1))
             others = st.active.copy()
             others[k] = False
-            gap = np.linalg.norm(cand[:, None, :] - st.positions[None, others], axis=-1)
-            reach = st.radii[others] + st.radii[k] + Population.spawn_margin
-            ok &= np.all(gap >= reach, axis=1)
-            to_robot = np.linalg.norm(cand - robot.positions[0], axis=-1)
-            ok &= to_robot >= robot.radii[0] + st.radii[k] + Population.spawn_margin
+            # the robot counts as one more agent to keep clear of
+            ok = population.room_for(
+                cand[None], np.full((1, attempts), st.radii[k]),
+                np.r_[st.positions, robot.positions][None], np.r_[st.radii, robot.radii][None],
+                np.r_[others, True][None],
+            )[0]  # fmt: skip
+            ok &= ~(np.all(c == self.cell, axis=-1) | np.all(c == self.goal, axis=-1))
             if ok.any():
                 st.positions[k] = cand[int(np.argmax(ok))]
                 st.velocities[k] = 0.0

@@ -102,7 +102,6 @@ def record_episodes(
         obs = e.obs.copy()
         pos = [e.robot[:, [R_X, R_Y]].copy()]
         goals = [e.goal.copy()]
-        goal = e.goal.copy()
         rew, cost, coll, gap, ttc, replaced = [], [], [], [], [], []
         alive = np.ones(b, dtype=bool)
         alive[n:] = False
@@ -150,7 +149,7 @@ def record_episodes(
                 EpisodeRecord(
                     dt=dt,
                     positions=p[w, : k + 1],
-                    goal=goal[w],
+                    goal=gs[w, 0],
                     goals=gs[w, : k + 1],
                     rewards=arrays[0][w, :k],
                     costs=arrays[1][w, :k],
