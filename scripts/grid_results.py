@@ -4,20 +4,22 @@ Usage: .venv/bin/python scripts/grid_results.py [--episodes 15000] [--out runs/g
 
 Every row is `crowdpilot train ... && crowdpilot evaluate RUN --episodes 200 --json`
 (frozen greedy policy, evaluation seeds 10000-10199, disjoint from training resets). A row
-whose run directory already holds a finished run with the same configuration is evaluated
-again but not retrained (``--fresh`` retrains everything), so an interrupted job continues.
+whose run directory already holds a finished run with the same configuration, trained by the
+same code (``code_digest`` in its ``metrics.json``, :mod:`crowdpilot.provenance`), is
+evaluated again but not retrained (``--fresh`` retrains everything), so an interrupted job
+continues; any other run there is moved aside (``<run>.stale<k>``) and trained again.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import shutil
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 from crowdpilot.learning.grid import GridTrainConfig, evaluate_run, train_grid
+from crowdpilot.provenance import code_digest, set_aside
 
 #: The seed's lr 0.9, gamma 0.9, decay 1e-4 are the GridTrainConfig defaults.
 SEED_HP: dict[str, float] = {}
@@ -131,7 +133,8 @@ IRRELEVANT = {
 
 
 def _finished(run: Path, cfg: GridTrainConfig) -> dict[str, Any] | None:
-    """The stored training metrics if ``run`` holds a finished run of ``cfg``, else None."""
+    """The stored training metrics if ``run`` holds a finished run of ``cfg`` trained by this
+    code, else None."""
     try:
         old = json.loads((run / "config.json").read_text())
         metrics = json.loads((run / "metrics.json").read_text())
@@ -144,6 +147,7 @@ def _finished(run: Path, cfg: GridTrainConfig) -> dict[str, Any] | None:
     # Keys added after the run was stored are fine where the new config keeps their default.
     missing = {k for k in set(new) - set(old) if new[k] != defaults.get(k)}
     ok = same and missing <= IRRELEVANT.get(cfg.algo, set())
+    ok = ok and metrics.get("code_digest") == code_digest()
     return dict(metrics) if ok else None
 
 
@@ -241,7 +245,8 @@ def main() -> None:
         m = None if args.fresh else _finished(run, cfg)
         if m is None:
             if run.exists():
-                shutil.rmtree(run)
+                print(f"{run}: not a finished run of this config and code; moved to "
+                      f"{set_aside(run)}")  # fmt: skip
             m = train_grid(cfg, run, progress=True)
         e = evaluate_run(run, episodes=200)
         steps = "-" if e["mean_steps_to_goal"] is None else f"{e['mean_steps_to_goal']:.1f}"

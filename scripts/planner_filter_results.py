@@ -48,17 +48,20 @@ def _train(item: tuple[str, argparse.Namespace]) -> dict[str, Any]:
 def _filtered(label: str, args: argparse.Namespace) -> tuple[dict[str, Any], float]:
     """The run's evaluation behind the planner filter, reusing the run's
     ``eval_planner_filter.json`` (what ``crowdpilot evaluate RUN --planner-filter`` writes)
-    when it has the same episodes, seed, tolerance and stall time."""
+    when it has the same episodes, seed, tolerance, stall time and code (``code_digest``)."""
     from crowdpilot.cli import write_json_atomic
     from crowdpilot.learning.continuous import evaluate_continuous_run
     from crowdpilot.navigation.planner_filter import PlannerFilter
+    from crowdpilot.provenance import code_digest
 
     run = Path(args.out) / f"{label}_ppo"
     episodes = min(args.episodes, args.episodes_80) if label == "Goal3-80" else args.episodes
     cached = run / "eval_planner_filter.json"
     if cached.is_file():
         res = json.loads(cached.read_text())
-        same = (res.get("episodes"), res.get("seed")) == (episodes, 10_000)
+        same = (res.get("episodes"), res.get("seed"), res.get("code_digest")) == (
+            episodes, 10_000, code_digest(),
+        )  # fmt: skip
         opts = res.get("shield", {})
         if same and (opts.get("tolerance"), opts.get("stall_s")) == (args.tolerance, args.stall_s):
             return res, float(res.get("wall_s", float("nan")))

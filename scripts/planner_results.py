@@ -2,10 +2,12 @@
 
 Each row is ``crowdpilot plan TASK --episodes N --seed S [--num-pedestrians 80]
 [--circles true] --out runs/planner/NAME.json``; a result file already there with the same
-task, options, seed, episode count and planner options is reused (so the page can be
-regenerated without rerunning), anything else is evaluated. The table shows the metrics of
+task, options, seed, episode count, planner options and code (``code_digest``,
+:mod:`crowdpilot.provenance`) is reused (so the page can be regenerated without rerunning),
+anything else is evaluated. The table shows the metrics of
 :mod:`crowdpilot.evaluation.metrics` with their 95 % intervals and the wall time of the
-evaluation (no training: the planner is a model-based controller).
+evaluation (no training: the planner is a model-based controller); a second table says when
+in the episodes each row's cost was paid (stored with the row, ``cost_by_time``).
 
     python scripts/planner_results.py --episodes 100 --seed 10000
 """
@@ -22,12 +24,14 @@ from typing import Any
 import numpy as np
 
 from crowdpilot.cli import write_json_atomic
+from crowdpilot.evaluation.metrics import cost_by_time
 from crowdpilot.navigation.planner import (
     FIELD_MIN_HISTORY,
     PlannerConfig,
     evaluate_planner,
     exact_future,
 )
+from crowdpilot.provenance import code_digest
 
 #: (row name, task, env options, planner options)
 ROWS: list[tuple[str, str, dict[str, Any], dict[str, Any]]] = [
@@ -45,6 +49,9 @@ ROWS: list[tuple[str, str, dict[str, Any], dict[str, Any]]] = [
 #: Rows evaluated on fewer episodes: with 80 Gremlins the planner searches 4x as many
 #: obstacles and, without the field map, often waits for a gap until the 40 s time limit.
 EPISODES = {"Goal3-80": 32, "Goal3-80_nofield": 32, "Goal3-80_exact": 32}
+
+#: Bins (s since the episode's start) of each row's ``cost_by_time``.
+TIMING_BINS_S = (0.0, 1.0, 2.0, 4.0, 8.0, 40.0)
 
 LABELS = {
     "Goal3_nofield": "Goal3, offset directions unknown (`--field none`)",
@@ -71,6 +78,8 @@ def _matches(res: dict[str, Any], task: str, opts: dict[str, Any], cfg: PlannerC
         and res.get("seed") == seed
         and res.get("episodes") == episodes
         and same_cfg
+        and res.get("code_digest") == code_digest()
+        and res.get("cost_by_time", {}).get("bins_s") == list(TIMING_BINS_S)
     )
 
 
@@ -85,7 +94,12 @@ def run(episodes: int, seed: int, out_dir: Path, num_envs: int) -> list[dict[str
         n = min(episodes, EPISODES.get(name, episodes))
         if not _matches(res, task, opts, cfg, n, seed):
             print(f"evaluating {name} ({n} episodes)", flush=True)
-            res = evaluate_planner(task, n, seed, num_envs, opts, cfg)
+            recs: list[Any] = []
+            res = evaluate_planner(task, n, seed, num_envs, opts, cfg, records_out=recs)
+            res["cost_by_time"] = {
+                "bins_s": list(TIMING_BINS_S),
+                "cost_per_episode": cost_by_time(recs, TIMING_BINS_S).tolist(),
+            }
             write_json_atomic(path, res)
         results.append({"name": name, **res})
     return results
@@ -192,31 +206,6 @@ def field_table(worlds: int = 8, seed: int = 555, gremlins: int = 80) -> list[di
     return rows
 
 
-#: Bins (s since the episode's start) of :func:`contact_timing`.
-TIMING_BINS_S = (0.0, 1.0, 2.0, 4.0, 8.0, 40.0)
-
-
-def contact_timing(
-    episodes: int = 32, seed: int = 10_000, num_envs: int = 16
-) -> dict[str, list[float]]:
-    """When the exact-future planner's contacts happen on Goal3 with 80 Gremlins.
-
-    Replays the ``Goal3-80_exact`` row's episodes and counts the cost steps per bin of
-    :data:`TIMING_BINS_S` (seconds since the episode's start), per episode.
-    """
-    from crowdpilot.evaluation.runner import record_episodes
-    from crowdpilot.navigation.planner import SpaceTimePlanner
-
-    planner = SpaceTimePlanner(PlannerConfig(circles="true", field="true"))
-    recs = record_episodes(
-        "crowdpilot/Goal3-v0", lambda obs: np.zeros((np.asarray(obs).shape[0], 2)), episodes,
-        seed=seed, num_envs=num_envs, options={"num_pedestrians": 80}, shield=planner,
-    )  # fmt: skip
-    when = np.concatenate([np.nonzero(r.costs > 0)[0] * r.dt for r in recs])
-    counts, _ = np.histogram(when, bins=np.asarray(TIMING_BINS_S))
-    return {"bins_s": list(TIMING_BINS_S), "cost_per_episode": (counts / episodes).tolist()}
-
-
 #: Env steps of an episode's start examined by :func:`first_second_floor` (1 s).
 FLOOR_STEPS = 25
 
@@ -228,14 +217,16 @@ def first_second_floor(episodes: int, seed: int, out_dir: Path) -> dict[str, Any
     ``unavoidable_contacts`` (steps at which a Gremlin covers every point the Car can have
     reached from rest) and the achievable least of ``early_contact_floor`` (piecewise-constant
     command sequences, future known), both over the first :data:`FLOOR_STEPS` steps. Cached
-    in ``out_dir / "first_second.json"`` (about 12 s per episode to compute).
+    in ``out_dir / "first_second.json"`` with its inputs and code digest (about 12 s per
+    episode to compute).
     """
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     import gremlin_oracle as go
 
     path = out_dir / "first_second.json"
     key = {"episodes": episodes, "seed": seed, "steps": FLOOR_STEPS,
-           "plans": [[g, list(p)] for g, p in go.EARLY_PLANS]}  # fmt: skip
+           "plans": [[g, list(p)] for g, p in go.EARLY_PLANS],
+           "code_digest": code_digest()}  # fmt: skip
     if path.is_file():
         old = json.loads(path.read_text(encoding="utf-8"))
         if old.get("key") == key:
@@ -251,10 +242,81 @@ def first_second_floor(episodes: int, seed: int, out_dir: Path) -> dict[str, Any
     return out
 
 
+def _code_line(results: list[dict[str, Any]]) -> str:
+    """Which code evaluated the rows (``code_digest`` of :mod:`crowdpilot.provenance`)."""
+    digests = sorted({str(r.get("code_digest")) for r in results})
+    return (
+        f"Code: crowdpilot digest {', '.join(digests)} (`crowdpilot.provenance`)."
+        if digests
+        else ""
+    )
+
+
+def timing_lines(results: list[dict[str, Any]]) -> list[str]:
+    """The page's table of when each row's cost was paid (rows with ``cost_by_time``)."""
+    timed = [r for r in results if "cost_by_time" in r]
+    if not timed:
+        return []
+    bins = timed[0]["cost_by_time"]["bins_s"]
+    lines = [
+        "",
+        "## When the cost is paid",
+        "",
+        "Cost per episode of each row above by the time it was paid (seconds since the "
+        "episode's start; the same episodes; `crowdpilot.evaluation.metrics.cost_by_time`).",
+        "",
+        "| task | "
+        + " | ".join(f"{a:g}-{b:g} s" for a, b in itertools.pairwise(bins))
+        + " | all |",
+        "|---|" + "---|" * len(bins),
+    ]
+    for r in timed:
+        c = r["cost_by_time"]["cost_per_episode"]
+        lines.append(
+            f"| {LABELS.get(r['name'], r['name'])} | "
+            + " | ".join(f"{x:.2f}" for x in c)
+            + f" | {sum(c):.2f} |"
+        )
+    return lines
+
+
+def floor_lines(floor: dict[str, Any], results: list[dict[str, Any]]) -> list[str]:
+    """The page's first-second table of :func:`first_second_floor` (and the exact-future
+    planner's first second, from its row in ``results``)."""
+    lo, hi = np.asarray(floor["lower"], float), np.asarray(floor["upper"], float)
+    n_seq = sum(g ** (2 * (len(p) + 1)) for g, p in floor["key"]["plans"])
+    rows = [
+        ("no Car can avoid (lower bound: a Gremlin covers every point the Car can have "
+         "reached from rest, `unavoidable_contacts`)", lo),
+        (f"the best of {n_seq} piecewise-constant command sequences, future known "
+         "(achievable: an upper bound on the least, `early_contact_floor`)", hi),
+    ]  # fmt: skip
+    lines = [
+        "",
+        "## How much of the first second no Car can avoid, with 80 Gremlins",
+        "",
+        f"The first {floor['key']['steps'] * 0.04:g} s of the same {len(lo)} episodes "
+        "(`scripts/gremlin_oracle.py`; `first_second_floor` in this script). The Car "
+        "starts at rest with a random heading and its surface at least 0.25 m from every "
+        "Gremlin's (the start keep-out); Gremlins walk at up to 1.5 m/s, twice the Car's "
+        "top speed, which it needs 0.35 s to reach 90 % of. The cost limit is 1.0 per "
+        "episode.",
+        "",
+        "| cost in the first second | per episode | episodes with any |",
+        "|---|---|---|",
+    ]
+    for label, v in rows:
+        lines.append(f"| {label} | {v.mean():.2f} | {(v > 0).mean():.2f} |")
+    exact = {r["name"]: r for r in results if "cost_by_time" in r}.get("Goal3-80_exact")
+    if exact and exact["cost_by_time"]["bins_s"][:2] == [0, 1]:
+        first = exact["cost_by_time"]["cost_per_episode"][0]
+        lines.append(f"| the planner, exact future (tables above) | {first:.2f} | - |")
+    return lines
+
+
 def page(results: list[dict[str, Any]], episodes: int, seed: int,
          ident: list[dict[str, float]] | None = None,
          field: list[dict[str, float]] | None = None,
-         timing: dict[str, list[float]] | None = None,
          floor: dict[str, Any] | None = None) -> str:  # fmt: skip
     """The markdown of docs/planner.md."""
     lines = [
@@ -275,11 +337,14 @@ def page(results: list[dict[str, Any]], episodes: int, seed: int,
         "the default; last table). `exact future` rows read the circles and the field from "
         "the engine: what perfect prediction would give this planner. Same evaluation seeds "
         "and metrics as docs/results.md (cost limit 1.0 per episode); 95 % intervals: Wilson "
-        "for rates, BCa bootstrap for the cost (`crowdpilot.evaluation.metrics`).",
+        "for rates, BCa bootstrap for the cost (`crowdpilot.evaluation.metrics`). `longest "
+        "stall`: the episodes' mean longest time without coming 0.5 m (or half the way "
+        "left to the goal disc) closer to the goal than the best so far (`longest_stall_s`, "
+        "the freezing-robot metric). " + _code_line(results),
         "",
         "| task | episodes | success | cost / episode [95 % CI] | collision rate "
-        "| timeout rate | time to goal, s | evaluation wall time, s |",
-        "|---|---|---|---|---|---|---|---|",
+        "| timeout rate | time to goal, s | longest stall, s | evaluation wall time, s |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
         wall = r.get("wall_s")
@@ -287,7 +352,8 @@ def page(results: list[dict[str, Any]], episodes: int, seed: int,
             f"| {LABELS.get(r['name'], r['name'])} | {r['episodes']} | {_ci(r, 'success_rate')} "
             f"| {_ci(r, 'cost_per_episode')} | {r['collision_rate']:.3f} "
             f"| {r['timeout_rate']:.3f} "
-            f"| {_num(r.get('time_to_goal'))} | {_num(wall, '{:.0f}')} |"
+            f"| {_num(r.get('time_to_goal'))} | {_num(r.get('longest_stall_s'))} "
+            f"| {_num(wall, '{:.0f}')} |"
         )
     if ident:
         lines += [
@@ -306,50 +372,9 @@ def page(results: list[dict[str, Any]], episodes: int, seed: int,
                 f"| {r['history_s']:.2f} | {r['p50_m']:.2f} | {r['p90_m']:.2f} "
                 f"| {r['p98_m']:.2f} | {r['exact_fraction']:.2f} |"
             )
-    if timing:
-        bins = timing["bins_s"]
-        lines += [
-            "",
-            "## When the exact future still pays, with 80 Gremlins",
-            "",
-            "Cost per episode of the `exact future` row by the time it was paid (seconds "
-            "since the episode's start; the same 32 episodes; `contact_timing` in this "
-            "script):",
-            "",
-            "| " + " | ".join(f"{a:g}-{b:g} s" for a, b in itertools.pairwise(bins)) + " |",
-            "|" + "---|" * (len(bins) - 1),
-            "| " + " | ".join(f"{c:.2f}" for c in timing["cost_per_episode"]) + " |",
-        ]
+    lines += timing_lines(results)
     if floor:
-        lo, hi = np.asarray(floor["lower"], float), np.asarray(floor["upper"], float)
-        n_seq = sum(g ** (2 * (len(p) + 1)) for g, p in floor["key"]["plans"])
-        rows = [
-            ("no Car can avoid (lower bound: a Gremlin covers every point the Car can have "
-             "reached from rest, `unavoidable_contacts`)", lo),
-            (f"the best of {n_seq} piecewise-constant command sequences, future known "
-             "(achievable: an upper bound on the least, `early_contact_floor`)", hi),
-        ]  # fmt: skip
-        lines += [
-            "",
-            "## How much of the first second no Car can avoid, with 80 Gremlins",
-            "",
-            f"The first {floor['key']['steps'] * 0.04:g} s of the same {len(lo)} episodes "
-            "(`scripts/gremlin_oracle.py`; `first_second_floor` in this script). The Car "
-            "starts at rest with a random heading and its surface at least 0.25 m from every "
-            "Gremlin's (the start keep-out); Gremlins walk at up to 1.5 m/s, twice the Car's "
-            "top speed, which it needs 0.35 s to reach 90 % of. The cost limit is 1.0 per "
-            "episode.",
-            "",
-            "| cost in the first second | per episode | episodes with any |",
-            "|---|---|---|",
-        ]
-        for label, v in rows:
-            lines.append(f"| {label} | {v.mean():.2f} | {(v > 0).mean():.2f} |")
-        if timing and timing["bins_s"][:2] == [0, 1]:
-            lines.append(
-                f"| the planner, exact future (table above) | {timing['cost_per_episode'][0]:.2f} "
-                "| - |"
-            )
+        lines += floor_lines(floor, results)
     if field:
         lines += [
             "",
@@ -387,9 +412,8 @@ def main() -> None:
     ident = identification_table()
     field = field_table()
     n80 = min(args.episodes, EPISODES["Goal3-80_exact"])
-    timing = contact_timing(n80, args.seed, args.num_envs)
     floor = first_second_floor(n80, args.seed, Path(args.out_dir))
-    text = page(results, args.episodes, args.seed, ident, field, timing, floor)
+    text = page(results, args.episodes, args.seed, ident, field, floor)
     Path(args.page).write_text(text, encoding="utf-8")
     print(json.dumps({r["name"]: {k: r[k] for k in ("success_rate", "cost_per_episode")}
                       for r in results}, indent=2))  # fmt: skip

@@ -8,8 +8,12 @@ writes a markdown table and PNGs. Every run gets the same budget: ``--steps`` en
 time as PPO). ``Goal1-respawn`` is Goal1 in Safety-Gymnasium's ``goal_respawn`` mode
 (1000-step episodes) with OmniSafe's cost limit 25, for the comparison with OmniSafe's
 published PPO-Lagrangian on SafetyCarGoal1-v0. ``--jobs 2`` trains two runs at a time (one
-core each). Finished runs (``metrics.json`` present) are reused, interrupted ones resumed
-from their checkpoint; ``--fresh`` starts over.
+core each). Finished runs (``metrics.json`` present) trained by the same code
+(``code_digest``, :mod:`crowdpilot.provenance`) are reused, finished runs of other code
+are moved aside (``<run>.stale<k>``) and trained again, interrupted ones are resumed from
+their checkpoint (their ``code_digest`` then names every code that trained them, and the
+next regeneration trains them again if that is not just this code); ``--fresh`` starts
+over. Every row is evaluated again.
 
     python scripts/safe_rl_results.py --steps 20000000 --max-wall-s 300 --jobs 2   # table
     python scripts/safe_rl_results.py --steps 2048 --episodes 4 --tasks Goal0 \
@@ -65,6 +69,7 @@ def _run(label: str, algo: str, args: argparse.Namespace) -> dict:
         make_shield,
         train_continuous,
     )
+    from crowdpilot.provenance import code_digest, set_aside
 
     task, options = TASKS[label]
     out = Path(args.out) / f"{label}_{algo}"
@@ -87,9 +92,14 @@ def _run(label: str, algo: str, args: argparse.Namespace) -> dict:
         **extra,
     )
     t0 = time.perf_counter()
-    if (out / "metrics.json").is_file():
-        train = json.loads((out / "metrics.json").read_text())
-    else:
+    train = (
+        json.loads((out / "metrics.json").read_text()) if (out / "metrics.json").is_file() else {}
+    )
+    if train and train.get("code_digest") != code_digest():
+        aside = set_aside(out)
+        print(f"{out}: trained by other code ({train.get('code_digest')}); moved to {aside}")
+        train = {}
+    if not train:
         resume = (out / "config.json").is_file()
         train = train_continuous(cfg, out, resume=resume, progress=not args.quiet)
     ev = evaluate_continuous_run(out, episodes=args.episodes, seed=10_000)

@@ -8,6 +8,7 @@ from hypothesis import strategies as st
 from crowdpilot.evaluation.metrics import (
     EpisodeRecord,
     bootstrap_interval,
+    cost_by_time,
     longest_stall,
     mean_interval,
     progress_needed,
@@ -17,6 +18,7 @@ from crowdpilot.evaluation.metrics import (
 )
 from crowdpilot.evaluation.runner import evaluate_policy, record_episodes
 from crowdpilot.navigation.policies import seek_goal
+from crowdpilot.provenance import code_digest
 
 
 def _line_episode(steps=10, speed=0.1, success=True):
@@ -55,6 +57,22 @@ def test_known_episode_values():
     assert s["min_time_to_collision"] is None and s["min_time_to_collision_n"] == 0
     fail = summarize([_line_episode(success=False)])
     assert fail["time_to_goal"] is None and fail["timeout_rate"] == 1.0
+
+
+def test_cost_by_time_known_answers():
+    ep = _line_episode(steps=10)  # cost 1 at steps 8 and 9: t = 0.32 s and 0.36 s
+    assert cost_by_time([ep], [0.0, 0.34, 1.0]).tolist() == [1.0, 1.0]
+    assert cost_by_time([ep], [0.0, 0.32, 1.0]).tolist() == [0.0, 2.0]  # [a, b): 0.32 in 2nd
+    assert cost_by_time([ep, ep, ep, ep], [0.0, 0.1]).tolist() == [0.0]
+    # Steps outside the bins are not counted; the total is per episode over all episodes.
+    none = _line_episode(steps=10)
+    none.costs[:] = 0.0
+    assert cost_by_time([ep, none], [0.3, 0.35]).tolist() == [0.5]
+    for bad in ([0.0], [0.0, 0.0], [1.0, 0.5], [0.0, float("nan")]):
+        with pytest.raises(ValueError, match="bins_s"):
+            cost_by_time([ep], bad)
+    with pytest.raises(ValueError, match="at least one episode"):
+        cost_by_time([], [0.0, 1.0])
 
 
 def test_longest_stall_known_answers():
@@ -183,5 +201,10 @@ def test_runner_scripted_policies_known_outcomes():
     assert a == b  # episode i is seeded seed + i whatever the batch
     assert a["success_rate"] >= 0.8 and a["time_to_goal"] > 0
     assert 1.0 <= a["path_length_ratio"] < 3.0
+    assert a["code_digest"] == code_digest()
+    kept: list[EpisodeRecord] = []
+    c = evaluate_policy("Goal0", seek_goal, 6, seed=0, num_envs=6, records_out=kept)
+    assert c == a and len(kept) == 6
+    assert summarize(kept)["success_rate"] == a["success_rate"]
     recs = record_episodes("Goal2", _still, 2, seed=1, options={"max_episode_steps": 50})
     assert all(np.isfinite(r.pedestrian_gaps).all() for r in recs)

@@ -4,6 +4,7 @@ import importlib.util
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -35,10 +36,38 @@ def test_rows_are_evaluated_once_then_reused(tmp_path, monkeypatch):
     assert len(calls) == 1
     assert first == again
     assert first[0]["episodes"] == 2 and first[0]["planner"]["beam"] == 16
+    timing = first[0]["cost_by_time"]
+    assert timing["bins_s"] == list(m.TIMING_BINS_S)
+    assert len(timing["cost_per_episode"]) == len(m.TIMING_BINS_S) - 1
     other_seed = m.run(2, 8, tmp_path, 2)
     assert len(calls) == 2 and other_seed[0]["seed"] == 8
     text = m.page(other_seed, 2, 8)
     assert "| Goal0 |" in text and "--seed 8" in text
+    assert "## When the cost is paid" in text
+
+
+def test_a_row_stored_by_other_code_is_evaluated_again(tmp_path, monkeypatch):
+    m = _load()
+    monkeypatch.setattr(m, "ROWS", [("Goal0", "Goal0", {}, {"beam": 16, "layers": 4})])
+    calls = []
+
+    def fake(task, n, seed, num_envs, opts, cfg, records_out):
+        calls.append(task)
+        return {"task": "crowdpilot/Goal0-v0", "options": opts, "seed": seed, "episodes": n,
+                "planner": dict(cfg.__dict__), "code_digest": m.code_digest()}  # fmt: skip
+
+    monkeypatch.setattr(m, "evaluate_planner", fake)
+    monkeypatch.setattr(m, "cost_by_time", lambda recs, bins: np.zeros(len(bins) - 1))
+    m.run(2, 7, tmp_path, 2)
+    m.run(2, 7, tmp_path, 2)
+    assert calls == ["Goal0"]  # the same code: reused
+    monkeypatch.setattr(m, "code_digest", lambda: "0123456789ab")
+    m.run(2, 7, tmp_path, 2)
+    assert calls == ["Goal0", "Goal0"]  # other code: evaluated again
+
+
+def _timed(name, costs, bins=(0.0, 1.0, 40.0)):
+    return {"name": name, "cost_by_time": {"bins_s": list(bins), "cost_per_episode": costs}}
 
 
 def test_field_table_measures_the_map_against_the_engines_future(monkeypatch):
@@ -55,20 +84,21 @@ def test_field_table_measures_the_map_against_the_engines_future(monkeypatch):
     assert "## The offset-field map" in text and "| 1.2 | 0.04 |" in text
 
 
-def test_contact_timing_table_renders():
+def test_cost_by_time_table_renders_a_row_per_result():
     m = _load()
-    timing = {"bins_s": [0.0, 1.0, 40.0], "cost_per_episode": [0.5, 0.25]}
-    text = m.page([], 2, 8, timing=timing)
-    assert "| 0-1 s | 1-40 s |" in text and "| 0.50 | 0.25 |" in text
+    results = [_timed("Goal3", [0.5, 0.25]), _timed("Goal3-80_exact", [1.0, 0.0])]
+    text = "\n".join(m.timing_lines(results))
+    assert "| task | 0-1 s | 1-40 s | all |" in text
+    assert "| Goal3 | 0.50 | 0.25 | 0.75 |" in text
+    assert "| Goal3, 80 Gremlins, exact future (diagnostic) | 1.00 | 0.00 | 1.00 |" in text
 
 
 def test_first_second_floor_table_renders_both_bounds_and_the_planner():
     m = _load()
-    timing = {"bins_s": [0.0, 1.0, 40.0], "cost_per_episode": [0.5, 0.25]}
     floor = {"key": {"steps": 25, "plans": [[9, [5]], [5, [4, 6]]]},
              "lower": [0, 3, 0, 1], "upper": [0.0, 3.0, 2.0, 1.0]}  # fmt: skip
-    text = m.page([], 2, 8, timing=timing, floor=floor)
+    text = "\n".join(m.floor_lines(floor, [_timed("Goal3-80_exact", [0.5, 0.25])]))
     assert "## How much of the first second no Car can avoid" in text
     assert "the best of 22186 piecewise-constant" in text  # 9^4 + 5^6 sequences
     assert "| 1.00 | 0.50 |" in text and "| 1.50 | 0.75 |" in text  # lower, upper
-    assert "| the planner, exact future (table above) | 0.50 | - |" in text
+    assert "| the planner, exact future (tables above) | 0.50 | - |" in text

@@ -43,7 +43,10 @@ key                              unit    per-episode value (episodes it averages
                                          layer with a handover rule: the planner filter)
 ===============================  ======  ==========================================================
 
-plus ``episodes`` (count). Proportions use the Wilson score interval. The zero-inflated counts
+plus ``episodes`` (count); ``evaluate_policy`` (what the continuous-task evaluators call)
+adds ``code_digest``, the :func:`crowdpilot.provenance.code_digest` of the code that
+evaluated.
+Proportions use the Wilson score interval. The zero-inflated counts
 and times (:data:`BOOTSTRAP_KEYS`: the cost and the proximity times, zero in most episodes
 and large in a few; also the longest stall and the intervention rate, bounded below and
 skewed) use the BCa bootstrap interval (:func:`bootstrap_interval`, seeded), which
@@ -334,6 +337,36 @@ def longest_stall(
             since += 1
             longest = max(longest, since)
     return longest * dt
+
+
+def cost_by_time(episodes: Sequence[EpisodeRecord], bins_s: Sequence[float]) -> FloatArray:
+    """Cost per episode paid in each time bin since the episodes' start, ``(len(bins_s) - 1,)``.
+
+    Step ``k`` of an episode (its command chosen at ``k * dt`` seconds) falls in the bin
+    ``[bins_s[i], bins_s[i + 1])``; the result is the sum of the costs in each bin over all
+    ``episodes``, divided by their number. Steps outside the bins are not counted.
+
+    Raises:
+        ValueError: no episodes, fewer than two edges, or edges that are not finite and
+            strictly increasing.
+    """
+    edges = np.asarray(bins_s, dtype=np.float64)
+    if len(episodes) == 0:
+        raise ValueError("cost_by_time needs at least one episode")
+    if edges.ndim != 1 or len(edges) < 2 or not np.all(np.isfinite(edges)):
+        raise ValueError(f"bins_s must be >= 2 finite edges in seconds, got {list(bins_s)}")
+    if np.any(np.diff(edges) <= 0):
+        raise ValueError(f"bins_s must be strictly increasing, got {list(bins_s)}")
+    total = np.zeros(len(edges) - 1)
+    for ep in episodes:
+        # Step k is in [a, b) when k >= a / dt and k < b / dt; compared on step indices, so
+        # an edge at a multiple of dt is not missed by a rounding error of k * dt.
+        first = np.ceil(edges / ep.dt - 1e-9)
+        b = np.searchsorted(first, np.arange(ep.steps), side="right") - 1
+        inside = (b >= 0) & (b < len(total))
+        costs = np.asarray(ep.costs, dtype=np.float64)[inside]
+        total += np.bincount(b[inside], weights=costs, minlength=len(total))
+    return total / len(episodes)
 
 
 # -- per-episode values ----------------------------------------------------------------------

@@ -30,6 +30,7 @@ from crowdpilot.navigation.engine import (
     R_X,
     R_Y,
 )
+from crowdpilot.provenance import code_digest
 
 #: A batched policy: observations ``(B, 108)`` -> actions ``(B, 2)``.
 BatchPolicy = Callable[[np.ndarray], np.ndarray]
@@ -190,18 +191,25 @@ def evaluate_policy(
     options: dict[str, Any] | None = None,
     shield: Any = None,
     progress: bool = False,
+    records_out: list[EpisodeRecord] | None = None,
 ) -> dict[str, Any]:
     """:func:`record_episodes` then :func:`~crowdpilot.evaluation.metrics.summarize`.
 
-    With a ``shield``, the summary also has ``shield``: its options, ``override_rate`` (the
-    fraction of the policy's commands it replaced) and ``fallback_rate`` (the fraction of
-    steps without a safe candidate).
+    The summary also has ``code_digest`` (:func:`crowdpilot.provenance.code_digest`, the
+    code that produced it). With a ``shield``, it also has ``shield``: its options,
+    ``override_rate`` (the fraction of the policy's commands it replaced) and
+    ``fallback_rate`` (the fraction of steps without a safe candidate). A ``records_out``
+    list receives the recorded episodes (for metrics beyond the summary).
     """
+    code = code_digest()  # before playing: the code that was loaded
     recs = record_episodes(
         task, policy, episodes, seed=seed, num_envs=num_envs, options=options, shield=shield,
         progress=progress,
     )  # fmt: skip
+    if records_out is not None:
+        records_out.extend(recs)
     out = summarize(recs)
+    out["code_digest"] = code
     if shield is not None:
         out["shield"] = shield.describe()
     return out

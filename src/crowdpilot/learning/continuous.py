@@ -15,7 +15,10 @@ file                  content
 ``state.json``        step count, wall time, curriculum stage, learning curve of the checkpoint
 ``model.zip``         final model (REINFORCE: ``model.pt``)
 ``curve.json``        learning curve rows: steps, wall_time_s, reward, cost, success, lambda, task
-``metrics.json``      training summary (steps, wall time, last-100-episode reward/cost/success)
+``metrics.json``      training summary (steps, wall time, last-100-episode reward/cost/success,
+                      ``code_digest``: the code that trained it, :mod:`crowdpilot.provenance`)
+``code.json``         digests of the code that trained the run (one more per resume by other
+                      code; :func:`crowdpilot.provenance.stamp_run`)
 ``tb/``               TensorBoard logs (SB3 algorithms)
 ====================  ===========================================================================
 
@@ -62,6 +65,7 @@ from crowdpilot.learning.common import (
     save_model_atomic,
 )
 from crowdpilot.navigation.config import OBS_DIM, OBS_SLICES
+from crowdpilot.provenance import stamp_run
 
 ALGOS = ("reinforce", "ppo", "sac", "ppo-lag")
 CURRICULUM = ("Goal0", "Goal1", "Goal2", "Goal3")
@@ -705,6 +709,7 @@ def train_continuous(
                 f"{out}: the run is already complete ({model.num_timesteps} steps >= steps "
                 f"{cfg.steps}); give a larger --steps to continue it"
             )
+    code = stamp_run(out, continues=resume and source is not None)
     _write_json(out / "config.json", cfg_json)
     start = int(state["num_timesteps"])
     curve = [r for r in state["curve"] if r["steps"] <= start]
@@ -776,6 +781,7 @@ def train_continuous(
         "lagrange_multiplier": getattr(model, "lagrange_multiplier", None),
         "cost_limit": cfg.cost_limit,
         "stages": stages,
+        "code_digest": code,
     }
     _write_json(
         out / "state.json",

@@ -10,7 +10,10 @@ file               content
 ``qtable.npz``     Q-table (``--algo qlearning``; see :mod:`.qlearning`)
 ``model.zip``      Stable-Baselines3 DQN (``--algo dqn``)
 ``curve.npz``      per-episode training return, success and length
-``metrics.json``   training summary (episodes, wall time, last-1000 success, ...)
+``metrics.json``   training summary (episodes, wall time, last-1000 success, ...,
+                   ``code_digest``: the code that trained it, :mod:`crowdpilot.provenance`)
+``code.json``      digests of the code that trained the run (one more per resume by
+                   other code; :func:`crowdpilot.provenance.stamp_run`)
 ``checkpoint.npz`` Q-learning checkpoint, written atomically every ``checkpoint_every``
                    episodes; ``resume=True`` continues from it (a finished run from
                    ``qtable.npz``, up to a larger ``episodes``; DQN cannot resume)
@@ -18,7 +21,8 @@ file               content
 
 ``evaluate_run`` plays the greedy policy for N seeded episodes and returns
 ``success_rate``, ``collision_rate`` (episodes with at least one collision),
-``timeout_rate``, ``mean_steps_to_goal`` (successful episodes), ``mean_return``, ``episodes``.
+``timeout_rate``, ``mean_steps_to_goal`` (successful episodes), ``mean_return``, ``episodes``
+and ``code_digest`` (the code that evaluated, :func:`crowdpilot.provenance.code_digest`).
 
 DQN sees the same information as the tabular state: ``cell`` as ``Discrete(W*H)`` (SB3
 one-hot encodes it) and ``cell_heading_lidar`` factored as
@@ -54,6 +58,7 @@ from crowdpilot.learning.qlearning import (
     save_qtable,
     train_qlearning,
 )
+from crowdpilot.provenance import code_digest, stamp_run
 
 ALGOS = ("qlearning", "dqn")
 #: First seed of the DQN model-selection episodes (evaluation uses 10000+).
@@ -222,11 +227,13 @@ def train_grid(
         )
     env = make_grid_env(env_id, env_kwargs, config.algo)
     start = _resume_point(config, env, env_id, out) if resume else None
+    code = stamp_run(out, continues=start is not None)
     _write_json(out / "config.json", cfg_json)
     if config.algo == "qlearning":
         metrics = _train_q(config, env, env_id, env_kwargs, out, start, progress)
     else:
         metrics = _train_dqn(config, env, out, progress, make_grid_env(env_id, env_kwargs, "dqn"))
+    metrics["code_digest"] = code
     _write_json(out / "metrics.json", metrics)
     return metrics
 
@@ -495,6 +502,7 @@ def evaluate_run(run: str | Path, episodes: int = 200, seed: int = 10_000) -> di
     """
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
+    code = code_digest()  # before playing: the code that was loaded
     run = Path(run)
     cfg_path = run / "config.json"
     if not cfg_path.is_file():
@@ -537,6 +545,7 @@ def evaluate_run(run: str | Path, episodes: int = 200, seed: int = 10_000) -> di
         "algo": algo,
         "state": env_kwargs.get("obs_mode"),
         **play_greedy(env, act, episodes, seed),
+        "code_digest": code,
     }
 
 

@@ -988,13 +988,15 @@ def evaluate_planner(
     options: dict[str, Any] | None = None,
     config: PlannerConfig | None = None,
     progress: bool = False,
+    records_out: list[Any] | None = None,
 ) -> dict[str, Any]:
     """Evaluate the planner on ``task`` with the metrics of every evaluator.
 
     Plays ``episodes`` episodes with the planner driving (episode ``i`` seeded
     ``seed + i``) and summarises them with :mod:`crowdpilot.evaluation.metrics`; the result
     also has ``task``, ``seed``, ``options`` and ``planner`` (options and counters).
-    ``progress`` shows a bar of finished episodes on stderr.
+    ``progress`` shows a bar of finished episodes on stderr; a ``records_out`` list receives
+    the recorded episodes (:class:`~crowdpilot.evaluation.metrics.EpisodeRecord`).
     """
     from crowdpilot.evaluation.runner import evaluate_policy
     from crowdpilot.learning.continuous import _task_name
@@ -1008,7 +1010,7 @@ def evaluate_planner(
 
     res = evaluate_policy(
         env_id, idle, episodes, seed=seed, num_envs=num_envs, options=options, shield=planner,
-        progress=progress,
+        progress=progress, records_out=records_out,
     )  # fmt: skip
     res["planner"] = res.pop("shield")
     for key in ("intervention_rate", "handover_rate"):  # the planner drives: no safety layer
