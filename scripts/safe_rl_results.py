@@ -174,9 +174,10 @@ ANALYSIS = """
   episode for PPO and PPO-Lagrangian alike, although a hazard-free path always exists (oracle
   table). On the Gremlin tasks (Gremlins walk at 0.75-1.5 m/s, faster than the robot's 0.78
   m/s, and do not react to it) PPO touches a Gremlin in most episodes; PPO-Lagrangian's
-  multiplier climbs to 15-20, which costs success but does not reduce contact: the policy does
-  not find *how* to avoid the Gremlins from the cost signal in this budget. With 80 Gremlins
-  the multiplier wins outright and the robot stops reaching the goal.
+  multiplier climbs to 33 (Goal2) and 39 (Goal3) by the end of the 5 minutes, which costs
+  success (0.78 and 0.74) but does not reduce contact: the policy does not find *how* to avoid
+  the Gremlins from the cost signal in this budget. With 80 Gremlins the multiplier reaches
+  its cap of 100 and the robot mostly stops reaching the goal (success 0.21).
 * **The limit is not physically out of reach.** The oracle table above gives the least cost a
   robot with the Car's top speed could achieve with perfect foresight (holonomic, no turning
   limits): zero in almost every episode, even with 80 Gremlins. What the policies lack is
@@ -189,12 +190,14 @@ ANALYSIS = """
   same 5 minutes; `ppo + shield at evaluation` is the plain PPO policy of the `ppo` row with
   the shield added only at evaluation. On Goal1 (static hazards) and Goal2 (Gremlins on
   circles, which the tracker predicts exactly) the shielded policies keep the mean cost below
-  the limit with success >= 0.95 (with 100 episodes the confidence intervals still reach below
-  0.95 success and, on Goal2, above 1.0 cost; 300 episodes of a Goal2 run trained for 15
-  minutes put the cost's interval below the limit, see the note below). On Goal3 the shield
-  makes things worse, and with 80 Gremlins it freezes the robot. The shield reads pedestrian
-  positions and velocities directly (what a tracker on the lidar would provide, limited to the
-  lidar's range), not the Gremlins' circles or noise field.
+  the limit with success >= 0.95: Goal1 0.98 / 0.00 trained behind it (the target reached in
+  training after 21 s), 0.95 / 0.00 added at evaluation; Goal2 0.97 / 0.89 trained behind it
+  (reached after 232 s), 0.99 / 0.57 added at evaluation. With 100 episodes the confidence
+  intervals still reach below 0.95 success and, on Goal2, above 1.0 cost (300 episodes of a
+  Goal2 run trained for 15 minutes put the cost's interval below the limit, see the note
+  below). On Goal3 the shield makes things worse, and with 80 Gremlins it freezes the robot.
+  The shield reads pedestrian positions and velocities directly (what a tracker on the lidar
+  would provide, limited to the lidar's range), not the Gremlins' circles or noise field.
 * **Goal3 fails on prediction: the shield's tracker cannot give what the limit needs**
   ([prediction_sensitivity.md](prediction_sensitivity.md),
   `scripts/prediction_sensitivity.py`). Fed the Gremlins' true future, the same shield in
@@ -226,7 +229,7 @@ ANALYSIS = """
   reported velocities). On Goal3: success 1.00, cost 0.73 [0.42, 1.21] per episode (BCa
   bootstrap intervals, as in all of planner.md; the same without the field map below; 0.42
   [0.18, 0.86] with the circles read from the engine, 0.26 [0.09, 0.62] with the exact future;
-  1.24 before the first-plan changes), against 12.79 for PPO and 18.67 for PPO behind the
+  1.24 before the first-plan changes), against 11.48 for PPO and 18.15 for PPO behind the
   shield: the mean meets the limit of 1.0, the interval's upper end does not; its contacts
   come in the first two seconds, mostly Gremlins faster than the Car that it cannot escape. On
   Goal2 it reaches 1.00 / 0.18. With 80 Gremlins the offsets' directions matter, and they are
@@ -238,7 +241,7 @@ ANALYSIS = """
   0.41, cost 4.09, 59 % timeouts, 32 episodes; a contact weight of 100 instead of 1000 changes
   little: `crowdpilot plan Goal3 --num-pedestrians 80 --episodes 32 --seed 30000
   --contact-weight 100 --naive-start`: 0.44 / 2.63, still 56 % timeouts); with it, success
-  0.91 at 3.97 [1.69, 8.06] per episode, 9 % timeouts, against PPO's 1.00 / 31.80. The cost
+  0.91 at 3.97 [1.69, 8.06] per episode, 9 % timeouts, against PPO's 1.00 / 35.45. The cost
   target is beyond this planner even with the exact future (circles and field read from the
   engine): 0.97 / 1.38 [0.66, 2.50], of which 1.29 is paid in the episodes' first 2 s, when
   Gremlins up to twice the Car's speed reach it near its start (the layout keeps the robot
@@ -261,8 +264,8 @@ ANALYSIS = """
   when that continuation's predicted contact is at most 0.05 steps, otherwise the planner's
   plan replaces it; and a robot that has not come 0.5 m closer to its goal for 4 s is handed
   to the planner for the rest of the episode (the liveness rule; without it the policy and the
-  fallback undid each other's progress: 6 % timeouts on Goal3, 56 % with 80 Gremlins). A PPO
-  policy trained for 5 minutes on Goal3 (4.29M steps; alone success 1.00, cost 11.48 [9.16,
+  fallback undid each other's progress: 6 % timeouts on Goal3, 56 % with 80 Gremlins). The
+  `ppo` row's policy (5 minutes on Goal3, 4.29M steps; alone success 1.00, cost 11.48 [9.16,
   14.47]; behind the shield 0.95 / 18.15) reaches success 1.00 [0.96, 1.00] at 0.57 [0.31,
   1.02] per episode behind it, no timeouts ([planner_filter.md](planner_filter.md), `python
   scripts/planner_filter_results.py --tasks Goal3 Goal3-80`; 100 episodes, BCa interval; the
@@ -273,11 +276,11 @@ ANALYSIS = """
   safety layers make the policy stall: 1.5 s per episode for PPO alone, 5.0 s behind the
   filter even with the 4 s handover (the clock runs on until the planner makes progress), 5.8
   s behind the shield. With 80 Gremlins (32 episodes) the filter cuts PPO's 35.22 per episode
-  to 3.28 [1.38, 7.34] at success 0.91 [0.76, 0.97] (84 % of the episodes handed over; the
-  planner alone 0.91 / 3.97): the 80-Gremlin task's success target of 0.9, not the cost limit.
-  The safety comes from the model-based filter with its global view of the Gremlins, not from
-  the policy; the filter's evaluation took 6-7 minutes for 100 Goal3 episodes and 10 minutes for
-  32 Goal3-80 episodes on the 2 cores.
+  (35.45 over the table's 100 episodes) to 3.28 [1.38, 7.34] at success 0.91 [0.76, 0.97] (84
+  % of the episodes handed over; the planner alone 0.91 / 3.97): the 80-Gremlin task's success
+  target of 0.9, not the cost limit. The safety comes from the model-based filter with its
+  global view of the Gremlins, not from the policy; the filter's evaluation took 6-7 minutes
+  for 100 Goal3 episodes and 10 minutes for 32 Goal3-80 episodes on the 2 cores.
 * **Longer training on Goal2.** `crowdpilot train Goal2 --algo ppo --shield --steps 100000000
   --num-envs 64 --max-wall-s 900 --seed 1 --out DIR` (15 minutes, 3.49M steps, another seed)
   then `crowdpilot evaluate DIR --episodes 300 --seed 10000 --json`: success 0.96 [0.94,
@@ -291,10 +294,12 @@ ANALYSIS = """
   / 55 at the end; measured in session 5). The multiplier keeps rising on Goal2 while the
   contact cost stays put: the cost signal alone does not teach this policy how to avoid the
   Gremlins.
-* **goal_respawn on Goal1 vs OmniSafe.** Our PPO-Lagrangian collects more reward per 1000-step
-  episode than OmniSafe's published PPO-Lagrangian on SafetyCarGoal1-v0 after a fifth of its
-  env steps, at a cost above the limit of 25; the engines differ (2D re-implementation vs
-  MuJoCo), so the comparison is indicative only.
+* **goal_respawn on Goal1 vs OmniSafe.** Our PPO-Lagrangian collects twice the reward per
+  1000-step episode of OmniSafe's published PPO-Lagrangian on SafetyCarGoal1-v0 (26.93 against
+  13.27) after half of its env steps (4.87M in 5 minutes), at a cost of 22.81 [18.36, 28.67]
+  per episode, within the limit of 25 in the mean (OmniSafe: 21.72); the interval still
+  reaches above it. The engines differ (2D re-implementation vs MuJoCo), so the comparison is
+  indicative only.
 """
 
 
