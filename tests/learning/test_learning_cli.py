@@ -8,6 +8,7 @@ import pytest
 import torch as th
 
 from crowdpilot.cli import main
+from crowdpilot.provenance import code_digest
 
 
 def _conf(tmp_path):
@@ -82,8 +83,13 @@ def test_finished_continuous_run_resumes_from_its_model_and_is_never_overwritten
     assert "already complete" in capsys.readouterr().err
     assert json.loads((done / "config.json").read_text())["steps"] == 256
 
+    digest = json.loads((done / "metrics.json").read_text())["code_digest"]
+    assert digest == code_digest()
+    # A resume by other code is recorded: the run then names both and matches neither.
+    (done / "code.json").write_text('{"code_digests": ["0123456789ab"]}', encoding="utf-8")
     assert main([*base, "--steps", "512", "--out", str(done), "--resume"]) == 0
-    assert json.loads((done / "metrics.json").read_text())["steps"] == 512
+    metrics = json.loads((done / "metrics.json").read_text())
+    assert metrics["steps"] == 512 and metrics["code_digest"] == f"0123456789ab+{digest}"
     steps = [r["steps"] for r in json.loads((done / "curve.json").read_text())]
     assert steps == sorted(steps) and len(set(steps)) == len(steps) and steps[-1] <= 512
     fresh = tmp_path / "fresh"
@@ -110,8 +116,10 @@ def test_finished_grid_run_resumes_to_more_episodes_and_is_never_overwritten(tmp
     assert (run / "qtable.npz").read_bytes() == table
     assert main([*base, "--episodes", "20", "--resume"]) == 2
     assert "already complete" in capsys.readouterr().err
+    (run / "code.json").unlink()  # a run trained before runs recorded their code
     assert main([*base, "--episodes", "35", "--resume"]) == 0
-    assert json.loads((run / "metrics.json").read_text())["episodes"] == 35
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert metrics["episodes"] == 35 and metrics["code_digest"] == f"unknown+{code_digest()}"
     from crowdpilot.learning.qlearning import load_qtable
 
     assert load_qtable(run / "qtable.npz")[1]["episodes_done"] == 35
