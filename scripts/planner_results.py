@@ -263,7 +263,8 @@ def timing_lines(results: list[dict[str, Any]]) -> list[str]:
         "## When the cost is paid",
         "",
         "Cost per episode of each row above by the time it was paid (seconds since the "
-        "episode's start; the same episodes; `crowdpilot.evaluation.metrics.cost_by_time`).",
+        "episode's start; the same episodes; `crowdpilot.evaluation.metrics.cost_by_time`; "
+        "an episode lasts at most 40 s, so `all` is the row's cost per episode).",
         "",
         "| task | "
         + " | ".join(f"{a:g}-{b:g} s" for a, b in itertools.pairwise(bins))

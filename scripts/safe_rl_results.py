@@ -241,12 +241,14 @@ ANALYSIS = """
   0.41, cost 4.09, 59 % timeouts, 32 episodes; a contact weight of 100 instead of 1000 changes
   little: `crowdpilot plan Goal3 --num-pedestrians 80 --episodes 32 --seed 30000
   --contact-weight 100 --naive-start`: 0.44 / 2.63, still 56 % timeouts); with it, success
-  0.91 at 3.97 [1.69, 8.06] per episode, 9 % timeouts, against PPO's 1.00 / 35.45. The cost
-  target is beyond this planner even with the exact future (circles and field read from the
-  engine): 0.97 / 1.38 [0.66, 2.50], of which 1.29 is paid in the episodes' first 2 s, when
-  Gremlins up to twice the Car's speed reach it near its start (the layout keeps the robot
-  clear of where the Gremlins are at t = 0, not of where they will be 0.2 s later); nothing
-  here meets that target. How much of the first second no Car can avoid is bounded in
+  0.91 at 3.97 [1.69, 8.06] per episode, 9 % timeouts, against PPO's 1.00 / 35.45, all of it
+  paid in the episodes' first 4 s (1.53 / 1.38 / 1.06 per episode in 0-1 / 1-2 / 2-4 s, none
+  later: planner.md's timing table), while the identification and the field map warm up. The
+  cost target is beyond this planner even with the exact future (circles and field read from
+  the engine): 0.97 / 1.38 [0.66, 2.50], of which 1.29 is paid in the episodes' first 2 s,
+  when Gremlins up to twice the Car's speed reach it near its start (the layout keeps the
+  robot clear of where the Gremlins are at t = 0, not of where they will be 0.2 s later);
+  nothing here meets that target. How much of the first second no Car can avoid is bounded in
   planner.md: at least 0.09 per episode (a Gremlin covers every point the Car can have reached
   from rest), at most 0.66 (the best of 22186 piecewise-constant command sequences knowing the
   future), so the limit of 1.0 leaves between 0.34 and 0.91 for the rest of an episode. It is
