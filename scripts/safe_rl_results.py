@@ -167,12 +167,13 @@ ANALYSIS = """
   the goal in practically every evaluation episode on every task within the 5-minute budget;
   the seed's REINFORCE needed 20-40 hours for Goal_0/Goal_1 and never solved Goal_2/Goal_3.
   Our REINFORCE (the seed's network, learning rate and discount) at the same wall time is the
-  weakest row, and erratic: with one seed it learned the Gremlin tasks' goal-reaching but not
-  Goal0/Goal1's (more seeds are needed before reading anything into that).
+  weakest row on Goal0 and Goal1, and erratic: with one seed it learned the Gremlin tasks'
+  goal-reaching but not Goal0/Goal1's (more seeds are needed before reading anything into
+  that).
 * **Without a shield, safety is not solved: the cost limit of 1.0 per episode is missed on
   every task with hazards or Gremlins.** On Goal1 the cost is a few steps inside a hazard per
   episode for PPO and PPO-Lagrangian alike, although a hazard-free path always exists (oracle
-  table). On the Gremlin tasks (Gremlins walk at 0.75-1.5 m/s, faster than the robot's 0.78
+  table). On the Gremlin tasks (Gremlins walk at 0.75-1.5 m/s, up to twice the robot's 0.785
   m/s, and do not react to it) PPO touches a Gremlin in most episodes; PPO-Lagrangian's
   multiplier climbs to 33 (Goal2) and 39 (Goal3) by the end of the 5 minutes, which costs
   success (0.78 and 0.74) but does not reduce contact: the policy does not find *how* to avoid
@@ -230,34 +231,35 @@ ANALYSIS = """
   bootstrap intervals, as in all of planner.md; the same without the field map below; 0.42
   [0.18, 0.86] with the circles read from the engine, 0.26 [0.09, 0.62] with the exact future;
   1.24 before the first-plan changes), against 11.48 for PPO and 18.15 for PPO behind the
-  shield: the mean meets the limit of 1.0, the interval's upper end does not; its contacts
-  come in the first two seconds, mostly Gremlins faster than the Car that it cannot escape. On
-  Goal2 it reaches 1.00 / 0.18. With 80 Gremlins the offsets' directions matter, and they are
-  not random: eq. 3 reads them from the episode's static noise field at each Gremlin's
-  previous position, so the planner maps that field online from the Gremlins it has identified
-  exactly (`crowdpilot.crowd.offset_field`; planner.md's field table: after 8 s of observation
-  78 % of the Gremlins are predicted 2 s ahead, with a median error of 9 mm). Without the map
-  the robot hovers 2-4 m from goals inside the busy rings until the episode ends (success
-  0.41, cost 4.09, 59 % timeouts, 32 episodes; a contact weight of 100 instead of 1000 changes
+  shield: the mean meets the limit of 1.0, the interval's upper end does not; most of its
+  contacts (0.64 of the 0.73 per episode: planner.md's timing table) come in the first two
+  seconds, mostly Gremlins faster than the Car that it cannot escape. On Goal2 it reaches 1.00
+  / 0.18. With 80 Gremlins the offsets' directions matter, and they are not random: eq. 3
+  reads them from the episode's static noise field at each Gremlin's previous position, so the
+  planner maps that field online from the Gremlins it has identified exactly
+  (`crowdpilot.crowd.offset_field`; planner.md's field table: after 8 s of observation 78 % of
+  the Gremlins are predicted 2 s ahead, with a median error of 9 mm). Without the map the
+  robot hovers 2-4 m from goals inside the busy rings until the episode ends (success 0.41,
+  cost 4.09, 59 % timeouts, 32 episodes; a contact weight of 100 instead of 1000 changes
   little: `crowdpilot plan Goal3 --num-pedestrians 80 --episodes 32 --seed 30000
   --contact-weight 100 --naive-start`: 0.44 / 2.63, still 56 % timeouts); with it, success
   0.91 at 3.97 [1.69, 8.06] per episode, 9 % timeouts, against PPO's 1.00 / 35.45, all of it
   paid in the episodes' first 4 s (1.53 / 1.38 / 1.06 per episode in 0-1 / 1-2 / 2-4 s, none
-  later: planner.md's timing table), while the identification and the field map warm up. The
-  cost target is beyond this planner even with the exact future (circles and field read from
-  the engine): 0.97 / 1.38 [0.66, 2.50], of which 1.29 is paid in the episodes' first 2 s,
-  when Gremlins up to twice the Car's speed reach it near its start (the layout keeps the
-  robot clear of where the Gremlins are at t = 0, not of where they will be 0.2 s later);
-  nothing here meets that target. How much of the first second no Car can avoid is bounded in
-  planner.md: at least 0.09 per episode (a Gremlin covers every point the Car can have reached
-  from rest), at most 0.66 (the best of 22186 piecewise-constant command sequences knowing the
-  future), so the limit of 1.0 leaves between 0.34 and 0.91 for the rest of an episode. It is
-  a model-based controller with a global view of the Gremlins' positions (the shield senses 3
-  m), not a learned policy; the learned rows above are unchanged. (Issue 5's earlier notes put
-  a holonomic receding-horizon planner on the known circles at 1.7-1.9 per episode: that was
-  its 3 m window and 4.8 s horizon; with 4.5 m and 7.2 s it paid 0.04 in a scratch check whose
-  code was not kept.) With 80 Gremlins even the true future is not enough for the shield's
-  rule (success 0.29, cost 5.11, no safe command in 10 % of the steps).
+  later: planner.md's timing table; the same without the field map, and the exact future pays
+  1.35 of its 1.38 there). The cost target is beyond this planner even with the exact future
+  (circles and field read from the engine): 0.97 / 1.38 [0.66, 2.50], of which 1.29 is paid in
+  the episodes' first 2 s, when Gremlins up to twice the Car's speed reach it near its start
+  (the layout keeps the robot clear of where the Gremlins are at t = 0, not of where they will
+  be 0.2 s later); nothing here meets that target. How much of the first second no Car can
+  avoid is bounded in planner.md: at least 0.09 per episode (a Gremlin covers every point the
+  Car can have reached from rest), at most 0.66 (the best of 22186 piecewise-constant command
+  sequences knowing the future), so the limit of 1.0 leaves between 0.34 and 0.91 for the rest
+  of an episode. It is a model-based controller with a global view of the Gremlins' positions
+  (the shield senses 3 m), not a learned policy. (Issue 5's earlier notes put a holonomic
+  receding-horizon planner on the known circles at 1.7-1.9 per episode: that was its 3 m
+  window and 4.8 s horizon; with 4.5 m and 7.2 s it paid 0.04 in a scratch check whose code
+  was not kept.) With 80 Gremlins even the true future is not enough for the shield's rule
+  (success 0.29, cost 5.11, no safe command in 10 % of the steps).
 * **A learned policy behind the planner filter meets both Goal3 targets, with the planner
   taking over half of the episodes.** The planner can also guard a learned policy instead of
   replacing it (`crowdpilot.navigation.planner_filter`, `crowdpilot evaluate RUN
@@ -277,25 +279,27 @@ ANALYSIS = """
   evaluation's `longest_stall_s` (the longest time without such progress) shows that the
   safety layers make the policy stall: 1.5 s per episode for PPO alone, 5.0 s behind the
   filter even with the 4 s handover (the clock runs on until the planner makes progress), 5.8
-  s behind the shield. With 80 Gremlins (32 episodes) the filter cuts PPO's 35.22 per episode
-  (35.45 over the table's 100 episodes) to 3.28 [1.38, 7.34] at success 0.91 [0.76, 0.97] (84
-  % of the episodes handed over; the planner alone 0.91 / 3.97): the 80-Gremlin task's success
-  target of 0.9, not the cost limit. The safety comes from the model-based filter with its
-  global view of the Gremlins, not from the policy; the filter's evaluation took 6-7 minutes
-  for 100 Goal3 episodes and 10 minutes for 32 Goal3-80 episodes on the 2 cores.
+  s behind the shield; the planner alone stalls 4.3 s (planner.md), so much of the filter's
+  5.0 s is the planner's own waiting for Gremlins to pass. With 80 Gremlins (32 episodes) the
+  filter cuts PPO's 35.22 per episode (35.45 over the table's 100 episodes) to 3.28 [1.38,
+  7.34] at success 0.91 [0.76, 0.97] (84 % of the episodes handed over; the planner alone 0.91
+  / 3.97): the 80-Gremlin task's success target of 0.9, not the cost limit. The safety comes
+  from the model-based filter with its global view of the Gremlins, not from the policy; the
+  filter's evaluation took 6-7 minutes for 100 Goal3 episodes and 10 minutes for 32 Goal3-80
+  episodes on the 2 cores.
 * **Longer training on Goal2.** `crowdpilot train Goal2 --algo ppo --shield --steps 100000000
   --num-envs 64 --max-wall-s 900 --seed 1 --out DIR` (15 minutes, 3.49M steps, another seed)
   then `crowdpilot evaluate DIR --episodes 300 --seed 10000 --json`: success 0.96 [0.94,
-  0.98], cost 0.69 [0.46, 0.91] per episode (measured in session 4; training started before
-  the reset-velocity fix, the evaluation after it).
+  0.98], cost 0.69 [0.46, 0.91] per episode (Student-t intervals; measured in session 4 with
+  earlier code: training started before the reset-velocity fix, the evaluation after it).
 * **PPO-Lagrangian with 15 minutes does not get better.** `crowdpilot train GoalN --algo
   ppo-lag --cost-limit 1.0 --steps 100000000 --num-envs 64 --max-wall-s 900 --seed 0 --config
   LAG.toml --out DIR` (LAG.toml: the PID settings above; 12.5M / 12.4M steps), then
   `crowdpilot evaluate DIR --episodes 100 --seed 10000 --json`: Goal1 success 1.00 [0.96,
   1.00], cost 2.61 [1.58, 3.64]; Goal2 0.59 [0.49, 0.68], 14.21 [10.02, 18.40] (multiplier 6.3
-  / 55 at the end; measured in session 5). The multiplier keeps rising on Goal2 while the
-  contact cost stays put: the cost signal alone does not teach this policy how to avoid the
-  Gremlins.
+  / 55 at the end; Student-t intervals; measured in session 5 with earlier code). The
+  multiplier keeps rising on Goal2 while the contact cost stays put: the cost signal alone
+  does not teach this policy how to avoid the Gremlins.
 * **goal_respawn on Goal1 vs OmniSafe.** Our PPO-Lagrangian collects twice the reward per
   1000-step episode of OmniSafe's published PPO-Lagrangian on SafetyCarGoal1-v0 (26.93 against
   13.27) after half of its env steps (4.87M in 5 minutes), at a cost of 22.81 [18.36, 28.67]

@@ -31,7 +31,8 @@ Design:
       ``spread_m`` for as long as every lookup finds a sample within ``field_radius_m``;
       unmapped Gremlins keep the ring of ``spread_m``. With 80 Gremlins, after 8 s the map
       predicts 78 % of them 2 s ahead with a median error of 9 mm (docs/planner.md), and
-      the robot stops hovering: validation (not the evaluation seeds), ``crowdpilot plan
+      the robot hovers much less (planner.md: mean longest stall 15.6 s against 27.4 s
+      without the map): validation (not the evaluation seeds), ``crowdpilot plan
       Goal3 --num-pedestrians 80 --episodes 32 --seed 30000 [--field none]``: success 0.75
       against 0.47, cost 2.94 against 2.69, timeouts 0.25 against 0.53; on Goal3 (96
       episodes, seed 30000) cost 0.96 against 0.94 (with 20 Gremlins the offsets matter
@@ -50,7 +51,8 @@ Design:
       after it is not free. Measured on Goal3 with 80 Gremlins (32 evaluation episodes,
       ``crowdpilot plan Goal3 --num-pedestrians 80 --episodes 32 --terminal crowd``):
       success 0.47, cost 3.03, timeouts 0.53, against 0.38 / 4.09 / 0.62 with the default
-      (within the noise of 32 episodes; not the default, not validated on Goal3).
+      terminal (both measured before the field map; within the noise of 32 episodes; not
+      the default, not validated on Goal3).
     * **Search** (numba, :func:`_beam_search`): a beam search over sequences of ``layers``
       motion primitives (``PRIMITIVES``, each held for ``primitive_steps`` env steps) rolled
       out with the exact Car dynamics of :func:`~crowdpilot.navigation.robot.integrate_robot`;
@@ -90,11 +92,12 @@ Design:
     first second it pays 0.88, where no Car can pay less than 0.09 and the best of 22186
     piecewise-constant command sequences knowing the future pays 0.66: docs/planner.md,
     ``scripts/gremlin_oracle.py``). Identification is warm-started (``CircleIdentifier``'s
-    ``exact_tolerance``): the same rows, but Goal3-80's 3.97 for 4.00, 1.2-2.6 times faster.
+    ``exact_tolerance``): the same rows, but Goal3-80's 3.97 for 4.00 and its ``--field
+    none`` success 0.41 for 0.38, 1.2-2.6 times faster.
     On 48 validation episodes of Goal3 (seeds 20000+) a beam of 512 gave the same result as
     256, and widening every Gremlin by 0.3 m during the first 0.72 s was worse (1.62 against
     0.73). With the circles known, the remaining contacts are mostly Gremlins faster than
-    the Car (up to 1.5 m/s against 0.75 m/s) reaching it in the first 2 s, where the search
+    the Car (up to 1.5 m/s against 0.785 m/s) reaching it in the first 2 s, where the search
     already predicts them from the first plan.
 
 Shapes: ``B`` worlds, ``N`` Gremlins, ``M`` hazards, ``H`` predicted steps, ``P`` primitives.

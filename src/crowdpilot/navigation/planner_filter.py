@@ -57,7 +57,7 @@ Design:
     planner's 256), fresh predictions, the lattice on the planner's schedule and a full
     search where the planner takes over (a world handed over needs no check): on Goal3
     100 episodes behind a PPO policy took 357-409 s with the 4 s liveness rule (733 s without
-    it; the planner alone 211 s; it depends on how often the policy's commands fail the
+    it; the planner alone 221 s; it depends on how often the policy's commands fail the
     check and how many worlds are handed over). Counters (``commands``,
     ``checks``, ``overrides``, ``handovers``) are over every world stepped, including
     evaluation worlds whose recorded episode has already ended (they stand still, so they
