@@ -202,13 +202,13 @@ ANALYSIS = """
 * **Goal3 fails on prediction: the shield's tracker cannot give what the limit needs**
   ([prediction_sensitivity.md](prediction_sensitivity.md),
   `scripts/prediction_sensitivity.py`). Fed the Gremlins' true future, the same shield in
-  front of the same PPO policy meets the limit on Goal3 (success 0.97, cost 0.49 per episode)
-  as on Goal2 (1.00, 0.42). Displacing that future by a smooth error of 0.1 / 0.2 / 0.3 m one
-  second ahead gives Goal3 costs of 1.16 / 3.82 / 8.00: the limit needs a predictor good to
+  front of the same PPO policy meets the limit on Goal3 (success 0.96, cost 0.57 per episode)
+  as on Goal2 (0.97, 0.33). Displacing that future by a smooth error of 0.1 / 0.2 / 0.3 m one
+  second ahead gives Goal3 costs of 1.14 / 3.42 / 8.16: the limit needs a predictor good to
   about 0.1 m at 1 s. The tracker is exact on Goal2's circles, but on Goal3 its error one
   second ahead is 0.70 m (median; p90 1.68 m). Even a predictor that knew every Gremlin's
   circle exactly (rows `circles +- s m`: only the 0.2 m Perlin offset, eqs. 3-5, left to
-  guess) leaves the shield at cost 2.76 (success 0.76) or 3.24 (0.91): the offset's direction
+  guess) leaves the shield at cost 2.01 (success 0.74) or 3.64 (0.87): the offset's direction
   is read from the noise field at the Gremlin's previous position and turns at a median 2
   rad/s but p90 8.7 and p99 53 rad/s (one step flips it), so beyond ~0.2 s it is unpredictable
   without the episode's noise field (which the planner below learns online). The oracle
@@ -259,7 +259,7 @@ ANALYSIS = """
   receding-horizon planner on the known circles at 1.7-1.9 per episode: that was its 3 m
   window and 4.8 s horizon; with 4.5 m and 7.2 s it paid 0.04 in a scratch check whose code
   was not kept.) With 80 Gremlins even the true future is not enough for the shield's rule
-  (success 0.29, cost 5.11, no safe command in 10 % of the steps).
+  (success 0.31, cost 5.91, no safe command in 12 % of the steps).
 * **A learned policy behind the planner filter meets both Goal3 targets, with the planner
   taking over half of the episodes.** The planner can also guard a learned policy instead of
   replacing it (`crowdpilot.navigation.planner_filter`, `crowdpilot evaluate RUN
