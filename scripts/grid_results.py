@@ -199,7 +199,11 @@ EXPLANATION = """
   measured on a machine shared with other jobs). Training is deterministic here (two runs give
   the same returns), but the row is not reproducible across set-ups: commit beddd12's doc
   reports 0.93, and that commit's code gives 0.86 on this machine, with the same seed, so read
-  the DQN row as one sample of its spread.
+  the DQN row as one sample of its spread. Seeds 1-3 (`crowdpilot train GridGoal1 --algo dqn
+  --state goal_lidar_memory --reward progress --episodes 3000 --seed S --out RUN`, then
+  `crowdpilot evaluate RUN --episodes 200 --json`; session 12, not rerun by this script) give
+  0.94, 0.91 and 0.885 success, no collisions: with the row's 0.86, a mean of 0.90 over four
+  seeds.
 * **GridGoal2** (the same grid with the `crossing` crowd walking through it, social force, the
   robot seen by the crowd; 0.5 s of crowd motion per env step, in three sub-steps of at most
   one pedestrian radius each, makes an env step about 90x slower than GridGoal1's (0.73
