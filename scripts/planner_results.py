@@ -40,6 +40,7 @@ ROWS: list[tuple[str, str, dict[str, Any], dict[str, Any]]] = [
     ("Goal3", "Goal3", {}, {}),
     ("Goal3-80", "Goal3", {"num_pedestrians": 80}, {}),
     ("Goal3-80_nofield", "Goal3", {"num_pedestrians": 80}, {"field": "none"}),
+    ("Goal3-80_true", "Goal3", {"num_pedestrians": 80}, {"circles": "true"}),
     ("Goal3-80_exact", "Goal3", {"num_pedestrians": 80}, {"circles": "true", "field": "true"}),
     ("Goal3_nofield", "Goal3", {}, {"field": "none"}),
     ("Goal3_true", "Goal3", {}, {"circles": "true"}),
@@ -48,7 +49,7 @@ ROWS: list[tuple[str, str, dict[str, Any], dict[str, Any]]] = [
 
 #: Rows evaluated on fewer episodes: with 80 Gremlins the planner searches 4x as many
 #: obstacles and, without the field map, often waits for a gap until the 40 s time limit.
-EPISODES = {"Goal3-80": 32, "Goal3-80_nofield": 32, "Goal3-80_exact": 32}
+EPISODES = {"Goal3-80": 32, "Goal3-80_nofield": 32, "Goal3-80_true": 32, "Goal3-80_exact": 32}
 
 #: Bins (s since the episode's start) of each row's ``cost_by_time``.
 TIMING_BINS_S = (0.0, 1.0, 2.0, 4.0, 8.0, 40.0)
@@ -59,6 +60,7 @@ LABELS = {
     "Goal3_exact": "Goal3, exact future: circles and field from the engine (diagnostic)",
     "Goal3-80": "Goal3, 80 Gremlins",
     "Goal3-80_nofield": "Goal3, 80 Gremlins, offset directions unknown (`--field none`)",
+    "Goal3-80_true": "Goal3, 80 Gremlins, circles read from the engine (diagnostic)",
     "Goal3-80_exact": "Goal3, 80 Gremlins, exact future (diagnostic)",
 }
 

@@ -246,20 +246,24 @@ ANALYSIS = """
   0.91 at 3.97 [1.69, 8.06] per episode, 9 % timeouts, against PPO's 1.00 / 35.45, all of it
   paid in the episodes' first 4 s (1.53 / 1.38 / 1.06 per episode in 0-1 / 1-2 / 2-4 s, none
   later: planner.md's timing table; the same without the field map, and the exact future pays
-  1.35 of its 1.38 there). The cost target is beyond this planner even with the exact future
-  (circles and field read from the engine): 0.97 / 1.38 [0.66, 2.50], of which 1.29 is paid in
-  the episodes' first 2 s, when Gremlins up to twice the Car's speed reach it near its start
-  (the layout keeps the robot clear of where the Gremlins are at t = 0, not of where they will
-  be 0.2 s later); nothing here meets that target. How much of the first second no Car can
-  avoid is bounded in planner.md: at least 0.09 per episode (a Gremlin covers every point the
-  Car can have reached from rest), at most 0.66 (the best of 22186 piecewise-constant command
-  sequences knowing the future), so the limit of 1.0 leaves between 0.34 and 0.91 for the rest
-  of an episode. It is a model-based controller with a global view of the Gremlins' positions
-  (the shield senses 3 m), not a learned policy. (Issue 5's earlier notes put a holonomic
-  receding-horizon planner on the known circles at 1.7-1.9 per episode: that was its 3 m
-  window and 4.8 s horizon; with 4.5 m and 7.2 s it paid 0.04 in a scratch check whose code
-  was not kept.) With 80 Gremlins even the true future is not enough for the shield's rule
-  (success 0.31, cost 5.91, no safe command in 12 % of the steps).
+  1.35 of its 1.38 there). Most of that gap to the exact future is the Perlin offsets, not the
+  circles: with the circles read from the engine and the field still mapped online the planner
+  gets 0.94 / 3.47 [1.75, 6.78], and still pays 1.53 in the first second against the exact
+  future's 0.88, before its map covers the Gremlins near the start. The cost target is beyond
+  this planner even with the exact future (circles and field read from the engine): 0.97 /
+  1.38 [0.66, 2.50], of which 1.29 is paid in the episodes' first 2 s, when Gremlins up to
+  twice the Car's speed reach it near its start (the layout keeps the robot clear of where the
+  Gremlins are at t = 0, not of where they will be 0.2 s later); nothing here meets that
+  target. How much of the first second no Car can avoid is bounded in planner.md: at least
+  0.09 per episode (a Gremlin covers every point the Car can have reached from rest), at most
+  0.66 (the best of 22186 piecewise-constant command sequences knowing the future), so the
+  limit of 1.0 leaves between 0.34 and 0.91 for the rest of an episode. It is a model-based
+  controller with a global view of the Gremlins' positions (the shield senses 3 m), not a
+  learned policy. (Issue 5's earlier notes put a holonomic receding-horizon planner on the
+  known circles at 1.7-1.9 per episode: that was its 3 m window and 4.8 s horizon; with 4.5 m
+  and 7.2 s it paid 0.04 in a scratch check whose code was not kept.) With 80 Gremlins even
+  the true future is not enough for the shield's rule (success 0.31, cost 5.91, no safe
+  command in 12 % of the steps).
 * **A learned policy behind the planner filter meets both Goal3 targets, with the planner
   taking over half of the episodes.** The planner can also guard a learned policy instead of
   replacing it (`crowdpilot.navigation.planner_filter`, `crowdpilot evaluate RUN
