@@ -1,10 +1,19 @@
-"""Shared fixtures."""
+"""Shared fixtures and the hypothesis profile."""
+
+import os
 
 import numpy as np
 import pytest
+from hypothesis import settings
 
 from crowdpilot.crowd.gremlin_fit import CircleIdentifier
 from crowdpilot.navigation.env import NavigationVectorEnv
+
+# Property tests draw the same examples on every run (CI must not pass or fail by luck);
+# HYPOTHESIS_PROFILE=explore draws fresh random examples to hunt for new failures.
+settings.register_profile("crowdpilot", derandomize=True, print_blob=True)
+settings.register_profile("explore", derandomize=False, print_blob=True)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "crowdpilot"))
 
 
 @pytest.fixture

@@ -2,12 +2,13 @@
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from crowdpilot.crowd.registry import MODEL_NAMES, make_model
 from crowdpilot.crowd.state import ExternalAgents
 from crowdpilot.world import load_scenario, parse_scenario
+from crowdpilot.world.scenario import ScenarioError
 
 MODELS = list(MODEL_NAMES)
 
@@ -144,7 +145,11 @@ def random_scenarios(draw):
         n=draw(st.integers(1, 12)),
         obstacles="\n".join(obstacles),
     )
-    return parse_scenario(text, source="hypothesis")
+    try:
+        return parse_scenario(text, source="hypothesis")
+    except ScenarioError as exc:  # obstacles closing the map are refused, as they should be
+        assume("cannot be reached" not in str(exc))
+        raise
 
 
 @pytest.mark.parametrize("model_name", MODELS)
