@@ -125,16 +125,11 @@ ROWS = [
     ),
 ]
 
-#: Config keys added after a run was stored that do not change that algorithm's result.
-IRRELEVANT = {
-    "qlearning": {"dqn_exploration_steps", "dqn_select_every", "dqn_select_episodes"},
-    "dqn": set(),
-}
-
 
 def _finished(run: Path, cfg: GridTrainConfig) -> dict[str, Any] | None:
     """The stored training metrics if ``run`` holds a finished run of ``cfg`` trained by this
-    code, else None."""
+    code, else None. (The same code writes the same config keys, so the stored config must
+    match the whole of ``cfg``.)"""
     try:
         old = json.loads((run / "config.json").read_text())
         metrics = json.loads((run / "metrics.json").read_text())
@@ -142,12 +137,8 @@ def _finished(run: Path, cfg: GridTrainConfig) -> dict[str, Any] | None:
         return None
     new = {**asdict(cfg), "env_kwargs": cfg.env_kwargs()}
     new["task"] = old.get("task")  # stored as the full env id
-    same = all(old.get(k) == v for k, v in new.items() if k in old)
-    defaults = asdict(GridTrainConfig(task=cfg.task))
-    # Keys added after the run was stored are fine where the new config keeps their default.
-    missing = {k for k in set(new) - set(old) if new[k] != defaults.get(k)}
-    ok = same and missing <= IRRELEVANT.get(cfg.algo, set())
-    ok = ok and metrics.get("code_digest") == code_digest()
+    same = all(k in old and old[k] == v for k, v in new.items())
+    ok = same and metrics.get("code_digest") == code_digest()
     return dict(metrics) if ok else None
 
 
