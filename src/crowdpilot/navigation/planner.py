@@ -100,6 +100,24 @@ Design:
     the Car (up to 1.5 m/s against 0.785 m/s) reaching it in the first 2 s, where the search
     already predicts them from the first plan.
 
+    Tried on Goal3 with 80 Gremlins and not kept (32 validation episodes each, ``crowdpilot
+    plan Goal3 --num-pedestrians 80 --episodes 32 --seed 30000 [--circles true]``, digest
+    df7aa5216a09; success / cost per episode):
+
+    * the search, given the exact future (``--circles true --field true``): 0.94 / 1.13
+      with the default beam of 256, 0.97 / 1.06 with 1024 (the first second's cost the same,
+      0.56), 0.97 / 1.72 when replanning every step for the first 2 s. The search is not
+      what keeps the planner from the limit: the same episodes cost 2.75 with the circles
+      identified and the field mapped online (0.81 success), 2.72 (0.78) with the circles
+      read from the engine.
+    * holding each Gremlin's present Perlin offset where the map cannot predict it (the
+      offset counted as a sample of the field at the Gremlin's previous position, eq. 3,
+      without the 0.1 m lookup radius; unmapped Gremlins kept their 0.2 m ring only beyond
+      ~0.2 m of travel): 0.84 / 2.88 online, 0.75 / 2.53 with the circles from the engine,
+      within the noise of the runs without it. The present offset is informative for only
+      0.2-0.5 s (it turns at a median 2 rad/s), shorter than the ~1 s a Car needs to get
+      out of a fast Gremlin's way.
+
 Shapes: ``B`` worlds, ``N`` Gremlins, ``M`` hazards, ``H`` predicted steps, ``P`` primitives.
 """
 
