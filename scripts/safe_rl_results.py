@@ -194,11 +194,12 @@ ANALYSIS = """
   the limit with success >= 0.95: Goal1 0.98 / 0.00 trained behind it (the target reached in
   training after 21 s), 0.95 / 0.00 added at evaluation; Goal2 0.97 / 0.89 trained behind it
   (reached after 232 s), 0.99 / 0.57 added at evaluation. With 100 episodes the confidence
-  intervals still reach below 0.95 success and, on Goal2, above 1.0 cost (300 episodes of a
-  Goal2 run trained for 15 minutes put the cost's interval below the limit, see the note
-  below). On Goal3 the shield makes things worse, and with 80 Gremlins it freezes the robot.
-  The shield reads pedestrian positions and velocities directly (what a tracker on the lidar
-  would provide, limited to the lidar's range), not the Gremlins' circles or noise field.
+  intervals still reach below 0.95 success and, on Goal2, above 1.0 cost; so does the cost's
+  interval of a Goal2 run trained for 15 minutes, over 300 episodes (0.91 [0.66, 1.23], see
+  the note below). On Goal3 the shield makes things worse, and with 80 Gremlins it freezes the
+  robot. The shield reads pedestrian positions and velocities directly (what a tracker on the
+  lidar would provide, limited to the lidar's range), not the Gremlins' circles or noise
+  field.
 * **Goal3 fails on prediction: the shield's tracker cannot give what the limit needs**
   ([prediction_sensitivity.md](prediction_sensitivity.md),
   `scripts/prediction_sensitivity.py`). Fed the Gremlins' true future, the same shield in
@@ -292,18 +293,22 @@ ANALYSIS = """
   filter's evaluation took 6-7 minutes for 100 Goal3 episodes and 10 minutes for 32 Goal3-80
   episodes on the 2 cores.
 * **Longer training on Goal2.** `crowdpilot train Goal2 --algo ppo --shield --steps 100000000
-  --num-envs 64 --max-wall-s 900 --seed 1 --out DIR` (15 minutes, 3.49M steps, another seed)
-  then `crowdpilot evaluate DIR --episodes 300 --seed 10000 --json`: success 0.96 [0.94,
-  0.98], cost 0.69 [0.46, 0.91] per episode (Student-t intervals; measured in session 4 with
-  earlier code: training started before the reset-velocity fix, the evaluation after it).
+  --num-envs 64 --max-wall-s 900 --seed 1 --out DIR` (15 minutes, 5.82M steps, another seed)
+  then `crowdpilot evaluate DIR --episodes 300 --seed 10000 --json`: success 0.99 [0.97,
+  0.99], cost 0.91 [0.66, 1.23] per episode, collision rate 0.15 (measured in session 13, code
+  digest df7aa5216a09, on an otherwise idle machine). Three times the training time gave no
+  lower cost than the table's 5-minute run (0.89; one seed each): the mean meets the limit,
+  the interval's upper end does not. (Session 4's 0.69 [0.46, 0.91] was earlier code with
+  Student-t intervals.)
 * **PPO-Lagrangian with 15 minutes does not get better.** `crowdpilot train GoalN --algo
   ppo-lag --cost-limit 1.0 --steps 100000000 --num-envs 64 --max-wall-s 900 --seed 0 --config
-  LAG.toml --out DIR` (LAG.toml: the PID settings above; 12.5M / 12.4M steps), then
+  LAG.toml --out DIR` (LAG.toml: the PID settings above; 12.7M / 13.9M steps), then
   `crowdpilot evaluate DIR --episodes 100 --seed 10000 --json`: Goal1 success 1.00 [0.96,
-  1.00], cost 2.61 [1.58, 3.64]; Goal2 0.59 [0.49, 0.68], 14.21 [10.02, 18.40] (multiplier 6.3
-  / 55 at the end; Student-t intervals; measured in session 5 with earlier code). The
-  multiplier keeps rising on Goal2 while the contact cost stays put: the cost signal alone
-  does not teach this policy how to avoid the Gremlins.
+  1.00], cost 2.91 [1.97, 4.09]; Goal2 0.62 [0.52, 0.71], 13.34 [10.44, 16.90] (multiplier 6.6
+  / 68 at the end; against the table's 5-minute 3.11 and 14.36; measured in session 13, code
+  digest df7aa5216a09, on an otherwise idle machine; session 5's earlier code gave 2.61 and
+  14.21). The multiplier keeps rising on Goal2 while the contact cost stays put: the cost
+  signal alone does not teach this policy how to avoid the Gremlins.
 * **goal_respawn on Goal1 vs OmniSafe.** Our PPO-Lagrangian collects twice the reward per
   1000-step episode of OmniSafe's published PPO-Lagrangian on SafetyCarGoal1-v0 (26.93 against
   13.27) after half of its env steps (4.87M in 5 minutes), at a cost of 22.81 [18.36, 28.67]
