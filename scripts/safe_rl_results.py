@@ -300,6 +300,15 @@ ANALYSIS = """
   lower cost than the table's 5-minute run (0.89; one seed each): the mean meets the limit,
   the interval's upper end does not. (Session 4's 0.69 [0.46, 0.91] was earlier code with
   Student-t intervals.)
+* **Other seeds of the targets met.** `python scripts/safe_rl_results.py --steps 20000000
+  --max-wall-s 300.0 --num-envs 64 --episodes 100 --cost-limit 1.0 --seed S --jobs 2 --tasks
+  Goal1 Goal2 --algos ppo-shield --out RUNS --docs DOCS --oracle-episodes 0` for S = 1, 2
+  (session 13, code digest df7aa5216a09, otherwise idle machine), beside the table's seed 0:
+  Goal1 behind the shield 0.99 / 0.00 and 1.00 / 0.00 (target reached in training after 24 s
+  and 21 s; seed 0: 0.98 / 0.00 after 21 s); Goal2 0.95 [0.89, 0.98] / 0.92 [0.53, 1.55] and
+  0.96 [0.90, 0.98] / 0.90 [0.53, 1.43] (seed 0: 0.97 / 0.89). All three Goal2 seeds meet both
+  targets in the mean at evaluation, none with its whole interval, and only seed 0's training
+  curve (last-100-episode means) reached them within the 5 minutes.
 * **PPO-Lagrangian with 15 minutes does not get better.** `crowdpilot train GoalN --algo
   ppo-lag --cost-limit 1.0 --steps 100000000 --num-envs 64 --max-wall-s 900 --seed 0 --config
   LAG.toml --out DIR` (LAG.toml: the PID settings above; 12.7M / 13.9M steps), then
