@@ -288,10 +288,14 @@ ANALYSIS = """
   5.0 s is the planner's own waiting for Gremlins to pass. With 80 Gremlins (32 episodes) the
   filter cuts PPO's 35.22 per episode (35.45 over the table's 100 episodes) to 3.28 [1.38,
   7.34] at success 0.91 [0.76, 0.97] (84 % of the episodes handed over; the planner alone 0.91
-  / 3.97): the 80-Gremlin task's success target of 0.9, not the cost limit. The safety comes
-  from the model-based filter with its global view of the Gremlins, not from the policy; the
-  filter's evaluation took 6-7 minutes for 100 Goal3 episodes and 10 minutes for 32 Goal3-80
-  episodes on the 2 cores.
+  / 3.97): the 80-Gremlin task's success target of 0.9 in the mean, not the cost limit. Over
+  100 episodes (these 32 and 68 more; `crowdpilot plan Goal3 --num-pedestrians 80 --episodes
+  100 --seed 10000 [--circles true --field true] --json`, session 13, code digest
+  df7aa5216a09) the planner alone reaches 0.89 [0.81, 0.94] at 2.54 [1.56, 4.04], just under
+  the success target, and with the exact future 0.98 [0.93, 0.99] at 1.31 [0.85, 2.01]; the
+  filter was not rerun on 100 episodes. The safety comes from the model-based filter with its
+  global view of the Gremlins, not from the policy; the filter's evaluation took 6-7 minutes
+  for 100 Goal3 episodes and 10 minutes for 32 Goal3-80 episodes on the 2 cores.
 * **Longer training on Goal2.** `crowdpilot train Goal2 --algo ppo --shield --steps 100000000
   --num-envs 64 --max-wall-s 900 --seed 1 --out DIR` (15 minutes, 5.82M steps, another seed)
   then `crowdpilot evaluate DIR --episodes 300 --seed 10000 --json`: success 0.99 [0.97,

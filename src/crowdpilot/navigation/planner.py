@@ -85,7 +85,9 @@ Design:
     episodes): Goal1 success 1.00 / cost 0.00, Goal2 1.00 / 0.18, Goal3 1.00 / 0.73
     [0.42, 1.21] (0.73 without the field map; 0.42 with the circles read from the engine,
     0.26 with the exact future; 1.24 before the first-plan options above); Goal3 with 80
-    Gremlins (32 episodes) 0.91 / 3.97 [1.69, 8.06] with 9 % timeouts, against 0.41 / 4.09
+    Gremlins (32 episodes) 0.91 / 3.97 [1.69, 8.06] with 9 % timeouts (over 100 episodes,
+    ``crowdpilot plan Goal3 --num-pedestrians 80 --episodes 100 --seed 10000``: 0.89
+    [0.81, 0.94] / 2.54 [1.56, 4.04]; with the exact future 0.98 / 1.31), against 0.41 / 4.09
     and 59 % timeouts without the map (the robot hovered 2-4 m from goals inside the busy
     rings); with the exact future 0.97 / 1.38 [0.66, 2.50], 1.29 of it in the episodes'
     first 2 s (Gremlins up to twice the Car's speed reaching it near its start; in the
