@@ -293,9 +293,12 @@ ANALYSIS = """
   100 --seed 10000 [--circles true --field true] --json`, session 13, code digest
   df7aa5216a09) the planner alone reaches 0.89 [0.81, 0.94] at 2.54 [1.56, 4.04], just under
   the success target, and with the exact future 0.98 [0.93, 0.99] at 1.31 [0.85, 2.01]; the
-  filter was not rerun on 100 episodes. The safety comes from the model-based filter with its
-  global view of the Gremlins, not from the policy; the filter's evaluation took 6-7 minutes
-  for 100 Goal3 episodes and 10 minutes for 32 Goal3-80 episodes on the 2 cores.
+  filter over the same 100 (`crowdpilot evaluate RUN --planner-filter --episodes 100 --seed
+  10000 --json`) reaches 0.85 [0.77, 0.91] at 2.44 [1.51, 3.87] with 81 % handed over, so over
+  100 episodes neither meets the success target either. The safety comes from the model-based
+  filter with its global view of the Gremlins, not from the policy; the filter's evaluation
+  took 6-7 minutes for 100 Goal3 episodes and 10 minutes for 32 Goal3-80 episodes on the 2
+  cores.
 * **Longer training on Goal2.** `crowdpilot train Goal2 --algo ppo --shield --steps 100000000
   --num-envs 64 --max-wall-s 900 --seed 1 --out DIR` (15 minutes, 5.82M steps, another seed)
   then `crowdpilot evaluate DIR --episodes 300 --seed 10000 --json`: success 0.99 [0.97,
