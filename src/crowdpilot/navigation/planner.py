@@ -82,17 +82,17 @@ Design:
       goals on Goal1).
 
     Measured (docs/planner.md, ``python scripts/planner_results.py``; 100 evaluation
-    episodes): Goal1 success 1.00 / cost 0.00, Goal2 1.00 / 0.18, Goal3 1.00 / 0.73
-    [0.42, 1.21] (0.73 without the field map; 0.42 with the circles read from the engine,
-    0.26 with the exact future; 1.24 before the first-plan options above); Goal3 with 80
-    Gremlins (32 episodes) 0.91 / 3.97 [1.69, 8.06] with 9 % timeouts (over 100 episodes,
-    ``crowdpilot plan Goal3 --num-pedestrians 80 --episodes 100 --seed 10000``: 0.89
-    [0.81, 0.94] / 2.54 [1.56, 4.04]; with the exact future 0.98 / 1.31), against 0.41 / 4.09
-    and 59 % timeouts without the map (the robot hovered 2-4 m from goals inside the busy
-    rings); with the exact future 0.97 / 1.38 [0.66, 2.50], 1.29 of it in the episodes'
-    first 2 s (Gremlins up to twice the Car's speed reaching it near its start; in the
-    first second it pays 0.88, where no Car can pay less than 0.09 and the best of 22186
-    piecewise-constant command sequences knowing the future pays 0.66: docs/planner.md,
+    episodes): Goal1 success 1.00 / cost 0.00, Goal2 1.00 / 0.18, Goal3 1.00 / 0.73 [0.42,
+    1.21] (0.73 without the field map; 0.42 with the circles read from the engine, 0.26 with
+    the exact future; 1.24 before the first-plan options above); Goal3 with 80 Gremlins (32
+    episodes) 0.91 / 3.97 [1.69, 8.06] with 9 % timeouts (over 100 episodes, ``crowdpilot
+    plan Goal3 --num-pedestrians 80 --episodes 100 --seed 10000``: 0.89 [0.81, 0.94] / 2.54
+    [1.56, 4.04]), against 0.41 / 4.09 and 59 % timeouts without the map (the robot hovered
+    2-4 m from goals inside the busy rings); with the exact future 0.97 / 1.38 [0.66, 2.50]
+    (0.98 / 1.31 [0.85, 2.01] over 100 episodes), 1.29 of it in the episodes' first 2 s
+    (Gremlins up to twice the Car's speed reaching it near its start; in the first second it
+    pays 0.88, where no Car can pay less than 0.09 and the best of 22186 piecewise-constant
+    command sequences knowing the future pays 0.66: docs/planner.md,
     ``scripts/gremlin_oracle.py``). Identification is warm-started (``CircleIdentifier``'s
     ``exact_tolerance``): the same rows, but Goal3-80's 3.97 for 4.00 and its ``--field
     none`` success 0.41 for 0.38, 1.2-2.6 times faster.
@@ -107,11 +107,12 @@ Design:
     df7aa5216a09; success / cost per episode):
 
     * the search, given the exact future (``--circles true --field true``): 0.94 / 1.13
-      with the default beam of 256, 0.97 / 1.06 with 1024 (the first second's cost the same,
-      0.56), 0.97 / 1.72 when replanning every step for the first 2 s. The search is not
-      what keeps the planner from the limit: the same episodes cost 2.75 with the circles
-      identified and the field mapped online (0.81 success), 2.72 (0.78) with the circles
-      read from the engine.
+      with the default beam of 256, 0.97 / 1.06 with 1024 (``--beam 1024``; the first
+      second's cost the same, 0.56), 0.97 / 1.72 when replanning every step for the first
+      2 s (``PlannerConfig(early_replan_steps=50)`` through :func:`evaluate_planner`). The
+      search is not what keeps the planner from the limit: the same episodes cost 2.75 with
+      the circles identified and the field mapped online (0.81 success), 2.72 (0.78) with
+      the circles read from the engine.
     * holding each Gremlin's present Perlin offset where the map cannot predict it (the
       offset counted as a sample of the field at the Gremlin's previous position, eq. 3,
       without the 0.1 m lookup radius; unmapped Gremlins kept their 0.2 m ring only beyond
