@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from crowdpilot.crowd.gremlin_fit import CircleIdentifier
+from crowdpilot.crowd.gremlin_fit import CircleIdentifier, circles_from_points
 from crowdpilot.navigation.env import NavigationVectorEnv
 from crowdpilot.navigation.planner import (
     PlannerConfig,
@@ -17,6 +17,7 @@ from crowdpilot.navigation.planner import (
     _space_time_value,
     contact_probability,
     evaluate_planner,
+    exact_future,
 )
 
 DT = 0.04
@@ -410,3 +411,75 @@ def test_learned_field_narrows_the_mapped_gremlins_and_no_field_does_not():
     assert planner.field_map is None and (planner._obstacles(e)[3] == 0.2).all()
     e, planner = _drive("Goal2", PlannerConfig(), 5)  # no Perlin offsets on Goal2
     assert planner.field_map is None and (planner._obstacles(e)[3] == 0.0).all()
+
+
+def test_lattice_field_identifies_the_episodes_field_and_predicts_its_future():
+    e, planner = _drive("Goal3", PlannerConfig(field="lattice"), 40)
+    assert planner.lattice is not None and planner.lattice.exact.all()
+    assert planner.describe()["lattice_fits"] >= 2
+    times = planner._future_times(e)
+    fut, err = planner._field_prediction(e, times)
+    exact = err == 0.0
+    assert exact[:, 24].mean() > 0.5  # 1 s ahead, predicted exactly for most Gremlins
+    miss = np.linalg.norm(fut - exact_future(e, times), axis=-1)[exact]
+    # exact up to the fitted circles (trusted within 5 mm RMS; most are exact to 1e-9 m)
+    assert np.median(miss) < 1e-6 and miss.max() < 1e-3
+    # with the field known, the circles follow in closed form from four circle points
+    found = planner.identifier.known[0]
+    assert found.mean() > 0.6
+    circle, _ = planner.identifier.predict(times)
+    truth = np.asarray(e.circle_points(times))
+    assert np.linalg.norm(circle - truth, axis=-1).max(axis=1)[found].max() < 1e-4
+    # a new episode forgets the field
+    planner.lattice.reset(np.array([True, False]))
+    assert not planner.lattice.exact[0] and planner.lattice.exact[1]
+
+
+def _circle_points(centre, r, a, omega, times):
+    the = a + omega * times
+    return np.asarray(centre) + r * np.stack([np.cos(the), np.sin(the)], -1)
+
+
+def test_circles_from_exact_circle_points_known_answer_and_refusals():
+    centres = np.array([[1.5, 1.5], [1.5, -1.5], [-1.5, 1.5], [-1.5, -1.5]])
+    times = 1.0 + 0.04 * np.arange(4)
+    # world 0: Gremlin 0 on centre 2, Gremlin 1 the same but 1 mm off, Gremlin 2 too fast,
+    # Gremlin 3 with a point unknown
+    pts = np.zeros((4, 1, 4, 2))
+    pts[:, 0, 0] = _circle_points(centres[2], 1.7, 0.3, -0.6, times)
+    pts[:, 0, 1] = pts[:, 0, 0] + np.array([[0.0, 0.0], [0.001, 0.0], [0.0, 0.0], [0.0, 0.0]])
+    pts[:, 0, 2] = _circle_points(centres[0], 1.2, 0.0, 2.0, times)  # 2.4 m/s
+    pts[:, 0, 3] = pts[:, 0, 0]
+    valid = np.ones((4, 1, 4), bool)
+    valid[1, 0, 3] = False
+    found, centre, params = circles_from_points(
+        pts, np.repeat(times[:, None], 1, 1), valid, centres, (1.0, 2.5), (0.75, 1.5)
+    )
+    assert found[0].tolist() == [True, False, False, False]
+    assert centre[0, 0] == 2
+    assert params[0, 0] == pytest.approx([1.7, 0.3, -0.6], abs=1e-9)
+    with pytest.raises(ValueError, match="K >= 3"):
+        circles_from_points(pts[:2], times[:2, None], valid[:2], centres, (1, 2.5), (0.75, 1.5))
+
+
+def test_known_circles_override_the_fits_until_their_world_resets():
+    idf = CircleIdentifier(2, 3)
+    times = 0.04 * np.arange(6)
+    for t in times:  # Gremlins standing still: no circle fits them
+        idf.observe(np.zeros((2, 3, 2)) + 0.3, np.full(2, t))
+    found = np.array([[True, False, False], [False, False, True]])
+    centre = np.array([[1, 0, 0], [0, 0, 3]])
+    params = np.zeros((2, 3, 3))
+    params[0, 0], params[1, 2] = [1.4, 0.2, 0.7], [2.0, -1.0, -0.5]
+    idf.set_known_circles(found, centre, params)
+    best, x, rms = idf.fit()
+    assert best[0, 0] == 1 and best[1, 2] == 3 and rms[found].max() == 0.0
+    assert x[0, 0] == pytest.approx([1.4, 0.2, 0.7]) and x[1, 2] == pytest.approx([2.0, -1, -0.5])
+    rms_c, _ = idf.fit_all()
+    assert (rms_c[0, 0, [0, 2, 3]] == 10.0).all()  # the other centres are implausible
+    pts, _ = idf.predict(np.array([[1.0], [1.0]]))
+    assert pts[0, 0, 0] == pytest.approx(_circle_points([1.5, -1.5], 1.4, 0.2, 0.7, 1.0))
+    idf.reset(np.array([True, False]))
+    assert not idf.known[0][0].any() and idf.known[0][1, 2]
+    with pytest.raises(ValueError, match="found and centre"):
+        idf.set_known_circles(found[:1], centre, params)

@@ -143,6 +143,10 @@ class CircleIdentifier:
         self.count = np.zeros(num_envs, dtype=np.int64)
         self._version = 0
         self._fits: tuple[int, FloatArray, FloatArray] | None = None
+        #: Circles known from elsewhere (:meth:`set_known_circles`): found ``(B, N)`` bool,
+        #: centre index ``(B, N)`` and parameters ``(B, N, 3)``.
+        self.known: tuple[np.ndarray, IntArray, FloatArray] | None = None
+        self._raw: tuple[FloatArray, FloatArray] | None = None
 
     @classmethod
     def for_task(
@@ -175,6 +179,8 @@ class CircleIdentifier:
         """Forget the history of ``worlds`` (bool ``(B,)``), e.g. at an episode's start."""
         worlds = np.asarray(worlds, dtype=bool)
         if worlds.any():
+            if self.known is not None:
+                self.known[0][worlds] = False
             self.count[worlds] = 0
             self._since_full[worlds] = np.iinfo(np.int64).max // 2  # the last fit is stale
             self._version += 1
@@ -231,11 +237,11 @@ class CircleIdentifier:
         lo = np.array([self.radius_range[0] - 0.1, self.speed_range[0] - 0.1])
         hi = np.array([self.radius_range[1] + 0.1, self.speed_range[1] + 0.1])
         shape = (self.count.shape[0], self.positions.shape[2], self.centres.shape[0])
-        if self._fits is None or self._fits[1].shape != shape or self.exact_tolerance <= 0:
+        if self._raw is None or self._raw[0].shape != shape or self.exact_tolerance <= 0:
             warm = np.zeros(shape[0], dtype=bool)
             prev_rms, prev_par = np.zeros(shape), np.zeros((*shape, 3))
         else:  # the last fit (its zeroed rates are of short histories, never warm)
-            prev_rms, prev_par = self._fits[1], self._fits[2]
+            prev_rms, prev_par = self._raw
             # a short history fits several circles exactly: only long ones are kept
             warm = (self._since_full < self.refit_every) & (self.count >= self.warm_history)
         rms, params, kept = _fit_circles(
@@ -247,6 +253,15 @@ class CircleIdentifier:
         self._since_full[~warm] = 0
         self.kept_fraction = float(kept.mean()) if kept.size else 0.0
         params[self.count < 2, :, :, 2] = 0.0
+        self._raw = (rms, params)  # the warm start's, without the known circles
+        if self.known is not None and self.known[0].any():
+            rms, params = rms.copy(), params.copy()
+            found, centre, par = self.known
+            # a known circle: its centre fits exactly, no other centre is plausible
+            rms[found] = 10.0
+            b, n = np.nonzero(found)
+            rms[b, n, centre[b, n]] = 0.0
+            params[b, n, centre[b, n]] = par[b, n]
         rms.flags.writeable = False
         params.flags.writeable = False
         self._fits = (self._version, rms, params)
@@ -280,6 +295,25 @@ class CircleIdentifier:
         ang = np.moveaxis(np.arctan2(off[..., 1], off[..., 0]), 0, 1).reshape(b, -1)
         return pts, ang, np.moveaxis(valid, 0, 1).reshape(b, (self.window - 1) * n)
 
+    def set_known_circles(self, found: np.ndarray, centre: IntArray, params: FloatArray) -> None:
+        """Circles known exactly by other means (e.g. :func:`circles_from_points`).
+
+        ``found`` ``(B, N)`` bool, ``centre`` ``(B, N)`` index into ``centres``, ``params``
+        ``(B, N, 3)`` = ``(r, a, omega)``: the fits then report exactly these for the found
+        Gremlins (residual 0, their other centres implausible) until the next call or a
+        reset of their world. The warm start keeps the history's own fits: the fits run as
+        before and are overridden afterwards.
+        """
+        f = np.asarray(found, dtype=bool)
+        shape = self.positions.shape[1:3]
+        if f.shape != shape or np.shape(centre) != shape or np.shape(params) != (*shape, 3):
+            raise ValueError(
+                f"need found and centre {shape} and params {(*shape, 3)}; got {f.shape}, "
+                f"{np.shape(centre)}, {np.shape(params)}"
+            )
+        self.known = (f.copy(), np.asarray(centre, np.int64).copy(), np.array(params, float))
+        self._version += 1
+
     def predict_hypotheses(
         self, times: FloatArray, tolerance: float
     ) -> tuple[FloatArray, np.ndarray]:
@@ -309,6 +343,73 @@ class CircleIdentifier:
         the = x[:, None, :, 1] + x[:, None, :, 2] * np.asarray(times)[..., None]
         pts = c[:, None] + x[:, None, :, 0, None] * np.stack([np.cos(the), np.sin(the)], -1)
         return np.asarray(pts), rms
+
+
+def circles_from_points(
+    points: FloatArray,
+    times: FloatArray,
+    valid: np.ndarray,
+    centres: FloatArray,
+    radius_range: tuple[float, float],
+    speed_range: tuple[float, float],
+    gamma_units: str = "m/s",
+    tolerance: float = 1e-4,
+) -> tuple[np.ndarray, IntArray, FloatArray]:
+    """Circles (eq. 2) through exact circle points, in closed form.
+
+    On Goal3 a Gremlin's circle point is its position minus its Perlin offset; once the
+    episode's field is identified (:class:`~crowdpilot.crowd.perlin_fit.PerlinLatticeFit`)
+    the offset is known, and ``K >= 3`` circle points determine the circle: for the centre
+    ``c`` among ``centres`` their distances are all ``r`` and their angles ``a + omega t``.
+    A Gremlin is found when exactly one centre fits every point within ``tolerance`` metres
+    with radius and speed in range (0.1 of slack, as the iterative fit). The default 0.1 mm
+    allows for the identified field's own error (circle points within about 1e-6 m on Goal3);
+    over the 0.12-0.24 m that four points 0.04 s apart span, a wrong centre misses by
+    centimetres.
+
+    Args:
+        points: Circle points ``(K, B, N, 2)`` metres.
+        times: Their times ``(K, B)`` seconds.
+        valid: Which points are known ``(K, B, N)`` (a Gremlin needs all ``K``).
+        centres: Candidate centres ``(C, 2)`` metres.
+        radius_range: Radius range, metres.
+        speed_range: Range of ``gamma`` in ``gamma_units`` (``"m/s"`` or ``"rad/s"``).
+        gamma_units: Units of ``speed_range``.
+        tolerance: Largest distance of a point from the fitted circle point, metres.
+
+    Returns:
+        Found ``(B, N)`` bool, centre index ``(B, N)`` and ``(r, a, omega)`` ``(B, N, 3)``
+        (metres, radians, rad/s; zeros where not found).
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    k = pts.shape[0]
+    if k < 3 or pts.ndim != 4 or pts.shape[-1] != 2:
+        raise ValueError(f"need circle points (K >= 3, B, N, 2), got {pts.shape}")
+    t = np.asarray(times, dtype=np.float64)[:, :, None, None]  # (K, B, 1, 1)
+    rel = pts[..., None, :] - np.asarray(centres, dtype=np.float64)  # (K, B, N, C, 2)
+    r_k = np.linalg.norm(rel, axis=-1)
+    r = r_k.mean(axis=0)
+    theta = np.unwrap(np.arctan2(rel[..., 1], rel[..., 0]), axis=0)
+    tm = t.mean(axis=0)
+    var = ((t - tm) ** 2).sum(axis=0)
+    omega = ((t - tm) * (theta - theta.mean(axis=0))).sum(axis=0) / np.maximum(var, 1e-300)
+    a = theta.mean(axis=0) - omega * tm
+    fit = np.stack([np.cos(a + omega * t), np.sin(a + omega * t)], -1) * r[None, ..., None]
+    miss = np.linalg.norm(rel - fit, axis=-1).max(axis=0)  # (B, N, C)
+    speed = np.abs(omega) * (r if gamma_units == "m/s" else 1.0)
+    ok = (
+        (miss < tolerance)
+        & (r >= radius_range[0] - 0.1)
+        & (r <= radius_range[1] + 0.1)
+        & (speed >= speed_range[0] - 0.1)
+        & (speed <= speed_range[1] + 0.1)
+        & np.all(np.asarray(valid, dtype=bool), axis=0, keepdims=True)[0, ..., None]
+    )
+    found = ok.sum(axis=-1) == 1
+    centre = np.where(found, ok.argmax(axis=-1), 0)
+    par = np.stack([r, a, omega], -1)
+    params = np.take_along_axis(par, centre[..., None, None], axis=-2)[..., 0, :]
+    return found, centre, np.where(found[..., None], params, 0.0)
 
 
 @numba.njit(cache=True, parallel=True)

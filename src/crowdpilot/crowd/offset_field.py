@@ -34,6 +34,7 @@ import math
 import numba
 import numpy as np
 
+from crowdpilot.crowd.perlin_fit import PerlinLatticeFit, geometry_params, lattice_angle
 from crowdpilot.crowd.state import FloatArray
 
 
@@ -113,8 +114,21 @@ class OffsetFieldMap:
         pts = np.ascontiguousarray(points, dtype=np.float64)
         return _lookup_many(self.samples, -self.half_width, self.cell, self.radius, pts)
 
+    def samples_flat(self) -> tuple[FloatArray, FloatArray, np.ndarray]:
+        """Every world's samples, one slot per map cell (``C`` cells).
+
+        Points ``(B, C, 2)`` metres, angles ``(B, C)`` radians and which slots hold a sample
+        ``(B, C)``: the input of :meth:`~crowdpilot.crowd.perlin_fit.PerlinLatticeFit.update`.
+        """
+        flat = self.samples.reshape(self.samples.shape[0], -1, 3)
+        return flat[..., :2], flat[..., 2], np.isfinite(flat[..., 2])
+
     def predict(
-        self, present: FloatArray, circle: FloatArray, usable: np.ndarray
+        self,
+        present: FloatArray,
+        circle: FloatArray,
+        usable: np.ndarray,
+        lattice: PerlinLatticeFit | None = None,
     ) -> tuple[FloatArray, FloatArray]:
         """Positions by eq. 5 with the map, and their uncertainty.
 
@@ -122,6 +136,9 @@ class OffsetFieldMap:
             present: Positions now, ``(B, N, 2)`` metres.
             circle: Circle points of the next ``H`` steps, ``(B, H, N, 2)`` metres.
             usable: Gremlins whose circle is trusted, ``(B, N)`` bool (others: unknown).
+            lattice: An identified field (:class:`~crowdpilot.crowd.perlin_fit.
+                PerlinLatticeFit`): where it knows a point its angle is used, as a sample at
+                distance 0; elsewhere the map's.
 
         Returns:
             Positions ``(B, H, N, 2)`` metres and their error estimate ``(B, H, N)`` metres:
@@ -141,9 +158,19 @@ class OffsetFieldMap:
                 f"need present (B, N, 2), circle (B, H, N, 2), usable (B, N); got {p0.shape}, "
                 f"{c.shape}, {u.shape}"
             )
+        nb = p0.shape[0]
+        if lattice is None:  # an empty fit: no world exact
+            grads, shift = np.zeros((nb, 2, 2, 2)), np.zeros((nb, 2))
+            det, exact, geo = np.zeros((nb, 2, 2), np.bool_), np.zeros(nb, np.bool_), np.ones(6)
+        else:
+            if lattice.exact.shape[0] != nb:
+                raise ValueError(f"lattice fit has {lattice.exact.shape[0]} worlds, not {nb}")
+            grads, shift, det = lattice.gradients, lattice.shift, lattice.determined
+            exact, geo = lattice.exact, geometry_params(lattice.geometry)
         return _predict(
             self.samples, -self.half_width, self.cell, self.radius, self.sigma, self.turn,
-            p0, c, u,
+            p0, c, u, np.ascontiguousarray(grads), np.ascontiguousarray(shift),
+            np.ascontiguousarray(det), np.ascontiguousarray(exact), np.ascontiguousarray(geo),
         )  # fmt: skip
 
 
@@ -214,6 +241,11 @@ def _predict(
     p0: FloatArray,
     circle: FloatArray,
     usable: np.ndarray,
+    fit_grads: FloatArray,
+    fit_shift: FloatArray,
+    fit_determined: np.ndarray,
+    fit_exact: np.ndarray,
+    geo: FloatArray,
 ) -> tuple[FloatArray, FloatArray]:
     nb, nh, nn = circle.shape[0], circle.shape[1], circle.shape[2]
     out = circle.copy()
@@ -225,7 +257,12 @@ def _predict(
             x, y = p0[b, q, 0], p0[b, q, 1]
             e = 0.0
             for t in range(nh):
-                a, d2 = _nearest(grid, b, lo, cell, radius, x, y)
+                a = math.nan
+                d2 = 0.0
+                if fit_exact[b]:
+                    a = lattice_angle(fit_grads, fit_shift, fit_determined, geo, b, x, y)
+                if a != a:
+                    a, d2 = _nearest(grid, b, lo, cell, radius, x, y)
                 if a != a:
                     break
                 # the angle is off by about turn * (distance to the sample + position error)

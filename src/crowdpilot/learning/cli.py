@@ -390,11 +390,12 @@ def add_learning_parsers(sub: Any) -> None:
     )
     p.add_argument(
         "--field",
-        choices=("none", "learn", "true"),
+        choices=("none", "learn", "lattice", "true"),
         default=None,
         help="Goal3's Perlin offsets: unknown (none), mapped online from the Gremlins' motion "
-        "(learn, default) or read from the engine (true; with --circles true: the exact "
-        "future, a diagnostic bound)",
+        "(learn), mapped and the episode's Perlin lattice identified from the map, which "
+        "also gives the circles (lattice, default) or read from the engine (true; with "
+        "--circles true: the exact future, a diagnostic bound)",
     )
     p.add_argument(
         "--naive-start",

@@ -21,7 +21,8 @@ Design:
       instead was no better on Goal3.) While the history is short several centres fit;
       every centre whose fit is within ``hypothesis_tolerance_m`` of the best is planned
       around as well (set-valued prediction).
-    * **Offset field** (``field = "learn"``, the default; ``crowdpilot plan --field``):
+    * **Offset field** (``field = "learn"``, and under the lattice below, the default;
+      ``crowdpilot plan --field``):
       the Perlin offset's direction is not random but read from the episode's static
       noise field at the Gremlin's previous position (eq. 3), so each exactly fitted
       Gremlin shows one sample of that field per step (the direction of its offset from its
@@ -37,6 +38,25 @@ Design:
       against 0.47, cost 2.94 against 2.69, timeouts 0.25 against 0.53; on Goal3 (96
       episodes, seed 30000) cost 0.96 against 0.94 (with 20 Gremlins the offsets matter
       less: most contacts are Gremlins faster than the Car).
+    * **Perlin lattice** (``field = "lattice"``, the default): the map's samples also identify the
+      field itself (:class:`~crowdpilot.crowd.perlin_fit.PerlinLatticeFit`): the task fixes
+      the noise's lattice scale (3 m), matrix and angle gain, the episode draws a
+      sub-lattice shift and one of eight gradients per lattice corner, and for a fixed
+      shift the noise is linear in the gradients, so a robust least-squares fit over shifts
+      finds the field exactly (residual ~1e-8 rad) once enough samples of correctly
+      identified circles agree, typically within 0.24-0.72 s with 80 Gremlins. Where its
+      corners are determined the field then predicts eq. 5 with no error, which replaces
+      the map's nearest samples, and it turns every position into an exact circle point
+      (position minus offset, eq. 5), so the Gremlins' circles follow in closed form from
+      :data:`AIDED_POINTS` such points (:func:`~crowdpilot.crowd.gremlin_fit.
+      circles_from_points`, reported by the identifier as known circles), instead of the
+      1-3 s the offsets' ring leaves the iterative fit ambiguous. Validation
+      (``crowdpilot plan Goal3 --num-pedestrians 80 --episodes 32 --seed 30000 --field
+      F``; success / cost per episode, cost in the first second, second and after):
+      ``learn`` 0.81 / 2.75 (1.59, 1.16, 0.00); the lattice without the closed-form
+      circles 0.91 / 2.50 (1.25, 1.03, 0.22); ``lattice`` 0.97 / 1.78 (1.22, 0.47, 0.09);
+      with the circles read from the engine 0.97 / 1.66; the exact future 0.94 / 1.13.
+      What is left is the first second, before the lattice is known.
       ``field = "true"`` (with ``circles = "true"``) reads the engine's own field: the
       exact future, a diagnostic bound.
     * **Cost-to-go** ``V`` (numba, :func:`_space_time_value`): backward dynamic programming on
@@ -135,8 +155,9 @@ from typing import Any
 import numba
 import numpy as np
 
-from crowdpilot.crowd.gremlin_fit import CircleIdentifier
+from crowdpilot.crowd.gremlin_fit import CircleIdentifier, circles_from_points
 from crowdpilot.crowd.offset_field import OffsetFieldMap
+from crowdpilot.crowd.perlin_fit import FieldGeometry, PerlinLatticeFit
 from crowdpilot.crowd.state import FloatArray
 from crowdpilot.navigation.robot import (
     CAR_TABLE,
@@ -151,6 +172,13 @@ from crowdpilot.navigation.robot import (
 #: under the 5 mm tolerance are still the wrong circle, and their samples spoil map cells for
 #: the first 1-3 s until the window's re-recording overwrites them; see the session-8 note.)
 FIELD_MIN_HISTORY = 5
+
+#: Circle points (env steps) through which :meth:`SpaceTimePlanner._aid_circles` finds a
+#: Gremlin's circle once the field is identified (3 determine it; one more checks it).
+AIDED_POINTS = 4
+
+#: Values of :attr:`PlannerConfig.field`.
+FIELD_MODES = ("none", "learn", "lattice", "true")
 
 #: Motion primitives (wheel commands held for ``primitive_steps``): full, half and zero
 #: speed, full and half reverse, gentle arcs, turns on the spot, one-wheel arcs.
@@ -219,10 +247,13 @@ class PlannerConfig:
     """Every centre whose circle fits within this RMS residual (metres) of the best one is
     planned around too (set-valued prediction while the history is ambiguous); None: only
     the best fit."""
-    field: str = "learn"
+    field: str = "lattice"
     """The Perlin offsets (Goal3): ``"none"`` (unknown direction, ``spread_m``),
     ``"learn"`` (mapped online from the Gremlins' motion,
-    :class:`~crowdpilot.crowd.offset_field.OffsetFieldMap`) or ``"true"`` (read from the
+    :class:`~crowdpilot.crowd.offset_field.OffsetFieldMap`), ``"lattice"`` (the default:
+    the map, the episode's Perlin lattice identified from its samples,
+    :class:`~crowdpilot.crowd.perlin_fit.PerlinLatticeFit`, and the circles in closed form
+    once it is known) or ``"true"`` (read from the
     engine's field; with ``circles = "true"`` the exact future, a diagnostic bound)."""
     field_tolerance_m: float = 0.005
     """Circles fitted within this RMS residual (metres) are trusted for the field map."""
@@ -267,8 +298,8 @@ class PlannerConfig:
             raise ValueError(f"window_steps must be >= 2, got {self.window_steps!r}")
 
     def _check_field(self) -> None:
-        if self.field not in ("none", "learn", "true"):
-            raise ValueError(f"field must be 'none', 'learn' or 'true', got {self.field!r}")
+        if self.field not in FIELD_MODES:
+            raise ValueError(f"field must be one of {FIELD_MODES}, got {self.field!r}")
         if self.field == "true" and self.circles != "true":
             raise ValueError("field='true' reads the engine's future: it needs circles='true'")
         for name in ("field_tolerance_m", "field_radius_m", "field_spread_m", "field_turn_per_m"):
@@ -314,12 +345,16 @@ class SpaceTimePlanner:
         )  # fmt: skip
         self.spread = self.identifier.sigma if c.spread_m is None else float(c.spread_m)
         self.field_map: OffsetFieldMap | None = None
-        if c.field == "learn" and self.identifier.sigma > 0 and n:
+        self.lattice: PerlinLatticeFit | None = None
+        if c.field in ("learn", "lattice") and self.identifier.sigma > 0 and n:
             extent = cfg.gremlin_dim + cfg.gremlin_radius_range[1] + self.identifier.sigma
             self.field_map = OffsetFieldMap(
                 b, self.identifier.sigma, half_width_m=extent + c.field_radius_m + 0.1,
                 radius_m=c.field_radius_m, turn_per_m=c.field_turn_per_m,
             )  # fmt: skip
+            if c.field == "lattice":
+                geometry = FieldGeometry.for_gremlins(engine.gremlin_config)
+                self.lattice = PerlinLatticeFit(b, geometry)
         self.horizon = max(c.value_layers * c.value_sub, c.layers * c.primitive_steps)
         self.cell = TOP_SPEED * self.dt * c.value_sub / math.sqrt(2.0)
         self.continuation = np.full((b, c.layers + 1), -1, dtype=np.int64)
@@ -352,6 +387,8 @@ class SpaceTimePlanner:
         self.identifier.reset(new)
         if self.field_map is not None:
             self.field_map.reset(new)
+        if self.lattice is not None:
+            self.lattice.reset(new)
         if self._shape[1]:
             now = (steps * self.dt).astype(np.float64)
             if c.start_from_velocity and new.any():
@@ -359,6 +396,8 @@ class SpaceTimePlanner:
                 before = engine.ped_pos - engine.ped_vel * self.dt
                 self.identifier.observe(before, now - self.dt, worlds=new)
             self.identifier.observe(engine.ped_pos, now)
+            if self.lattice is not None and self.lattice.exact.any():
+                self._aid_circles()
         fresh = new | moved
         self.continuation[fresh] = -1
         self.phase[fresh] = 0
@@ -369,6 +408,36 @@ class SpaceTimePlanner:
         self.last_steps = steps.copy()
         self.last_goal = goal.copy()
         return np.asarray(replan)
+
+    def _aid_circles(self) -> None:
+        """Circles in closed form where the identified field gives exact circle points.
+
+        The last :data:`AIDED_POINTS` positions minus their Perlin offsets (read from the
+        identified field at the positions before them, eq. 3) are points of the circle;
+        :func:`~crowdpilot.crowd.gremlin_fit.circles_from_points` finds the circle through
+        them and the identifier reports it (:meth:`~crowdpilot.crowd.gremlin_fit.
+        CircleIdentifier.set_known_circles`).
+        """
+        idf, lat = self.identifier, self.lattice
+        assert lat is not None
+        m, k = AIDED_POINTS, idf.window
+        b, n = self._shape
+        if k < m + 1:
+            return
+        pos = idf.positions[k - m - 1 :]  # (m + 1, B, N, 2)
+        prev = np.moveaxis(pos[:-1], 0, 1).reshape(b, m * n, 2)
+        ang, known = lat.angles(prev)
+        ang = np.moveaxis(ang.reshape(b, m, n), 1, 0)
+        known = np.moveaxis(known.reshape(b, m, n), 1, 0)
+        offset = idf.sigma * np.stack([np.cos(ang), np.sin(ang)], -1)
+        circle = np.where(known[..., None], pos[1:] - np.nan_to_num(offset), 0.0)
+        # point j needs the position before it in this episode's history
+        held = np.arange(k - m, k)[:, None] >= (k + 1 - idf.count)[None]
+        found, centre, params = circles_from_points(
+            circle, idf.times[k - m :], known & held[..., None], idf.centres,
+            idf.radius_range, idf.speed_range, idf.gamma_units,
+        )  # fmt: skip
+        idf.set_known_circles(found, centre, params)
 
     def _future_times(self, engine: Any) -> FloatArray:
         """Simulated times of the next ``horizon`` steps, ``(B, H)`` seconds."""
@@ -444,7 +513,9 @@ class SpaceTimePlanner:
             circle, rms = self.identifier.predict(times)
             enough = self.identifier.count >= FIELD_MIN_HISTORY
             usable = (rms < c.field_tolerance_m) & enough[:, None]
-        return self.field_map.predict(engine.ped_pos, circle, usable)
+        if self.lattice is not None:
+            self.lattice.update(*self.field_map.samples_flat())
+        return self.field_map.predict(engine.ped_pos, circle, usable, lattice=self.lattice)
 
     def _prepare(
         self, engine: Any, mask: np.ndarray, lattice: tuple[FloatArray, FloatArray] | None = None
@@ -539,6 +610,7 @@ class SpaceTimePlanner:
             **asdict(self.config),
             "plans": self.plans,
             "planned_contacts_per_plan": self.planned_contacts / self.plans if self.plans else 0.0,
+            **({"lattice_fits": lat.fits} if (lat := getattr(self, "lattice", None)) else {}),
         }
 
 
