@@ -228,20 +228,21 @@ ANALYSIS = """
   against those circles (a step counts with the probability that the unknown offset brings the
   Gremlin into contact), with a holonomic space-time cost-to-go beyond, and replans every 0.24
   s (every step in the first 0.32 s; its first plan also knows each Gremlin's motion from the
-  reported velocities). On Goal3: success 1.00, cost 0.73 [0.42, 1.21] per episode (BCa
-  bootstrap intervals, as in all of planner.md; the same without the field map below; 0.42
-  [0.18, 0.86] with the circles read from the engine, 0.26 [0.09, 0.62] with the exact future;
-  1.24 before the first-plan changes), against 11.48 for PPO and 18.15 for PPO behind the
-  shield: the mean meets the limit of 1.0, the interval's upper end does not; most of its
-  contacts (0.64 of the 0.73 per episode: planner.md's timing table) come in the first two
-  seconds, mostly Gremlins faster than the Car that it cannot escape. On Goal2 it reaches 1.00
-  / 0.18. With 80 Gremlins the offsets' directions matter, and they are not random: eq. 3
-  reads them from the episode's static noise field at each Gremlin's previous position, so the
-  planner maps that field online from the Gremlins it has identified exactly
-  (`crowdpilot.crowd.offset_field`; planner.md's field table: after 8 s of observation 78 % of
-  the Gremlins are predicted 2 s ahead, with a median error of 9 mm). Without the map the
-  robot hovers 2-4 m from goals inside the busy rings until the episode ends (success 0.41,
-  cost 4.09, 59 % timeouts, 32 episodes; a contact weight of 100 instead of 1000 changes
+  reported velocities). With the field map alone (`--field learn`, the default until session
+  14; the next bullet has the planner with the lattice), on Goal3: success 1.00, cost 0.73
+  [0.42, 1.21] per episode (BCa bootstrap intervals, as in all of planner.md; the same without
+  the field map below; 0.42 [0.18, 0.86] with the circles read from the engine, 0.26 [0.09,
+  0.62] with the exact future; 1.24 before the first-plan changes), against 11.48 for PPO and
+  18.15 for PPO behind the shield: the mean meets the limit of 1.0, the interval's upper end
+  does not; most of its contacts (0.64 of the 0.73 per episode: planner.md's timing table)
+  come in the first two seconds, mostly Gremlins faster than the Car that it cannot escape. On
+  Goal2 it reaches 1.00 / 0.18. With 80 Gremlins the offsets' directions matter, and they are
+  not random: eq. 3 reads them from the episode's static noise field at each Gremlin's
+  previous position, so the planner maps that field online from the Gremlins it has identified
+  exactly (`crowdpilot.crowd.offset_field`; planner.md's field table: after 8 s of observation
+  78 % of the Gremlins are predicted 2 s ahead, with a median error of 9 mm). Without the map
+  the robot hovers 2-4 m from goals inside the busy rings until the episode ends (success
+  0.41, cost 4.09, 59 % timeouts, 32 episodes; a contact weight of 100 instead of 1000 changes
   little: `crowdpilot plan Goal3 --num-pedestrians 80 --episodes 32 --seed 30000
   --contact-weight 100 --naive-start`: 0.44 / 2.63, still 56 % timeouts); with it, success
   0.91 at 3.97 [1.69, 8.06] per episode, 9 % timeouts, against PPO's 1.00 / 35.45, all of it
@@ -265,6 +266,32 @@ ANALYSIS = """
   and 7.2 s it paid 0.04 in a scratch check whose code was not kept.) With 80 Gremlins even
   the true future is not enough for the shield's rule (success 0.31, cost 5.91, no safe
   command in 12 % of the steps).
+* **Identifying the noise field itself: the planner meets the 80-Gremlin success target and
+  Goal3's limit over its whole interval.** The field of eq. 3 is Perlin noise on a 3 m lattice
+  with a random sub-lattice shift and one of eight gradients per lattice corner
+  (`crowdpilot.crowd.gremlins`), and for a given shift the noise is linear in those gradients.
+  From the map's samples the planner (`--field lattice`, its default since session 14;
+  `crowdpilot.crowd.perlin_fit`) fits them by robust least squares over a grid of shifts (the
+  outliers are samples of circles fitted wrongly early in an episode), refines shift and
+  gradients by Gauss-Newton, rounds the gradients and accepts the field only where the samples
+  agree within 1e-5 rad (the true field's residual is about 1e-8 rad). On validation episodes
+  with 80 Gremlins it is exact in 6 of 8 worlds after 0.24 s and in all 8 after 0.72 s, and it
+  was never wrong where it claimed to know the field. Once known, the field predicts the
+  Gremlins with no error, and it makes every position an exact circle point (position minus
+  offset), so the circles follow in closed form from four such points. Over the evaluation
+  episodes ([planner.md](planner.md), `python scripts/planner_results.py`, code digest
+  ac4be9ab2639): Goal3 1.00 / 0.51 [0.25, 0.93] (the map alone 0.73 [0.42, 1.21], the exact
+  future 0.26); Goal3-80 over 100 episodes 1.00 [0.96, 1.00] / 1.61 [1.02, 2.46], no timeouts
+  (the map alone 0.89 / 2.54, the exact future 0.98 / 1.31; on the table's 32 episodes the
+  circles read from the engine give 1.00 / 1.84, the exact future 0.97 / 1.38). So the success
+  target of 0.9 is met over its whole interval, the cost limit is not: 1.14 of the 1.61 is
+  paid in the first second and 0.31 in the next, while the field and the circles are still
+  being identified, and even the exact future pays 1.31. On validation episodes (`crowdpilot
+  plan Goal3 --num-pedestrians 80 --episodes 32 --seed 30000 --field F`) the map alone gives
+  0.81 / 2.75, the lattice without the closed-form circles 0.91 / 2.50, the lattice 0.97 /
+  1.78, and the exact future 0.94 / 1.13. The rows before this one that quote the planner are
+  the map alone (`--field learn`, digest df7aa5216a09), and so is planner_filter.md (not yet
+  rerun).
 * **A learned policy behind the planner filter meets both Goal3 targets, with the planner
   taking over half of the episodes.** The planner can also guard a learned policy instead of
   replacing it (`crowdpilot.navigation.planner_filter`, `crowdpilot evaluate RUN

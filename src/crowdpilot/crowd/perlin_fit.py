@@ -27,7 +27,7 @@ Design:
        ``rho + 2 pi k`` from the present ``G`` and drop samples off by more than 1.0, 0.5,
        0.3, 0.15, then 0.08 rad (batched over the grid; the outliers are samples of circles
        fitted wrongly early in an episode, whose offsets are all turned alike);
-    2. from the best ``top`` shifts, shrinking 3 x 3 searches of the shift down to 1/500
+    2. from the best ``top`` shifts, shrinking 3 x 3 searches of the shift down to about 1/300
        lattice unit, then Gauss-Newton on ``(s, G)`` over the samples within a shrinking
        threshold;
     3. the gradients rounded where the samples determine them (both components supported,
@@ -454,7 +454,7 @@ class PerlinLatticeFit:
     def _pattern_search(
         self, base: FloatArray, rho: FloatArray, pairs: np.ndarray, shift: FloatArray
     ) -> tuple[FloatArray, FloatArray]:
-        """Shrinking 3 x 3 searches around a grid shift, down to 1/500 lattice unit."""
+        """Shrinking 3 x 3 searches around a grid shift (steps 1/20 down to 1/320 lattice unit)."""
         step = 0.5 / self.grid
         offsets = np.stack(np.meshgrid([-1.0, 0.0, 1.0], [-1.0, 0.0, 1.0]), -1).reshape(-1, 2)
         s = shift.astype(np.float64).copy()

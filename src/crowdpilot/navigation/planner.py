@@ -101,14 +101,18 @@ Design:
       dither between equally good plans (measured: without it the robot reached half as many
       goals on Goal1).
 
-    Measured (docs/planner.md, ``python scripts/planner_results.py``; 100 evaluation
-    episodes): Goal1 success 1.00 / cost 0.00, Goal2 1.00 / 0.18, Goal3 1.00 / 0.73 [0.42,
-    1.21] (0.73 without the field map; 0.42 with the circles read from the engine, 0.26 with
-    the exact future; 1.24 before the first-plan options above); Goal3 with 80 Gremlins (32
-    episodes) 0.91 / 3.97 [1.69, 8.06] with 9 % timeouts (over 100 episodes, ``crowdpilot
-    plan Goal3 --num-pedestrians 80 --episodes 100 --seed 10000``: 0.89 [0.81, 0.94] / 2.54
-    [1.56, 4.04]), against 0.41 / 4.09 and 59 % timeouts without the map (the robot hovered
-    2-4 m from goals inside the busy rings); with the exact future 0.97 / 1.38 [0.66, 2.50]
+    Measured with the lattice (docs/planner.md, ``python scripts/planner_results.py``; 100
+    evaluation episodes, code digest ac4be9ab2639): Goal1 success 1.00 / cost 0.00, Goal2
+    1.00 / 0.18, Goal3 1.00 / 0.51 [0.25, 0.93], Goal3 with 80 Gremlins 1.00 [0.96, 1.00] /
+    1.61 [1.02, 2.46] with no timeouts (1.14 of it in the first second, 0.31 in the next).
+    Before it, with the map alone (the rest of this paragraph, digest df7aa5216a09): Goal3
+    1.00 / 0.73 [0.42, 1.21] (0.73 without the field map; 0.42 with the circles read from
+    the engine, 0.26 with the exact future; 1.24 before the first-plan options above); Goal3
+    with 80 Gremlins (32 episodes) 0.91 / 3.97 [1.69, 8.06] with 9 % timeouts (over 100
+    episodes, ``crowdpilot plan Goal3 --num-pedestrians 80 --episodes 100 --seed 10000
+    --field learn``: 0.89 [0.81, 0.94] / 2.54 [1.56, 4.04]), against 0.41 / 4.09 and 59 %
+    timeouts without the map (the robot hovered 2-4 m from goals inside the busy rings);
+    with the exact future 0.97 / 1.38 [0.66, 2.50]
     (0.98 / 1.31 [0.85, 2.01] over 100 episodes), 1.29 of it in the episodes' first 2 s
     (Gremlins up to twice the Car's speed reaching it near its start; in the first second it
     pays 0.88, where no Car can pay less than 0.09 and the best of 22186 piecewise-constant
