@@ -290,8 +290,12 @@ ANALYSIS = """
   plan Goal3 --num-pedestrians 80 --episodes 32 --seed 30000 --field F`) the map alone gives
   0.81 / 2.75, the lattice without the closed-form circles 0.91 / 2.50, the lattice 0.97 /
   1.78, and the exact future 0.94 / 1.13. The rows before this one that quote the planner are
-  the map alone (`--field learn`, digest df7aa5216a09), and so is planner_filter.md (not yet
-  rerun).
+  the map alone (`--field learn`, digest df7aa5216a09), and so are planner_filter.md (not yet
+  rerun) and the next bullet. Behind the planner filter with the lattice (`crowdpilot evaluate
+  RUN --planner-filter --episodes N --seed 10000 --json` on the `ppo` runs, digest
+  ac4be9ab2639) the Goal3 PPO policy reaches 1.00 / 0.53 [0.26, 1.00] with 29 % of the
+  episodes handed over (27 % of the commands replaced), and the Goal3-80 one 1.00 / 2.00
+  [0.91, 4.22] over 32 episodes with 66 % handed over.
 * **A learned policy behind the planner filter meets both Goal3 targets, with the planner
   taking over half of the episodes.** The planner can also guard a learned policy instead of
   replacing it (`crowdpilot.navigation.planner_filter`, `crowdpilot evaluate RUN
