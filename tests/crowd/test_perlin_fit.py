@@ -7,18 +7,17 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from crowdpilot.crowd.gremlins import GremlinConfig
+from crowdpilot.crowd.gremlins import FieldGeometry, GremlinConfig, sample_gremlins
 from crowdpilot.crowd.offset_field import OffsetFieldMap
 from crowdpilot.crowd.perlin import perlin2, permutation
 from crowdpilot.crowd.perlin_fit import (
-    FieldGeometry,
     PerlinLatticeFit,
     lattice_design,
     wrap_angle,
 )
 from crowdpilot.navigation.planner import exact_future
 
-GEO = FieldGeometry.for_gremlins(GremlinConfig())
+GEO = GremlinConfig().field_geometry
 
 
 def _field(seed: int, shift: tuple[float, float] | None = None):
@@ -84,6 +83,18 @@ def test_geometry_of_goal3_and_its_validation():
         FieldGeometry((-4.2, -4.2), 10.0, 83.0, 0.0, 4 * math.pi, 5)
     with pytest.raises(ValueError, match="min_inliers"):
         PerlinLatticeFit(1, GEO, min_inliers=0.0)
+
+
+def test_one_geometry_for_the_sampled_matrix_and_the_engine(watch_gremlins):
+    # the sampler's matrix, the engine's field and the fit all read GremlinConfig.field_geometry
+    params = sample_gremlins(GremlinConfig(), np.random.default_rng(0))
+    assert params.noise is not None and params.noise.shape == (GEO.cells, GEO.cells) == (84, 84)
+    assert params.noise_origin == GEO.origin_m
+    e, _ = watch_gremlins("Goal3", 1, seed=1, worlds=1)
+    assert e.noise_geometry == e.gremlin_config.field_geometry
+    assert e._grad.shape[1:3] == (e.noise_geometry.lattice, e.noise_geometry.lattice)
+    g2, _ = watch_gremlins("Goal2", 1, seed=1, worlds=1)
+    assert g2.noise_geometry is None
 
 
 def test_design_rows_times_the_true_gradients_are_perlins_noise():
@@ -203,7 +214,7 @@ def test_goal3_field_from_the_gremlins_predicts_their_exact_future(watch_gremlin
     e, idf = watch_gremlins("Goal3", 60, seed=5, worlds=3, num_pedestrians=80)
     fmap = OffsetFieldMap(3, sigma=0.2, half_width_m=4.5, radius_m=0.1)
     fmap.record(*idf.field_samples(0.005, 5))
-    fit = PerlinLatticeFit(3, FieldGeometry.for_gremlins(e.gremlin_config))
+    fit = PerlinLatticeFit(3, e.noise_geometry)
     fit.update(*fmap.samples_flat())
     assert fit.exact.all()
     probe = _annulus_points(31, 500)[None].repeat(3, 0)

@@ -412,6 +412,62 @@ def _check_noise(
 
 
 @dataclass(frozen=True)
+class FieldGeometry:
+    """Where a Gremlin config's noise matrix lies and how it reads Perlin noise.
+
+    What the task fixes about the noise field; each episode draws the rest (the sub-lattice
+    shift and the permutation, :func:`~crowdpilot.crowd.perlin.noise_image`). Built by
+    :attr:`GremlinConfig.field_geometry`; read by :func:`sample_gremlins`, the batched engine
+    (:class:`~crowdpilot.navigation.engine.NavEngine`) and the field identification
+    (:mod:`crowdpilot.crowd.perlin_fit`).
+
+    Attributes:
+        origin_m: World coordinates of the noise matrix's lower-left corner, metres.
+        cells_per_metre: Matrix cells per metre.
+        span_cells: Positions are clamped to ``[0, span_cells]`` cells from the first cell
+            centre (the matrix's ``cells - 1``).
+        frequency: Lattice units per matrix cell.
+        angle_gain_rad: ``g`` of ``rho = g n``, radians per unit of noise.
+        lattice: Lattice corners per axis ``L`` that the field reads,
+            ``floor(f span + 1) + 2``.
+    """
+
+    origin_m: tuple[float, float]
+    cells_per_metre: float
+    span_cells: float
+    frequency: float
+    angle_gain_rad: float
+    lattice: int
+
+    def __post_init__(self) -> None:
+        """Validate; raise ValueError naming the field."""
+        for name in ("cells_per_metre", "span_cells", "frequency", "angle_gain_rad"):
+            v = float(getattr(self, name))
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be finite and > 0, got {v!r}")
+        if not all(math.isfinite(float(o)) for o in self.origin_m) or len(self.origin_m) != 2:
+            raise ValueError(f"origin_m must be two finite coordinates, got {self.origin_m!r}")
+        need = math.floor(self.frequency * self.span_cells + 1.0) + 2
+        if int(self.lattice) < need:
+            raise ValueError(
+                f"lattice must have at least {need} corners per axis for this span, got "
+                f"{self.lattice!r}"
+            )
+
+    @property
+    def cells(self) -> int:
+        """Matrix cells per axis."""
+        return round(self.span_cells) + 1
+
+    def lattice_coordinates(self, points: FloatArray) -> FloatArray:
+        """``f u(p)`` (without the shift): ``(..., 2)`` lattice units for points in metres."""
+        p = np.asarray(points, dtype=np.float64)
+        o = np.asarray(self.origin_m, dtype=np.float64)
+        u = np.clip((p - o) * self.cells_per_metre - 0.5, 0.0, self.span_cells)
+        return np.asarray(self.frequency * u)
+
+
+@dataclass(frozen=True)
 class GremlinConfig:
     """The paper's Gremlins (Safety-Gymnasium Goal2 circular / Goal3 Perlin).
 
@@ -475,6 +531,27 @@ class GremlinConfig:
         if self.noise_half_width is not None:
             return float(self.noise_half_width)
         return float(self.dim + self.radius_range[1] + self.sigma)
+
+    @property
+    def field_geometry(self) -> FieldGeometry:
+        """The noise matrix's geometry (see :class:`FieldGeometry`).
+
+        ``ceil(2 w c)`` cells per axis (at least 2) over ``[-w, w]^2`` (``w`` =
+        :attr:`matrix_half_width` metres, ``c`` cells per metre), at ``1 / (noise_scale c)``
+        lattice units per cell.
+        """
+        hw = self.matrix_half_width
+        cells = max(2, math.ceil(2.0 * hw * self.cells_per_metre))
+        span = cells - 1.0
+        freq = 1.0 / (self.noise_scale * self.cells_per_metre)
+        return FieldGeometry(
+            origin_m=(-hw, -hw),
+            cells_per_metre=float(self.cells_per_metre),
+            span_cells=span,
+            frequency=freq,
+            angle_gain_rad=TWO_PI * float(self.angle_gain),
+            lattice=math.floor(freq * span + 1.0) + 2,
+        )
 
 
 @dataclass(frozen=True)
@@ -584,13 +661,11 @@ def sample_gremlins(
     phase = phase_fraction * (TWO_PI / rate)
     centre = (rng.integers(0, 2, (*b, 2)) * 2 - 1).astype(np.float64) * config.dim
     noise = None
-    hw = config.matrix_half_width
     if config.noise:
-        n = max(2, math.ceil(2.0 * hw * config.cells_per_metre))
-        freq = 1.0 / (config.noise_scale * config.cells_per_metre)
+        geometry = config.field_geometry
         noise = noise_image(
-            (n, n),
-            freq,
+            (geometry.cells, geometry.cells),
+            geometry.frequency,
             rng,
             octaves=config.noise_octaves,
             batch_shape=tuple(batch_shape),
@@ -603,7 +678,7 @@ def sample_gremlins(
         radius=radius,
         centre=centre,
         noise=noise,
-        noise_origin=(-hw, -hw),
+        noise_origin=(-config.matrix_half_width, -config.matrix_half_width),
         cells_per_metre=float(config.cells_per_metre),
         sigma=float(config.sigma),
         angle_gain=float(config.angle_gain),

@@ -7,7 +7,8 @@ Design:
     position in noise-matrix cells (clamped to the matrix, :func:`~crowdpilot.crowd.gremlins.
     noise_angles`), ``f`` lattice units per cell and ``s`` the episode's random sub-lattice
     shift in ``[0, 1)^2`` lattice units. What the task's definition fixes (``f``, the
-    matrix's origin and size, ``g``) is :class:`FieldGeometry`; what each episode draws is
+    matrix's origin and size, ``g``) is :class:`~crowdpilot.crowd.gremlins.FieldGeometry`
+    (``GremlinConfig.field_geometry``); what each episode draws is
     ``s`` and the gradient of each lattice corner, one of the eight vectors
     ``(+-1, +-1), (+-1, 0), (0, +-1)`` (its hash of the episode's permutation). The matrix of
     Goal3 spans 2.8 lattice units, so ``L x L = 5 x 5`` corners, 50 gradient components.
@@ -68,80 +69,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
 
 import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
+from crowdpilot.crowd.gremlins import FieldGeometry
 from crowdpilot.crowd.state import FloatArray
 from crowdpilot.navigation.fastmath import perlin2_table
 
 #: The eight corner gradients ``(gx, gy)`` of Perlin's improved noise on the ``z = 0`` plane.
 GRADIENTS = np.array([[1, 1], [-1, 1], [1, -1], [-1, -1], [1, 0], [-1, 0], [0, 1], [0, -1]])
-
-
-@dataclass(frozen=True)
-class FieldGeometry:
-    """What the task fixes about the noise field (the episode draws the rest).
-
-    Attributes:
-        origin_m: World coordinates of the noise matrix's lower-left corner, metres.
-        cells_per_metre: Matrix cells per metre.
-        span_cells: Positions are clamped to ``[0, span_cells]`` cells from the first cell
-            centre (the matrix's ``cells - 1``).
-        frequency: Lattice units per matrix cell.
-        angle_gain_rad: ``g`` of ``rho = g n``, radians per unit of noise.
-        lattice: Corners per axis ``L`` (the fit's unknowns are ``2 L^2`` components).
-    """
-
-    origin_m: tuple[float, float]
-    cells_per_metre: float
-    span_cells: float
-    frequency: float
-    angle_gain_rad: float
-    lattice: int
-
-    def __post_init__(self) -> None:
-        for name in ("cells_per_metre", "span_cells", "frequency", "angle_gain_rad"):
-            v = float(getattr(self, name))
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be finite and > 0, got {v!r}")
-        if not all(math.isfinite(float(o)) for o in self.origin_m) or len(self.origin_m) != 2:
-            raise ValueError(f"origin_m must be two finite coordinates, got {self.origin_m!r}")
-        need = math.floor(self.frequency * self.span_cells + 1.0) + 2
-        if int(self.lattice) < need:
-            raise ValueError(
-                f"lattice must have at least {need} corners per axis for this span, got "
-                f"{self.lattice!r}"
-            )
-
-    @classmethod
-    def for_gremlins(cls, config: Any) -> FieldGeometry:
-        """The geometry of a :class:`~crowdpilot.crowd.gremlins.GremlinConfig`'s field.
-
-        Uses the same lattice size as the engine's corner table
-        (:class:`~crowdpilot.navigation.engine.NavEngine`): ``floor(f span + 1) + 2``.
-        """
-        hw = float(config.matrix_half_width)
-        cells = max(2, math.ceil(2.0 * hw * config.cells_per_metre))
-        span = cells - 1.0
-        freq = 1.0 / (config.noise_scale * config.cells_per_metre)
-        return cls(
-            origin_m=(-hw, -hw),
-            cells_per_metre=float(config.cells_per_metre),
-            span_cells=span,
-            frequency=freq,
-            angle_gain_rad=2.0 * math.pi * float(config.angle_gain),
-            lattice=math.floor(freq * span + 1.0) + 2,
-        )
-
-    def lattice_coordinates(self, points: FloatArray) -> FloatArray:
-        """``f u(p)`` (without the shift): ``(..., 2)`` lattice units for points in metres."""
-        p = np.asarray(points, dtype=np.float64)
-        o = np.asarray(self.origin_m, dtype=np.float64)
-        u = np.clip((p - o) * self.cells_per_metre - 0.5, 0.0, self.span_cells)
-        return np.asarray(self.frequency * u)
 
 
 def _fade(t: FloatArray) -> FloatArray:
@@ -347,9 +285,7 @@ class PerlinLatticeFit:
         had and the same gradients on them.
         """
         base = self.geometry.lattice_coordinates(points)
-        dist, near = cKDTree(points).query(points, k=2)
-        close = dist[:, 1] < 0.15
-        pairs = np.stack([np.nonzero(close)[0], near[close, 1]], -1)
+        pairs = _neighbour_pairs(points)
         fresh, _ = self._solve_shifts(base, angles, pairs, self.shift[w][None])
         det = np.repeat(self.determined[w].reshape(-1), 2)
         g = np.where(det, self.gradients[w].reshape(-1), fresh[0])
@@ -404,9 +340,7 @@ class PerlinLatticeFit:
         if sub.size < self.min_samples:
             return none
         sub = sub[:: max(1, math.ceil(sub.size / self.max_samples))]
-        dist, near = cKDTree(points[sub]).query(points[sub], k=2)
-        close = dist[:, 1] < 0.15
-        pairs = np.stack([np.nonzero(close)[0], near[close, 1]], -1)
+        pairs = _neighbour_pairs(points[sub])
         g = (np.arange(self.grid) + 0.5) / self.grid
         shifts = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
         _, score = self._solve_shifts(base[sub], angles[sub], pairs, shifts)
@@ -562,6 +496,16 @@ class PerlinLatticeFit:
         if free_gradients:
             g = g + step[2:]
         return s, g, float(np.median(np.abs(r[inl])))
+
+
+def _neighbour_pairs(points: FloatArray, radius: float = 0.15) -> np.ndarray:
+    """Index pairs ``(P, 2)`` of each sample and its nearest other sample, if within ``radius``.
+
+    ``radius`` in metres: close pairs' wrapped angle differences have no ``2 pi`` ambiguity.
+    """
+    dist, near = cKDTree(points).query(points, k=2)
+    close = dist[:, 1] < radius
+    return np.stack([np.nonzero(close)[0], near[close, 1]], -1)
 
 
 def _consensus(points: FloatArray, rho: FloatArray, radius: float = 0.12) -> np.ndarray:

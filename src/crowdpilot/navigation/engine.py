@@ -785,20 +785,19 @@ class NavEngine:
         #: of the per-episode noise field (Goal3); see :func:`_peds`.
         self.perm = np.zeros((b, 512), dtype=np.uint8)
         self.noise_offset = np.zeros((b, 2))
-        noise_span, noise_freq = 1.0, 0.5
-        if gc is not None and gc.noise:
-            hw = gc.matrix_half_width
-            n_cells = max(2, math.ceil(2.0 * hw * gc.cells_per_metre))
-            noise_span = n_cells - 1.0
-            noise_freq = 1.0 / (gc.noise_scale * gc.cells_per_metre)
-            noise_origin = (-hw, -hw)
-        else:
-            noise_origin = (0.0, 0.0)
+        #: The noise field's geometry (Goal3; None without noise), which the planner's field
+        #: identification shares (:mod:`crowdpilot.crowd.perlin_fit`).
+        self.noise_geometry = gc.field_geometry if gc is not None and gc.noise else None
+        noise_span, noise_freq, noise_origin = 1.0, 0.5, (0.0, 0.0)
+        if self.noise_geometry is not None:
+            noise_span = self.noise_geometry.span_cells
+            noise_freq = self.noise_geometry.frequency
+            noise_origin = self.noise_geometry.origin_m
         self.noise_frequency = noise_freq
         #: Gradients ``(gx, gy)`` of the Perlin lattice corners covered by the field,
         #: ``(B, L, L, 2)`` (:func:`~crowdpilot.navigation.fastmath.gradient_table`; L = 5
         #: for Goal3): the per-world noise field without permutation hashing.
-        n_lat = math.floor(noise_freq * noise_span + 1.0) + 2 if gc and gc.noise else 2
+        n_lat = 2 if self.noise_geometry is None else self.noise_geometry.lattice
         self._grad = np.zeros((b, n_lat, n_lat, 2))
         #: Circle angles of the Gremlins: ``cos, sin`` of ``theta(t)`` and of the rotation per
         #: step ``-gamma delta dt``, ``(B, K, 4)``, set at reset (see :func:`_peds`).

@@ -161,7 +161,7 @@ import numpy as np
 
 from crowdpilot.crowd.gremlin_fit import CircleIdentifier, circles_from_points
 from crowdpilot.crowd.offset_field import OffsetFieldMap
-from crowdpilot.crowd.perlin_fit import FieldGeometry, PerlinLatticeFit
+from crowdpilot.crowd.perlin_fit import PerlinLatticeFit
 from crowdpilot.crowd.state import FloatArray
 from crowdpilot.navigation.robot import (
     CAR_TABLE,
@@ -356,9 +356,8 @@ class SpaceTimePlanner:
                 b, self.identifier.sigma, half_width_m=extent + c.field_radius_m + 0.1,
                 radius_m=c.field_radius_m, turn_per_m=c.field_turn_per_m,
             )  # fmt: skip
-            if c.field == "lattice":
-                geometry = FieldGeometry.for_gremlins(engine.gremlin_config)
-                self.lattice = PerlinLatticeFit(b, geometry)
+            if c.field == "lattice" and engine.noise_geometry is not None:
+                self.lattice = PerlinLatticeFit(b, engine.noise_geometry)
         self.horizon = max(c.value_layers * c.value_sub, c.layers * c.primitive_steps)
         self.cell = TOP_SPEED * self.dt * c.value_sub / math.sqrt(2.0)
         self.continuation = np.full((b, c.layers + 1), -1, dtype=np.int64)
