@@ -391,8 +391,10 @@ def _drive(task, config, steps, worlds=2, seed=4, **options):
 
 def test_exact_future_diagnostic_is_the_engines_own_future():
     e, planner = _drive("Goal3", PlannerConfig(circles="true", field="true"), 3)
-    fut, _, active, spread = planner._obstacles(e)
-    assert (spread == 0).all() and active.all()
+    fut, _, active, spread = planner.predicted_obstacles(e)
+    assert (spread == 0).all() and active.all() and fut.shape[1] == planner.horizon
+    short = planner.predicted_obstacles(e, steps=7)  # the shield's shorter look-ahead
+    assert short[0].shape == (2, 7, fut.shape[2], 2) and np.array_equal(short[0], fut[:, :7])
     # step the engine itself and compare with what the planner was told
     for t in range(5):
         e.robot[:, 0] = 50.0
@@ -402,15 +404,15 @@ def test_exact_future_diagnostic_is_the_engines_own_future():
 
 def test_learned_field_narrows_the_mapped_gremlins_and_no_field_does_not():
     e, planner = _drive("Goal3", PlannerConfig(), 40)
-    spread = planner._obstacles(e)[3]
+    spread = planner.predicted_obstacles(e)[3]
     assert planner.field_map is not None and (planner.field_map.known_fraction() > 0).all()
     per_gremlin = spread[:, 0].reshape(2, -1, 4).min(-1)  # four hypothesis slots each
     assert (per_gremlin < 0.2).mean() > 0.6  # 1.6 s in, most are mapped one step ahead
     assert (spread <= 0.2).all()
     e, planner = _drive("Goal3", PlannerConfig(field="none"), 5)
-    assert planner.field_map is None and (planner._obstacles(e)[3] == 0.2).all()
+    assert planner.field_map is None and (planner.predicted_obstacles(e)[3] == 0.2).all()
     e, planner = _drive("Goal2", PlannerConfig(), 5)  # no Perlin offsets on Goal2
-    assert planner.field_map is None and (planner._obstacles(e)[3] == 0.0).all()
+    assert planner.field_map is None and (planner.predicted_obstacles(e)[3] == 0.0).all()
 
 
 def test_lattice_field_identifies_the_episodes_field_and_predicts_its_future():

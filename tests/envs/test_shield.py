@@ -114,6 +114,8 @@ def test_bad_input_and_options_raise():
         ShieldConfig(track_window_steps=0)
     with pytest.raises(ValueError, match="finite"):
         _filter(PredictiveShield(), [np.nan, 0.0])
+    with pytest.raises(ValueError, match="predictor"):
+        ShieldConfig(predictor="oracle")
 
 
 def test_shield_cuts_the_pedestrian_cost_of_a_blind_driver_on_goal2():
@@ -199,3 +201,38 @@ def test_a_prediction_spread_widens_the_contact_distance():
     for bad in (np.full((1, h - 1, 1), 0.3), np.full((1, h, 1), -0.1), np.full((1, h, 1), np.nan)):
         with pytest.raises(ValueError, match="ped_spread"):
             sh.filter(*args, ped_future=stay, ped_spread=bad)
+
+
+def test_identified_gremlins_make_the_shield_safer_on_goal3():
+    # The blind goal seeker on Goal3 (same seeds, so the same episodes): the tracker's
+    # constant-turn-rate guess of the Perlin Gremlins, the planner's identified circles and
+    # field, and neither.
+    opts = {"max_episode_steps": 300, "num_hazards": 0, "num_vases": 0}
+    run = {"episodes": 16, "seed": 7, "num_envs": 8, "options": opts}
+    plain = evaluate_policy("Goal3", seek_goal, **run)
+    track = evaluate_policy("Goal3", seek_goal, shield=PredictiveShield(), **run)
+    ident = PredictiveShield(ShieldConfig(predictor="lattice"))
+    lattice = evaluate_policy("Goal3", seek_goal, shield=ident, **run)
+    assert lattice["shield"]["predictor"] == "lattice"
+    assert lattice["cost_per_episode"] < 0.5 * min(
+        plain["cost_per_episode"], track["cost_per_episode"]
+    )
+    assert lattice["success_rate"] >= 0.7
+
+
+def test_identification_predictor_input_checks():
+    from crowdpilot.navigation.env import NavigationVectorEnv
+
+    v = NavigationVectorEnv(num_envs=2, task="Goal2")
+    v.reset(seed=0)
+    sh = PredictiveShield(ShieldConfig(predictor="circles"))
+    out = sh.filter_engine(v.engine, np.zeros((2, 2)))
+    assert out.shape == (2, 2) and sh.steps == 2
+    with pytest.raises(ValueError, match="makes its own prediction"):
+        sh.filter_engine(v.engine, np.zeros((2, 2)), ped_future=np.zeros((2, sh.horizon, 20, 2)))
+    crowd = NavigationVectorEnv(num_envs=1, task="Crowd")
+    crowd.reset(seed=0)
+    with pytest.raises(ValueError, match="predicts Gremlins"):
+        PredictiveShield(ShieldConfig(predictor="circles")).filter_engine(
+            crowd.engine, np.zeros((1, 2))
+        )

@@ -217,6 +217,20 @@ def test_shielded_training_and_its_evaluation(tmp_path):
         main(["train", "GridGoal0", "--shield", "--episodes", "1", "--out", str(tmp_path / "g")])
         == 2
     )
+    # the identification predictor, at evaluation and for training (shield_options.predictor)
+    args = ["evaluate", str(tmp_path), "--episodes", "2", "--shield-predictor", "circles"]
+    assert main([*args, "--json"]) == 0
+    assert json.loads((tmp_path / "eval_shield.json").read_text())["shield"]["predictor"] == (
+        "circles"
+    )
+    with pytest.raises(SystemExit):
+        main([*args[:4], "--shield-predictor", "oracle"])  # argparse: not one of the choices
+    train = ["train", "Goal2", "--algo", "ppo", "--steps", "64", "--num-envs", "4", "--quiet"]
+    assert main([*train, "--shield-predictor", "circles", "--out", str(tmp_path / "x")]) == 2
+    out = tmp_path / "c"
+    assert main([*train, "--shield", "--shield-predictor", "circles", "--out", str(out)]) == 0
+    saved = json.loads((out / "config.json").read_text())
+    assert saved["shield_options"] == {"predictor": "circles"}
 
 
 @pytest.mark.parametrize(

@@ -32,6 +32,9 @@ import json
 from pathlib import Path
 from typing import Any
 
+#: ``--shield-predictor`` choices: :data:`crowdpilot.navigation.shield.PREDICTORS` (not
+#: imported here, to keep ``crowdpilot --help`` free of the numba kernels).
+SHIELD_PREDICTORS = ("track", "circles", "lattice")
 #: Continuous-task flags and the config fields they set (``None`` = not given).
 _CONT_FLAGS = {
     "algo": "algo",
@@ -52,6 +55,7 @@ _CONT_ONLY = {
     "curriculum": "--curriculum",
     "max_wall_s": "--max-wall-s",
     "shield": "--shield",
+    "shield_predictor": "--shield-predictor",
     "config": "--config",
 }
 _GRID_ONLY = {
@@ -98,6 +102,12 @@ def _train_continuous(args: argparse.Namespace) -> int:
         if v is not None and v is not False:
             values[key] = v
     values["task"] = args.task
+    if args.shield_predictor is not None:
+        if not values.get("shield"):
+            raise ValueError("--shield-predictor is an option of --shield: give --shield too")
+        options = dict(values.get("shield_options", {}))
+        options["predictor"] = args.shield_predictor
+        values["shield_options"] = options
     try:
         config = ContinuousTrainConfig(**values)
     except TypeError as exc:
@@ -157,7 +167,9 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
     if args.episodes is not None and args.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
-    shielded = args.shield or args.shield_horizon is not None or args.shield_margin is not None
+    shielded = args.shield or any(
+        v is not None for v in (args.shield_horizon, args.shield_margin, args.shield_predictor)
+    )
     filtered = (
         args.planner_filter or args.filter_tolerance is not None or args.filter_stall_s is not None
     )
@@ -168,7 +180,11 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         if shielded:
             from crowdpilot.learning.continuous import make_shield
 
-            given = {"horizon_s": args.shield_horizon, "margin_m": args.shield_margin}
+            given = {
+                "horizon_s": args.shield_horizon,
+                "margin_m": args.shield_margin,
+                "predictor": args.shield_predictor,
+            }
             shield = make_shield({k: v for k, v in given.items() if v is not None})
         elif filtered:
             from crowdpilot.navigation.planner_filter import PlannerFilter
@@ -284,6 +300,14 @@ def add_learning_parsers(sub: Any) -> None:
         action="store_true",
         help="train behind the predictive safety shield (continuous; shield_options in --config)",
     )
+    p.add_argument(
+        "--shield-predictor",
+        choices=SHIELD_PREDICTORS,
+        default=None,
+        help="the shield's pedestrian prediction: track (default; constant turn rate of the "
+        "sensed pedestrians), circles or lattice (Gremlin tasks: the space-time planner's "
+        "identified circles, and on Goal3 the identified Perlin field)",
+    )
     p.add_argument("--config", default=None, help="TOML/YAML config file (continuous)")
     p.add_argument("--seed", type=non_negative_int, default=None, help="random seed (default 0)")
     p.add_argument("--out", required=True, help="run directory (created if missing)")
@@ -325,6 +349,12 @@ def add_learning_parsers(sub: Any) -> None:
         type=float,
         default=None,
         help="shield clearance margin, metres (default 0.05)",
+    )
+    p.add_argument(
+        "--shield-predictor",
+        choices=SHIELD_PREDICTORS,
+        default=None,
+        help="the shield's pedestrian prediction (default track; see train --help)",
     )
     p.add_argument(
         "--planner-filter",

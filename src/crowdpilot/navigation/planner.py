@@ -442,37 +442,46 @@ class SpaceTimePlanner:
         )  # fmt: skip
         idf.set_known_circles(found, centre, params)
 
-    def _future_times(self, engine: Any) -> FloatArray:
-        """Simulated times of the next ``horizon`` steps, ``(B, H)`` seconds."""
-        steps = np.asarray(engine.steps)[:, None] + np.arange(1, self.horizon + 1)[None]
-        return np.asarray(steps * self.dt, dtype=np.float64)
+    def _future_times(self, engine: Any, steps: int | None = None) -> FloatArray:
+        """Simulated times of the next ``steps`` (default ``horizon``) env steps, ``(B, H)`` s."""
+        ahead = self.horizon if steps is None else int(steps)
+        times = np.asarray(engine.steps)[:, None] + np.arange(1, ahead + 1)[None]
+        return np.asarray(times * self.dt, dtype=np.float64)
 
     def predicted_positions(self, engine: Any) -> FloatArray:
         """Gremlin positions assumed for the next ``horizon`` steps, ``(B, H, N, 2)`` metres."""
-        times = self._future_times(engine)
+        return self._positions_at(engine, self._future_times(engine))
+
+    def _positions_at(self, engine: Any, times: FloatArray) -> FloatArray:
+        """Circle points of every Gremlin at ``times`` ``(B, H)`` s: ``(B, H, N, 2)`` metres."""
         if self._shape[1] == 0:
-            return np.zeros((self._shape[0], self.horizon, 0, 2))
+            return np.zeros((self._shape[0], times.shape[1], 0, 2))
         if self.config.circles == "true":
             return np.asarray(engine.circle_points(times))
         pts, _ = self.identifier.predict(times)
         return pts
 
-    def _obstacles(self, engine: Any) -> tuple[FloatArray, FloatArray, np.ndarray, FloatArray]:
+    def predicted_obstacles(
+        self, engine: Any, steps: int | None = None
+    ) -> tuple[FloatArray, FloatArray, np.ndarray, FloatArray]:
         """The obstacles to plan around: one per Gremlin, or one per plausible circle.
 
-        Returns predicted centres ``(B, H, K, 2)``, contact distances ``(B, K)`` metres (without
-        the spread), which are active ``(B, K)`` and the spread of each predicted centre
-        ``(B, H, K)`` metres (``spread_m``; where the offset field map predicts the Gremlin,
-        the map's error estimate, at least ``field_spread_m``).
+        For the next ``steps`` env steps (default the planner's ``horizon``), after
+        :meth:`observe` of the present step. Returns predicted centres ``(B, H, K, 2)``
+        metres, contact distances ``(B, K)`` metres (without the spread; ``K = N P`` for
+        ``P`` hypotheses per Gremlin, Gremlin ``j``'s at ``j P .. j P + P - 1``), which are
+        active ``(B, K)`` and the spread of each predicted centre ``(B, H, K)`` metres
+        (``spread_m``; where the offset field map predicts the Gremlin, the map's error
+        estimate, at least ``field_spread_m``).
         """
         c = self.config
         b, n = self._shape
         reach = np.broadcast_to(engine.ped_radius + engine.robot_radius + c.margin_m, (b, n))
         tol = c.hypothesis_tolerance_m
         ped_active = np.asarray(engine.ped_active)
-        times = self._future_times(engine)
+        times = self._future_times(engine, steps)
         if c.circles == "true" or tol is None or n == 0:
-            pts = self.predicted_positions(engine)[:, :, :, None]
+            pts = self._positions_at(engine, times)[:, :, :, None]
             active = ped_active[..., None]
             slot = np.zeros((b, n), dtype=np.int64)
         else:
@@ -487,12 +496,12 @@ class SpaceTimePlanner:
             pts = np.where(here[..., None], fut[:, :, :, None], pts)
             widened = np.maximum(err, c.field_spread_m)[..., None]
             spread = np.where(here, widened, spread)
-        k = n * pts.shape[3]
+        k, h = n * pts.shape[3], times.shape[1]
         return (
-            pts.reshape(b, self.horizon, k, 2),
+            pts.reshape(b, h, k, 2),
             np.repeat(reach, pts.shape[3], axis=1),
             active.reshape(b, k),
-            spread.reshape(b, self.horizon, k),
+            spread.reshape(b, h, k),
         )
 
     def _field_prediction(self, engine: Any, times: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -528,7 +537,7 @@ class SpaceTimePlanner:
         ``lattice``: a cost-to-go lattice and its origins computed earlier, to reuse.
         """
         c = self.config
-        fut, reach, active, spread = self._obstacles(engine)
+        fut, reach, active, spread = self.predicted_obstacles(engine)
         fut = np.ascontiguousarray(fut, dtype=np.float64)
         spread = np.ascontiguousarray(spread, dtype=np.float64)
         reach = np.ascontiguousarray(reach, dtype=np.float64)

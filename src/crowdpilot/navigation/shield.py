@@ -39,6 +39,26 @@ Design:
     * **Limits** (measured, docs/results.md): the prediction is good for Goal2's circling
       Gremlins and poor for Goal3's Perlin-jittered ones (median error 0.6 m one second ahead),
       so the shield helps on Goal1/Goal2 and not on Goal3.
+    * **Identified Gremlins** (``predictor = "circles"`` or ``"lattice"``): the space-time
+      planner's prediction instead of the tracker's
+      (:meth:`~crowdpilot.navigation.planner.SpaceTimePlanner.predicted_obstacles`, without
+      its search): every Gremlin's circle identified online from the positions seen so far,
+      each plausible circle an object of its own while the history is ambiguous, widened by
+      the Perlin offset's length (the worst case of its ring), and with ``"lattice"`` the
+      offsets predicted from the noise field mapped and identified online where known. It
+      observes every Gremlin each step (the planner's global view, not the lidar's 3 m);
+      ``sensing_range_m`` still limits which predictions are checked. Identification costs
+      about 0.8 ms per world and step (``_fit_circles``, 64 Goal3 worlds), 250-800 env
+      steps/s behind the shield against ~14,000 without, too slow to train PPO behind it
+      in minutes, so it is a deployment layer: a policy trained behind the tracking shield
+      is evaluated behind this one. Validation (seeds 30000+, the Goal3 PPO run trained
+      behind the tracking shield, ``runs/safe_rl/Goal3_ppo-shield``; success / cost per
+      episode): tracking shield 0.91 / 19.05 (evaluation seeds, docs/results.md);
+      ``"lattice"`` over 96 episodes 0.93 / 1.25 [0.80, 1.89], 0.70 of it in the first
+      second (the 2 s horizon), 0.89 / 1.15 with a 3 s horizon (more timeouts); over 32
+      episodes 0.97 / 1.31 with 5 m sensing, 0.88 / 0.66 with a 0.1 m margin (against 0.97
+      / 1.06 with the defaults on the same 32). Behind PPO trained without a shield
+      (``Goal3_ppo``, 32 episodes): ``"circles"`` 0.62 / 3.03, ``"lattice"`` 0.94 / 0.97.
 
 Shapes: ``B`` worlds, ``K = 26`` candidates, ``H`` horizon steps, ``N`` pedestrians, ``M``
 hazards. Pedestrian predictions are numpy over ``(H, S)`` for the ``S`` sensed pedestrians
@@ -63,6 +83,9 @@ from crowdpilot.navigation.robot import (
     TOP_TURN_RATE,
     car_targets,
 )
+
+#: The pedestrian predictors of :class:`ShieldConfig` (``predictor``).
+PREDICTORS = ("track", "circles", "lattice")
 
 
 @dataclass(frozen=True)
@@ -104,6 +127,14 @@ class ShieldConfig:
     track_window_steps: int = 5
     """Env steps ``k`` between the tracker's position samples (velocity and turn rate are
     estimated from the last ``2 k + 1`` positions, so the Perlin jitter averages out)."""
+    predictor: str = "track"
+    """How the pedestrians are predicted over the horizon (see the module doc):
+    ``"track"`` (the constant-turn-rate tracker of the sensed pedestrians), ``"circles"``
+    (Gremlin tasks: every plausible circle of the online circle identification, widened by
+    the Perlin offset's length) or ``"lattice"`` (also the Perlin offsets, from the noise
+    field mapped and identified online). The last two are the space-time planner's
+    prediction (:meth:`~crowdpilot.navigation.planner.SpaceTimePlanner.predicted_obstacles`)
+    and observe every Gremlin each step."""
 
     def __post_init__(self) -> None:
         """Validate; raise ValueError naming the field."""
@@ -132,6 +163,8 @@ class ShieldConfig:
             raise ValueError(f"hazard_margin_m must be >= 0 metres, got {self.hazard_margin_m!r}")
         if not (np.isfinite(self.growth_mps) and self.growth_mps >= 0):
             raise ValueError(f"growth_mps must be >= 0 m/s, got {self.growth_mps!r}")
+        if self.predictor not in PREDICTORS:
+            raise ValueError(f"predictor must be one of {PREDICTORS}, got {self.predictor!r}")
 
 
 def steady_targets(commands: FloatArray) -> FloatArray:
@@ -268,6 +301,7 @@ class PredictiveShield:
         self.tracker = PedestrianTracker(self.config.track_window_steps, self.dt)
         self.deadlock_steps = max(1, round(self.config.deadlock_s / self.dt))
         self._stuck = np.zeros(0, dtype=np.int64)  # consecutive stuck steps per world
+        self._gremlins: Any = None  # the planner whose prediction "circles"/"lattice" use
 
     @property
     def override_rate(self) -> float:
@@ -288,6 +322,13 @@ class PredictiveShield:
         """
         if engine.config.robot != "car":
             raise ValueError(f"the shield models the Car, not robot={engine.config.robot!r}")
+        if self.config.predictor != "track":
+            if ped_future is not None or ped_spread is not None:
+                raise ValueError(
+                    f"predictor={self.config.predictor!r} makes its own prediction: "
+                    "give ped_future/ped_spread with predictor='track' only"
+                )
+            return self._filter_identified(engine, commands)
         vel, turn = self.tracker.update(engine.ped_pos, engine.ped_vel, engine.steps)
         return self.filter(
             commands,
@@ -302,6 +343,38 @@ class PredictiveShield:
             ped_turn=turn,
             ped_future=ped_future,
             ped_spread=ped_spread,
+        )
+
+    def _filter_identified(self, engine: Any, commands: FloatArray) -> FloatArray:
+        """:meth:`filter_engine` with the space-time planner's Gremlin prediction.
+
+        Every plausible circle of a Gremlin is an object of its own (its contact distance
+        the Gremlin's, widened by the prediction's spread: the worst case of the ring).
+        """
+        from crowdpilot.navigation.planner import PlannerConfig, SpaceTimePlanner
+
+        if self._gremlins is None:
+            field = "none" if self.config.predictor == "circles" else "lattice"
+            self._gremlins = SpaceTimePlanner(PlannerConfig(field=field))
+        predictor = self._gremlins
+        predictor.observe(engine)
+        future, _, active, spread = predictor.predicted_obstacles(engine, steps=self.horizon)
+        b, n = engine.ped_pos.shape[:2]
+        per = future.shape[2] // n if n else 0  # hypotheses per Gremlin
+        pos = np.repeat(engine.ped_pos, per, axis=1)
+        radius = np.repeat(np.broadcast_to(engine.ped_radius, (b, n)), per, axis=1)
+        return self.filter(
+            commands,
+            engine.robot[:, :5],
+            pos,
+            np.zeros_like(pos),
+            radius,
+            active,
+            float(engine.robot_radius),
+            engine.hazards,
+            float(engine.config.hazard_size),
+            ped_future=future,
+            ped_spread=spread,
         )
 
     def filter(
