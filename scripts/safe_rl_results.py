@@ -290,12 +290,16 @@ ANALYSIS = """
   plan Goal3 --num-pedestrians 80 --episodes 32 --seed 30000 --field F`) the map alone gives
   0.81 / 2.75, the lattice without the closed-form circles 0.91 / 2.50, the lattice 0.97 /
   1.78, and the exact future 0.94 / 1.13. The rows before this one that quote the planner are
-  the map alone (`--field learn`, digest df7aa5216a09), and so are planner_filter.md (not yet
-  rerun) and the next bullet. Behind the planner filter with the lattice (`crowdpilot evaluate
-  RUN --planner-filter --episodes N --seed 10000 --json` on the `ppo` runs, digest
-  ac4be9ab2639) the Goal3 PPO policy reaches 1.00 / 0.53 [0.26, 1.00] with 29 % of the
-  episodes handed over (27 % of the commands replaced), and the Goal3-80 one 1.00 / 2.00
-  [0.91, 4.22] over 32 episodes with 66 % handed over.
+  the map alone (`--field learn`, digest df7aa5216a09), and so is the next bullet (the
+  planner_filter.md of sessions 12-13). planner_filter.md itself was rerun with the lattice in
+  session 15 (`python scripts/planner_filter_results.py --tasks Goal3 Goal3-80 --episodes 100
+  --episodes-80 100 --jobs 2`, digest 1e0224f9d8a8, with its own freshly trained PPO runs:
+  6.21M and 5.64M steps in the 5 minutes; alone 1.00 / 9.94 and 1.00 / 33.66): behind the
+  filter, Goal3 1.00 [0.96, 1.00] / 0.47 [0.23, 0.91] with 29 % of the episodes handed over
+  (26 % of the commands replaced), both targets over their whole intervals; Goal3-80 over 100
+  episodes 0.97 [0.92, 0.99] / 1.59 [1.03, 2.43] with 67 % handed over, the success target
+  over its interval, not the cost limit. (On the table's `ppo` runs, digest ac4be9ab2639: 1.00
+  / 0.53 and, over 32 episodes, 1.00 / 2.00.)
 * **A learned policy behind the planner filter meets both Goal3 targets, with the planner
   taking over half of the episodes.** The planner can also guard a learned policy instead of
   replacing it (`crowdpilot.navigation.planner_filter`, `crowdpilot evaluate RUN
@@ -330,6 +334,34 @@ ANALYSIS = """
   filter with its global view of the Gremlins, not from the policy; the filter's evaluation
   took 6-7 minutes for 100 Goal3 episodes and 10 minutes for 32 Goal3-80 episodes on the 2
   cores.
+* **The shield with the planner's prediction: PPO trained for 5 minutes meets both Goal3
+  targets in the mean, with the shield replacing over half of its commands.** What fails on
+  Goal3 is the shield's tracker (above), so `crowdpilot evaluate RUN --shield-predictor
+  lattice` (`ShieldConfig.predictor`, session 15) gives the shield the planner's prediction
+  without its search (`SpaceTimePlanner.predicted_obstacles`): every Gremlin's circle
+  identified online, each plausible circle an object of its own while the history is
+  ambiguous, widened by the Perlin offset's 0.2 m ring, and the offsets from the identified
+  noise field where it is known; like the planner, it sees every Gremlin. The shield's rule is
+  unchanged (keep the policy's command if it stays clear over 2 s, else the nearest safe one
+  of 25 constant commands). Over the evaluation episodes (100, seeds 10000+, code digest
+  1e0224f9d8a8, on copies of the table's runs): the Goal3 `ppo` run (trained without a shield;
+  alone 1.00 / 11.48) reaches success 0.96 [0.90, 0.98] at 0.79 [0.46, 1.32] per episode, 4 %
+  timeouts, 56 % of its commands replaced; the `ppo-shield` run (trained behind the tracking
+  shield; behind it 0.91 / 19.05) 0.91 [0.84, 0.95] at 1.06 [0.66, 1.73], 9 % timeouts. So a
+  policy learned in 5 minutes, with this shield added at evaluation, meets Goal3's success
+  target and, in the mean, its cost limit (the interval's upper end does not), but the shield
+  chooses more than half of the commands: the safety is the prediction's, not the policy's.
+  With 80 Gremlins the shield mostly holds the robot (`ppo` 0.30 / 7.40, 70 % timeouts;
+  `ppo-shield` 0.12 / 6.90, 88 %; no safe command in 13 % of the steps), against 1.00 / 1.61
+  for the planner, whose search finds ways through that 25 constant commands do not. On Goal2,
+  with `--shield-predictor circles`, the `ppo` run reaches 0.98 [0.93, 0.99] / 0.35 [0.13,
+  0.77], both targets over their whole intervals (52 % of the commands replaced; behind the
+  tracking shield 0.99 / 0.57), and the `ppo-shield` run 0.95 [0.89, 0.98] / 0.66 [0.37, 1.13]
+  (behind its tracker 0.97 / 0.89). Validation (seeds 30000+, the `ppo-shield` run, 96
+  episodes) chose the shield's defaults: 2 s horizon 0.93 / 1.25, 3 s 0.89 / 1.15 with more
+  timeouts. Identification costs about 0.8 ms per world and step, so PPO trains behind this
+  shield at 250-800 env steps/s against ~14,000 without it: too slow for minutes of training,
+  so here it is a layer added at evaluation.
 * **Longer training on Goal2.** `crowdpilot train Goal2 --algo ppo --shield --steps 100000000
   --num-envs 64 --max-wall-s 900 --seed 1 --out DIR` (15 minutes, 5.82M steps, another seed)
   then `crowdpilot evaluate DIR --episodes 300 --seed 10000 --json`: success 0.99 [0.97,

@@ -59,6 +59,13 @@ Design:
       episodes 0.97 / 1.31 with 5 m sensing, 0.88 / 0.66 with a 0.1 m margin (against 0.97
       / 1.06 with the defaults on the same 32). Behind PPO trained without a shield
       (``Goal3_ppo``, 32 episodes): ``"circles"`` 0.62 / 3.03, ``"lattice"`` 0.94 / 0.97.
+      Evaluation (100 episodes, seeds 10000+, ``crowdpilot evaluate RUN --shield-predictor
+      lattice --episodes 100 --seed 10000``; docs/results.md): Goal3 ``ppo`` 0.96 [0.90,
+      0.98] / 0.79 [0.46, 1.32] with 56 % of the commands replaced, ``ppo-shield`` 0.91 /
+      1.06; with 80 Gremlins the robot is mostly held (``ppo`` 0.30 / 7.40, 70 % timeouts; no
+      safe candidate in 13 % of the steps), where the planner's search gets through. Goal2
+      with ``"circles"``: ``ppo`` 0.98 [0.93, 0.99] / 0.35 [0.13, 0.77] (the tracker: 0.99 /
+      0.57).
 
 Shapes: ``B`` worlds, ``K = 26`` candidates, ``H`` horizon steps, ``N`` pedestrians, ``M``
 hazards. Pedestrian predictions are numpy over ``(H, S)`` for the ``S`` sensed pedestrians
