@@ -54,6 +54,8 @@ def test_page_has_a_row_per_policy_with_its_own_numbers():
         steps=4096,
         seed=0,
     )
+    for key in ("ppo", "shield", "filter"):
+        row[key]["code_digest"] = "abc123def456"
     text = m.page([row], args)
     lines = [ln for ln in text.splitlines() if ln.startswith("| Goal3 |")]
     assert lines == [
@@ -64,4 +66,5 @@ def test_page_has_a_row_per_policy_with_its_own_numbers():
         "| Goal3 | ppo + planner filter | 4 | 1.00 [0.90, 1.00] | 0.50 [0.25, 1.00] | 0.00 | 1.5 "
         "| 0.125 | 0.50 | 4096 | 12 | 42 |",
     ]
-    assert "--tasks Goal3 --episodes 4 --tolerance 0.05 --stall-s 4.0" in text
+    assert "--tasks Goal3 --episodes 4 --episodes-80 32 --tolerance 0.05 --stall-s 4.0" in text
+    assert "Code: crowdpilot digest abc123def456 (" in text  # one digest, named once
