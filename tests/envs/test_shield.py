@@ -236,3 +236,11 @@ def test_identification_predictor_input_checks():
         PredictiveShield(ShieldConfig(predictor="circles")).filter_engine(
             crowd.engine, np.zeros((1, 2))
         )
+
+
+def test_cli_predictor_choices_are_the_shields():
+    # crowdpilot.learning.cli keeps its own copy (no numba import for --help): keep them equal
+    from crowdpilot.learning.cli import SHIELD_PREDICTORS
+    from crowdpilot.navigation.shield import PREDICTORS
+
+    assert SHIELD_PREDICTORS == PREDICTORS
