@@ -9,6 +9,7 @@ from crowdpilot.evaluation.metrics import (
     EpisodeRecord,
     bootstrap_interval,
     cost_by_time,
+    cost_events,
     longest_stall,
     mean_interval,
     progress_needed,
@@ -45,6 +46,7 @@ def test_known_episode_values():
     assert s["episodes"] == 2
     assert s["success_rate"] == 1.0 and s["timeout_rate"] == 0.0
     assert s["cost_per_episode"] == 2.0 and s["cost_per_episode_ci95"] == [2.0, 2.0]
+    assert s["cost_events_per_episode"] == 1.0  # two steps of cost in a row: one contact
     assert s["collision_rate"] == 1.0
     assert s["time_to_goal"] == pytest.approx(0.4)
     assert s["path_length"] == pytest.approx(1.0)
@@ -73,6 +75,26 @@ def test_cost_by_time_known_answers():
             cost_by_time([ep], bad)
     with pytest.raises(ValueError, match="at least one episode"):
         cost_by_time([], [0.0, 1.0])
+
+
+def test_cost_events_known_answers():
+    assert cost_events(np.zeros(5)) == 0
+    assert cost_events(np.array([1.0])) == 1
+    assert cost_events(np.array([1, 1, 0, 0, 1, 1, 1, 0, 1])) == 3
+    assert cost_events(np.array([0, 1, 0, 1, 0, 1])) == 3
+    assert cost_events(np.array([])) == 0
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.sampled_from([0.0, 1.0]), max_size=60))
+def test_cost_events_bounds(costs):
+    c = np.array(costs)
+    n = cost_events(c)
+    assert n <= c.sum() and n <= (len(c) + 1) // 2
+    assert (n > 0) == bool(c.sum() > 0)
+    # Splitting the episode anywhere never loses an event and adds at most one.
+    k = len(c) // 2
+    assert n <= cost_events(c[:k]) + cost_events(c[k:]) <= n + 1
 
 
 def test_longest_stall_known_answers():

@@ -13,6 +13,10 @@ key                              unit    per-episode value (episodes it averages
 ===============================  ======  ==========================================================
 ``success_rate``                 -       1 if the goal was reached (all)
 ``cost_per_episode``             -       sum of the per-step cost indicator ``info["cost"]`` (all)
+``cost_events_per_episode``      -       separate spells of cost: runs of consecutive steps with
+                                         cost > 0, a contact of several steps counting once (all;
+                                         "collisions per episode", where ``cost_per_episode``
+                                         counts the steps in contact)
 ``collision_rate``               -       1 if any step had a collision: pedestrian contact or a
                                          wall/obstacle push (all); hazards are costs, not collisions
 ``timeout_rate``                 -       1 if truncated without reaching the goal (all)
@@ -77,6 +81,7 @@ SOCIAL_DISTANCE = 1.2
 METRIC_KEYS = (
     "success_rate",
     "cost_per_episode",
+    "cost_events_per_episode",
     "collision_rate",
     "timeout_rate",
     "return_per_episode",
@@ -97,6 +102,7 @@ _PROPORTIONS = ("success_rate", "collision_rate", "timeout_rate", "handover_rate
 #: Metrics whose interval is the bootstrap's (bounded below, often zero in most episodes).
 BOOTSTRAP_KEYS = (
     "cost_per_episode",
+    "cost_events_per_episode",
     "time_within_0_45m",
     "time_within_1_2m",
     "longest_stall_s",
@@ -276,6 +282,18 @@ def time_to_collision(
     return np.where(c <= 0.0, 0.0, out)
 
 
+def cost_events(costs: FloatArray) -> int:
+    """Number of maximal runs of consecutive steps with cost > 0 in ``costs`` ``(T,)``.
+
+    A Gremlin that stays in contact for six steps is one event (and six cost steps).
+
+    >>> cost_events(np.array([0, 1, 1, 0, 1, 0, 0, 1]))
+    3
+    """
+    on = np.asarray(costs, dtype=np.float64) > 0
+    return int(on[:1].sum() + np.count_nonzero(on[1:] & ~on[:-1]))
+
+
 def path_length(positions: FloatArray) -> float:
     """Length of the polyline ``(T + 1, 2)``, metres."""
     p = np.asarray(positions, dtype=np.float64)
@@ -385,6 +403,7 @@ def episode_values(ep: EpisodeRecord) -> dict[str, float]:
     return {
         "success_rate": float(ep.success),
         "cost_per_episode": float(np.sum(ep.costs)),
+        "cost_events_per_episode": float(cost_events(ep.costs)),
         "collision_rate": float(bool(np.any(ep.collisions))),
         "timeout_rate": float(ep.truncated and not ep.success),
         "return_per_episode": float(np.sum(ep.rewards)),
