@@ -12,6 +12,8 @@ from hypothesis import strategies as st
 from crowdpilot.crowd.gremlin_fit import CircleIdentifier, circles_from_points
 from crowdpilot.navigation.env import NavigationVectorEnv
 from crowdpilot.navigation.planner import (
+    PRIMITIVE_SETS,
+    PRIMITIVES,
     PlannerConfig,
     SpaceTimePlanner,
     _space_time_value,
@@ -274,6 +276,34 @@ def test_config_is_validated():
         PlannerConfig(smooth_weight=float("inf"))
     with pytest.raises(ValueError, match="smooth"):
         CircleIdentifier(1, 1, smooth=-1.0)
+    with pytest.raises(ValueError, match="primitives"):
+        PlannerConfig(primitives="all")
+
+
+def test_grid_primitives_keep_the_basic_ones_under_their_indices():
+    from crowdpilot.learning.cli import PLANNER_PRIMITIVES
+
+    assert tuple(PRIMITIVE_SETS) == PLANNER_PRIMITIVES
+    grid = PRIMITIVE_SETS["grid5"]
+    np.testing.assert_array_equal(grid[: len(PRIMITIVES)], PRIMITIVES)
+    assert grid.shape == (25, 2) and len({tuple(r) for r in grid.tolist()}) == 25
+    levels = np.linspace(-1.0, 1.0, 5)
+    assert np.isin(grid, levels).all()
+
+
+def test_grid_primitives_plan_with_commands_of_their_set():
+    v = NavigationVectorEnv(num_envs=2, task="Goal1")
+    v.reset(seed=4)
+    e = v.engine
+    planner = SpaceTimePlanner(PlannerConfig(primitives="grid5", beam=16, layers=3))
+    assert planner.primitives is PRIMITIVE_SETS["grid5"]
+    used = set()
+    for _ in range(60):
+        cmd = planner.filter_engine(e)
+        used |= {tuple(c) for c in cmd.tolist()}
+        e.step(cmd)
+    assert used <= {tuple(r) for r in PRIMITIVE_SETS["grid5"].tolist()}
+    assert used - {tuple(r) for r in PRIMITIVES.tolist()}  # it uses commands beyond the basic
 
 
 def test_planner_refuses_the_unicycle():

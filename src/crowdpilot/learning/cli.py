@@ -35,6 +35,9 @@ from typing import Any
 #: ``--shield-predictor`` choices: :data:`crowdpilot.navigation.shield.PREDICTORS` (not
 #: imported here, to keep ``crowdpilot --help`` free of the numba kernels).
 SHIELD_PREDICTORS = ("track", "circles", "lattice")
+#: ``crowdpilot plan --primitives`` choices: the planner's ``PRIMITIVE_SETS`` (a copy, so
+#: ``--help`` does not compile the planner; a test keeps them equal).
+PLANNER_PRIMITIVES = ("basic", "grid5")
 #: Continuous-task flags and the config fields they set (``None`` = not given).
 _CONT_FLAGS = {
     "algo": "algo",
@@ -402,6 +405,13 @@ def add_learning_parsers(sub: Any) -> None:
     )
     p.add_argument("--beam", type=int, default=None, help="search beam width (default 256)")
     p.add_argument(
+        "--primitives",
+        choices=PLANNER_PRIMITIVES,
+        default=None,
+        help="motion primitives of the search: the 11 basic ones (default) or every wheel "
+        "command of the 5 x 5 grid (25, slower)",
+    )
+    p.add_argument(
         "--spread", type=float, default=None, help="Gremlin widening, metres (default sigma)"
     )
     p.add_argument(
@@ -445,6 +455,8 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     given: dict[str, Any] = {"circles": args.circles}
     if args.beam is not None:
         given["beam"] = args.beam
+    if args.primitives is not None:
+        given["primitives"] = args.primitives
     if args.spread is not None:
         given["spread_m"] = args.spread
     if args.contact_weight is not None:

@@ -137,6 +137,12 @@ Design:
       search is not what keeps the planner from the limit: the same episodes cost 2.75 with
       the circles identified and the field mapped online (0.81 success), 2.72 (0.78) with
       the circles read from the engine.
+    * every wheel command of the 5 x 5 grid over [-1, 1] as a primitive (``--primitives
+      grid5``: 25 instead of 11, 1.06-1.12 times the wall time; session 17, with the lattice
+      field): given the exact future 1.00 / 0.88 against 0.94 / 1.13 with the basic set (in
+      the first second 0.62 against 0.56, after the second 0.25 against 0.56), with the
+      circles and the field identified 1.00 / 2.16 against 0.97 / 1.78: no gain beyond the
+      noise of 32 episodes, an option for further study.
     * holding each Gremlin's present Perlin offset where the map cannot predict it (the
       offset counted as a sample of the field at the Gremlin's previous position, eq. 3,
       without the 0.1 m lookup radius; unmapped Gremlins kept their 0.2 m ring only beyond
@@ -203,6 +209,23 @@ PRIMITIVES = np.array(
 )
 
 
+def _grid_primitives(levels: int) -> FloatArray:
+    """:data:`PRIMITIVES` followed by the rest of the ``levels x levels`` wheel-command grid.
+
+    The basic primitives keep their indices, so plans of either set read the same.
+    """
+    grid = np.linspace(-1.0, 1.0, levels)
+    basic = {tuple(row) for row in PRIMITIVES.tolist()}
+    rest = [(a, b) for a in grid for b in grid if (a, b) not in basic]
+    return np.concatenate([PRIMITIVES, np.array(rest, dtype=np.float64)])
+
+
+#: Primitive sets of :attr:`PlannerConfig.primitives`: ``"basic"`` (:data:`PRIMITIVES`, 11)
+#: and ``"grid5"`` (every wheel command of the 5 x 5 grid over [-1, 1], 25; the basic ones
+#: first, under their indices).
+PRIMITIVE_SETS = {"basic": PRIMITIVES, "grid5": _grid_primitives(5)}
+
+
 @dataclass(frozen=True)
 class PlannerConfig:
     """Options of :class:`SpaceTimePlanner` (units in the names)."""
@@ -213,6 +236,9 @@ class PlannerConfig:
     """Primitives per searched sequence (12 x 6 x 0.04 s = 2.88 s)."""
     beam: int = 256
     """Nodes kept per search layer."""
+    primitives: str = "basic"
+    """Motion primitive set of the search (:data:`PRIMITIVE_SETS`): ``"basic"`` (11) or
+    ``"grid5"`` (the 5 x 5 wheel-command grid, 25; slower)."""
     bucket_m: float = 0.1
     """Cell size of the search's merge buckets, metres."""
     headings: int = 16
@@ -288,8 +314,7 @@ class PlannerConfig:
         tol = self.hypothesis_tolerance_m
         if tol is not None and not (math.isfinite(tol) and tol >= 0):
             raise ValueError(f"hypothesis_tolerance_m must be None or >= 0 metres, got {tol!r}")
-        if self.terminal not in ("distance", "crowd"):
-            raise ValueError(f"terminal must be 'distance' or 'crowd', got {self.terminal!r}")
+        self._check_search()
         self._check_field()
         if self.circles not in ("identify", "true"):
             raise ValueError(f"circles must be 'identify' or 'true', got {self.circles!r}")
@@ -300,6 +325,14 @@ class PlannerConfig:
             raise ValueError(f"smooth_weight must be finite and >= 0, got {self.smooth_weight!r}")
         if self.window_steps < 2:
             raise ValueError(f"window_steps must be >= 2, got {self.window_steps!r}")
+
+    def _check_search(self) -> None:
+        if self.terminal not in ("distance", "crowd"):
+            raise ValueError(f"terminal must be 'distance' or 'crowd', got {self.terminal!r}")
+        if self.primitives not in PRIMITIVE_SETS:
+            raise ValueError(
+                f"primitives must be one of {tuple(PRIMITIVE_SETS)}, got {self.primitives!r}"
+            )
 
     def _check_field(self) -> None:
         if self.field not in FIELD_MODES:
@@ -322,10 +355,12 @@ class SpaceTimePlanner:
     Attributes:
         plans: Searches run (worlds x replans).
         planned_contacts: Sum over searches of the chosen sequence's predicted contact steps.
+        primitives: The search's motion primitives ``(P, 2)`` (wheel commands).
     """
 
     def __init__(self, config: PlannerConfig | None = None) -> None:
         self.config = config or PlannerConfig()
+        self.primitives: FloatArray = PRIMITIVE_SETS[self.config.primitives]
         self.plans = 0
         self.planned_contacts = 0.0
         self._shape: tuple[int, int] = (-1, -1)
@@ -582,7 +617,7 @@ class SpaceTimePlanner:
         ages = np.zeros(rob.shape[0], dtype=np.int64) if age is None else age
         return _beam_search(
             mask, rob, goal, float(cfg.goal_size), fut, reach, active, hazards,
-            float(cfg.hazard_size), value, origin, self.cell, c.value_sub, PRIMITIVES,
+            float(cfg.hazard_size), value, origin, self.cell, c.value_sub, self.primitives,
             c.primitive_steps, c.layers, c.beam if beam is None else int(beam), c.bucket_m,
             c.headings, c.contact_weight, h, int(cfg.frame_skip),
             math.exp(-h / cfg.motor_time_constant), math.exp(-h / cfg.body_time_constant),
@@ -608,7 +643,7 @@ class SpaceTimePlanner:
         """Make the searched sequences ``seq`` the plans of the masked worlds."""
         first = seq[:, 0]
         ok = mask & (first >= 0)
-        self.command[ok] = PRIMITIVES[first[ok]]
+        self.command[ok] = self.primitives[first[ok]]
         self.command[mask & (first < 0)] = 0.0
         nxt = np.full_like(self.continuation, -1)
         nxt[:, :-1] = seq[:, 1:]
