@@ -467,6 +467,21 @@ def test_lattice_field_identifies_the_episodes_field_and_predicts_its_future():
     assert not planner.lattice.exact[0] and planner.lattice.exact[1]
 
 
+def test_lattice_is_fitted_between_plans_until_every_field_is_known():
+    # one plan at step 0 (no samples yet), the next only at step 60: the field is found
+    # from the samples of the steps between
+    config = PlannerConfig(
+        field="lattice", early_replan_steps=0, primitive_steps=60, beam=8, layers=1
+    )
+    e, planner = _drive("Goal3", config, 20, worlds=2, seed=30000, num_pedestrians=80)
+    assert planner.plans == 2  # both worlds planned once
+    assert planner.lattice is not None and planner.lattice.exact.all()
+    fits = planner.lattice.fits
+    for _ in range(5):  # every field known: no more fits between plans
+        e.step(planner.filter_engine(e))
+    assert planner.lattice.fits == fits
+
+
 def _circle_points(centre, r, a, omega, times):
     the = a + omega * times
     return np.asarray(centre) + r * np.stack([np.cos(the), np.sin(the)], -1)

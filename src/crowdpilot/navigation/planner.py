@@ -56,7 +56,18 @@ Design:
       ``learn`` 0.81 / 2.75 (1.59, 1.16, 0.00); the lattice without the closed-form
       circles 0.91 / 2.50 (1.25, 1.03, 0.22); ``lattice`` 0.97 / 1.78 (1.22, 0.47, 0.09);
       with the circles read from the engine 0.97 / 1.66; the exact future 0.94 / 1.13.
-      What is left is the first second, before the lattice is known.
+      What is left is the first second, before the lattice is known. The lattice is fitted
+      at every step until each world's field is known, between plans too (session 17: on
+      16 worlds of seed 30000 it is found at steps 3-10, mean 6.3, where at plan times only
+      it took steps 3-13, mean 7.8; the same validation then gives 1.00 / 1.78, the cost
+      unchanged). How much an earlier field would buy: with the circles read from the
+      engine and the map fed their exact offsets from the first step (the lattice found
+      at step 0-1), 1.00 / 1.16 (first second 0.75) against 1.00 / 1.56 (0.97) fed by the
+      identified fits (a diagnostic; session 17). At step 3 the fits give about 260
+      samples per world, 60-75 % of them exact, but the least-squares-then-round fit
+      fails on 7 of 8 worlds even given only the exact ones (four samples per Gremlin at
+      consecutive steps cover too few places): a discrete search over the corners' eight
+      gradients is what could find it sooner.
       ``field = "true"`` (with ``circles = "true"``) reads the engine's own field: the
       exact future, a diagnostic bound.
     * **Cost-to-go** ``V`` (numba, :func:`_space_time_value`): backward dynamic programming on
@@ -445,6 +456,10 @@ class SpaceTimePlanner:
         self.phase[early] = 0
         self.last_steps = steps.copy()
         self.last_goal = goal.copy()
+        if self.lattice is not None and not replan.any() and not self.lattice.exact.all():
+            # between plans too, until every world's field is known: a field found a step
+            # earlier is a step more of exact prediction (the plans update it themselves)
+            self._update_field()
         return np.asarray(replan)
 
     def _aid_circles(self) -> None:
@@ -551,8 +566,7 @@ class SpaceTimePlanner:
             out = exact_future(engine, times)
             return out, np.zeros(out.shape[:3])
         assert self.field_map is not None
-        samples = self.identifier.field_samples(c.field_tolerance_m, FIELD_MIN_HISTORY)
-        self.field_map.record(*samples)
+        self._update_field()
         if c.circles == "true":
             circle = np.asarray(engine.circle_points(times))
             usable = np.ones(self._shape, dtype=bool)
@@ -560,9 +574,15 @@ class SpaceTimePlanner:
             circle, rms = self.identifier.predict(times)
             enough = self.identifier.count >= FIELD_MIN_HISTORY
             usable = (rms < c.field_tolerance_m) & enough[:, None]
+        return self.field_map.predict(engine.ped_pos, circle, usable, lattice=self.lattice)
+
+    def _update_field(self) -> None:
+        """Record the exact fits' field samples in the map and fit the lattice to them."""
+        assert self.field_map is not None
+        samples = self.identifier.field_samples(self.config.field_tolerance_m, FIELD_MIN_HISTORY)
+        self.field_map.record(*samples)
         if self.lattice is not None:
             self.lattice.update(*self.field_map.samples_flat())
-        return self.field_map.predict(engine.ped_pos, circle, usable, lattice=self.lattice)
 
     def _prepare(
         self, engine: Any, mask: np.ndarray, lattice: tuple[FloatArray, FloatArray] | None = None
