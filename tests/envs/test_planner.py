@@ -278,6 +278,8 @@ def test_config_is_validated():
         CircleIdentifier(1, 1, smooth=-1.0)
     with pytest.raises(ValueError, match="primitives"):
         PlannerConfig(primitives="all")
+    with pytest.raises(ValueError, match="lattice_tolerance_rad"):
+        PlannerConfig(lattice_tolerance_rad=0.0)
 
 
 def test_grid_primitives_keep_the_basic_ones_under_their_indices():
@@ -480,6 +482,23 @@ def test_lattice_is_fitted_between_plans_until_every_field_is_known():
     for _ in range(5):  # every field known: no more fits between plans
         e.step(planner.filter_engine(e))
     assert planner.lattice.fits == fits
+
+
+def test_lattice_is_found_from_the_first_exact_fits():
+    # with 80 Gremlins the circle fits reach 5 samples at step 3; their field samples are
+    # good to ~1e-4 rad, which the planner's lattice tolerance (1e-3 rad) accepts
+    from crowdpilot.crowd.perlin_fit import wrap_angle
+
+    config = PlannerConfig(beam=16, layers=2)
+    e, planner = _drive("Goal3", config, 6, worlds=4, seed=30000, num_pedestrians=80)
+    assert planner.lattice is not None and planner.lattice.exact.all()
+    ang, known = planner.lattice.angles(e.ped_pos)
+    assert known.mean() > 0.5
+    assert np.abs(wrap_angle(ang - e.offset_angles(e.ped_pos)))[known].max() < 1e-3
+    # the fit's own tolerance of 1e-5 rad would not have found them all yet
+    strict = PlannerConfig(beam=16, layers=2, lattice_tolerance_rad=1e-5)
+    _, slow = _drive("Goal3", strict, 6, worlds=4, seed=30000, num_pedestrians=80)
+    assert slow.lattice is not None and not slow.lattice.exact.all()
 
 
 def _circle_points(centre, r, a, omega, times):

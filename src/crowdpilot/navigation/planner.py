@@ -63,11 +63,16 @@ Design:
       unchanged). How much an earlier field would buy: with the circles read from the
       engine and the map fed their exact offsets from the first step (the lattice found
       at step 0-1), 1.00 / 1.16 (first second 0.75) against 1.00 / 1.56 (0.97) fed by the
-      identified fits (a diagnostic; session 17). At step 3 the fits give about 260
-      samples per world, 60-75 % of them exact, but the least-squares-then-round fit
-      fails on 7 of 8 worlds even given only the exact ones (four samples per Gremlin at
-      consecutive steps cover too few places): a discrete search over the corners' eight
-      gradients is what could find it sooner.
+      identified fits (a diagnostic; session 17). At step 3 (the first with fits of 5
+      samples) the fits give about 260 samples per world, but only 49-66 % of them lie
+      within 1e-5 rad of the true field, the test of an exact fit (at least half the
+      samples within ``exact_rad``), 71-84 % within 1e-2 rad: the fit failed on 7 of 8
+      worlds, where on the true angles at the same points it succeeds on 8 of 8. So the
+      planner's lattice accepts 1e-3 rad (``lattice_tolerance_rad``): on 3 x 16 worlds
+      (seeds 30000, 40000, 50000) it is found at steps 3-5 (mean 3.4) instead of 3-10
+      (mean 6.1 on seed 40000), and none was wrong by more than 2e-4 rad over the first 30
+      steps; validation 0.97 / 1.44 (1.06, 0.34, 0.03) against 1.00 / 1.78 (1.19, 0.56,
+      0.03) with 1e-5.
       ``field = "true"`` (with ``circles = "true"``) reads the engine's own field: the
       exact future, a diagnostic bound.
     * **Cost-to-go** ``V`` (numba, :func:`_space_time_value`): backward dynamic programming on
@@ -298,6 +303,11 @@ class PlannerConfig:
     engine's field; with ``circles = "true"`` the exact future, a diagnostic bound)."""
     field_tolerance_m: float = 0.005
     """Circles fitted within this RMS residual (metres) are trusted for the field map."""
+    lattice_tolerance_rad: float = 1e-3
+    """Field samples within this angle (radians) of a fitted Perlin lattice agree with it
+    (:class:`~crowdpilot.crowd.perlin_fit.PerlinLatticeFit`'s ``exact_rad``). The circle
+    fits of an episode's first steps give angles good to ~1e-4 rad, so the fit's own
+    default of 1e-5 waits for a longer history."""
     field_radius_m: float = 0.1
     """The map's lookups use the nearest sample within this distance, metres."""
     field_spread_m: float = 0.0
@@ -354,6 +364,10 @@ class PlannerConfig:
             v = float(getattr(self, name))
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
+        if not (math.isfinite(self.lattice_tolerance_rad) and self.lattice_tolerance_rad > 0):
+            raise ValueError(
+                f"lattice_tolerance_rad must be > 0 radians, got {self.lattice_tolerance_rad!r}"
+            )
 
 
 class SpaceTimePlanner:
@@ -403,7 +417,9 @@ class SpaceTimePlanner:
                 radius_m=c.field_radius_m, turn_per_m=c.field_turn_per_m,
             )  # fmt: skip
             if c.field == "lattice" and engine.noise_geometry is not None:
-                self.lattice = PerlinLatticeFit(b, engine.noise_geometry)
+                self.lattice = PerlinLatticeFit(
+                    b, engine.noise_geometry, exact_rad=c.lattice_tolerance_rad
+                )
         self.horizon = max(c.value_layers * c.value_sub, c.layers * c.primitive_steps)
         self.cell = TOP_SPEED * self.dt * c.value_sub / math.sqrt(2.0)
         self.continuation = np.full((b, c.layers + 1), -1, dtype=np.int64)
