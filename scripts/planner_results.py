@@ -122,6 +122,11 @@ def _ci(res: dict[str, Any], key: str, fmt: str = "{:.2f}") -> str:
     return f"{fmt.format(res[key])} [{fmt.format(lo)}, {fmt.format(hi)}]"
 
 
+def _events(res: dict[str, Any]) -> str:
+    """``cost_events_per_episode`` with its interval (``-`` in results that predate it)."""
+    return _ci(res, "cost_events_per_episode") if "cost_events_per_episode" in res else "-"
+
+
 HISTORIES_S = (0.08, 0.16, 0.32, 0.48, 0.72, 1.0, 2.0, 3.0)
 
 
@@ -326,8 +331,9 @@ def floor_lines(floor: dict[str, Any], results: list[dict[str, Any]]) -> list[st
 def page(results: list[dict[str, Any]], episodes: int, seed: int,
          ident: list[dict[str, float]] | None = None,
          field: list[dict[str, float]] | None = None,
-         floor: dict[str, Any] | None = None) -> str:  # fmt: skip
-    """The markdown of docs/planner.md."""
+         floor: dict[str, Any] | None = None,
+         machine_note: str | None = None) -> str:  # fmt: skip
+    """The markdown of docs/planner.md (``machine_note``: how the wall times were measured)."""
     lines = [
         "# The space-time planner on the Gremlin tasks",
         "",
@@ -344,7 +350,8 @@ def page(results: list[dict[str, Any]], episodes: int, seed: int,
         "Gremlins' offsets (eq. 3 reads it at a Gremlin's previous position) from the "
         "Gremlins it has identified (last table), identifies the episode's Perlin lattice "
         "from that map (`crowdpilot.crowd.perlin_fit`: the sub-lattice shift and the corner "
-        "gradients, exact within about 1 s), predicts the Gremlins with it, and then finds "
+        "gradients, exact within about 1 s; refitted every step until it is known, "
+        "accepting samples within 1e-3 rad), predicts the Gremlins with it, and then finds "
         "their circles in closed form from their positions minus the known offsets "
         "(`--field lattice`, the default; `--field learn` is the map alone). `exact "
         "future` rows read the circles and the field from "
@@ -353,17 +360,22 @@ def page(results: list[dict[str, Any]], episodes: int, seed: int,
         "for rates, BCa bootstrap for the cost (`crowdpilot.evaluation.metrics`). `longest "
         "stall`: the episodes' mean longest time without coming 0.5 m (or half the way "
         "left to the goal disc) closer to the goal than the best so far (`longest_stall_s`, "
-        "the freezing-robot metric). " + _code_line(results),
+        "the freezing-robot metric). `cost events`: separate spells of cost, a contact of "
+        "several steps counting once (`cost_events_per_episode`; `cost` counts the steps, "
+        "the limit's unit). "
+        + _code_line(results)
+        + (f" Wall times: {machine_note}" if machine_note else ""),
         "",
-        "| task | episodes | success | cost / episode [95 % CI] | collision rate "
+        "| task | episodes | success | cost / episode [95 % CI] "
+        "| cost events / episode [95 % CI] | collision rate "
         "| timeout rate | time to goal, s | longest stall, s | evaluation wall time, s |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
         wall = r.get("wall_s")
         lines.append(
             f"| {LABELS.get(r['name'], r['name'])} | {r['episodes']} | {_ci(r, 'success_rate')} "
-            f"| {_ci(r, 'cost_per_episode')} | {r['collision_rate']:.3f} "
+            f"| {_ci(r, 'cost_per_episode')} | {_events(r)} | {r['collision_rate']:.3f} "
             f"| {r['timeout_rate']:.3f} "
             f"| {_num(r.get('time_to_goal'))} | {_num(r.get('longest_stall_s'))} "
             f"| {_num(wall, '{:.0f}')} |"
@@ -420,13 +432,18 @@ def main() -> None:
     ap.add_argument("--num-envs", type=int, default=16)
     ap.add_argument("--out-dir", default="runs/planner")
     ap.add_argument("--page", default="docs/planner.md")
+    ap.add_argument(
+        "--machine-note",
+        default=None,
+        help="how the evaluation wall times were measured (printed on the page)",
+    )
     args = ap.parse_args()
     results = run(args.episodes, args.seed, Path(args.out_dir), args.num_envs)
     ident = identification_table()
     field = field_table()
     n80 = min(args.episodes, EPISODES["Goal3-80_exact"])
     floor = first_second_floor(n80, args.seed, Path(args.out_dir))
-    text = page(results, args.episodes, args.seed, ident, field, floor)
+    text = page(results, args.episodes, args.seed, ident, field, floor, args.machine_note)
     Path(args.page).write_text(text, encoding="utf-8")
     print(json.dumps({r["name"]: {k: r[k] for k in ("success_rate", "cost_per_episode")}
                       for r in results}, indent=2))  # fmt: skip

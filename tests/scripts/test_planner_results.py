@@ -43,7 +43,13 @@ def test_rows_are_evaluated_once_then_reused(tmp_path, monkeypatch):
     assert len(calls) == 2 and other_seed[0]["seed"] == 8
     text = m.page(other_seed, 2, 8)
     assert "| Goal0 |" in text and "--seed 8" in text
+    assert "| cost events / episode [95 % CI] |" in text
+    row = next(line for line in text.splitlines() if line.startswith("| Goal0 |"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert len(cells) == 10 and cells[4] == m._events(other_seed[0])
     assert "## When the cost is paid" in text
+    noted = m.page(other_seed, 2, 8, machine_note="a busy afternoon.")
+    assert "Wall times: a busy afternoon." in noted and "Wall times:" not in text
 
 
 def test_a_row_stored_by_other_code_is_evaluated_again(tmp_path, monkeypatch):
@@ -102,3 +108,10 @@ def test_first_second_floor_table_renders_both_bounds_and_the_planner():
     assert "the best of 22186 piecewise-constant" in text  # 9^4 + 5^6 sequences
     assert "| 1.00 | 0.50 |" in text and "| 1.50 | 0.75 |" in text  # lower, upper
     assert "| the planner, exact future (tables above) | 0.50 | - |" in text
+
+
+def test_cost_events_column_is_a_dash_for_results_that_predate_the_metric():
+    m = _load()
+    assert m._events({"cost_per_episode": 1.0}) == "-"
+    got = m._events({"cost_events_per_episode": 0.34, "cost_events_per_episode_ci95": [0.2, 0.5]})
+    assert got == "0.34 [0.20, 0.50]"
