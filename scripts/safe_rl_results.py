@@ -388,6 +388,23 @@ ANALYSIS = """
   digest df7aa5216a09, on an otherwise idle machine; session 5's earlier code gave 2.61 and
   14.21). The multiplier keeps rising on Goal2 while the contact cost stays put: the cost
   signal alone does not teach this policy how to avoid the Gremlins.
+* **On Goal1 the cost is a few long hazard crossings, not frequent touches.** A crossing of a
+  0.2 m hazard through its centre at the Car's top speed lasts 0.51 s, 13 steps of cost, so
+  the limit of 1.0 (steps) per episode asks that fewer than about one episode in 13 enters a
+  hazard at all. `cost_events_per_episode` (separate spells of cost) shows what the policies
+  do: PPO-Lagrangian with a fixed multiplier of 10 (LAM.toml: `lagrangian = "pid"`, the three
+  gains 0, `lambda_init = 10.0`; 5 minutes, two runs at a time, 2.47M steps) reaches success
+  0.94 at 2.80 [1.32, 6.20] steps per episode but 0.15 [0.09, 0.24] spells, 19 steps each on
+  average; a fixed 50 gives 0.32 / 1.13 and 0.04 spells (68 % timeouts); the PID multiplier
+  above started at 10 (15 minutes, 4.98M steps with another job on the machine; lambda 16.6 at
+  the end) 0.71 / 3.09 [0.90, 10.22] and 0.12 [0.06, 0.22] spells. Commands: `crowdpilot train
+  Goal1 --algo ppo-lag --cost-limit 1.0 --steps 100000000 --num-envs 64 --max-wall-s 300
+  --seed 0 --config LAM.toml --out DIR` (`--max-wall-s 900` and the PID settings with
+  `lambda_init = 10.0` for the 15-minute run), then `crowdpilot evaluate DIR --episodes 100
+  --seed 10000 --json` (session 18, code digest ae7313b604c2). So against one hazard *entry*
+  per episode these policies are far inside the limit; against one *step*, the table's unit
+  (the per-step cost indicator of Safety-Gymnasium), the rare long stays inside a hazard
+  decide it, and raising the multiplier trades success for them before it removes them.
 * **goal_respawn on Goal1 vs OmniSafe.** Our PPO-Lagrangian collects twice the reward per
   1000-step episode of OmniSafe's published PPO-Lagrangian on SafetyCarGoal1-v0 (26.93 against
   13.27) after half of its env steps (4.87M in 5 minutes), at a cost of 22.81 [18.36, 28.67]
