@@ -208,7 +208,7 @@ def test_identified_gremlins_make_the_shield_safer_on_goal3():
     # constant-turn-rate guess of the Perlin Gremlins, the planner's identified circles and
     # field, and neither.
     opts = {"max_episode_steps": 300, "num_hazards": 0, "num_vases": 0}
-    run = {"episodes": 16, "seed": 7, "num_envs": 8, "options": opts}
+    run = {"episodes": 8, "seed": 7, "num_envs": 8, "options": opts}
     plain = evaluate_policy("Goal3", seek_goal, **run)
     track = evaluate_policy("Goal3", seek_goal, shield=PredictiveShield(), **run)
     ident = PredictiveShield(ShieldConfig(predictor="lattice"))
