@@ -250,17 +250,18 @@ def unavoidable_contacts(ep: dict, reach: np.ndarray) -> np.ndarray:
 EARLY_PLANS = ((9, (5,)), (5, (4, 6)))
 
 
-def early_contact_floor(task: str, options: dict, seed: int, steps: int = 25) -> float:
-    """Least cost in the first ``steps`` env steps of episode ``seed`` over simple sequences.
+def early_best_sequence(
+    task: str, options: dict, seed: int, steps: int = 25
+) -> tuple[float, np.ndarray]:
+    """The least-cost sequence of :data:`EARLY_PLANS` over the first ``steps`` of ``seed``.
 
-    Plays every sequence of :data:`EARLY_PLANS` (piecewise-constant wheel commands: 9 x 9
-    commands for 0.2 s then 9 x 9 for the rest, and 5 x 5 for three phases; 22186 in all)
-    in its own copy of the episode (the same seed: the same layout and Gremlins) and returns
-    the least total cost (the task's 0/1 cost indicator summed). Achievable by construction,
-    so an *upper* bound on what the best Car policy, knowing the future, pays in that time;
-    :func:`unavoidable_contacts` gives a lower one.
+    Plays every sequence (piecewise-constant wheel commands: 9 x 9 commands for 0.2 s then
+    9 x 9 for the rest, and 5 x 5 for three phases; 22186 in all) in its own copy of the
+    episode (the same seed: the same layout and Gremlins). Returns the least total cost (the
+    task's 0/1 cost indicator summed) and that sequence's commands ``(steps, 2)``; among
+    sequences of equal cost, the one that ends nearest the goal.
     """
-    best = math.inf
+    best: tuple[float, float, np.ndarray] = (math.inf, math.inf, np.zeros((steps, 2)))
     for n_grid, phases in EARLY_PLANS:
         grid = np.linspace(-1.0, 1.0, n_grid)
         commands = np.array([(a, b) for a in grid for b in grid])
@@ -279,13 +280,28 @@ def early_contact_floor(task: str, options: dict, seed: int, steps: int = 25) ->
         e = venv.unwrapped.engine
         cost = np.zeros(len(choice))
         alive = np.ones(len(choice), dtype=bool)  # an episode that ended stops counting
+        played = np.zeros((len(choice), steps, 2))
         for t in range(steps):
-            e.step(commands[choice[:, int(np.searchsorted(ends, t, side="right"))]])
+            played[:, t] = commands[choice[:, int(np.searchsorted(ends, t, side="right"))]]
+            e.step(played[:, t])
             cost += np.where(alive, e.costs[:, 0], 0.0)
             alive &= ~(e.flags[:, 0] | e.flags[:, 1])
+        dist = np.linalg.norm(e.robot[:, :2] - e.goal, axis=1)
         venv.close()
-        best = min(best, float(cost.min()))
-    return best
+        i = int(np.lexsort((dist, cost))[0])
+        if (cost[i], dist[i]) < best[:2]:
+            best = (float(cost[i]), float(dist[i]), played[i].copy())
+    return best[0], best[2]
+
+
+def early_contact_floor(task: str, options: dict, seed: int, steps: int = 25) -> float:
+    """Least cost in the first ``steps`` env steps of episode ``seed`` over simple sequences.
+
+    The cost of :func:`early_best_sequence`. Achievable by construction, so an *upper* bound
+    on what the best Car policy, knowing the future, pays in that time;
+    :func:`unavoidable_contacts` gives a lower one.
+    """
+    return early_best_sequence(task, options, seed, steps)[0]
 
 
 def oracle_table(

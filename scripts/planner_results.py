@@ -223,6 +223,24 @@ def field_table(worlds: int = 8, seed: int = 555, gremlins: int = 80) -> list[di
 FLOOR_STEPS = 25
 
 
+def _cached_oracle(
+    path: Path, episodes: int, seed: int
+) -> tuple[Any, dict[str, Any], dict[str, Any] | None]:
+    """``gremlin_oracle``, the cache key of its first-second results for ``episodes`` from
+    ``seed`` (inputs and code digest), and the result stored at ``path`` if its key matches."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import gremlin_oracle as go
+
+    key = {"episodes": episodes, "seed": seed, "steps": FLOOR_STEPS,
+           "plans": [[g, list(p)] for g, p in go.EARLY_PLANS],
+           "code_digest": code_digest()}  # fmt: skip
+    if path.is_file():
+        old = json.loads(path.read_text(encoding="utf-8"))
+        if old.get("key") == key:
+            return go, key, dict(old)
+    return go, key, None
+
+
 def first_second_floor(episodes: int, seed: int, out_dir: Path) -> dict[str, Any]:
     """Cost of the first second of Goal3 with 80 Gremlins that no Car can avoid, bounded.
 
@@ -233,17 +251,9 @@ def first_second_floor(episodes: int, seed: int, out_dir: Path) -> dict[str, Any
     in ``out_dir / "first_second.json"`` with its inputs and code digest (about 12 s per
     episode to compute).
     """
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    import gremlin_oracle as go
-
-    path = out_dir / "first_second.json"
-    key = {"episodes": episodes, "seed": seed, "steps": FLOOR_STEPS,
-           "plans": [[g, list(p)] for g, p in go.EARLY_PLANS],
-           "code_digest": code_digest()}  # fmt: skip
-    if path.is_file():
-        old = json.loads(path.read_text(encoding="utf-8"))
-        if old.get("key") == key:
-            return dict(old)
+    go, key, old = _cached_oracle(out_dir / "first_second.json", episodes, seed)
+    if old is not None:
+        return old
     options = {"num_pedestrians": 80}
     eps = go.record("Goal3", options, episodes, FLOOR_STEPS, seed)
     reach = go.car_reach_from_rest(FLOOR_STEPS)
@@ -251,6 +261,53 @@ def first_second_floor(episodes: int, seed: int, out_dir: Path) -> dict[str, Any
     upper = [go.early_contact_floor("Goal3", options, seed + i, FLOOR_STEPS)
              for i in range(episodes)]  # fmt: skip
     out = {"key": key, "lower": lower, "upper": upper}
+    write_json_atomic(out_dir / "first_second.json", out)
+    return out
+
+
+def greedy_start(episodes: int, seed: int, out_dir: Path) -> dict[str, Any]:
+    """The first second's least-cost sequence, then the exact-future planner, with 80 Gremlins.
+
+    Per episode (seeded ``seed + i``) the Car drives ``gremlin_oracle``'s
+    ``early_best_sequence`` (the sequence behind :func:`first_second_floor`'s upper bound)
+    for :data:`FLOOR_STEPS` steps, then the planner with the exact future (circles and field
+    read from the engine) until the episode ends; the planner observes every step, as when
+    it drives. Returns per episode the cost in the first and the next :data:`FLOOR_STEPS`
+    steps and after (``first``, ``next``, ``rest``) and whether the goal was reached
+    (``success``). Cached in ``out_dir / "greedy_start.json"`` with its inputs and code digest
+    (about 25 s per episode on a slow day).
+    """
+    import gymnasium as gym
+
+    import crowdpilot.navigation.engine as eng
+    from crowdpilot.navigation.planner import SpaceTimePlanner
+
+    path = out_dir / "greedy_start.json"
+    go, key, old = _cached_oracle(path, episodes, seed)
+    if old is not None:
+        return old
+    options = {"num_pedestrians": 80}
+    seqs = np.stack([go.early_best_sequence("Goal3", options, seed + i, FLOOR_STEPS)[1]
+                     for i in range(episodes)])  # fmt: skip
+    venv = gym.make_vec("crowdpilot/Goal3-v0", num_envs=episodes,
+                        vectorization_mode="vector_entry_point", **options)  # fmt: skip
+    venv.reset(seed=[seed + i for i in range(episodes)])
+    e = venv.unwrapped.engine
+    planner = SpaceTimePlanner(PlannerConfig(circles="true", field="true"))
+    cost = np.zeros((episodes, 3))
+    alive = np.ones(episodes, dtype=bool)
+    success = np.zeros(episodes, dtype=bool)
+    t = 0
+    while alive.any():
+        command = planner.filter_engine(e)
+        e.step(seqs[:, t] if t < FLOOR_STEPS else command)
+        cost[:, min(2, t // FLOOR_STEPS)] += np.where(alive, e.costs[:, eng.C_COST], 0.0)
+        success |= alive & e.flags[:, eng.F_GOAL]
+        alive &= ~e.done
+        t += 1
+    venv.close()
+    out = {"key": key, "first": cost[:, 0].tolist(), "next": cost[:, 1].tolist(),
+           "rest": cost[:, 2].tolist(), "success": success.tolist()}  # fmt: skip
     write_json_atomic(path, out)
     return out
 
@@ -294,9 +351,11 @@ def timing_lines(results: list[dict[str, Any]]) -> list[str]:
     return lines
 
 
-def floor_lines(floor: dict[str, Any], results: list[dict[str, Any]]) -> list[str]:
+def floor_lines(floor: dict[str, Any], results: list[dict[str, Any]],
+                greedy: dict[str, Any] | None = None) -> list[str]:  # fmt: skip
     """The page's first-second table of :func:`first_second_floor` (and the exact-future
-    planner's first second, from its row in ``results``)."""
+    planner's first second, from its row in ``results``), with :func:`greedy_start`'s
+    result after it (``greedy``)."""
     lo, hi = np.asarray(floor["lower"], float), np.asarray(floor["upper"], float)
     n_seq = sum(g ** (2 * (len(p) + 1)) for g, p in floor["key"]["plans"])
     rows = [
@@ -325,6 +384,27 @@ def floor_lines(floor: dict[str, Any], results: list[dict[str, Any]]) -> list[st
     if exact and exact["cost_by_time"]["bins_s"][:2] == [0, 1]:
         first = exact["cost_by_time"]["cost_per_episode"][0]
         lines.append(f"| the planner, exact future (tables above) | {first:.2f} | - |")
+    if greedy is not None:
+        g = {k: np.asarray(greedy[k], float) for k in ("first", "next", "rest", "success")}
+        total = g["first"] + g["next"] + g["rest"]
+        lines += [
+            "",
+            "That least is not a target on its own. Driving the best of those sequences "
+            "(among equally cheap ones the one ending nearest the goal) for the first "
+            f"{greedy['key']['steps'] * 0.04:g} s and the exact-future planner after it "
+            f"(`greedy_start` in this script, the same {len(total)} episodes) pays "
+            f"{g['first'].mean():.2f} in the first second, {g['next'].mean():.2f} in the "
+            f"next and {total.mean():.2f} per episode (success {g['success'].mean():.2f})",
+        ]
+        if exact and exact["cost_by_time"]["bins_s"][:3] == [0, 1, 2]:
+            c = exact["cost_by_time"]["cost_per_episode"]
+            lines[-1] += (
+                f", against the planner's own {c[0]:.2f}, {c[1]:.2f} and "
+                f"{exact['cost_per_episode']:.2f}. So a first second as cheap as that least "
+                "is no target by itself: the planner's early moves trade contacts there "
+                "against those of the next seconds"
+            )
+        lines[-1] += "."
     return lines
 
 
@@ -332,8 +412,10 @@ def page(results: list[dict[str, Any]], episodes: int, seed: int,
          ident: list[dict[str, float]] | None = None,
          field: list[dict[str, float]] | None = None,
          floor: dict[str, Any] | None = None,
-         machine_note: str | None = None) -> str:  # fmt: skip
-    """The markdown of docs/planner.md (``machine_note``: how the wall times were measured)."""
+         machine_note: str | None = None,
+         greedy: dict[str, Any] | None = None) -> str:  # fmt: skip
+    """The markdown of docs/planner.md (``machine_note``: how the wall times were measured;
+    ``greedy``: :func:`greedy_start`'s result)."""
     lines = [
         "# The space-time planner on the Gremlin tasks",
         "",
@@ -399,7 +481,7 @@ def page(results: list[dict[str, Any]], episodes: int, seed: int,
             )
     lines += timing_lines(results)
     if floor:
-        lines += floor_lines(floor, results)
+        lines += floor_lines(floor, results, greedy)
     if field:
         lines += [
             "",
@@ -443,7 +525,8 @@ def main() -> None:
     field = field_table()
     n80 = min(args.episodes, EPISODES["Goal3-80_exact"])
     floor = first_second_floor(n80, args.seed, Path(args.out_dir))
-    text = page(results, args.episodes, args.seed, ident, field, floor, args.machine_note)
+    greedy = greedy_start(n80, args.seed, Path(args.out_dir))
+    text = page(results, args.episodes, args.seed, ident, field, floor, args.machine_note, greedy)
     Path(args.page).write_text(text, encoding="utf-8")
     print(json.dumps({r["name"]: {k: r[k] for k in ("success_rate", "cost_per_episode")}
                       for r in results}, indent=2))  # fmt: skip

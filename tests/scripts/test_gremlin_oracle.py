@@ -117,6 +117,17 @@ def test_early_floor_is_achievable_and_meets_the_lower_bound_where_it_is_tight()
     options = {"num_pedestrians": 80}
     ep = oracle.record("Goal3", options, 8, 25, 10_000)[7]
     bound = oracle.unavoidable_contacts(ep, oracle.car_reach_from_rest(25)).sum()
-    floor = oracle.early_contact_floor("Goal3", options, 10_007, steps=25)
-    assert bound == 3 and floor == 3.0
+    floor, commands = oracle.early_best_sequence("Goal3", options, 10_007, steps=25)
+    assert bound == 3 and floor == 3.0 and commands.shape == (25, 2)
+    # the sequence it returns pays that cost when played in the same episode
+    venv = oracle.gym.make_vec(
+        "crowdpilot/Goal3-v0", num_envs=1, vectorization_mode="vector_entry_point", **options
+    )
+    venv.reset(seed=[10_007])
+    engine, paid = venv.unwrapped.engine, 0.0
+    for u in commands:
+        engine.step(u[None])
+        paid += float(engine.costs[0, 0])
+    venv.close()
+    assert paid == 3.0
     assert oracle.early_contact_floor("Goal0", {}, 10_007, steps=25) == 0.0

@@ -108,6 +108,12 @@ def test_first_second_floor_table_renders_both_bounds_and_the_planner():
     assert "the best of 22186 piecewise-constant" in text  # 9^4 + 5^6 sequences
     assert "| 1.00 | 0.50 |" in text and "| 1.50 | 0.75 |" in text  # lower, upper
     assert "| the planner, exact future (tables above) | 0.50 | - |" in text
+    greedy = {"key": {"steps": 25}, "first": [0.0, 1.0], "next": [4.0, 0.0], "rest": [1.0, 0.0],
+              "success": [True, False]}  # fmt: skip
+    exact = {**_timed("Goal3-80_exact", [0.5, 0.25, 0.0], (0, 1, 2, 40)), "cost_per_episode": 0.75}
+    text = "\n".join(m.floor_lines(floor, [exact], greedy))
+    assert "pays 0.50 in the first second, 2.00 in the next and 3.00 per episode" in text
+    assert "(success 0.50), against the planner's own 0.50, 0.25 and 0.75. So" in text
 
 
 def test_cost_events_column_is_a_dash_for_results_that_predate_the_metric():

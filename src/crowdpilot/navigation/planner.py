@@ -118,9 +118,9 @@ Design:
       goals on Goal1).
 
     Measured with the lattice (docs/planner.md, ``python scripts/planner_results.py``; 100
-    evaluation episodes, code digest ac4be9ab2639): Goal1 success 1.00 / cost 0.00, Goal2
-    1.00 / 0.18, Goal3 1.00 / 0.51 [0.25, 0.93], Goal3 with 80 Gremlins 1.00 [0.96, 1.00] /
-    1.61 [1.02, 2.46] with no timeouts (1.14 of it in the first second, 0.31 in the next).
+    evaluation episodes, code digest ae7313b604c2): Goal1 success 1.00 / cost 0.00, Goal2
+    1.00 / 0.18, Goal3 1.00 / 0.48 [0.23, 0.91], Goal3 with 80 Gremlins 0.98 [0.93, 0.99] /
+    1.41 [0.91, 2.16] with 2 % timeouts (0.99 of it in the first second, 0.32 in the next).
     Before it, with the map alone (the rest of this paragraph, digest df7aa5216a09): Goal3
     1.00 / 0.73 [0.42, 1.21] (0.73 without the field map; 0.42 with the circles read from
     the engine, 0.26 with the exact future; 1.24 before the first-plan options above); Goal3
@@ -133,7 +133,11 @@ Design:
     (Gremlins up to twice the Car's speed reaching it near its start; in the first second it
     pays 0.88, where no Car can pay less than 0.09 and the best of 22186 piecewise-constant
     command sequences knowing the future pays 0.66: docs/planner.md,
-    ``scripts/gremlin_oracle.py``). Identification is warm-started (``CircleIdentifier``'s
+    ``scripts/gremlin_oracle.py``; but driving that sequence for the first second and this
+    planner with the exact future after it pays 3.62 in the next second and 4.66 per
+    episode on the same 32 episodes, against 0.41 and 1.38: the planner's early moves trade
+    contacts against those of the next seconds, ``greedy_start`` in
+    ``scripts/planner_results.py``). Identification is warm-started (``CircleIdentifier``'s
     ``exact_tolerance``): the same rows, but Goal3-80's 3.97 for 4.00 and its ``--field
     none`` success 0.41 for 0.38, 1.2-2.6 times faster.
     On 48 validation episodes of Goal3 (seeds 20000+) a beam of 512 gave the same result as
