@@ -274,32 +274,41 @@ ANALYSIS = """
   `crowdpilot.crowd.perlin_fit`) fits them by robust least squares over a grid of shifts (the
   outliers are samples of circles fitted wrongly early in an episode), refines shift and
   gradients by Gauss-Newton, rounds the gradients and accepts the field only where the samples
-  agree within 1e-5 rad (the true field's residual is about 1e-8 rad). On validation episodes
-  with 80 Gremlins it is exact in 6 of 8 worlds after 0.24 s and in all 8 after 0.72 s, and it
-  was never wrong where it claimed to know the field. Once known, the field predicts the
-  Gremlins with no error, and it makes every position an exact circle point (position minus
-  offset), so the circles follow in closed form from four such points. Over the evaluation
-  episodes ([planner.md](planner.md), `python scripts/planner_results.py`, code digest
-  ac4be9ab2639): Goal3 1.00 / 0.51 [0.25, 0.93] (the map alone 0.73 [0.42, 1.21], the exact
-  future 0.26); Goal3-80 over 100 episodes 1.00 [0.96, 1.00] / 1.61 [1.02, 2.46], no timeouts
-  (the map alone 0.89 / 2.54, the exact future 0.98 / 1.31; on the table's 32 episodes the
-  circles read from the engine give 1.00 / 1.84, the exact future 0.97 / 1.38). So the success
-  target of 0.9 is met over its whole interval, the cost limit is not: 1.14 of the 1.61 is
-  paid in the first second and 0.31 in the next, while the field and the circles are still
-  being identified, and even the exact future pays 1.31. On validation episodes (`crowdpilot
-  plan Goal3 --num-pedestrians 80 --episodes 32 --seed 30000 --field F`) the map alone gives
-  0.81 / 2.75, the lattice without the closed-form circles 0.91 / 2.50, the lattice 0.97 /
-  1.78, and the exact future 0.94 / 1.13. The rows before this one that quote the planner are
-  the map alone (`--field learn`, digest df7aa5216a09), and so is the next bullet (the
-  planner_filter.md of sessions 12-13). planner_filter.md itself was rerun with the lattice in
-  session 15 (`python scripts/planner_filter_results.py --tasks Goal3 Goal3-80 --episodes 100
-  --episodes-80 100 --jobs 2`, digest 1e0224f9d8a8, with its own freshly trained PPO runs:
-  6.21M and 5.64M steps in the 5 minutes; alone 1.00 / 9.94 and 1.00 / 33.66): behind the
-  filter, Goal3 1.00 [0.96, 1.00] / 0.47 [0.23, 0.91] with 29 % of the episodes handed over
-  (26 % of the commands replaced), both targets over their whole intervals; Goal3-80 over 100
-  episodes 0.97 [0.92, 0.99] / 1.59 [1.03, 2.43] with 67 % handed over, the success target
-  over its interval, not the cost limit. (On the table's `ppo` runs, digest ac4be9ab2639: 1.00
-  / 0.53 and, over 32 episodes, 1.00 / 2.00.)
+  agree (the true field's residual is about 1e-8 rad; the planner accepts 1e-3 rad since
+  session 17, because the circle fits of an episode's first steps give angles good to about
+  1e-4 rad, and refits every step until the field is known). On validation episodes with 80
+  Gremlins it is then found after 3-5 steps (mean 3.4, 3 x 16 worlds), and it was never wrong
+  by more than 2e-4 rad. Once known, the field predicts the Gremlins with no error, and it
+  makes every position an exact circle point (position minus offset), so the circles follow in
+  closed form from four such points. Over the evaluation episodes ([planner.md](planner.md),
+  `python scripts/planner_results.py`, code digest ae7313b604c2): Goal3 1.00 / 0.48 [0.23,
+  0.91] (the map alone 0.73 [0.42, 1.21], the exact future 0.26); Goal3-80 over 100 episodes
+  0.98 [0.93, 0.99] / 1.41 [0.91, 2.16], 2 % timeouts (the map alone 0.89 / 2.54, the exact
+  future 0.98 / 1.31; on the table's 32 episodes the circles read from the engine give 1.00 /
+  1.84, the exact future 0.97 / 1.38). So the success target of 0.9 is met over its whole
+  interval, the cost limit is not: 0.99 of the 1.41 is paid in the first second and 0.32 in
+  the next, and even the exact future pays 1.31, so with 80 Gremlins the gap is now the
+  planner's decisions, not its prediction. The first second is not simply a search that wastes
+  contacts: driving the least-cost of 22186 simple command sequences for the first second
+  (0.66 there, against the exact-future planner's 0.88) and the exact-future planner after it
+  pays 3.62 in the next second and 4.66 per episode, against its own 0.41 and 1.38 on the same
+  32 episodes (planner.md, `greedy_start`). On validation episodes (`crowdpilot plan Goal3
+  --num-pedestrians 80 --episodes 32 --seed 30000 --field F`) the map alone gives 0.81 / 2.75,
+  the lattice without the closed-form circles 0.91 / 2.50, the lattice 0.97 / 1.44, and the
+  exact future 0.94 / 1.13. The rows before this one that quote the planner are the map alone
+  (`--field learn`, digest df7aa5216a09), and so is the next bullet (the planner_filter.md of
+  sessions 12-13). planner_filter.md itself was rerun with the lattice at the current code in
+  session 19 (`python scripts/planner_filter_results.py --tasks Goal3 Goal3-80 --episodes 100
+  --episodes-80 100 --jobs 2`, digest ae7313b604c2, with its own freshly trained PPO runs:
+  2.49M and 2.41M steps in the 5 minutes, on a day when the machine ran at about half the
+  speed that gave session 15's 6.21M and 5.64M; alone 1.00 / 11.45 and 1.00 / 34.89): behind
+  the filter, Goal3 1.00 [0.96, 1.00] / 0.60 [0.33, 1.04] with 31 % of the episodes handed
+  over (27 % of the commands replaced), the success target over its whole interval and the
+  cost limit in the mean (session 15, digest 1e0224f9d8a8: 0.47 [0.23, 0.91], 29 % handed
+  over); Goal3-80 over 100 episodes 0.98 [0.93, 0.99] / 1.39 [0.88, 2.11] with 70 % handed
+  over (session 15: 0.97 / 1.59, 67 %), the success target over its interval, not the cost
+  limit. (On the table's `ppo` runs, digest ac4be9ab2639: 1.00 / 0.53 and, over 32 episodes,
+  1.00 / 2.00.)
 * **A learned policy behind the planner filter meets both Goal3 targets, with the planner
   taking over half of the episodes.** The planner can also guard a learned policy instead of
   replacing it (`crowdpilot.navigation.planner_filter`, `crowdpilot evaluate RUN

@@ -46,9 +46,10 @@ Design:
       rule, the others with it). 4 s is the default: on validation the same Goal3 outcome
       as 2 s, and on the evaluation episodes 50 % of Goal3's episodes handed over against
       77 % with 2 s (Goal3-80's validation difference is one episode). The handed-over
-      episodes are in ``EpisodeRecord.handed_over`` (evaluation key ``handover_rate``): 29 %
-      of Goal3's and 67 % of Goal3-80's evaluation episodes with the lattice planner
-      (docs/planner_filter.md, digest 1e0224f9d8a8; 50 % and 84 % with the map-only planner).
+      episodes are in ``EpisodeRecord.handed_over`` (evaluation key ``handover_rate``): 31 %
+      of Goal3's and 70 % of Goal3-80's evaluation episodes with the lattice planner
+      (docs/planner_filter.md, digest ae7313b604c2; 29 % and 67 % at 1e0224f9d8a8 with other
+      PPO runs, 50 % and 84 % with the map-only planner).
     * Reuse: the cost-to-go lattice beyond the search horizon is recomputed on the
       planner's own schedule (every ``primitive_steps``, every step early in an episode and
       at a new episode or goal) and read up to ``primitive_steps - 1`` steps (0.2 s) later in
