@@ -6,7 +6,7 @@ import pytest
 from crowdpilot.evaluation.metrics import longest_stall
 from crowdpilot.evaluation.runner import record_episodes
 from crowdpilot.navigation.env import NavigationVectorEnv
-from crowdpilot.navigation.planner import PRIMITIVES, SpaceTimePlanner
+from crowdpilot.navigation.planner import PRIMITIVES, PlannerConfig, SpaceTimePlanner
 from crowdpilot.navigation.planner_filter import PlannerFilter
 from crowdpilot.navigation.policies import seek_goal
 
@@ -110,6 +110,10 @@ def test_hold_keeps_the_planner_driving_after_an_override():
         PlannerFilter(hold_steps=-1)
 
 
+#: A small search for Goal0, where nothing is in the way (beam 32 and 6 layers, not 256 and 12).
+SMALL = PlannerConfig(beam=32, layers=6, value_layers=30)
+
+
 def test_a_stalled_policy_is_handed_to_the_planner_for_the_rest_of_the_episode():
     def idle(obs):
         return np.zeros((obs.shape[0], 2))
@@ -129,9 +133,9 @@ def test_a_stalled_policy_is_handed_to_the_planner_for_the_rest_of_the_episode()
 
     # nothing is in Goal0's way: without the liveness rule a standing robot is never
     # overridden, however long it stands
-    free, reached, _ = drive(PlannerFilter(stall_s=0.0), 100)
+    free, reached, _ = drive(PlannerFilter(SMALL, stall_s=0.0), 100)
     assert free.sum() == 0 and not reached
-    f = PlannerFilter(stall_s=1.0)
+    f = PlannerFilter(SMALL, stall_s=1.0)
     taken, reached, env = drive(f, 1000)
     limit = round(1.0 / f.planner.dt)  # 25 steps of 0.04 s
     assert not taken[:limit].any() and taken[limit:].all()
@@ -144,12 +148,12 @@ def test_a_stalled_policy_is_handed_to_the_planner_for_the_rest_of_the_episode()
     # the evaluation records the same per episode: when the planner replaced the commands
     # and that it took the episode over (the standing policy alone: no intervention)
     (rec,) = record_episodes(
-        "Goal0", idle, 1, seed=4, num_envs=1, shield=PlannerFilter(stall_s=1.0)
+        "Goal0", idle, 1, seed=4, num_envs=1, shield=PlannerFilter(SMALL, stall_s=1.0)
     )
     assert rec.success and rec.handed_over and len(rec.interventions) == len(taken)
     np.testing.assert_array_equal(rec.interventions, taken > 0)
     (alone,) = record_episodes(
-        "Goal0", idle, 1, seed=4, num_envs=1, shield=PlannerFilter(stall_s=0)
+        "Goal0", idle, 1, seed=4, num_envs=1, shield=PlannerFilter(SMALL, stall_s=0)
     )
     assert not alone.handed_over and not alone.interventions.any() and alone.truncated
     # the evaluation's stall metric runs the rule's clock: standing for the whole episode,
@@ -158,6 +162,6 @@ def test_a_stalled_policy_is_handed_to_the_planner_for_the_rest_of_the_episode()
     assert stood == pytest.approx(999 * alone.dt)
     assert longest_stall(rec.positions, rec.goal, rec.goal_radius, rec.dt) >= 1.0
     with pytest.raises(ValueError, match="stall_s"):
-        PlannerFilter(stall_s=float("nan"))
+        PlannerFilter(SMALL, stall_s=float("nan"))
     with pytest.raises(ValueError, match="progress_m"):
         PlannerFilter(progress_m=0.0)
