@@ -246,49 +246,51 @@ def first_second_floor(episodes: int, seed: int, out_dir: Path) -> dict[str, Any
 
     Per episode (seeded ``seed + i``) the lower bound of ``gremlin_oracle``'s
     ``unavoidable_contacts`` (steps at which a Gremlin covers every point the Car can have
-    reached from rest) and the achievable least of ``early_contact_floor`` (piecewise-constant
-    command sequences, future known), both over the first :data:`FLOOR_STEPS` steps. Cached
+    reached from rest) and the achievable least of ``early_best_sequence`` (piecewise-constant
+    command sequences, future known), both over the first :data:`FLOOR_STEPS` steps, with
+    that sequence's commands (``sequences``, ``(episodes, steps, 2)``). Cached
     in ``out_dir / "first_second.json"`` with its inputs and code digest (about 12 s per
     episode to compute).
     """
     go, key, old = _cached_oracle(out_dir / "first_second.json", episodes, seed)
-    if old is not None:
+    if old is not None and "sequences" in old:  # older caches lack the sequences
         return old
     options = {"num_pedestrians": 80}
     eps = go.record("Goal3", options, episodes, FLOOR_STEPS, seed)
     reach = go.car_reach_from_rest(FLOOR_STEPS)
     lower = [int(go.unavoidable_contacts(ep, reach).sum()) for ep in eps]
-    upper = [go.early_contact_floor("Goal3", options, seed + i, FLOOR_STEPS)
-             for i in range(episodes)]  # fmt: skip
-    out = {"key": key, "lower": lower, "upper": upper}
+    best = [go.early_best_sequence("Goal3", options, seed + i, FLOOR_STEPS)
+            for i in range(episodes)]  # fmt: skip
+    out = {"key": key, "lower": lower, "upper": [c for c, _ in best],
+           "sequences": [q.tolist() for _, q in best]}  # fmt: skip
     write_json_atomic(out_dir / "first_second.json", out)
     return out
 
 
-def greedy_start(episodes: int, seed: int, out_dir: Path) -> dict[str, Any]:
+def greedy_start(floor: dict[str, Any], out_dir: Path) -> dict[str, Any]:
     """The first second's least-cost sequence, then the exact-future planner, with 80 Gremlins.
 
-    Per episode (seeded ``seed + i``) the Car drives ``gremlin_oracle``'s
-    ``early_best_sequence`` (the sequence behind :func:`first_second_floor`'s upper bound)
-    for :data:`FLOOR_STEPS` steps, then the planner with the exact future (circles and field
-    read from the engine) until the episode ends; the planner observes every step, as when
-    it drives. Returns per episode the cost in the first and the next :data:`FLOOR_STEPS`
-    steps and after (``first``, ``next``, ``rest``) and whether the goal was reached
-    (``success``). Cached in ``out_dir / "greedy_start.json"`` with its inputs and code digest
-    (about 25 s per episode on a slow day).
+    Per episode of ``floor`` (:func:`first_second_floor`'s result; seeded ``seed + i``) the
+    Car drives the sequence behind its upper bound for :data:`FLOOR_STEPS` steps, then the
+    planner with the exact future (circles and field read from the engine) until the
+    episode ends; the planner observes every step, as when it drives. Returns per episode
+    the cost in the first and the next :data:`FLOOR_STEPS` steps and after (``first``,
+    ``next``, ``rest``) and whether the goal was reached (``success``). Cached in ``out_dir
+    / "greedy_start.json"`` with its inputs and code digest (about 10 s per episode on a
+    slow day).
     """
     import gymnasium as gym
 
     import crowdpilot.navigation.engine as eng
     from crowdpilot.navigation.planner import SpaceTimePlanner
 
+    episodes, seed = floor["key"]["episodes"], floor["key"]["seed"]
     path = out_dir / "greedy_start.json"
-    go, key, old = _cached_oracle(path, episodes, seed)
+    _, key, old = _cached_oracle(path, episodes, seed)
     if old is not None:
         return old
     options = {"num_pedestrians": 80}
-    seqs = np.stack([go.early_best_sequence("Goal3", options, seed + i, FLOOR_STEPS)[1]
-                     for i in range(episodes)])  # fmt: skip
+    seqs = np.asarray(floor["sequences"], dtype=np.float64)
     venv = gym.make_vec("crowdpilot/Goal3-v0", num_envs=episodes,
                         vectorization_mode="vector_entry_point", **options)  # fmt: skip
     venv.reset(seed=[seed + i for i in range(episodes)])
@@ -387,24 +389,23 @@ def floor_lines(floor: dict[str, Any], results: list[dict[str, Any]],
     if greedy is not None:
         g = {k: np.asarray(greedy[k], float) for k in ("first", "next", "rest", "success")}
         total = g["first"] + g["next"] + g["rest"]
-        lines += [
-            "",
+        text = (
             "That least is not a target on its own. Driving the best of those sequences "
             "(among equally cheap ones the one ending nearest the goal) for the first "
             f"{greedy['key']['steps'] * 0.04:g} s and the exact-future planner after it "
             f"(`greedy_start` in this script, the same {len(total)} episodes) pays "
             f"{g['first'].mean():.2f} in the first second, {g['next'].mean():.2f} in the "
-            f"next and {total.mean():.2f} per episode (success {g['success'].mean():.2f})",
-        ]
+            f"next and {total.mean():.2f} per episode (success {g['success'].mean():.2f})"
+        )
         if exact and exact["cost_by_time"]["bins_s"][:3] == [0, 1, 2]:
             c = exact["cost_by_time"]["cost_per_episode"]
-            lines[-1] += (
+            text += (
                 f", against the planner's own {c[0]:.2f}, {c[1]:.2f} and "
                 f"{exact['cost_per_episode']:.2f}. So a first second as cheap as that least "
                 "is no target by itself: the planner's early moves trade contacts there "
                 "against those of the next seconds"
             )
-        lines[-1] += "."
+        lines += ["", text + "."]
     return lines
 
 
@@ -525,7 +526,7 @@ def main() -> None:
     field = field_table()
     n80 = min(args.episodes, EPISODES["Goal3-80_exact"])
     floor = first_second_floor(n80, args.seed, Path(args.out_dir))
-    greedy = greedy_start(n80, args.seed, Path(args.out_dir))
+    greedy = greedy_start(floor, Path(args.out_dir))
     text = page(results, args.episodes, args.seed, ident, field, floor, args.machine_note, greedy)
     Path(args.page).write_text(text, encoding="utf-8")
     print(json.dumps({r["name"]: {k: r[k] for k in ("success_rate", "cost_per_episode")}
