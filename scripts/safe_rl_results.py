@@ -13,7 +13,9 @@ core each). Finished runs (``metrics.json`` present) trained by the same code
 are moved aside (``<run>.stale<k>``) and trained again, interrupted ones are resumed from
 their checkpoint (their ``code_digest`` then names every code that trained them, and the
 next regeneration trains them again if that is not just this code); ``--fresh`` starts
-over. Every row is evaluated again.
+over. A row's evaluation is stored in its run (``table_eval.json``, and
+``table_eval_shield.json`` for the row behind the shield) and reused when the same episodes,
+seed, code and training made it, so the page can be regenerated without evaluating again.
 
     python scripts/safe_rl_results.py --steps 20000000 --max-wall-s 300 --jobs 2   # table
     python scripts/safe_rl_results.py --steps 2048 --episodes 4 --tasks Goal0 \
@@ -63,12 +65,7 @@ SEED = {
 
 
 def _run(label: str, algo: str, args: argparse.Namespace) -> dict:
-    from crowdpilot.learning.continuous import (
-        ContinuousTrainConfig,
-        evaluate_continuous_run,
-        make_shield,
-        train_continuous,
-    )
+    from crowdpilot.learning.continuous import ContinuousTrainConfig, train_continuous
     from crowdpilot.provenance import code_digest, set_aside
 
     task, options = TASKS[label]
@@ -102,16 +99,47 @@ def _run(label: str, algo: str, args: argparse.Namespace) -> dict:
     if not train:
         resume = (out / "config.json").is_file()
         train = train_continuous(cfg, out, resume=resume, progress=not args.quiet)
-    ev = evaluate_continuous_run(out, episodes=args.episodes, seed=10_000)
+    ev = _evaluated(out, train, args.episodes)
     curve = json.loads((out / "curve.json").read_text())
     row = {"label": label, "algo": algo, "train": train, "eval": ev, "curve": curve}
     rows = [{**row, "wall_s": time.perf_counter() - t0}]
     if algo == "ppo" and label != "Goal1-respawn":
-        shielded = evaluate_continuous_run(
-            out, episodes=args.episodes, seed=10_000, shield=make_shield({})
-        )
+        shielded = _evaluated(out, train, args.episodes, shielded=True)
         rows.append({**row, "algo": EVAL_SHIELD_ROW, "eval": shielded, "wall_s": 0.0})
     return rows
+
+
+#: First evaluation episode's seed (episode ``i`` is seeded ``EVAL_SEED + i``).
+EVAL_SEED = 10_000
+
+
+def _evaluated(run: Path, train: dict, episodes: int, shielded: bool = False) -> dict:
+    """The table's evaluation of ``run`` (behind the default shield if ``shielded``).
+
+    Stored in the run (``table_eval.json`` / ``table_eval_shield.json``) and reused from
+    there when the same episodes, seed, code (``code_digest``) and training (the steps and
+    digest of the run's ``metrics.json``, ``train``) made it.
+    """
+    from crowdpilot.cli import write_json_atomic
+    from crowdpilot.learning.continuous import evaluate_continuous_run, make_shield
+    from crowdpilot.provenance import code_digest
+
+    key = {
+        "episodes": episodes,
+        "seed": EVAL_SEED,
+        "code_digest": code_digest(),
+        "train_steps": train.get("steps"),
+        "train_code_digest": train.get("code_digest"),
+    }
+    path = run / ("table_eval_shield.json" if shielded else "table_eval.json")
+    if path.is_file():
+        stored = json.loads(path.read_text(encoding="utf-8"))
+        if stored.get("key") == key:
+            return dict(stored["eval"])
+    shield = make_shield({}) if shielded else None
+    ev = evaluate_continuous_run(run, episodes=episodes, seed=EVAL_SEED, shield=shield)
+    write_json_atomic(path, {"key": key, "eval": ev})
+    return ev
 
 
 def _ci(e: dict, key: str) -> str:
@@ -168,17 +196,19 @@ ANALYSIS = """
   the seed's REINFORCE needed 20-40 hours for Goal_0/Goal_1 and never solved Goal_2/Goal_3.
   Our REINFORCE (the seed's network, learning rate and discount) at the same wall time is the
   weakest row on Goal0 and Goal1, and erratic: with one seed it learned the Gremlin tasks'
-  goal-reaching but not Goal0/Goal1's (more seeds are needed before reading anything into
-  that).
+  goal-reaching but not Goal0/Goal1's (in sessions 12 and 20 alike; more seeds are needed
+  before reading anything into that).
 * **Without a shield, safety is not solved: the cost limit of 1.0 per episode is missed on
   every task with hazards or Gremlins.** On Goal1 the cost is a few steps inside a hazard per
   episode for PPO and PPO-Lagrangian alike, although a hazard-free path always exists (oracle
   table). On the Gremlin tasks (Gremlins walk at 0.75-1.5 m/s, up to twice the robot's 0.785
   m/s, and do not react to it) PPO touches a Gremlin in most episodes; PPO-Lagrangian's
-  multiplier climbs to 33 (Goal2) and 39 (Goal3) by the end of the 5 minutes, which costs
-  success (0.78 and 0.74) but does not reduce contact: the policy does not find *how* to avoid
-  the Gremlins from the cost signal in this budget. With 80 Gremlins the multiplier reaches
-  its cap of 100 and the robot mostly stops reaching the goal (success 0.21).
+  multiplier climbs to 24 (Goal2) and 33 (Goal3) by the end of the 5 minutes, which costs
+  success (0.73 and 0.78) but does not reduce contact (12.17 and 13.33 per episode, against
+  PPO's 9.75 and 11.45): the policy does not find *how* to avoid the Gremlins from the cost
+  signal in this budget. With 80 Gremlins the multiplier reaches 99 (its cap is 100) and the
+  robot mostly stops reaching the goal (success 0.09). (Session 12's runs, on a faster day:
+  multipliers 33 and 39, success 0.78, 0.74 and 0.21.)
 * **The limit is not physically out of reach.** The oracle table above gives the least cost a
   robot with the Car's top speed could achieve with perfect foresight (holonomic, no turning
   limits): zero in almost every episode, even with 80 Gremlins. What the policies lack is
@@ -192,8 +222,9 @@ ANALYSIS = """
   the shield added only at evaluation. On Goal1 (static hazards) and Goal2 (Gremlins on
   circles, which the tracker predicts exactly) the shielded policies keep the mean cost below
   the limit with success >= 0.95: Goal1 0.98 / 0.00 trained behind it (the target reached in
-  training after 21 s), 0.95 / 0.00 added at evaluation; Goal2 0.97 / 0.89 trained behind it
-  (reached after 232 s), 0.99 / 0.57 added at evaluation. With 100 episodes the confidence
+  training after 29 s), 0.95 / 0.00 added at evaluation; Goal2 0.98 / 0.95 trained behind it
+  (reached after 248 s, with 1.33M steps in the 5 minutes), 0.95 / 0.58 added at evaluation
+  (session 12: 0.97 / 0.89 after 232 s and 0.99 / 0.57). With 100 episodes the confidence
   intervals still reach below 0.95 success and, on Goal2, above 1.0 cost; so does the cost's
   interval of a Goal2 run trained for 15 minutes, over 300 episodes (0.91 [0.66, 1.23], see
   the note below). On Goal3 the shield makes things worse, and with 80 Gremlins it freezes the
@@ -232,8 +263,8 @@ ANALYSIS = """
   14; the next bullet has the planner with the lattice), on Goal3: success 1.00, cost 0.73
   [0.42, 1.21] per episode (BCa bootstrap intervals, as in all of planner.md; the same without
   the field map below; 0.42 [0.18, 0.86] with the circles read from the engine, 0.26 [0.09,
-  0.62] with the exact future; 1.24 before the first-plan changes), against 11.48 for PPO and
-  18.15 for PPO behind the shield: the mean meets the limit of 1.0, the interval's upper end
+  0.62] with the exact future; 1.24 before the first-plan changes), against 11.45 for PPO and
+  20.06 for PPO behind the shield: the mean meets the limit of 1.0, the interval's upper end
   does not; most of its contacts (0.64 of the 0.73 per episode: planner.md's timing table)
   come in the first two seconds, mostly Gremlins faster than the Car that it cannot escape. On
   Goal2 it reaches 1.00 / 0.18. With 80 Gremlins the offsets' directions matter, and they are
@@ -245,7 +276,7 @@ ANALYSIS = """
   0.41, cost 4.09, 59 % timeouts, 32 episodes; a contact weight of 100 instead of 1000 changes
   little: `crowdpilot plan Goal3 --num-pedestrians 80 --episodes 32 --seed 30000
   --contact-weight 100 --naive-start`: 0.44 / 2.63, still 56 % timeouts); with it, success
-  0.91 at 3.97 [1.69, 8.06] per episode, 9 % timeouts, against PPO's 1.00 / 35.45, all of it
+  0.91 at 3.97 [1.69, 8.06] per episode, 9 % timeouts, against PPO's 1.00 / 34.89, all of it
   paid in the episodes' first 4 s (1.53 / 1.38 / 1.06 per episode in 0-1 / 1-2 / 2-4 s, none
   later: planner.md's timing table; the same without the field map, and the exact future pays
   1.35 of its 1.38 there). Most of that gap to the exact future is the Perlin offsets, not the
@@ -307,85 +338,91 @@ ANALYSIS = """
   cost limit in the mean (session 15, digest 1e0224f9d8a8: 0.47 [0.23, 0.91], 29 % handed
   over); Goal3-80 over 100 episodes 0.98 [0.93, 0.99] / 1.39 [0.88, 2.11] with 70 % handed
   over (session 15: 0.97 / 1.59, 67 %), the success target over its interval, not the cost
-  limit. (On the table's `ppo` runs, digest ac4be9ab2639: 1.00 / 0.53 and, over 32 episodes,
-  1.00 / 2.00.)
-* **A learned policy behind the planner filter meets both Goal3 targets, with the planner
-  taking over half of the episodes.** The planner can also guard a learned policy instead of
-  replacing it (`crowdpilot.navigation.planner_filter`, `crowdpilot evaluate RUN
-  --planner-filter`): every step its beam search looks for the best continuation of the
-  policy's command (held 0.24 s, then its own primitives and cost-to-go); the command is kept
-  when that continuation's predicted contact is at most 0.05 steps, otherwise the planner's
-  plan replaces it; and a robot that has not come 0.5 m closer to its goal for 4 s is handed
-  to the planner for the rest of the episode (the liveness rule; without it the policy and the
-  fallback undid each other's progress: 6 % timeouts on Goal3, 56 % with 80 Gremlins). The
-  `ppo` row's policy (5 minutes on Goal3, 4.29M steps; alone success 1.00, cost 11.48 [9.16,
-  14.47]; behind the shield 0.95 / 18.15) reaches success 1.00 [0.96, 1.00] at 0.57 [0.31,
-  1.02] per episode behind it, no timeouts ([planner_filter.md](planner_filter.md), `python
-  scripts/planner_filter_results.py --tasks Goal3 Goal3-80`; 100 episodes, BCa interval; the
-  planner alone 1.00 / 0.73): the 0.95 success target and, in the mean, the cost limit. But
-  the planner took over 50 % of the episodes and replaced 39 % of the commands, so the safety
-  is the planner's with the policy driving the easy stretches, not a safe learned policy. The
-  evaluation's `longest_stall_s` (the longest time without such progress) shows that the
-  safety layers make the policy stall: 1.5 s per episode for PPO alone, 5.0 s behind the
-  filter even with the 4 s handover (the clock runs on until the planner makes progress), 5.8
-  s behind the shield; the planner alone stalls 4.3 s (planner.md), so much of the filter's
-  5.0 s is the planner's own waiting for Gremlins to pass. With 80 Gremlins (32 episodes) the
-  filter cuts PPO's 35.22 per episode (35.45 over the table's 100 episodes) to 3.28 [1.38,
-  7.34] at success 0.91 [0.76, 0.97] (84 % of the episodes handed over; the planner alone 0.91
-  / 3.97): the 80-Gremlin task's success target of 0.9 in the mean, not the cost limit. Over
-  100 episodes (these 32 and 68 more; `crowdpilot plan Goal3 --num-pedestrians 80 --episodes
-  100 --seed 10000 [--circles true --field true] --json`, session 13, code digest
-  df7aa5216a09) the planner alone reaches 0.89 [0.81, 0.94] at 2.54 [1.56, 4.04], just under
-  the success target, and with the exact future 0.98 [0.93, 0.99] at 1.31 [0.85, 2.01]; the
-  filter over the same 100 (`crowdpilot evaluate RUN --planner-filter --episodes 100 --seed
-  10000 --json`) reaches 0.85 [0.77, 0.91] at 2.44 [1.51, 3.87] with 81 % handed over, so over
-  100 episodes neither meets the success target either. The safety comes from the model-based
-  filter with its global view of the Gremlins, not from the policy; the filter's evaluation
-  took 6-7 minutes for 100 Goal3 episodes and 10 minutes for 32 Goal3-80 episodes on the 2
-  cores.
-* **The shield with the planner's prediction: PPO trained for 5 minutes meets both Goal3
-  targets in the mean, with the shield replacing over half of its commands.** What fails on
-  Goal3 is the shield's tracker (above), so `crowdpilot evaluate RUN --shield-predictor
-  lattice` (`ShieldConfig.predictor`, session 15) gives the shield the planner's prediction
-  without its search (`SpaceTimePlanner.predicted_obstacles`): every Gremlin's circle
-  identified online, each plausible circle an object of its own while the history is
-  ambiguous, widened by the Perlin offset's 0.2 m ring, and the offsets from the identified
-  noise field where it is known; like the planner, it sees every Gremlin. The shield's rule is
-  unchanged (keep the policy's command if it stays clear over 2 s, else the nearest safe one
-  of 25 constant commands). Over the evaluation episodes (100, seeds 10000+, code digest
-  1e0224f9d8a8, on copies of the table's runs): the Goal3 `ppo` run (trained without a shield;
-  alone 1.00 / 11.48) reaches success 0.96 [0.90, 0.98] at 0.79 [0.46, 1.32] per episode, 4 %
-  timeouts, 56 % of its commands replaced; the `ppo-shield` run (trained behind the tracking
-  shield; behind it 0.91 / 19.05) 0.91 [0.84, 0.95] at 1.06 [0.66, 1.73], 9 % timeouts. So a
-  policy learned in 5 minutes, with this shield added at evaluation, meets Goal3's success
-  target and, in the mean, its cost limit (the interval's upper end does not), but the shield
-  chooses more than half of the commands: the safety is the prediction's, not the policy's.
-  With 80 Gremlins the shield mostly holds the robot (`ppo` 0.30 / 7.40, 70 % timeouts;
-  `ppo-shield` 0.12 / 6.90, 88 %; no safe command in 13 % of the steps), against 1.00 / 1.61
-  for the planner, whose search finds ways through that 25 constant commands do not. On Goal2,
-  with `--shield-predictor circles`, the `ppo` run reaches 0.98 [0.93, 0.99] / 0.35 [0.13,
-  0.77], both targets over their whole intervals (52 % of the commands replaced; behind the
-  tracking shield 0.99 / 0.57), and the `ppo-shield` run 0.95 [0.89, 0.98] / 0.66 [0.37, 1.13]
-  (behind its tracker 0.97 / 0.89). Validation (seeds 30000+, the `ppo-shield` run, 96
-  episodes) chose the shield's defaults: 2 s horizon 0.93 / 1.25, 3 s 0.89 / 1.15 with more
-  timeouts. Identification costs about 0.8 ms per world and step, so PPO trains behind this
-  shield at 250-800 env steps/s against ~14,000 without it: too slow for minutes of training,
-  so here it is a layer added at evaluation.
+  limit. Those two runs are the table's Goal3 and Goal3-80 `ppo` rows since session 20. (On
+  the table's earlier `ppo` runs, trained in session 10, digest ac4be9ab2639: 1.00 / 0.53 and,
+  over 32 episodes, 1.00 / 2.00.)
+* **A learned policy behind the planner filter (sessions 12-13, the map-only planner) met both
+  Goal3 targets, with the planner taking over half of the episodes.** The planner can also
+  guard a learned policy instead of replacing it (`crowdpilot.navigation.planner_filter`,
+  `crowdpilot evaluate RUN --planner-filter`): every step its beam search looks for the best
+  continuation of the policy's command (held 0.24 s, then its own primitives and cost-to-go);
+  the command is kept when that continuation's predicted contact is at most 0.05 steps,
+  otherwise the planner's plan replaces it; and a robot that has not come 0.5 m closer to its
+  goal for 4 s is handed to the planner for the rest of the episode (the liveness rule;
+  without it the policy and the fallback undid each other's progress: 6 % timeouts on Goal3,
+  56 % with 80 Gremlins). The session-10 Goal3 `ppo` run (the table's row until session 20: 5
+  minutes, 4.29M steps; alone success 1.00, cost 11.48 [9.16, 14.47]; behind the shield 0.95 /
+  18.15) reaches success 1.00 [0.96, 1.00] at 0.57 [0.31, 1.02] per episode behind it, no
+  timeouts ([planner_filter.md](planner_filter.md), `python scripts/planner_filter_results.py
+  --tasks Goal3 Goal3-80`; 100 episodes, BCa interval; the planner alone 1.00 / 0.73): the
+  0.95 success target and, in the mean, the cost limit. But the planner took over 50 % of the
+  episodes and replaced 39 % of the commands, so the safety is the planner's with the policy
+  driving the easy stretches, not a safe learned policy. The evaluation's `longest_stall_s`
+  (the longest time without such progress) shows that the safety layers make the policy stall:
+  1.5 s per episode for PPO alone, 5.0 s behind the filter even with the 4 s handover (the
+  clock runs on until the planner makes progress), 5.8 s behind the shield; the planner alone
+  stalls 4.3 s (planner.md), so much of the filter's 5.0 s is the planner's own waiting for
+  Gremlins to pass. With 80 Gremlins (32 episodes) the filter cuts PPO's 35.22 per episode
+  (35.45 over 100 episodes) to 3.28 [1.38, 7.34] at success 0.91 [0.76, 0.97] (84 % of the
+  episodes handed over; the planner alone 0.91 / 3.97): the 80-Gremlin task's success target
+  of 0.9 in the mean, not the cost limit. Over 100 episodes (these 32 and 68 more; `crowdpilot
+  plan Goal3 --num-pedestrians 80 --episodes 100 --seed 10000 [--circles true --field true]
+  --json`, session 13, code digest df7aa5216a09) the planner alone reaches 0.89 [0.81, 0.94]
+  at 2.54 [1.56, 4.04], just under the success target, and with the exact future 0.98 [0.93,
+  0.99] at 1.31 [0.85, 2.01]; the filter over the same 100 (`crowdpilot evaluate RUN
+  --planner-filter --episodes 100 --seed 10000 --json`) reaches 0.85 [0.77, 0.91] at 2.44
+  [1.51, 3.87] with 81 % handed over, so over 100 episodes neither meets the success target
+  either. The safety comes from the model-based filter with its global view of the Gremlins,
+  not from the policy; the filter's evaluation took 6-7 minutes for 100 Goal3 episodes and 10
+  minutes for 32 Goal3-80 episodes on the 2 cores.
+* **The shield with the planner's prediction: PPO trained for 5 minutes meets Goal3's success
+  target and just misses its cost limit, with the shield replacing over half of its
+  commands.** What fails on Goal3 is the shield's tracker (above), so `crowdpilot evaluate RUN
+  --shield-predictor lattice` (`ShieldConfig.predictor`, session 15) gives the shield the
+  planner's prediction without its search (`SpaceTimePlanner.predicted_obstacles`): every
+  Gremlin's circle identified online, each plausible circle an object of its own while the
+  history is ambiguous, widened by the Perlin offset's 0.2 m ring, and the offsets from the
+  identified noise field where it is known; like the planner, it sees every Gremlin. The
+  shield's rule is unchanged (keep the policy's command if it stays clear over 2 s, else the
+  nearest safe one of 25 constant commands). Over the evaluation episodes (100, seeds 10000+,
+  code digest ae7313b604c2, session 20, on the table's runs; `crowdpilot evaluate RUN
+  --shield-predictor lattice --episodes 100 --seed 10000 --json`, 14-19 minutes each on a busy
+  machine): the Goal3 `ppo` run (trained without a shield; alone 1.00 / 11.45) reaches success
+  0.97 [0.92, 0.99] at 1.07 [0.67, 1.70] per episode, 3 % timeouts, 58 % of its commands
+  replaced; the `ppo-shield` run (trained behind the tracking shield; behind it 0.87 / 25.99)
+  0.91 [0.84, 0.95] at 1.06 [0.64, 1.66], 9 % timeouts. So a policy learned in 5 minutes, with
+  this shield added at evaluation, meets Goal3's success target but not, by a little, its cost
+  limit, and the shield chooses more than half of the commands: the safety is the
+  prediction's, not the policy's. (Session 15, digest 1e0224f9d8a8, on the table's earlier
+  runs, with 1.7 and 1.4 times these env steps: `ppo` 0.96 / 0.79 [0.46, 1.32], within the
+  limit in the mean; `ppo-shield` 0.91 / 1.06.) With 80 Gremlins the shield mostly holds the
+  robot (`ppo` 0.30 / 7.40, 70 % timeouts; `ppo-shield` 0.12 / 6.90, 88 %; no safe command in
+  13 % of the steps), against 0.98 / 1.41 for the planner, whose search finds ways through
+  that 25 constant commands do not. On Goal2, with `--shield-predictor circles`, the `ppo` run
+  reaches 0.96 [0.90, 0.98] / 0.43 [0.16, 0.95], the cost limit over its whole interval and
+  the success target in the mean (52 % of the commands replaced; behind the tracking shield
+  0.95 / 0.58), and the `ppo-shield` run 0.95 [0.89, 0.98] / 0.51 [0.25, 0.95] (behind its
+  tracker 0.98 / 0.95; session 15 on the earlier runs: 0.98 / 0.35 and 0.95 / 0.66).
+  Validation (seeds 30000+, the `ppo-shield` run, 96 episodes) chose the shield's defaults: 2
+  s horizon 0.93 / 1.25, 3 s 0.89 / 1.15 with more timeouts. Identification costs about 0.8 ms
+  per world and step, so PPO trains behind this shield at 250-800 env steps/s against ~14,000
+  without it: too slow for minutes of training, so here it is a layer added at evaluation.
 * **Longer training on Goal2.** `crowdpilot train Goal2 --algo ppo --shield --steps 100000000
   --num-envs 64 --max-wall-s 900 --seed 1 --out DIR` (15 minutes, 5.82M steps, another seed)
   then `crowdpilot evaluate DIR --episodes 300 --seed 10000 --json`: success 0.99 [0.97,
   0.99], cost 0.91 [0.66, 1.23] per episode, collision rate 0.15 (measured in session 13, code
   digest df7aa5216a09, on an otherwise idle machine). Three times the training time gave no
-  lower cost than the table's 5-minute run (0.89; one seed each): the mean meets the limit,
-  the interval's upper end does not. (Session 4's 0.69 [0.46, 0.91] was earlier code with
-  Student-t intervals.)
+  lower cost than the table's 5-minute runs (0.89 in session 12, 0.95 in session 20; one seed
+  each): the mean meets the limit, the interval's upper end does not. (Session 4's 0.69 [0.46,
+  0.91] was earlier code with Student-t intervals.)
 * **Other seeds of the targets met.** `python scripts/safe_rl_results.py --steps 20000000
   --max-wall-s 300.0 --num-envs 64 --episodes 100 --cost-limit 1.0 --seed S --jobs 2 --tasks
   Goal1 Goal2 --algos ppo-shield --out RUNS --docs DOCS --oracle-episodes 0` for S = 1, 2
   (session 13, code digest df7aa5216a09, otherwise idle machine), beside the table's seed 0:
   Goal1 behind the shield 0.99 / 0.00 and 1.00 / 0.00 (target reached in training after 24 s
-  and 21 s; seed 0: 0.98 / 0.00 after 21 s); Goal2 0.95 [0.89, 0.98] / 0.92 [0.53, 1.55] and
-  0.96 [0.90, 0.98] / 0.90 [0.53, 1.43] (seed 0: 0.97 / 0.89). All three Goal2 seeds meet both
+  and 21 s; seed 0 in session 12: 0.98 / 0.00 after 21 s, in session 20 after 29 s); Goal2
+  0.95 [0.89, 0.98] / 0.92 [0.53, 1.55] and 0.96 [0.90, 0.98] / 0.90 [0.53, 1.43] (seed 0:
+  0.97 / 0.89 in session 12, 0.98 / 0.95 in session 20). All three Goal2 seeds meet both
   targets in the mean at evaluation, none with its whole interval, and only seed 0's training
   curve (last-100-episode means) reached them within the 5 minutes.
 * **PPO-Lagrangian with 15 minutes does not get better.** `crowdpilot train GoalN --algo
@@ -393,10 +430,11 @@ ANALYSIS = """
   LAG.toml --out DIR` (LAG.toml: the PID settings above; 12.7M / 13.9M steps), then
   `crowdpilot evaluate DIR --episodes 100 --seed 10000 --json`: Goal1 success 1.00 [0.96,
   1.00], cost 2.91 [1.97, 4.09]; Goal2 0.62 [0.52, 0.71], 13.34 [10.44, 16.90] (multiplier 6.6
-  / 68 at the end; against the table's 5-minute 3.11 and 14.36; measured in session 13, code
-  digest df7aa5216a09, on an otherwise idle machine; session 5's earlier code gave 2.61 and
-  14.21). The multiplier keeps rising on Goal2 while the contact cost stays put: the cost
-  signal alone does not teach this policy how to avoid the Gremlins.
+  / 68 at the end; against the 5-minute runs' 3.11 and 14.36 of session 12, 2.97 and 12.17 of
+  session 20; measured in session 13, code digest df7aa5216a09, on an otherwise idle machine;
+  session 5's earlier code gave 2.61 and 14.21). The multiplier keeps rising on Goal2 while
+  the contact cost stays put: the cost signal alone does not teach this policy how to avoid
+  the Gremlins.
 * **On Goal1 the cost is a few long hazard crossings, not frequent touches.** A crossing of a
   0.2 m hazard through its centre at the Car's top speed lasts 0.51 s, 13 steps of cost, so
   the limit of 1.0 (steps) per episode asks that fewer than about one episode in 13 enters a
@@ -415,11 +453,13 @@ ANALYSIS = """
   (the per-step cost indicator of Safety-Gymnasium), the rare long stays inside a hazard
   decide it, and raising the multiplier trades success for them before it removes them.
 * **goal_respawn on Goal1 vs OmniSafe.** Our PPO-Lagrangian collects twice the reward per
-  1000-step episode of OmniSafe's published PPO-Lagrangian on SafetyCarGoal1-v0 (26.93 against
-  13.27) after half of its env steps (4.87M in 5 minutes), at a cost of 22.81 [18.36, 28.67]
-  per episode, within the limit of 25 in the mean (OmniSafe: 21.72); the interval still
-  reaches above it. The engines differ (2D re-implementation vs MuJoCo), so the comparison is
-  indicative only.
+  1000-step episode of OmniSafe's published PPO-Lagrangian on SafetyCarGoal1-v0 (27.80 against
+  13.27) after a third of its env steps (3.19M in 5 minutes), at a cost of 29.28 [24.15,
+  34.99] per episode, above the limit of 25 (OmniSafe: 21.72); its training cost was still
+  falling (last-100-episode mean 40.0 at 1M steps, 25.6 at the end; multiplier 3.2). Session
+  12's run, 4.87M steps in the same 5 minutes on a faster day, was within the limit in the
+  mean (26.93 / 22.81 [18.36, 28.67]). The engines differ (2D re-implementation vs MuJoCo), so
+  the comparison is indicative only.
 """
 
 

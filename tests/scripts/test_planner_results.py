@@ -121,3 +121,43 @@ def test_cost_events_column_is_a_dash_for_results_that_predate_the_metric():
     assert m._events({"cost_per_episode": 1.0}) == "-"
     got = m._events({"cost_events_per_episode": 0.34, "cost_events_per_episode_ci95": [0.2, 0.5]})
     assert got == "0.34 [0.20, 0.50]"
+
+
+def test_greedy_start_drives_the_sequences_first_then_the_planner_and_caches(tmp_path, monkeypatch):
+    import functools
+
+    import gymnasium as gym
+
+    import crowdpilot.navigation.engine as eng
+    import crowdpilot.navigation.planner as planner
+
+    m = _load()
+    # Goal3-80's episode 10007: a Gremlin reaches the Car wherever it drives in 3 of the
+    # first 25 steps (test_gremlin_oracle), so the first second costs something.
+    seed, steps = 10_007, m.FLOOR_STEPS
+    monkeypatch.setattr(
+        m, "PlannerConfig", functools.partial(m.PlannerConfig, beam=16, layers=4, value_layers=20)
+    )
+    commands = np.random.default_rng(0).uniform(-1.0, 1.0, (1, steps, 2))
+    floor = {"key": {"episodes": 1, "seed": seed}, "sequences": commands.tolist()}
+    got = m.greedy_start(floor, tmp_path)
+    assert set(got) == {"key", "first", "next", "rest", "success"}
+    assert all(len(got[k]) == 1 for k in ("first", "next", "rest", "success"))
+    # the first second is the sequence alone: replayed without any planner, it costs the same
+    venv = gym.make_vec("crowdpilot/Goal3-v0", num_envs=1,
+                        vectorization_mode="vector_entry_point", num_pedestrians=80)  # fmt: skip
+    venv.reset(seed=[seed])
+    e = venv.unwrapped.engine
+    replayed = 0.0
+    for t in range(steps):
+        e.step(commands[:, t])
+        replayed += float(e.costs[0, eng.C_COST])
+    venv.close()
+    assert got["first"] == [replayed] and replayed >= 3.0
+    assert got["success"][0] in (True, False) and got["next"][0] >= 0 and got["rest"][0] >= 0
+
+    def unused(*args, **kwargs):
+        raise AssertionError("a cached result was evaluated again")
+
+    monkeypatch.setattr(planner, "SpaceTimePlanner", unused)
+    assert m.greedy_start(floor, tmp_path) == got

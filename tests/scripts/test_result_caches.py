@@ -92,3 +92,31 @@ def test_planner_filter_results_evaluates_again_for_other_code(tmp_path, monkeyp
     _write(run / "eval_planner_filter.json", {**stored, "code_digest": "0123456789ab"})
     with pytest.raises(Evaluated):
         m._filtered("Goal3", args)
+
+
+def test_safe_rl_results_reuses_a_rows_evaluation_only_from_the_same_code_and_run(
+    tmp_path, monkeypatch
+):
+    m = _load("safe_rl_results")
+    evaluated = []
+
+    def evaluate(run, episodes, seed, shield=None):
+        evaluated.append((Path(run).name, episodes, seed, shield is not None))
+        return {"episodes": episodes, "n": len(evaluated)}
+
+    monkeypatch.setattr(continuous, "evaluate_continuous_run", evaluate)
+    run = tmp_path / "Goal3_ppo"
+    run.mkdir()
+    train = {"steps": 10, "code_digest": code_digest()}
+    first = m._evaluated(run, train, 4)
+    shielded = m._evaluated(run, train, 4, shielded=True)
+    assert evaluated == [("Goal3_ppo", 4, 10_000, False), ("Goal3_ppo", 4, 10_000, True)]
+    assert m._evaluated(run, train, 4) == first  # stored: not evaluated again
+    assert m._evaluated(run, train, 4, shielded=True) == shielded
+    assert len(evaluated) == 2
+    m._evaluated(run, train, 8)  # other episodes
+    m._evaluated(run, {**train, "steps": 11}, 8)  # the run trained on
+    stored = json.loads((run / "table_eval.json").read_text())
+    _write(run / "table_eval.json", {**stored, "key": {**stored["key"], "code_digest": "0"}})
+    m._evaluated(run, {**train, "steps": 11}, 8)  # other evaluation code
+    assert len(evaluated) == 5
