@@ -88,7 +88,15 @@ Design:
       ``crowdpilot plan Goal3 --num-pedestrians 80 --episodes 32 --terminal crowd``):
       success 0.47, cost 3.03, timeouts 0.53, against 0.38 / 4.09 / 0.62 with the default
       terminal (both measured before the field map; within the noise of 32 episodes; not
-      the default, not validated on Goal3).
+      the default, not validated on Goal3). Session 20, with the lattice, on validation
+      episodes (``crowdpilot plan Goal3 --num-pedestrians 80 --episodes 32 --seed 30000
+      [--terminal crowd] [--circles true --field true]``; success / cost, cost in the first
+      second, the next, after): given the exact future it removes the cost after 2 s and the
+      timeouts, 1.00 / 0.91 (0.56, 0.34, 0.00) against 0.94 / 1.13 (0.56, 0.31, 0.25); with
+      the circles and the field identified it changes nothing, 0.97 / 1.41 (1.00, 0.41,
+      0.00) against 0.97 / 1.44 (1.06, 0.34, 0.03), whose cost is the first second's.
+      Searching 16 primitives instead of 12 (3.84 s), given the exact future: 0.97 / 1.03
+      (0.59, 0.25, 0.19).
     * **Search** (numba, :func:`_beam_search`): a beam search over sequences of ``layers``
       motion primitives (``PRIMITIVES``, each held for ``primitive_steps`` env steps) rolled
       out with the exact Car dynamics of :func:`~crowdpilot.navigation.robot.integrate_robot`;
