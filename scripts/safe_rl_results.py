@@ -396,17 +396,19 @@ ANALYSIS = """
   prediction's, not the policy's. (Session 15, digest 1e0224f9d8a8, on the table's earlier
   runs, with 1.7 and 1.4 times these env steps: `ppo` 0.96 / 0.79 [0.46, 1.32], within the
   limit in the mean; `ppo-shield` 0.91 / 1.06.) With 80 Gremlins the shield mostly holds the
-  robot (`ppo` 0.30 / 7.40, 70 % timeouts; `ppo-shield` 0.12 / 6.90, 88 %; no safe command in
-  13 % of the steps), against 0.98 / 1.41 for the planner, whose search finds ways through
-  that 25 constant commands do not. On Goal2, with `--shield-predictor circles`, the `ppo` run
-  reaches 0.96 [0.90, 0.98] / 0.43 [0.16, 0.95], the cost limit over its whole interval and
-  the success target in the mean (52 % of the commands replaced; behind the tracking shield
-  0.95 / 0.58), and the `ppo-shield` run 0.95 [0.89, 0.98] / 0.51 [0.25, 0.95] (behind its
-  tracker 0.98 / 0.95; session 15 on the earlier runs: 0.98 / 0.35 and 0.95 / 0.66).
-  Validation (seeds 30000+, the `ppo-shield` run, 96 episodes) chose the shield's defaults: 2
-  s horizon 0.93 / 1.25, 3 s 0.89 / 1.15 with more timeouts. Identification costs about 0.8 ms
-  per world and step, so PPO trains behind this shield at 250-800 env steps/s against ~14,000
-  without it: too slow for minutes of training, so here it is a layer added at evaluation.
+  robot (`ppo` 0.35 [0.26, 0.45] / 6.87 [5.06, 9.13], 65 % timeouts, 81 % of its commands
+  replaced; session 15, on the earlier runs: `ppo` 0.30 / 7.40, `ppo-shield` 0.12 / 6.90 with
+  88 % timeouts, no safe command in 13 % of the steps), against 0.98 / 1.41 for the planner,
+  whose search finds ways through that 25 constant commands do not. On Goal2, with
+  `--shield-predictor circles`, the `ppo` run reaches 0.96 [0.90, 0.98] / 0.43 [0.16, 0.95],
+  the cost limit over its whole interval and the success target in the mean (52 % of the
+  commands replaced; behind the tracking shield 0.95 / 0.58), and the `ppo-shield` run 0.95
+  [0.89, 0.98] / 0.51 [0.25, 0.95] (behind its tracker 0.98 / 0.95; session 15 on the earlier
+  runs: 0.98 / 0.35 and 0.95 / 0.66). Validation (seeds 30000+, the `ppo-shield` run, 96
+  episodes) chose the shield's defaults: 2 s horizon 0.93 / 1.25, 3 s 0.89 / 1.15 with more
+  timeouts. Identification costs about 0.8 ms per world and step, so PPO trains behind this
+  shield at 250-800 env steps/s against ~14,000 without it: too slow for minutes of training,
+  so here it is a layer added at evaluation.
 * **Longer training on Goal2.** `crowdpilot train Goal2 --algo ppo --shield --steps 100000000
   --num-envs 64 --max-wall-s 900 --seed 1 --out DIR` (15 minutes, 5.82M steps, another seed)
   then `crowdpilot evaluate DIR --episodes 300 --seed 10000 --json`: success 0.99 [0.97,
