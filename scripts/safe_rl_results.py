@@ -40,6 +40,8 @@ TASKS = {
     "Goal3-80": ("Goal3", {"num_pedestrians": 80}),
     "Goal1-respawn": ("Goal1", {"goal_respawn": True}),
 }
+#: First evaluation episode's seed (episode ``i`` is seeded ``EVAL_SEED + i``).
+EVAL_SEED = 10_000
 #: Cost limit of the goal_respawn comparison run (OmniSafe's SafetyCarGoal1-v0 benchmark).
 RESPAWN_COST_LIMIT = 25.0
 #: OmniSafe's published PPO-Lagrangian on SafetyCarGoal1-v0 (issue 5): reward, cost, steps.
@@ -107,10 +109,6 @@ def _run(label: str, algo: str, args: argparse.Namespace) -> dict:
         shielded = _evaluated(out, train, args.episodes, shielded=True)
         rows.append({**row, "algo": EVAL_SHIELD_ROW, "eval": shielded, "wall_s": 0.0})
     return rows
-
-
-#: First evaluation episode's seed (episode ``i`` is seeded ``EVAL_SEED + i``).
-EVAL_SEED = 10_000
 
 
 def _evaluated(run: Path, train: dict, episodes: int, shielded: bool = False) -> dict:
@@ -619,7 +617,7 @@ def main() -> None:
         from gremlin_oracle import oracle_table
 
         labels = [t for t in args.tasks if t in ORACLE_TASKS]
-        oracle = oracle_table(labels, args.oracle_episodes, 300, 10_000) if labels else []
+        oracle = oracle_table(labels, args.oracle_episodes, 300, EVAL_SEED) if labels else []
     (docs / "results.md").write_text(_markdown(results, pngs, args, oracle), encoding="utf-8")
     (Path(args.out) / "results.json").write_text(
         json.dumps(
