@@ -18,6 +18,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+from crowdpilot.files import write_text_atomic
 from crowdpilot.learning.grid import GridTrainConfig, evaluate_run, train_grid
 from crowdpilot.provenance import code_digest, set_aside
 
@@ -256,7 +257,7 @@ def main() -> None:
         print(json.dumps({"row": what, **m, **e}))
     lines += [line for _, line in sorted(rows, key=lambda r: r[0])]  # stable: by task
     lines += ["", *EXPLANATION.strip("\n").splitlines()]
-    Path(args.doc).write_text("\n".join(lines) + "\n", encoding="utf-8")
+    write_text_atomic(args.doc, "\n".join(lines) + "\n")
     print("\n".join(lines))
 
 

@@ -38,6 +38,8 @@ import sys
 import time
 from pathlib import Path
 
+from crowdpilot.files import write_json_atomic, write_text_atomic
+
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "irl.md"
 BEGIN, END = "<!-- results -->", "<!-- /results -->"
@@ -202,9 +204,9 @@ def main() -> int:
         text = pre + body + post
     else:
         text += "\n" + body + "\n"
-    DOC.write_text(text)
+    write_text_atomic(DOC, text)
     print("\n".join(rows))
-    (work / "tables.json").write_text(json.dumps(tables, indent=2))
+    write_json_atomic(work / "tables.json", tables)
     return 0
 
 

@@ -15,7 +15,6 @@ prediction and search check every command and replace the unsafe ones). Each row
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -24,6 +23,8 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import safe_rl_results as srl
+
+from crowdpilot.files import write_json_atomic, write_text_atomic
 
 #: Evaluation episodes of the 80-Gremlin task (the filter plans every step: slow there).
 EPISODES_80 = 32
@@ -49,7 +50,7 @@ def _filtered(label: str, args: argparse.Namespace) -> tuple[dict[str, Any], flo
     """The run's evaluation behind the planner filter, reusing the run's
     ``eval_planner_filter.json`` (what ``crowdpilot evaluate RUN --planner-filter`` writes)
     when it has the same episodes, seed, tolerance, stall time and code (``code_digest``)."""
-    from crowdpilot.cli import write_json_atomic
+    from crowdpilot.files import stored_result, write_json_atomic
     from crowdpilot.learning.continuous import evaluate_continuous_run
     from crowdpilot.navigation.planner_filter import PlannerFilter
     from crowdpilot.provenance import code_digest
@@ -57,14 +58,16 @@ def _filtered(label: str, args: argparse.Namespace) -> tuple[dict[str, Any], flo
     run = Path(args.out) / f"{label}_ppo"
     episodes = min(args.episodes, args.episodes_80) if label == "Goal3-80" else args.episodes
     cached = run / "eval_planner_filter.json"
-    if cached.is_file():
-        res = json.loads(cached.read_text())
-        same = (res.get("episodes"), res.get("seed"), res.get("code_digest")) == (
-            episodes, 10_000, code_digest(),
-        )  # fmt: skip
+    key = [episodes, 10_000, code_digest(), args.tolerance, args.stall_s]
+
+    def inputs(res: dict[str, Any]) -> list[Any]:
         opts = res.get("shield", {})
-        if same and (opts.get("tolerance"), opts.get("stall_s")) == (args.tolerance, args.stall_s):
-            return res, float(res.get("wall_s", float("nan")))
+        return [res.get("episodes"), res.get("seed"), res.get("code_digest"),
+                opts.get("tolerance"), opts.get("stall_s")]  # fmt: skip
+
+    stored = stored_result(cached, key, "planner-filter evaluation", inputs)
+    if stored is not None:
+        return stored, float(stored.get("wall_s", float("nan")))
     t0 = time.perf_counter()
     res = evaluate_continuous_run(
         run, episodes=episodes, seed=10_000,
@@ -163,8 +166,8 @@ def main() -> None:
     for r in rows:
         print(f"planner filter: {r['label']}", flush=True)
         r["filter"], r["filter_wall_s"] = _filtered(r["label"], args)
-    (docs / "planner_filter.md").write_text(page(rows, args), encoding="utf-8")
-    (Path(args.out) / "planner_filter.json").write_text(json.dumps(rows, indent=2))
+    write_text_atomic(docs / "planner_filter.md", page(rows, args))
+    write_json_atomic(Path(args.out) / "planner_filter.json", rows)
     print(f"wrote {docs / 'planner_filter.md'}")
 
 

@@ -23,8 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from crowdpilot.cli import write_json_atomic
 from crowdpilot.evaluation.metrics import cost_by_time
+from crowdpilot.files import store_result, stored_result, write_json_atomic, write_text_atomic
 from crowdpilot.navigation.planner import (
     FIELD_MIN_HISTORY,
     PlannerConfig,
@@ -75,20 +75,22 @@ FIELD_HISTORIES_S = (1.0, 3.0, 8.0)
 FIELD_AHEAD_S = (0.04, 0.4, 1.0, 2.0, 4.0)
 
 
-def _matches(res: dict[str, Any], task: str, opts: dict[str, Any], cfg: PlannerConfig,
-             episodes: int, seed: int) -> bool:  # fmt: skip
+def _wanted(task: str, opts: dict[str, Any], cfg: PlannerConfig, episodes: int,
+            seed: int) -> dict[str, Any]:  # fmt: skip
+    """The inputs of a row's evaluation (a stored one is reused when :func:`_inputs` agree)."""
+    return {"task": f"crowdpilot/{task}-v0", "options": opts, "seed": seed,
+            "episodes": episodes, "planner": dict(cfg.__dict__), "code_digest": code_digest(),
+            "bins_s": list(TIMING_BINS_S)}  # fmt: skip
+
+
+def _inputs(res: dict[str, Any]) -> dict[str, Any]:
+    """The inputs that made a stored evaluation (``evaluate_planner``'s JSON, top level)."""
     planner = res.get("planner", {})
-    want = PlannerConfig(**{**cfg.__dict__})
-    same_cfg = all(planner.get(k) == v for k, v in want.__dict__.items())
-    return (
-        res.get("task", "").endswith(f"/{task}-v0")
-        and res.get("options", {}) == opts
-        and res.get("seed") == seed
-        and res.get("episodes") == episodes
-        and same_cfg
-        and res.get("code_digest") == code_digest()
-        and res.get("cost_by_time", {}).get("bins_s") == list(TIMING_BINS_S)
-    )
+    return {"task": res.get("task"), "options": res.get("options", {}),
+            "seed": res.get("seed"), "episodes": res.get("episodes"),
+            "planner": {k: planner.get(k) for k in PlannerConfig.__dataclass_fields__},
+            "code_digest": res.get("code_digest"),
+            "bins_s": res.get("cost_by_time", {}).get("bins_s")}  # fmt: skip
 
 
 def run(episodes: int, seed: int, out_dir: Path, num_envs: int) -> list[dict[str, Any]]:
@@ -98,9 +100,10 @@ def run(episodes: int, seed: int, out_dir: Path, num_envs: int) -> list[dict[str
     for name, task, opts, popts in ROWS:
         cfg = PlannerConfig(**popts)
         path = out_dir / f"{name}.json"
-        res = json.loads(path.read_text()) if path.exists() else {}
         n = min(episodes, EPISODES.get(name, episodes))
-        if not _matches(res, task, opts, cfg, n, seed):
+        stored = stored_result(path, _wanted(task, opts, cfg, n, seed), "planner row", _inputs)
+        res = stored if stored is not None else {}
+        if stored is None:
             print(f"evaluating {name} ({n} episodes)", flush=True)
             recs: list[Any] = []
             res = evaluate_planner(task, n, seed, num_envs, opts, cfg, records_out=recs)
@@ -234,11 +237,7 @@ def _cached_oracle(
     key = {"episodes": episodes, "seed": seed, "steps": FLOOR_STEPS,
            "plans": [[g, list(p)] for g, p in go.EARLY_PLANS],
            "code_digest": code_digest()}  # fmt: skip
-    if path.is_file():
-        old = json.loads(path.read_text(encoding="utf-8"))
-        if old.get("key") == key:
-            return go, key, dict(old)
-    return go, key, None
+    return go, key, stored_result(path, key, "oracle result")
 
 
 def first_second_floor(episodes: int, seed: int, out_dir: Path) -> dict[str, Any]:
@@ -261,10 +260,9 @@ def first_second_floor(episodes: int, seed: int, out_dir: Path) -> dict[str, Any
     lower = [int(go.unavoidable_contacts(ep, reach).sum()) for ep in eps]
     best = [go.early_best_sequence("Goal3", options, seed + i, FLOOR_STEPS)
             for i in range(episodes)]  # fmt: skip
-    out = {"key": key, "lower": lower, "upper": [c for c, _ in best],
+    out = {"lower": lower, "upper": [c for c, _ in best],
            "sequences": [q.tolist() for _, q in best]}  # fmt: skip
-    write_json_atomic(out_dir / "first_second.json", out)
-    return out
+    return store_result(out_dir / "first_second.json", key, out)
 
 
 def greedy_start(floor: dict[str, Any], out_dir: Path) -> dict[str, Any]:
@@ -308,10 +306,9 @@ def greedy_start(floor: dict[str, Any], out_dir: Path) -> dict[str, Any]:
         alive &= ~e.done
         t += 1
     venv.close()
-    out = {"key": key, "first": cost[:, 0].tolist(), "next": cost[:, 1].tolist(),
+    out = {"first": cost[:, 0].tolist(), "next": cost[:, 1].tolist(),
            "rest": cost[:, 2].tolist(), "success": success.tolist()}  # fmt: skip
-    write_json_atomic(path, out)
-    return out
+    return store_result(path, key, out)
 
 
 def _code_line(results: list[dict[str, Any]]) -> str:
@@ -528,7 +525,7 @@ def main() -> None:
     floor = first_second_floor(n80, args.seed, Path(args.out_dir))
     greedy = greedy_start(floor, Path(args.out_dir))
     text = page(results, args.episodes, args.seed, ident, field, floor, args.machine_note, greedy)
-    Path(args.page).write_text(text, encoding="utf-8")
+    write_text_atomic(args.page, text)
     print(json.dumps({r["name"]: {k: r[k] for k in ("success_rate", "cost_per_episode")}
                       for r in results}, indent=2))  # fmt: skip
 

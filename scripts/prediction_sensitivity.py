@@ -45,9 +45,11 @@ from typing import Any
 import numpy as np
 
 from crowdpilot.evaluation.runner import evaluate_policy
+from crowdpilot.files import read_json_object, write_text_atomic
 from crowdpilot.learning.continuous import load_policy
 from crowdpilot.navigation.env import NavigationVectorEnv
 from crowdpilot.navigation.shield import PedestrianTracker, PredictiveShield, predict_ctrv
+from crowdpilot.provenance import code_digest
 
 TASKS = {
     "Goal2": ("Goal2", {}),
@@ -191,8 +193,26 @@ def _ci(r: dict, key: str) -> str:
     return f"{r[key]:.2f} [{lo:.2f}, {hi:.2f}]"
 
 
-def markdown(table: list[dict], errors: dict, args: argparse.Namespace) -> str:
-    """The doc page."""
+def trained(run: Path) -> dict:
+    """What trained ``run``: its env steps and code digest (from its ``metrics.json``)."""
+    m = read_json_object(run / "metrics.json", "run metrics", required=("steps",))
+    return {"steps": int(m["steps"]), "code_digest": m.get("code_digest")}
+
+
+def _code_lines(runs: dict[str, dict]) -> list[str]:
+    """Which code evaluated the rows and which trained each policy."""
+    each = "; ".join(
+        f"{label} {r['steps'] / 1e6:.2f}M steps, digest {r['code_digest']}"
+        for label, r in runs.items()
+    )
+    return [
+        f"Code: evaluated by crowdpilot digest {code_digest()} (`crowdpilot.provenance`); "
+        f"the policies were trained by: {each}.",
+    ]
+
+
+def markdown(table: list[dict], errors: dict, args: argparse.Namespace, runs: dict) -> str:
+    """The doc page (``runs``: :func:`trained` of each task's policy)."""
     lines = [
         "# How accurate must pedestrian prediction be?",
         "",
@@ -206,6 +226,7 @@ def markdown(table: list[dict], errors: dict, args: argparse.Namespace) -> str:
         "ahead; `circles +- s m`: each Gremlin's circle known exactly, its 0.2 m Perlin offset "
         "not (the present one carried for ~0.5 s, the contact distance widened by up to s; "
         "see the script's docstring). Cost limit 1.0.",
+        *_code_lines(runs),
         "",
         "| task | prediction | success [95% CI] | cost/episode [95% CI] | no safe command |",
         "|---|---|---|---|---|",
@@ -224,15 +245,13 @@ def markdown(table: list[dict], errors: dict, args: argparse.Namespace) -> str:
     return "\n".join(lines)
 
 
-def _task(job: tuple[str, argparse.Namespace]) -> tuple[str, dict, list[dict]]:
-    """The tracker error and the table rows of one task (a worker of ``--jobs``)."""
+def _task(job: tuple[str, argparse.Namespace]) -> tuple[str, dict, list[dict], dict]:
+    """The tracker error, the table rows and the policy's training of one task (a worker
+    of ``--jobs``)."""
     label, args = job
+    run = Path(args.runs) / f"{label}_{args.algo}"
     err = tracker_error(*TASKS[label], seed=args.seed)
-    return (
-        label,
-        err,
-        rows(label, Path(args.runs) / f"{label}_{args.algo}", args.episodes, args.seed),
-    )
+    return label, err, rows(label, run, args.episodes, args.seed), trained(run)
 
 
 def main() -> None:
@@ -251,12 +270,13 @@ def main() -> None:
             done = list(pool.map(_task, jobs))
     else:
         done = [_task(j) for j in jobs]
-    table = [r for _, _, task_rows in done for r in task_rows]
-    errors = {label: err for label, err, _ in done}
-    Path(args.docs, "prediction_sensitivity.md").write_text(
-        markdown(table, errors, args), encoding="utf-8"
+    table = [r for _, _, task_rows, _ in done for r in task_rows]
+    errors = {label: err for label, err, _, _ in done}
+    runs = {label: run for label, _, _, run in done}
+    write_text_atomic(
+        Path(args.docs, "prediction_sensitivity.md"), markdown(table, errors, args, runs)
     )
-    print(json.dumps({"rows": table, "tracker_error_1s": errors}, indent=1))
+    print(json.dumps({"rows": table, "tracker_error_1s": errors, "runs": runs}, indent=1))
 
 
 if __name__ == "__main__":

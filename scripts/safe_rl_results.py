@@ -32,6 +32,8 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
+from crowdpilot.files import write_json_atomic, write_text_atomic
+
 TASKS = {
     "Goal0": ("Goal0", {}),
     "Goal1": ("Goal1", {}),
@@ -118,7 +120,7 @@ def _evaluated(run: Path, train: dict, episodes: int, shielded: bool = False) ->
     there when the same episodes, seed, code (``code_digest``) and training (the steps and
     digest of the run's ``metrics.json``, ``train``) made it.
     """
-    from crowdpilot.cli import write_json_atomic
+    from crowdpilot.files import store_result, stored_result
     from crowdpilot.learning.continuous import evaluate_continuous_run, make_shield
     from crowdpilot.provenance import code_digest
 
@@ -130,13 +132,12 @@ def _evaluated(run: Path, train: dict, episodes: int, shielded: bool = False) ->
         "train_code_digest": train.get("code_digest"),
     }
     path = run / ("table_eval_shield.json" if shielded else "table_eval.json")
-    if path.is_file():
-        stored = json.loads(path.read_text(encoding="utf-8"))
-        if stored.get("key") == key:
-            return dict(stored["eval"])
+    stored = stored_result(path, key, "table evaluation")
+    if stored is not None:
+        return dict(stored["eval"])
     shield = make_shield({}) if shielded else None
     ev = evaluate_continuous_run(run, episodes=episodes, seed=EVAL_SEED, shield=shield)
-    write_json_atomic(path, {"key": key, "eval": ev})
+    store_result(path, key, {"eval": ev})
     return ev
 
 
@@ -618,11 +619,10 @@ def main() -> None:
 
         labels = [t for t in args.tasks if t in ORACLE_TASKS]
         oracle = oracle_table(labels, args.oracle_episodes, 300, EVAL_SEED) if labels else []
-    (docs / "results.md").write_text(_markdown(results, pngs, args, oracle), encoding="utf-8")
-    (Path(args.out) / "results.json").write_text(
-        json.dumps(
-            [{k: r[k] for k in ("label", "algo", "train", "eval")} for r in results], indent=2
-        )
+    write_text_atomic(docs / "results.md", _markdown(results, pngs, args, oracle))
+    write_json_atomic(
+        Path(args.out) / "results.json",
+        [{k: r[k] for k in ("label", "algo", "train", "eval")} for r in results],
     )
     print(f"wrote {docs / 'results.md'} and {len(pngs)} PNGs")
 

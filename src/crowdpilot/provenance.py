@@ -109,8 +109,7 @@ def stamp_run(out: Path, continues: bool) -> str:
     Raises:
         ValueError: ``code.json`` exists but is damaged (named).
     """
-    from crowdpilot.cli import write_json_atomic
-    from crowdpilot.learning.common import read_json_object
+    from crowdpilot.files import read_json_object, write_json_atomic
 
     path = Path(out) / RUN_CODE_FILE
     digests: list[str] = []

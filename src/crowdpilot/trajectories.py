@@ -24,8 +24,6 @@ Rows are sorted by ``frame`` then slot; ``frame`` >= 0, ``group`` indexes ``grou
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,6 +33,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from crowdpilot.crowd.state import CrowdState
+from crowdpilot.files import write_atomic
 
 SCHEMA_VERSION = 1
 _COLUMNS: dict[str, type] = {
@@ -138,14 +137,7 @@ def save_trajectories(traj: Trajectories, path: str | Path) -> Path:
     arrays: dict[str, Any] = {k: np.asarray(v, _COLUMNS[k]) for k, v in traj.columns.items()}
     arrays["group_names"] = np.asarray(traj.group_names, dtype=str)
     arrays["meta"] = np.asarray(meta)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez_compressed(f, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_atomic(path, lambda f: np.savez_compressed(f, **arrays), "wb")
     return path
 
 

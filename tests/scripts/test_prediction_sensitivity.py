@@ -86,3 +86,33 @@ def test_circle_prediction_is_within_sigma_of_the_truth_and_exact_now():
     assert (err[:, late] <= seen["spread"][:, late] + 1e-9).all()
     assert (err <= 0.4 + 1e-9).all()
     np.testing.assert_allclose(seen["spread"][:, late], 0.2)
+
+
+def test_the_page_names_the_evaluating_code_and_each_policys_training(tmp_path):
+    import argparse
+    import json
+
+    import pytest
+
+    from crowdpilot.provenance import code_digest
+
+    run = tmp_path / "Goal2_ppo"
+    run.mkdir()
+    with pytest.raises(FileNotFoundError):
+        sens.trained(run)
+    (run / "metrics.json").write_text("{", encoding="utf-8")
+    with pytest.raises(ValueError, match=r"metrics\.json: corrupt run metrics"):
+        sens.trained(run)
+    (run / "metrics.json").write_text(
+        json.dumps({"steps": 1_234_567, "code_digest": "0123456789ab"}), encoding="utf-8"
+    )
+    runs = {"Goal2": sens.trained(run)}
+    assert runs == {"Goal2": {"steps": 1_234_567, "code_digest": "0123456789ab"}}
+    row = {"task": "Goal2", "prediction": "exact", "success_rate": 1.0,
+           "success_rate_ci95": [0.9, 1.0], "cost_per_episode": 0.5,
+           "cost_per_episode_ci95": [0.1, 0.9], "fallback_rate": 0.01, "episodes": 4}  # fmt: skip
+    args = argparse.Namespace(tasks=["Goal2"], episodes=4, seed=10_000, algo="ppo")
+    page = sens.markdown([row], {"Goal2": {"median_m": 0.0, "p90_m": 0.0}}, args, runs)
+    assert f"evaluated by crowdpilot digest {code_digest()}" in page
+    assert "Goal2 1.23M steps, digest 0123456789ab" in page
+    assert "| Goal2 | exact | 1.00 [0.90, 1.00] | 0.50 [0.10, 0.90] | 0.010 |" in page

@@ -51,20 +51,16 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
+from crowdpilot.files import write_atomic, write_json_atomic
 from crowdpilot.irl.crowd_planner import LearnedCost, ShortestCost, crowd_fields, run_robot
 from crowdpilot.irl.features import DEFAULT_FEATURES, FeatureSet
 from crowdpilot.irl.lattice import DEFAULT_TURNS, FloatArray, Lattice
 from crowdpilot.irl.local import LocalConfig, LocalIRL
-from crowdpilot.irl.traces import TraceSet, _atomic_write, cells_to_path, load_traces, walker_paths
+from crowdpilot.irl.traces import TraceSet, cells_to_path, load_traces, walker_paths
 from crowdpilot.world.scenario import Scenario
 
 #: Crowd fields assumed beyond the sensing radius (see :func:`learn`).
 PRIORS = ("empty", "mean")
-
-
-def write_json(path: Path, data: Any) -> None:
-    """Indented JSON, written atomically."""
-    _atomic_write(path, lambda f: f.write(json.dumps(data, indent=2) + "\n"), "w")
 
 
 def path_difference(robot_cells: object, human_cells: object) -> tuple[float, float]:
@@ -216,10 +212,10 @@ def learn(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     weights = {lab: float(w) for lab, w in zip(fs.labels, theta, strict=True)}
-    write_json(out / "weights.json", {"labels": list(fs.labels), "weights": weights})
+    write_json_atomic(out / "weights.json", {"labels": list(fs.labels), "weights": weights})
     if prior_d is not None and prior_v is not None:
         pd, pv = prior_d, prior_v
-        _atomic_write(
+        write_atomic(
             out / "prior.npz", lambda f: np.savez_compressed(f, density=pd, velocity=pv), "wb"
         )
     config = {
@@ -244,7 +240,7 @@ def learn(
         "learn_s": learn_s,
         "seed": int(seed),
     }
-    write_json(out / "config.json", config)
+    write_json_atomic(out / "config.json", config)
     return {**config, "weights": weights}
 
 
@@ -493,7 +489,7 @@ def evaluate(  # noqa: C901
     if save:
         run_path = Path(run_dir)
         stem = f"eval_{scenario.name}_seed{seed}"
-        write_json(run_path / f"{stem}.json", table)
+        write_json_atomic(run_path / f"{stem}.json", table)
         arrays: dict[str, Any] = {"blocked": grid.blocked, "origin": np.array(origin)}
         for key in ("human", "learned", "shortest"):
             lens = [len(c) for c in saved[key]]
@@ -501,7 +497,7 @@ def evaluate(  # noqa: C901
             arrays[f"{key}_cells"] = np.concatenate(saved[key]).astype(np.int64)
         arrays["density"] = np.stack(saved["density"])
         arrays["cell_size"] = np.array(h)
-        _atomic_write(run_path / f"{stem}.npz", lambda f: np.savez_compressed(f, **arrays), "wb")
+        write_atomic(run_path / f"{stem}.npz", lambda f: np.savez_compressed(f, **arrays), "wb")
     return table
 
 

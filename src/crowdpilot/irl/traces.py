@@ -58,8 +58,6 @@ meta                  ()          -     JSON: schema_version, scenario, model, s
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import zipfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -71,6 +69,7 @@ from numpy.typing import NDArray
 
 from crowdpilot.crowd.continuum import splat_density_velocity
 from crowdpilot.crowd.state import CrowdState
+from crowdpilot.files import write_atomic, write_json_atomic
 from crowdpilot.irl.astar import UnreachableGoalError, astar
 from crowdpilot.irl.lattice import DEFAULT_TURNS, FloatArray, IntArray, Lattice
 from crowdpilot.irl.local import Demonstration
@@ -612,17 +611,6 @@ def record_traces(
 # --------------------------------------------------------------------------------------------
 
 
-def _atomic_write(path: Path, write: Callable[[Any], None], mode: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, mode) as f:
-            write(f)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def save_traces(traces: TraceSet, out_dir: str | Path) -> Path:
     """Write ``DIR/traces.npz`` and ``DIR/traces.json`` atomically; returns the npz path."""
     out = Path(out_dir)
@@ -630,12 +618,8 @@ def save_traces(traces: TraceSet, out_dir: str | Path) -> Path:
     path = out / TRACE_FILE
     meta = json.dumps(traces.meta)
     arrays = {**traces.arrays, "meta": np.asarray(meta)}
-    _atomic_write(path, lambda f: np.savez_compressed(f, **arrays), "wb")  # type: ignore[arg-type]
-    _atomic_write(
-        out / "traces.json",
-        lambda f: f.write(json.dumps(traces.meta, indent=2) + "\n"),
-        "w",
-    )
+    write_atomic(path, lambda f: np.savez_compressed(f, **arrays), "wb")  # type: ignore[arg-type]
+    write_json_atomic(out / "traces.json", traces.meta)
     return path
 
 

@@ -164,7 +164,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from crowdpilot.cli import write_json_atomic
+    from crowdpilot.files import write_json_atomic
     from crowdpilot.learning.continuous import evaluate_continuous_run, is_continuous_run
     from crowdpilot.learning.grid import evaluate_run
 
@@ -449,7 +449,7 @@ def add_learning_parsers(sub: Any) -> None:
 
 
 def _cmd_plan(args: argparse.Namespace) -> int:
-    from crowdpilot.cli import write_json_atomic
+    from crowdpilot.files import write_json_atomic
     from crowdpilot.navigation.planner import PlannerConfig, evaluate_planner
 
     given: dict[str, Any] = {"circles": args.circles}

@@ -58,10 +58,10 @@ from typing import Any
 
 import numpy as np
 
+from crowdpilot.files import read_json_object
 from crowdpilot.learning.common import (
     check_resume_config,
     load_error_reason,
-    read_json_object,
     save_model_atomic,
 )
 from crowdpilot.navigation.config import OBS_DIM, OBS_SLICES
@@ -310,7 +310,7 @@ def is_continuous_task(task: str) -> bool:
 
 
 def _write_json(path: Path, data: Any) -> None:
-    from crowdpilot.cli import write_json_atomic
+    from crowdpilot.files import write_json_atomic
 
     write_json_atomic(path, data)
 

@@ -44,10 +44,10 @@ from numpy.typing import NDArray
 
 from crowdpilot.envs import resolve_env_id
 from crowdpilot.envs.grid import ACTION_MODES, GridNavEnv, decode_state
+from crowdpilot.files import read_json_object, write_atomic
 from crowdpilot.learning.common import (
     check_resume_config,
     load_npz,
-    read_json_object,
     save_model_atomic,
 )
 from crowdpilot.learning.qlearning import (
@@ -68,7 +68,7 @@ REWARDS = ("default", "sparse", "seed", "progress")
 
 
 def _write_json(path: Path, data: Any) -> None:
-    from crowdpilot.cli import write_json_atomic
+    from crowdpilot.files import write_json_atomic
 
     write_json_atomic(path, data)
 
@@ -382,17 +382,14 @@ def _train_q(
 
 
 def _save_curve(out: Path, prev: QLearningResult, res: QLearningResult) -> None:
-    import tempfile
-
-    fd, tmp = tempfile.mkstemp(dir=out, prefix="curve", suffix=".tmp")
-    with os.fdopen(fd, "wb") as f:
-        np.savez(
-            f,
-            returns=np.asarray(prev.episode_returns + res.episode_returns),
-            success=np.asarray(prev.episode_success + res.episode_success),
-            lengths=np.asarray(prev.episode_lengths + res.episode_lengths),
-        )
-    os.replace(tmp, out / "curve.npz")
+    returns = np.asarray(prev.episode_returns + res.episode_returns)
+    success = np.asarray(prev.episode_success + res.episode_success)
+    lengths = np.asarray(prev.episode_lengths + res.episode_lengths)
+    write_atomic(
+        out / "curve.npz",
+        lambda f: np.savez(f, returns=returns, success=success, lengths=lengths),
+        "wb",
+    )
 
 
 def _train_dqn(

@@ -20,8 +20,6 @@ the problem when a file is corrupt or belongs to another env.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -32,6 +30,7 @@ import gymnasium as gym
 import numpy as np
 from numpy.typing import NDArray
 
+from crowdpilot.files import write_atomic
 from crowdpilot.learning.common import load_npz
 
 QTABLE_FORMAT = "crowdpilot.qtable/1"
@@ -167,14 +166,8 @@ def save_qtable(
         "config": asdict(config),
         **(extra or {}),
     }
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez_compressed(f, q=q, header=np.asarray(json.dumps(header)))
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    text = np.asarray(json.dumps(header))
+    write_atomic(path, lambda f: np.savez_compressed(f, q=q, header=text), "wb")
     return path
 
 

@@ -2,16 +2,16 @@
 
 from __future__ import annotations
 
-import json
 import os
 import pickle
 import zipfile
-from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+
+from crowdpilot.files import read_json_object
 
 
 def save_model_atomic(model: Any, path: str | Path) -> None:
@@ -40,31 +40,6 @@ def load_error_reason(exc: BaseException, limit: int = 300) -> str:
         return "not a torch weights file that loads with weights_only=True"
     text = " ".join(str(exc).split()) or type(exc).__name__
     return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
-def read_json_object(path: Path, what: str, required: Iterable[str] = ()) -> dict[str, Any]:
-    """The JSON object (with the ``required`` keys) in the file ``path``, a ``what``.
-
-    Raises:
-        ValueError: naming ``path``: not UTF-8 text, not JSON, not an object, a key missing.
-        OSError: the file cannot be read.
-    """
-    try:
-        data = json.loads(Path(path).read_text(encoding="utf-8"))
-    except UnicodeDecodeError as exc:
-        raise ValueError(
-            f"{path}: corrupt {what}: not UTF-8 text ({exc.reason} at byte {exc.start})"
-        ) from exc
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: corrupt {what}: not valid JSON ({exc})") from exc
-    if not isinstance(data, dict):
-        raise ValueError(
-            f"{path}: corrupt {what}: expected a JSON object, got {type(data).__name__}"
-        )
-    missing = [k for k in required if k not in data]
-    if missing:
-        raise ValueError(f"{path}: corrupt {what}: missing key(s) {', '.join(missing)}")
-    return data
 
 
 def check_resume_config(out: Path, config: dict[str, Any], budget_key: str) -> None:
