@@ -232,19 +232,21 @@ ANALYSIS = """
   field.
 * **Goal3 fails on prediction: the shield's tracker cannot give what the limit needs**
   ([prediction_sensitivity.md](prediction_sensitivity.md),
-  `scripts/prediction_sensitivity.py`). Fed the Gremlins' true future, the same shield in
-  front of the same PPO policy meets the limit on Goal3 (success 0.96, cost 0.57 per episode)
-  as on Goal2 (0.97, 0.33). Displacing that future by a smooth error of 0.1 / 0.2 / 0.3 m one
-  second ahead gives Goal3 costs of 1.14 / 3.42 / 8.16: the limit needs a predictor good to
-  about 0.1 m at 1 s. The tracker is exact on Goal2's circles, but on Goal3 its error one
-  second ahead is 0.70 m (median; p90 1.68 m). Even a predictor that knew every Gremlin's
-  circle exactly (rows `circles +- s m`: only the 0.2 m Perlin offset, eqs. 3-5, left to
-  guess) leaves the shield at cost 2.01 (success 0.74) or 3.64 (0.87): the offset's direction
-  is read from the noise field at the Gremlin's previous position and turns at a median 2
-  rad/s but p90 8.7 and p99 53 rad/s (one step flips it), so beyond ~0.2 s it is unpredictable
-  without the episode's noise field (which the planner below learns online). The oracle
-  table's `known circles` column shows what planning can still do with that knowledge: an
-  open-loop plan over the whole episode on the circle points, keeping 0.2 m more room (the
+  `scripts/prediction_sensitivity.py`; session 21, on PPO runs trained as the table's,
+  2.6-3.5M steps). Fed the Gremlins' true future, the same shield in front of the same PPO
+  policy meets the limit on Goal3 in the mean (success 0.98, cost 0.64 [0.35, 1.08] per
+  episode) as on Goal2 (0.98, 0.39). Displacing that future by a smooth error of 0.1 / 0.2 /
+  0.3 m one second ahead gives Goal3 costs of 1.70 / 4.23 / 9.16 (Goal2 1.07 / 4.11 / 9.31):
+  the limit needs a predictor good to better than 0.1 m at 1 s. The tracker is exact on
+  Goal2's circles, but on Goal3 its error one second ahead is 0.70 m (median; p90 1.68 m).
+  Even a predictor that knew every Gremlin's circle exactly (rows `circles +- s m`: only the
+  0.2 m Perlin offset, eqs. 3-5, left to guess) leaves the shield at cost 3.08 (success 0.74)
+  or 3.97 (0.85) (session 12's runs: 0.57, 1.14 / 3.42 / 8.16, 2.01 and 3.64): the offset's
+  direction is read from the noise field at the Gremlin's previous position and turns at a
+  median 2 rad/s but p90 8.7 and p99 53 rad/s (one step flips it), so beyond ~0.2 s it is
+  unpredictable without the episode's noise field (which the planner below learns online). The
+  oracle table's `known circles` column shows what planning can still do with that knowledge:
+  an open-loop plan over the whole episode on the circle points, keeping 0.2 m more room (the
   offset's length), has a true contact cost of 0.07 per episode on Goal3 but 5.34 on Goal3-80
   (keeping 0 / 0.1 m instead: 4.05 / 2.18 on Goal3; 0 / 0.1 / 0.3 m: 23.3 / 17.2 / 10.2 on
   Goal3-80; `python scripts/gremlin_oracle.py --episodes 100 --tasks Goal3 Goal3-80 --spread
