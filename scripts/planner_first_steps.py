@@ -1,0 +1,151 @@
+"""Where the identified planner loses its first second on Goal3 with 80 Gremlins.
+
+Two diagnostics of :class:`crowdpilot.navigation.planner.SpaceTimePlanner` over an episode's
+first steps (the planner's docstring quotes them, session 21):
+
+* ``switch A B K``: the Car is driven by planner ``A`` for the first ``K`` env steps and by
+  planner ``B`` after; both observe every step (so ``B`` takes over with the history it
+  would have had). ``A`` / ``B`` are ``ident`` (the default planner: circles and field
+  identified online), ``exact`` (circles and field read from the engine: the exact future)
+  or ``still`` (zero wheel commands; ``A`` only). Prints the mean cost per episode of each
+  second of the first ``--seconds`` and how far the Car had moved and turned when ``B``
+  took over (metres, radians; means over the episodes).
+* ``coverage``: drives the default planner and, at each of the first ``--steps`` steps,
+  compares its set-valued prediction (:meth:`~crowdpilot.navigation.planner.
+  SpaceTimePlanner.predicted_obstacles`: every plausible circle, each with its spread) with
+  the Gremlins' true future (:func:`~crowdpilot.navigation.planner.exact_future`). Of the
+  Gremlins that pass within ``--near`` metres of the robot in the next second, the share
+  whose true position 0.2 / 0.5 / 1.0 s ahead lies more than 0.03 m outside every
+  plausible prediction's disc (its spread), and the mean number of plausible predictions.
+
+    python scripts/planner_first_steps.py switch exact ident 5 --episodes 32 --seed 30000
+    python scripts/planner_first_steps.py coverage --episodes 16 --seed 30000
+
+Validation seeds (30000+), not the evaluation episodes (10000+). Prints JSON lines.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+import crowdpilot.navigation.engine as eng
+from crowdpilot.navigation.planner import PlannerConfig, SpaceTimePlanner, exact_future
+
+#: Planner configurations of ``switch`` by name.
+PLANNERS = {
+    "ident": PlannerConfig(),
+    "exact": PlannerConfig(circles="true", field="true"),
+}
+#: Look-aheads of ``coverage``, env steps (0.2, 0.5 and 1.0 s at 0.04 s per step).
+AHEAD_STEPS = (5, 13, 25)
+#: Slack beyond a prediction's disc before a true position counts as outside it, metres.
+SLACK_M = 0.03
+
+
+def _engine(episodes: int, seed: int, options: dict[str, Any]) -> tuple[Any, Any]:
+    venv = gym.make_vec("crowdpilot/Goal3-v0", num_envs=episodes,
+                        vectorization_mode="vector_entry_point", **options)  # fmt: skip
+    venv.reset(seed=[seed + i for i in range(episodes)])
+    return venv, venv.unwrapped.engine  # type: ignore[attr-defined]
+
+
+def switch(first: str, then: str, k: int, episodes: int, seed: int, seconds: int = 2,
+           options: dict[str, Any] | None = None) -> dict[str, Any]:  # fmt: skip
+    """Cost per episode of each of the first ``seconds`` s, ``first`` driving for ``k`` steps.
+
+    See the module docstring. Episodes ``seed + i``; ``options`` of the task (default 80
+    Gremlins).
+    """
+    if first not in (*PLANNERS, "still") or then not in PLANNERS:
+        raise ValueError(f"planners are {(*PLANNERS, 'still')} (then: {tuple(PLANNERS)})")
+    opts = {"num_pedestrians": 80} if options is None else options
+    venv, e = _engine(episodes, seed, opts)
+    a = None if first == "still" else SpaceTimePlanner(PLANNERS[first])
+    b = SpaceTimePlanner(PLANNERS[then])
+    per_s = round(1.0 / e.config.dt)
+    cost = np.zeros((episodes, seconds))
+    alive = np.ones(episodes, dtype=bool)
+    start = np.array(e.robot[:, eng.R_X : eng.R_PSI + 1])  # (B, 3): x, y m, heading rad
+    moved, turned = 0.0, 0.0
+    for t in range(seconds * per_s):
+        if t == k:
+            pose = e.robot[:, eng.R_X : eng.R_PSI + 1]
+            moved = float(np.linalg.norm(pose[:, :2] - start[:, :2], axis=1).mean())
+            turned = float(np.abs(np.angle(np.exp(1j * (pose[:, 2] - start[:, 2])))).mean())
+        cb = b.filter_engine(e)
+        ca = np.zeros_like(cb) if a is None else a.filter_engine(e)
+        e.step(ca if t < k else cb)
+        cost[:, t // per_s] += np.where(alive, e.costs[:, eng.C_COST], 0.0)
+        alive &= ~e.done
+    venv.close()
+    return {"first": first, "then": then, "k": k, "episodes": episodes, "seed": seed,
+            "options": opts, "cost_per_second": cost.mean(0).tolist(),
+            "moved_m_at_k": moved, "turned_rad_at_k": turned}  # fmt: skip
+
+
+def coverage(episodes: int, seed: int, steps: int = 8, near_m: float = 2.5,
+             options: dict[str, Any] | None = None,
+             config: PlannerConfig | None = None) -> list[dict[str, Any]]:  # fmt: skip
+    """Per step, how much of the true future the planner's prediction misses (module doc)."""
+    opts = {"num_pedestrians": 80} if options is None else options
+    venv, e = _engine(episodes, seed, opts)
+    planner = SpaceTimePlanner(config or PlannerConfig())
+    ahead = max(AHEAD_STEPS)
+    rows = []
+    for k in range(steps):
+        command = planner.filter_engine(e)
+        pts, _, active, spread = planner.predicted_obstacles(e, steps=ahead)
+        b, n = e.ped_pos.shape[:2]
+        p = pts.shape[2] // n
+        times = (np.asarray(e.steps)[:, None] + np.arange(1, ahead + 1)[None]) * e.config.dt
+        true = exact_future(e, times)  # (B, H, N, 2)
+        pts = pts.reshape(b, ahead, n, p, 2)
+        active = active.reshape(b, n, p)
+        gap = np.linalg.norm(pts - true[:, :, :, None], axis=-1) - spread.reshape(b, ahead, n, p)
+        miss = np.where(active[:, None], gap, np.inf).min(-1)  # (B, H, N)
+        near = (
+            np.linalg.norm(true - e.robot[:, None, None, eng.R_X : eng.R_Y + 1], axis=-1).min(1)
+            < near_m
+        )
+        rows.append({
+            "step": k,
+            "near": int(near.sum()),
+            "predictions_per_gremlin": float(active.sum(-1)[near].mean()),
+            "outside_share": {f"{h * e.config.dt:.1f}s": float((miss[:, h - 1][near] > SLACK_M)
+                                                              .mean()) for h in AHEAD_STEPS},
+        })  # fmt: skip
+        e.step(command)
+    venv.close()
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="what", required=True)
+    sw = sub.add_parser("switch", help="planner A for the first K steps, then planner B")
+    sw.add_argument("first", choices=[*PLANNERS, "still"])
+    sw.add_argument("then", choices=list(PLANNERS))
+    sw.add_argument("k", type=int)
+    sw.add_argument("--seconds", type=int, default=2)
+    cov = sub.add_parser("coverage", help="the prediction's misses over the first steps")
+    cov.add_argument("--steps", type=int, default=8)
+    cov.add_argument("--near", type=float, default=2.5, help="metres")
+    for p in (sw, cov):
+        p.add_argument("--episodes", type=int, default=32)
+        p.add_argument("--seed", type=int, default=30_000)
+    args = ap.parse_args()
+    if args.what == "switch":
+        print(json.dumps(switch(args.first, args.then, args.k, args.episodes, args.seed,
+                                args.seconds)))  # fmt: skip
+    else:
+        for row in coverage(args.episodes, args.seed, args.steps, args.near):
+            print(json.dumps(row), flush=True)
+
+
+if __name__ == "__main__":
+    main()
