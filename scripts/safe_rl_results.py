@@ -32,7 +32,7 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
-from crowdpilot.files import write_json_atomic, write_text_atomic
+from crowdpilot.files import write_atomic, write_json_atomic, write_text_atomic
 
 TASKS = {
     "Goal0": ("Goal0", {}),
@@ -181,7 +181,7 @@ def _plots(results: list[dict], docs: Path) -> list[str]:
         fig.suptitle(f"{label}: learning curves (last-100-episode means)")
         fig.tight_layout()
         name = f"results_{label}.png"
-        fig.savefig(docs / name, dpi=80)
+        write_atomic(docs / name, lambda out, f=fig: f.savefig(out, format="png", dpi=80), "wb")
         plt.close(fig)
         files.append(name)
     return files

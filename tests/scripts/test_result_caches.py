@@ -120,3 +120,13 @@ def test_safe_rl_results_reuses_a_rows_evaluation_only_from_the_same_code_and_ru
     _write(run / "table_eval.json", {**stored, "key": {**stored["key"], "code_digest": "0"}})
     m._evaluated(run, {**train, "steps": 11}, 8)  # other evaluation code
     assert len(evaluated) == 5
+
+
+def test_safe_rl_results_writes_each_learning_curve_png_whole(tmp_path):
+    m = _load("safe_rl_results")
+    curve = [{"steps": 1000 * i, "wall_time_s": float(i), "reward": float(i), "cost": 0.0,
+              "success": 0.5} for i in range(4)]  # fmt: skip
+    names = m._plots([{"label": "Goal0", "algo": "ppo", "curve": curve}], tmp_path)
+    assert names == ["results_Goal0.png"]
+    assert [p.name for p in tmp_path.iterdir()] == names  # no temporary file left
+    assert (tmp_path / names[0]).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
