@@ -176,24 +176,29 @@ Design:
       drives the Car by planner A for the first K steps and by B after, both observing every
       step): identified throughout (``ident ident 0``) 1.06 / 0.34, the exact future
       throughout 0.56 / 0.31; the exact future's commands for 5 steps, then the identified
-      planner (``exact ident 5``), 0.63 / 0.19, for 3 steps 0.66 / 0.31; the identified
-      planner's for 5 steps, then the exact future, 1.00 / 0.38. So the identified planner's
-      excess is decided by its commands of the first 0.12 s, in which the Car moves 9 mm and
-      turns 0.01 rad (it needs 0.35 s to reach 90 % of its top speed): presumably they start a
-      motion that the later plans continue. From step 5 on its prediction is nearly exact
-      (``planner_first_steps.py coverage --episodes 16``: of the Gremlins passing within 2.5 m
-      in the next second, the share whose position 1 s ahead lies outside every plausible
-      circle's ring is 79 / 57 / 25 / 7 / 6 % at steps 0 / 1 / 2 / 4 / 5 and at most 2.3 % at
-      steps 6-25; a hypothesis tolerance of 0.05-0.3 m changes nothing there: the other
-      centres are out of the ranges). Holding the wheels at zero for the first steps is no
-      better (``still ident K``: 0.91 / 0.53, 0.97 / 0.53, 1.16 / 0.63 for K = 2, 3, 5). More
-      hypotheses in those steps, one per centre and each of 8 offset directions (the circle
-      point the position minus the offset, the rate from the reported velocity's tangential
-      part, kept with radius and speed in range and a radial speed under 0.5 m/s; 7.5 per
-      nearby Gremlin; an ad-hoc patch of ``CircleIdentifier.predict_hypotheses``), leave 48 %
-      uncovered at step 0 and 5 % at step 2 and cost 0.91 / 0.44, within the noise of 32
-      episodes: the first two steps would need the offset's own motion, which one velocity
-      does not give.
+      planner (``exact ident 5``), 0.63 / 0.19, for 3 / 2 / 1 steps 0.66 / 0.31, 0.72 / 0.66,
+      0.75 / 0.53 (the two seconds together 0.81, 0.97, 1.38, 1.28 against 1.41); the
+      identified planner's for 5 steps, then the exact future, 1.00 / 0.38. So the identified
+      planner's excess is decided by its commands of the first 0.12 s, in which the Car moves
+      9 mm and turns 0.01 rad (it needs 0.35 s to reach 90 % of its top speed): presumably
+      they start a motion that the later plans continue. The outcome is that sensitive to
+      commands that move the Car by less than a centimetre, so the differences between the K
+      are partly the noise of 32 episodes. In those first steps both planners switch between
+      opposite commands from step to step (the early replans start afresh, without the
+      previous plan as a lane) and agree in only 31-41 % of the worlds. From step 5 on its
+      prediction is nearly exact (``planner_first_steps.py coverage --episodes 16``: of the
+      Gremlins passing within 2.5 m in the next second, the share whose position 1 s ahead
+      lies outside every plausible circle's ring is 79 / 57 / 25 / 7 / 6 % at steps 0 / 1 / 2
+      / 4 / 5 and at most 2.3 % at steps 6-25; a hypothesis tolerance of 0.05-0.3 m changes
+      nothing there: the other centres are out of the ranges). Holding the wheels at zero for
+      the first steps is no better (``still ident K``: 0.91 / 0.53, 0.97 / 0.53, 1.16 / 0.63
+      for K = 2, 3, 5). More hypotheses in those steps, one per centre and each of 8 offset
+      directions (the circle point the position minus the offset, the rate from the reported
+      velocity's tangential part, kept with radius and speed in range and a radial speed under
+      0.5 m/s; 7.5 per nearby Gremlin; an ad-hoc patch of
+      ``CircleIdentifier.predict_hypotheses``), leave 48 % uncovered at step 0 and 5 % at step
+      2 and cost 0.91 / 0.44, within the noise of 32 episodes: the first two steps would need
+      the offset's own motion, which one velocity does not give.
     * holding each Gremlin's present Perlin offset where the map cannot predict it (the
       offset counted as a sample of the field at the Gremlin's previous position, eq. 3,
       without the 0.1 m lookup radius; unmapped Gremlins kept their 0.2 m ring only beyond
