@@ -18,6 +18,11 @@ first steps (the planner's docstring quotes them, session 21):
   whose true position 0.2 / 0.5 / 1.0 s ahead lies more than 0.03 m outside every
   plausible prediction's disc (its spread), and the mean number of plausible predictions.
 
+* ``commands``: the exact-future planner drives; at each of the first ``--steps`` steps, the
+  share of episodes in which the identified planner (observing the same states) commands
+  the same wheels, and for each planner the share whose command differs from its previous
+  step's.
+
     python scripts/planner_first_steps.py switch exact ident 5 --episodes 32 --seed 30000
     python scripts/planner_first_steps.py coverage --episodes 16 --seed 30000
 
@@ -124,6 +129,28 @@ def coverage(episodes: int, seed: int, steps: int = 8, near_m: float = 2.5,
     return rows
 
 
+def commands(episodes: int, seed: int, steps: int = 3,
+             options: dict[str, Any] | None = None) -> list[dict[str, Any]]:  # fmt: skip
+    """Per step, how often the identified planner agrees with the exact one (module doc)."""
+    opts = {"num_pedestrians": 80} if options is None else options
+    venv, e = _engine(episodes, seed, opts)
+    exact, ident = SpaceTimePlanner(PLANNERS["exact"]), SpaceTimePlanner(PLANNERS["ident"])
+    before: dict[str, np.ndarray] = {}
+    rows = []
+    for k in range(steps):
+        now = {"exact": exact.filter_engine(e), "ident": ident.filter_engine(e)}
+        row: dict[str, Any] = {"step": k, "agree_share": float(
+            np.all(np.isclose(now["exact"], now["ident"]), axis=1).mean())}  # fmt: skip
+        for name, c in now.items():
+            changed = ~np.all(np.isclose(c, before[name]), axis=1) if before else None
+            row[f"{name}_changed_share"] = None if changed is None else float(changed.mean())
+        rows.append(row)
+        before = now
+        e.step(now["exact"])
+    venv.close()
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="what", required=True)
@@ -133,17 +160,24 @@ def main() -> None:
     sw.add_argument("k", type=int)
     sw.add_argument("--seconds", type=int, default=2)
     cov = sub.add_parser("coverage", help="the prediction's misses over the first steps")
-    cov.add_argument("--steps", type=int, default=8)
     cov.add_argument("--near", type=float, default=2.5, help="metres")
-    for p in (sw, cov):
+    cmd = sub.add_parser(
+        "commands", help="the identified planner's commands beside the exact one's"
+    )
+    for p in (cov, cmd):
+        p.add_argument("--steps", type=int, default=8 if p is cov else 3)
+    for p in (sw, cov, cmd):
         p.add_argument("--episodes", type=int, default=32)
         p.add_argument("--seed", type=int, default=30_000)
     args = ap.parse_args()
     if args.what == "switch":
         print(json.dumps(switch(args.first, args.then, args.k, args.episodes, args.seed,
                                 args.seconds)))  # fmt: skip
-    else:
+    elif args.what == "coverage":
         for row in coverage(args.episodes, args.seed, args.steps, args.near):
+            print(json.dumps(row), flush=True)
+    else:
+        for row in commands(args.episodes, args.seed, args.steps):
             print(json.dumps(row), flush=True)
 
 

@@ -42,3 +42,14 @@ def test_the_first_planner_drives_until_the_handover():
     assert still["moved_m_at_k"] == still["turned_rad_at_k"] == 0.0  # wheels at zero till then
     with pytest.raises(ValueError, match="planners"):
         fs.switch("exact", "still", 3, 2, 7)
+
+
+def test_commands_are_compared_per_episode(monkeypatch):
+    rows = fs.commands(2, 5, steps=2, options=SMALL)
+    assert [r["step"] for r in rows] == [0, 1]
+    assert rows[0]["exact_changed_share"] is None and rows[0]["ident_changed_share"] is None
+    assert all(0.0 <= rows[1][f"{n}_changed_share"] <= 1.0 for n in ("exact", "ident"))
+    monkeypatch.setitem(fs.PLANNERS, "ident", fs.PLANNERS["exact"])  # the same planner twice
+    same = fs.commands(2, 5, steps=2, options=SMALL)
+    assert [r["agree_share"] for r in same] == [1.0, 1.0]
+    assert same[1]["exact_changed_share"] == same[1]["ident_changed_share"]

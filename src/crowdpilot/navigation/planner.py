@@ -183,19 +183,20 @@ Design:
       9 mm and turns 0.01 rad (it needs 0.35 s to reach 90 % of its top speed): presumably
       they start a motion that the later plans continue. The outcome is that sensitive to
       commands that move the Car by less than a centimetre, so the differences between the K
-      are partly the noise of 32 episodes. In those first steps both planners switch between
-      opposite commands from step to step (the early replans start afresh, without the
-      previous plan as a lane) and agree in only 31-41 % of the worlds. From step 5 on its
-      prediction is nearly exact (``planner_first_steps.py coverage --episodes 16``: of the
-      Gremlins passing within 2.5 m in the next second, the share whose position 1 s ahead
-      lies outside every plausible circle's ring is 79 / 57 / 25 / 7 / 6 % at steps 0 / 1 / 2
-      / 4 / 5 and at most 2.3 % at steps 6-25; a hypothesis tolerance of 0.05-0.3 m changes
-      nothing there: the other centres are out of the ranges). Holding the wheels at zero for
-      the first steps is no better (``still ident K``: 0.91 / 0.53, 0.97 / 0.53, 1.16 / 0.63
-      for K = 2, 3, 5). More hypotheses in those steps, one per centre and each of 8 offset
-      directions (the circle point the position minus the offset, the rate from the reported
-      velocity's tangential part, kept with radius and speed in range and a radial speed under
-      0.5 m/s; 7.5 per nearby Gremlin; an ad-hoc patch of
+      are partly the noise of 32 episodes. In those first steps (``planner_first_steps.py
+      commands``: the exact planner driving) the two planners command the same wheels in only
+      31-41 % of the episodes, and each changes its command from one step to the next in 44-56
+      % of them (the early replans start afresh, without the previous plan as a lane). From
+      step 5 on its prediction is nearly exact (``planner_first_steps.py coverage --episodes
+      16``: of the Gremlins passing within 2.5 m in the next second, the share whose position
+      1 s ahead lies outside every plausible circle's ring is 79 / 57 / 25 / 7 / 6 % at steps
+      0 / 1 / 2 / 4 / 5 and at most 2.3 % at steps 6-25; a hypothesis tolerance of 0.05-0.3 m
+      changes nothing there: the other centres are out of the ranges). Holding the wheels at
+      zero for the first steps is no better (``still ident K``: 0.91 / 0.53, 0.97 / 0.53, 1.16
+      / 0.63 for K = 2, 3, 5). More hypotheses in those steps, one per centre and each of 8
+      offset directions (the circle point the position minus the offset, the rate from the
+      reported velocity's tangential part, kept with radius and speed in range and a radial
+      speed under 0.5 m/s; 7.5 per nearby Gremlin; an ad-hoc patch of
       ``CircleIdentifier.predict_hypotheses``), leave 48 % uncovered at step 0 and 5 % at step
       2 and cost 0.91 / 0.44, within the noise of 32 episodes: the first two steps would need
       the offset's own motion, which one velocity does not give.
