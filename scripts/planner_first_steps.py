@@ -60,18 +60,20 @@ def _engine(episodes: int, seed: int, options: dict[str, Any]) -> tuple[Any, Any
 
 
 def switch(first: str, then: str, k: int, episodes: int, seed: int, seconds: int = 2,
-           options: dict[str, Any] | None = None) -> dict[str, Any]:  # fmt: skip
+           options: dict[str, Any] | None = None,
+           ident: PlannerConfig | None = None) -> dict[str, Any]:  # fmt: skip
     """Cost per episode of each of the first ``seconds`` s, ``first`` driving for ``k`` steps.
 
     See the module docstring. Episodes ``seed + i``; ``options`` of the task (default 80
-    Gremlins).
+    Gremlins); ``ident`` replaces the ``ident`` planner's configuration.
     """
+    configs = {**PLANNERS, **({"ident": ident} if ident is not None else {})}
     if first not in (*PLANNERS, "still") or then not in PLANNERS:
         raise ValueError(f"planners are {(*PLANNERS, 'still')} (then: {tuple(PLANNERS)})")
     opts = {"num_pedestrians": 80} if options is None else options
     venv, e = _engine(episodes, seed, opts)
-    a = None if first == "still" else SpaceTimePlanner(PLANNERS[first])
-    b = SpaceTimePlanner(PLANNERS[then])
+    a = None if first == "still" else SpaceTimePlanner(configs[first])
+    b = SpaceTimePlanner(configs[then])
     per_s = round(1.0 / e.config.dt)
     cost = np.zeros((episodes, seconds))
     alive = np.ones(episodes, dtype=bool)
@@ -159,6 +161,8 @@ def main() -> None:
     sw.add_argument("then", choices=list(PLANNERS))
     sw.add_argument("k", type=int)
     sw.add_argument("--seconds", type=int, default=2)
+    sw.add_argument("--early-replan-steps", type=int, default=None,
+                    help="the ident planner's PlannerConfig.early_replan_steps")  # fmt: skip
     cov = sub.add_parser("coverage", help="the prediction's misses over the first steps")
     cov.add_argument("--near", type=float, default=2.5, help="metres")
     cmd = sub.add_parser(
@@ -171,8 +175,10 @@ def main() -> None:
         p.add_argument("--seed", type=int, default=30_000)
     args = ap.parse_args()
     if args.what == "switch":
+        ident = (None if args.early_replan_steps is None
+                 else PlannerConfig(early_replan_steps=args.early_replan_steps))  # fmt: skip
         print(json.dumps(switch(args.first, args.then, args.k, args.episodes, args.seed,
-                                args.seconds)))  # fmt: skip
+                                args.seconds, ident=ident)))  # fmt: skip
     elif args.what == "coverage":
         for row in coverage(args.episodes, args.seed, args.steps, args.near):
             print(json.dumps(row), flush=True)

@@ -53,3 +53,11 @@ def test_commands_are_compared_per_episode(monkeypatch):
     same = fs.commands(2, 5, steps=2, options=SMALL)
     assert [r["agree_share"] for r in same] == [1.0, 1.0]
     assert same[1]["exact_changed_share"] == same[1]["ident_changed_share"]
+
+
+def test_the_ident_planners_configuration_can_be_replaced():
+    exact = fs.switch("exact", "exact", 10, 2, 7, seconds=1, options=SMALL)
+    as_ident = fs.switch("ident", "ident", 10, 2, 7, seconds=1, options=SMALL,
+                         ident=PlannerConfig(circles="true", field="true"))  # fmt: skip
+    assert as_ident["cost_per_second"] == exact["cost_per_second"]
+    assert as_ident["moved_m_at_k"] == exact["moved_m_at_k"] > 0.0

@@ -187,22 +187,23 @@ Design:
       commands``: the exact planner driving) the two planners command the same wheels in only
       31-41 % of the episodes, and each changes its command from one step to the next in 44-56
       % of them (the early replans start afresh, without the previous plan as a lane).
-      Committing sooner is no better: replanning every step for the first 3 steps instead of 8
-      gives 1.06 / 0.44, not replanning early at all (``early_replan_steps = 0``, the first
-      plan's primitive held for 6 steps) 1.19 / 0.47. From step 5 on its prediction is nearly
-      exact (``planner_first_steps.py coverage --episodes 16``: of the Gremlins passing within
-      2.5 m in the next second, the share whose position 1 s ahead lies outside every
-      plausible circle's ring is 79 / 57 / 25 / 7 / 6 % at steps 0 / 1 / 2 / 4 / 5 and at most
-      2.3 % at steps 6-25; a hypothesis tolerance of 0.05-0.3 m changes nothing there: the
-      other centres are out of the ranges). Holding the wheels at zero for the first steps is
-      no better (``still ident K``: 0.91 / 0.53, 0.97 / 0.53, 1.16 / 0.63 for K = 2, 3, 5).
-      More hypotheses in those steps, one per centre and each of 8 offset directions (the
-      circle point the position minus the offset, the rate from the reported velocity's
-      tangential part, kept with radius and speed in range and a radial speed under 0.5 m/s;
-      7.5 per nearby Gremlin; an ad-hoc patch of ``CircleIdentifier.predict_hypotheses``),
-      leave 48 % uncovered at step 0 and 5 % at step 2 and cost 0.91 / 0.44, within the noise
-      of 32 episodes: the first two steps would need the offset's own motion, which one
-      velocity does not give.
+      Committing sooner is no better (``switch ident ident 0 --early-replan-steps N``):
+      replanning every step for the first 3 steps instead of 8 gives 1.06 / 0.44, not
+      replanning early at all (``early_replan_steps = 0``, the first plan's primitive held for
+      6 steps) 1.19 / 0.47. From step 5 on its prediction is nearly exact
+      (``planner_first_steps.py coverage --episodes 16``: of the Gremlins passing within 2.5 m
+      in the next second, the share whose position 1 s ahead lies outside every plausible
+      circle's ring is 79 / 57 / 25 / 7 / 6 % at steps 0 / 1 / 2 / 4 / 5 and at most 2.3 % at
+      steps 6-25; a hypothesis tolerance of 0.05-0.3 m changes nothing there: the other
+      centres are out of the ranges). Holding the wheels at zero for the first steps is no
+      better (``still ident K``: 0.91 / 0.53, 0.97 / 0.53, 1.16 / 0.63 for K = 2, 3, 5). More
+      hypotheses in those steps, one per centre and each of 8 offset directions (the circle
+      point the position minus the offset, the rate from the reported velocity's tangential
+      part, kept with radius and speed in range and a radial speed under 0.5 m/s; 7.5 per
+      nearby Gremlin; an ad-hoc patch of ``CircleIdentifier.predict_hypotheses``), leave 48 %
+      uncovered at step 0 and 5 % at step 2 and cost 0.91 / 0.44, within the noise of 32
+      episodes: the first two steps would need the offset's own motion, which one velocity
+      does not give.
     * holding each Gremlin's present Perlin offset where the map cannot predict it (the
       offset counted as a sample of the field at the Gremlin's previous position, eq. 3,
       without the 0.1 m lookup radius; unmapped Gremlins kept their 0.2 m ring only beyond
