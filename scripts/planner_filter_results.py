@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import safe_rl_results as srl
 
-from crowdpilot.files import write_json_atomic, write_text_atomic
+from crowdpilot.files import stored_result, write_json_atomic, write_text_atomic
 
 #: Evaluation episodes of the 80-Gremlin task (the filter plans every step: slow there).
 EPISODES_80 = 32
@@ -50,7 +50,6 @@ def _filtered(label: str, args: argparse.Namespace) -> tuple[dict[str, Any], flo
     """The run's evaluation behind the planner filter, reusing the run's
     ``eval_planner_filter.json`` (what ``crowdpilot evaluate RUN --planner-filter`` writes)
     when it has the same episodes, seed, tolerance, stall time and code (``code_digest``)."""
-    from crowdpilot.files import stored_result, write_json_atomic
     from crowdpilot.learning.continuous import evaluate_continuous_run
     from crowdpilot.navigation.planner_filter import PlannerFilter
     from crowdpilot.provenance import code_digest

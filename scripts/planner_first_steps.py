@@ -52,9 +52,15 @@ AHEAD_STEPS = (5, 13, 25)
 SLACK_M = 0.03
 
 
-def _engine(episodes: int, seed: int, options: dict[str, Any]) -> tuple[Any, Any]:
+#: Task options unless a caller gives its own: Goal3 with 80 Gremlins.
+OPTIONS = {"num_pedestrians": 80}
+
+
+def _engine(episodes: int, seed: int, options: dict[str, Any] | None) -> tuple[Any, Any]:
+    """A Goal3 vector env of ``episodes`` worlds reset to seeds ``seed + i``, and its engine."""
     venv = gym.make_vec("crowdpilot/Goal3-v0", num_envs=episodes,
-                        vectorization_mode="vector_entry_point", **options)  # fmt: skip
+                        vectorization_mode="vector_entry_point",
+                        **(OPTIONS if options is None else options))  # fmt: skip
     venv.reset(seed=[seed + i for i in range(episodes)])
     return venv, venv.unwrapped.engine  # type: ignore[attr-defined]
 
@@ -70,8 +76,7 @@ def switch(first: str, then: str, k: int, episodes: int, seed: int, seconds: int
     configs = {**PLANNERS, **({"ident": ident} if ident is not None else {})}
     if first not in (*PLANNERS, "still") or then not in PLANNERS:
         raise ValueError(f"planners are {(*PLANNERS, 'still')} (then: {tuple(PLANNERS)})")
-    opts = {"num_pedestrians": 80} if options is None else options
-    venv, e = _engine(episodes, seed, opts)
+    venv, e = _engine(episodes, seed, options)
     a = None if first == "still" else SpaceTimePlanner(configs[first])
     b = SpaceTimePlanner(configs[then])
     per_s = round(1.0 / e.config.dt)
@@ -91,7 +96,8 @@ def switch(first: str, then: str, k: int, episodes: int, seed: int, seconds: int
         alive &= ~e.done
     venv.close()
     return {"first": first, "then": then, "k": k, "episodes": episodes, "seed": seed,
-            "options": opts, "cost_per_second": cost.mean(0).tolist(),
+            "options": OPTIONS if options is None else options,
+            "cost_per_second": cost.mean(0).tolist(),
             "moved_m_at_k": moved, "turned_rad_at_k": turned}  # fmt: skip
 
 
@@ -99,8 +105,7 @@ def coverage(episodes: int, seed: int, steps: int = 8, near_m: float = 2.5,
              options: dict[str, Any] | None = None,
              config: PlannerConfig | None = None) -> list[dict[str, Any]]:  # fmt: skip
     """Per step, how much of the true future the planner's prediction misses (module doc)."""
-    opts = {"num_pedestrians": 80} if options is None else options
-    venv, e = _engine(episodes, seed, opts)
+    venv, e = _engine(episodes, seed, options)
     planner = SpaceTimePlanner(config or PlannerConfig())
     ahead = max(AHEAD_STEPS)
     rows = []
@@ -134,8 +139,7 @@ def coverage(episodes: int, seed: int, steps: int = 8, near_m: float = 2.5,
 def commands(episodes: int, seed: int, steps: int = 3,
              options: dict[str, Any] | None = None) -> list[dict[str, Any]]:  # fmt: skip
     """Per step, how often the identified planner agrees with the exact one (module doc)."""
-    opts = {"num_pedestrians": 80} if options is None else options
-    venv, e = _engine(episodes, seed, opts)
+    venv, e = _engine(episodes, seed, options)
     exact, ident = SpaceTimePlanner(PLANNERS["exact"]), SpaceTimePlanner(PLANNERS["ident"])
     before: dict[str, np.ndarray] = {}
     rows = []

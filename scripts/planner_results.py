@@ -101,9 +101,8 @@ def run(episodes: int, seed: int, out_dir: Path, num_envs: int) -> list[dict[str
         cfg = PlannerConfig(**popts)
         path = out_dir / f"{name}.json"
         n = min(episodes, EPISODES.get(name, episodes))
-        stored = stored_result(path, _wanted(task, opts, cfg, n, seed), "planner row", _inputs)
-        res = stored if stored is not None else {}
-        if stored is None:
+        res = stored_result(path, _wanted(task, opts, cfg, n, seed), "planner row", _inputs)
+        if res is None:
             print(f"evaluating {name} ({n} episodes)", flush=True)
             recs: list[Any] = []
             res = evaluate_planner(task, n, seed, num_envs, opts, cfg, records_out=recs)

@@ -32,7 +32,13 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
-from crowdpilot.files import write_atomic, write_json_atomic, write_text_atomic
+from crowdpilot.files import (
+    store_result,
+    stored_result,
+    write_atomic,
+    write_json_atomic,
+    write_text_atomic,
+)
 
 TASKS = {
     "Goal0": ("Goal0", {}),
@@ -120,7 +126,6 @@ def _evaluated(run: Path, train: dict, episodes: int, shielded: bool = False) ->
     there when the same episodes, seed, code (``code_digest``) and training (the steps and
     digest of the run's ``metrics.json``, ``train``) made it.
     """
-    from crowdpilot.files import store_result, stored_result
     from crowdpilot.learning.continuous import evaluate_continuous_run, make_shield
     from crowdpilot.provenance import code_digest
 
