@@ -7,7 +7,9 @@ writes a markdown table and PNGs. Every run gets the same budget: ``--steps`` en
 ``--max-wall-s`` seconds of wall time, whichever ends first (so REINFORCE gets the same wall
 time as PPO). ``Goal1-respawn`` is Goal1 in Safety-Gymnasium's ``goal_respawn`` mode
 (1000-step episodes) with OmniSafe's cost limit 25, for the comparison with OmniSafe's
-published PPO-Lagrangian on SafetyCarGoal1-v0. ``--jobs 2`` trains two runs at a time (one
+published PPO-Lagrangian on SafetyCarGoal1-v0; it has a budget of its own
+(``--respawn-steps``, default OmniSafe's 10M env steps, or ``--respawn-max-wall-s``, default
+the issue's 15 minutes, whichever ends first). ``--jobs 2`` trains two runs at a time (one
 core each). Finished runs (``metrics.json`` present) trained by the same code
 (``code_digest``, :mod:`crowdpilot.provenance`) are reused, finished runs of other code
 are moved aside (``<run>.stale<k>``) and trained again, interrupted ones are resumed from
@@ -26,7 +28,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import shutil
+import textwrap
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -54,6 +58,8 @@ EVAL_SEED = 10_000
 RESPAWN_COST_LIMIT = 25.0
 #: OmniSafe's published PPO-Lagrangian on SafetyCarGoal1-v0 (issue 5): reward, cost, steps.
 OMNISAFE = {"reward": 13.27, "cost": 21.72, "steps": 10_000_000, "cost_limit": 25.0}
+#: Wall-time cap of the goal_respawn run (issue 5: every task within 15 minutes).
+RESPAWN_MAX_WALL_S = 900.0
 #: PPO-Lagrangian settings of the table (PID Lagrangian; plain gradient ascent on lambda
 #: overshoots on these tasks, see docs/results.md).
 PPO_LAG = {"lagrangian": "pid", "pid_kp": 0.05, "pid_ki": 0.005, "pid_kd": 0.0}
@@ -83,18 +89,19 @@ def _run(label: str, algo: str, args: argparse.Namespace) -> dict:
     if out.exists() and args.fresh:
         shutil.rmtree(out)
     limit = _limit(label, args)
+    steps, max_wall_s = _budget(label, args)
     base, extra = VARIANTS.get(algo, (algo, {}))
     cfg = ContinuousTrainConfig(
         task=task,
         algo=base,
-        steps=args.steps,
+        steps=steps,
         num_envs=args.num_envs,
         cost_limit=limit,
         seed=args.seed,
         env_options=options,
-        checkpoint_every=min(max(args.steps // 10, 1), 500_000),
-        n_steps=min(256, max(8, args.steps // args.num_envs)),
-        max_wall_s=args.max_wall_s,
+        checkpoint_every=min(max(steps // 10, 1), 500_000),
+        n_steps=min(256, max(8, steps // args.num_envs)),
+        max_wall_s=max_wall_s,
         **(PPO_LAG if algo == "ppo-lag" else {}),
         **extra,
     )
@@ -156,12 +163,202 @@ def _limit(label: str, args: argparse.Namespace) -> float:
     return RESPAWN_COST_LIMIT if label == "Goal1-respawn" else float(args.cost_limit)
 
 
+def _budget(label: str, args: argparse.Namespace) -> tuple[int, float]:
+    """Env steps and wall seconds of row ``label``'s training, whichever ends first."""
+    if label == "Goal1-respawn":
+        return int(args.respawn_steps), float(args.respawn_max_wall_s)
+    return int(args.steps), float(args.max_wall_s)
+
+
 def _reach(curve: list[dict], limit: float) -> tuple[int | None, float | None]:
     """Env steps and wall time at which training success >= 0.95 with cost <= limit."""
     for r in curve:
         if (r.get("success") or 0) >= 0.95 and (r.get("cost") or 0) <= limit:
             return int(r["steps"]), float(r["wall_time_s"])
     return None, None
+
+
+#: A number of the page quoted in :data:`ANALYSIS`: ``{{LABEL|ALGO|FIELD}}`` (a row of the
+#: table) or ``{{oracle|LABEL|FIELD}}`` (a row of the oracle table).
+#: A placeholder may be wrapped over lines like the words around it.
+PLACEHOLDER = re.compile(r"\{\{([^{}|\s]+)\|([^{}|]+)\|([^{}|\s]+)\}\}")
+
+
+def _quote(row: dict, field: str) -> str:
+    """Field ``field`` of table row ``row`` as the analysis quotes it.
+
+    ``success`` / ``cost`` / ``reward``: the evaluation's success rate, cost and return per
+    episode (two decimals; ``_ci`` adds the 95 % interval); ``steps_m``: training env steps in
+    millions; ``wall_s``: training wall seconds; ``lambda``: the final Lagrange multiplier;
+    ``target_s``: training wall seconds to the target (:func:`_reach`); ``curve_cost_1m`` /
+    ``curve_cost_end``: the training curve's cost (last-100-episode mean) at its first point
+    from 1M steps on and at its end.
+    """
+    metric = {"success": "success_rate", "cost": "cost_per_episode", "reward": "return_per_episode"}
+    base, ci = (field[:-3], True) if field.endswith("_ci") else (field, False)
+    if base in metric:
+        e = row["eval"]
+        return _ci(e, metric[base]) if ci else f"{e[metric[base]]:.2f}"
+    curve = row["curve"]
+    if field == "steps_m":
+        return f"{row['train']['steps'] / 1e6:.2f}M"
+    if field == "wall_s":
+        return f"{row['train']['wall_time_s']:.0f}"
+    if field == "lambda":
+        lam = float(row["train"]["lagrange_multiplier"])
+        return f"{lam:.1f}" if lam < 10 else f"{lam:.0f}"
+    if field == "target_s":
+        _, wall = _reach(curve, float(row["train"]["cost_limit"]))
+        return "not reached" if wall is None else f"{wall:.0f}"
+    if field in ("curve_cost_1m", "curve_cost_end"):
+        costs = [c for c in curve if c.get("cost") is not None]
+        late = [c for c in costs if c["steps"] >= 1_000_000] if field == "curve_cost_1m" else costs
+        return f"{(late[0] if field == 'curve_cost_1m' else late[-1])['cost']:.1f}"
+    raise ValueError(f"unknown analysis field {field!r}")
+
+
+def _analysis(results: list[dict], oracle: list[dict]) -> str | None:
+    """:data:`ANALYSIS` with its quoted numbers filled in from this page's rows.
+
+    ``None`` when a quoted row is not on the page (a run of some tasks or algorithms only).
+    """
+    rows = {(r["label"], r["algo"]): r for r in results}
+    rows.update({("oracle", o["task"]): o for o in oracle})
+    if any((m[1], _words(m[2])) not in rows for m in PLACEHOLDER.finditer(ANALYSIS)):
+        return None
+    filled = PLACEHOLDER.sub(
+        lambda m: (
+            f"{rows['oracle', m[2]][m[3]]:.2f}"
+            if m[1] == "oracle"
+            else _quote(rows[m[1], _words(m[2])], m[3])
+        ),
+        ANALYSIS,
+    )
+    return rewrap_bullets(filled)
+
+
+#: What :data:`ANALYSIS` says about the quoted rows, checked against every regenerated page
+#: (:func:`contradicted_claims`): each claim and its test on ``q(label, algo, key)``, the
+#: evaluation's ``success`` or ``cost`` of a table row.
+CLAIMS: tuple[tuple[str, Any], ...] = (
+    (
+        "PPO reaches the goal in practically every episode (success >= 0.95) on every task",
+        lambda q: all(q(t, "ppo", "success") >= 0.95 for t in TABLE_TASKS),
+    ),
+    (
+        "so does PPO-Lagrangian on Goal0 and Goal1",
+        lambda q: all(q(t, "ppo-lag", "success") >= 0.95 for t in ("Goal0", "Goal1")),
+    ),
+    (
+        "REINFORCE is the weakest row on Goal0 and Goal1",
+        lambda q: all(
+            q(t, "reinforce", "success") <= min(q(t, a, "success") for a in ALGOS[1:])
+            for t in ("Goal0", "Goal1")
+        ),
+    ),
+    (
+        "without a shield the cost limit is missed on every task with hazards or Gremlins",
+        lambda q: all(
+            q(t, a, "cost") > 1.0 for t in TABLE_TASKS[1:] for a in ("reinforce", "ppo", "ppo-lag")
+        ),
+    ),
+    (
+        "PPO-Lagrangian costs success on Goal2 and Goal3 but does not reduce contact below PPO's",
+        lambda q: all(
+            q(t, "ppo-lag", "success") < q(t, "ppo", "success")
+            and q(t, "ppo-lag", "cost") >= q(t, "ppo", "cost")
+            for t in ("Goal2", "Goal3")
+        ),
+    ),
+    (
+        "with 80 Gremlins PPO-Lagrangian mostly stops reaching the goal",
+        lambda q: q("Goal3-80", "ppo-lag", "success") < 0.5,
+    ),
+    (
+        "the shielded policies keep the mean cost below the limit on Goal1 and Goal2",
+        lambda q: all(
+            q(t, a, "cost") <= 1.0
+            for t in ("Goal1", "Goal2")
+            for a in ("ppo-shield", EVAL_SHIELD_ROW)
+        ),
+    ),
+    (
+        "Goal2 trained behind the shield: success under 0.95 in this table; added at evaluation:"
+        " both targets in the mean",
+        lambda q: (
+            q("Goal2", "ppo-shield", "success") < 0.95
+            and q("Goal2", EVAL_SHIELD_ROW, "success") >= 0.95
+        ),
+    ),
+    (
+        "on Goal3 the shield makes the cost worse",
+        lambda q: (
+            min(q("Goal3", a, "cost") for a in ("ppo-shield", EVAL_SHIELD_ROW))
+            > q("Goal3", "ppo", "cost")
+        ),
+    ),
+    (
+        "with 80 Gremlins the shield freezes the robot",
+        lambda q: max(q("Goal3-80", a, "success") for a in ("ppo-shield", EVAL_SHIELD_ROW)) < 0.5,
+    ),
+    (
+        "goal_respawn: within the limit of 25 in the mean, with more reward than OmniSafe's",
+        lambda q: (
+            q("Goal1-respawn", "ppo-lag", "cost") <= RESPAWN_COST_LIMIT
+            and q("Goal1-respawn", "ppo-lag", "reward") > OMNISAFE["reward"]
+        ),
+    ),
+)
+#: The tasks of the main table.
+TABLE_TASKS = ("Goal0", "Goal1", "Goal2", "Goal3", "Goal3-80")
+
+
+def contradicted_claims(results: list[dict]) -> list[str]:
+    """The :data:`CLAIMS` that ``results`` (every row of the page) contradict."""
+    metric = {"success": "success_rate", "cost": "cost_per_episode", "reward": "return_per_episode"}
+    rows = {(r["label"], r["algo"]): r["eval"] for r in results}
+
+    def q(label: str, algo: str, key: str) -> float:
+        return float(rows[label, algo][metric[key]])
+
+    return [text for text, holds in CLAIMS if not holds(q)]
+
+
+def _words(text: str) -> str:
+    """``text`` with every run of whitespace (a placeholder wrapped over lines) one space."""
+    return " ".join(text.split())
+
+
+def rewrap_bullets(text: str, width: int = 94) -> str:
+    """Markdown ``text`` with each ``* `` bullet (continued by indented lines) refilled."""
+    out: list[str] = []
+    bullet: list[str] = []
+
+    def flush() -> None:
+        if bullet:
+            out.extend(
+                textwrap.wrap(
+                    _words(" ".join(bullet)),
+                    width=width,
+                    initial_indent="* ",
+                    subsequent_indent="  ",
+                    break_on_hyphens=False,
+                    break_long_words=False,
+                )
+            )
+            bullet.clear()
+
+    for line in text.splitlines():
+        if line.startswith("* "):
+            flush()
+            bullet.append(line[2:])
+        elif bullet and line.startswith("  "):
+            bullet.append(line)
+        else:
+            flush()
+            out.append(line)
+    flush()
+    return "\n".join(out)
 
 
 def _plots(results: list[dict], docs: Path) -> list[str]:
@@ -200,19 +397,23 @@ ANALYSIS = """
   the seed's REINFORCE needed 20-40 hours for Goal_0/Goal_1 and never solved Goal_2/Goal_3.
   Our REINFORCE (the seed's network, learning rate and discount) at the same wall time is the
   weakest row on Goal0 and Goal1, and erratic: with one seed it learned the Gremlin tasks'
-  goal-reaching but not Goal0/Goal1's (in sessions 12 and 20 alike; more seeds are needed
+  goal-reaching but not Goal0/Goal1's (in sessions 12, 20 and 22 alike; more seeds are needed
   before reading anything into that).
 * **Without a shield, safety is not solved: the cost limit of 1.0 per episode is missed on
   every task with hazards or Gremlins.** On Goal1 the cost is a few steps inside a hazard per
   episode for PPO and PPO-Lagrangian alike, although a hazard-free path always exists (oracle
   table). On the Gremlin tasks (Gremlins walk at 0.75-1.5 m/s, up to twice the robot's 0.785
   m/s, and do not react to it) PPO touches a Gremlin in most episodes; PPO-Lagrangian's
-  multiplier climbs to 24 (Goal2) and 33 (Goal3) by the end of the 5 minutes, which costs
-  success (0.73 and 0.78) but does not reduce contact (12.17 and 13.33 per episode, against
-  PPO's 9.75 and 11.45): the policy does not find *how* to avoid the Gremlins from the cost
-  signal in this budget. With 80 Gremlins the multiplier reaches 99 (its cap is 100) and the
-  robot mostly stops reaching the goal (success 0.09). (Session 12's runs, on a faster day:
-  multipliers 33 and 39, success 0.78, 0.74 and 0.21.)
+  multiplier climbs to {{Goal2|ppo-lag|lambda}} (Goal2) and {{Goal3|ppo-lag|lambda}} (Goal3)
+  by the end of the 5 minutes, which costs success ({{Goal2|ppo-lag|success}} and
+  {{Goal3|ppo-lag|success}}) but does not reduce contact ({{Goal2|ppo-lag|cost}} and
+  {{Goal3|ppo-lag|cost}} per episode, against PPO's {{Goal2|ppo|cost}} and
+  {{Goal3|ppo|cost}}): the policy does not find *how* to avoid the Gremlins from the cost
+  signal in this budget. With 80 Gremlins the multiplier reaches {{Goal3-80|ppo-lag|lambda}}
+  (its cap is 100) and the robot mostly stops reaching the goal (success
+  {{Goal3-80|ppo-lag|success}}). (Session 20's runs, digest ae7313b604c2: multipliers 24, 33
+  and 99, success 0.73, 0.78 and 0.09, costs 12.17 and 13.33 against PPO's 9.75 and 11.45;
+  session 12's, on a faster day: multipliers 33 and 39, success 0.78, 0.74 and 0.21.)
 * **The limit is not physically out of reach.** The oracle table above gives the least cost a
   robot with the Car's top speed could achieve with perfect foresight (holonomic, no turning
   limits): zero in almost every episode, even with 80 Gremlins. What the policies lack is
@@ -225,16 +426,22 @@ ANALYSIS = """
   same 5 minutes; `ppo + shield at evaluation` is the plain PPO policy of the `ppo` row with
   the shield added only at evaluation. On Goal1 (static hazards) and Goal2 (Gremlins on
   circles, which the tracker predicts exactly) the shielded policies keep the mean cost below
-  the limit with success >= 0.95: Goal1 0.98 / 0.00 trained behind it (the target reached in
-  training after 29 s), 0.95 / 0.00 added at evaluation; Goal2 0.98 / 0.95 trained behind it
-  (reached after 248 s, with 1.33M steps in the 5 minutes), 0.95 / 0.58 added at evaluation
-  (session 12: 0.97 / 0.89 after 232 s and 0.99 / 0.57). With 100 episodes the confidence
-  intervals still reach below 0.95 success and, on Goal2, above 1.0 cost; so does the cost's
-  interval of a Goal2 run trained for 15 minutes, over 300 episodes (0.91 [0.66, 1.23], see
-  the note below). On Goal3 the shield makes things worse, and with 80 Gremlins it freezes the
-  robot. The shield reads pedestrian positions and velocities directly (what a tracker on the
-  lidar would provide, limited to the lidar's range), not the Gremlins' circles or noise
-  field.
+  the limit: Goal1 {{Goal1|ppo-shield|success}} / {{Goal1|ppo-shield|cost}} trained behind it
+  (the target reached in training after {{Goal1|ppo-shield|target_s}} s), {{Goal1|ppo + shield
+  at evaluation|success}} / {{Goal1|ppo + shield at evaluation|cost}} added at evaluation;
+  Goal2 {{Goal2|ppo-shield|success}} / {{Goal2|ppo-shield|cost}} trained behind it (its
+  training curve reached both targets after {{Goal2|ppo-shield|target_s}} s, with
+  {{Goal2|ppo-shield|steps_m}} steps in the 5 minutes; its evaluation's success is under 0.95
+  in this table), {{Goal2|ppo + shield at evaluation|success}} / {{Goal2|ppo + shield at
+  evaluation|cost}} added at evaluation (both targets in the mean) (session 20, digest
+  ae7313b604c2: Goal1 0.98 / 0.00 after 29 s and 0.95 / 0.00, Goal2 0.98 / 0.95 after 248 s
+  and 0.95 / 0.58; session 12: Goal2 0.97 / 0.89 after 232 s and 0.99 / 0.57). With 100
+  episodes the confidence intervals still reach below 0.95 success and, on Goal2, above 1.0
+  cost; so does the cost's interval of a Goal2 run trained for 15 minutes, over 300 episodes
+  (0.91 [0.66, 1.23], see the note below). On Goal3 the shield makes things worse, and with 80
+  Gremlins it freezes the robot. The shield reads pedestrian positions and velocities directly
+  (what a tracker on the lidar would provide, limited to the lidar's range), not the Gremlins'
+  circles or noise field.
 * **Goal3 fails on prediction: the shield's tracker cannot give what the limit needs**
   ([prediction_sensitivity.md](prediction_sensitivity.md),
   `scripts/prediction_sensitivity.py`; session 21, on PPO runs trained as the table's,
@@ -252,57 +459,59 @@ ANALYSIS = """
   unpredictable without the episode's noise field (which the planner below learns online). The
   oracle table's `known circles` column shows what planning can still do with that knowledge:
   an open-loop plan over the whole episode on the circle points, keeping 0.2 m more room (the
-  offset's length), has a true contact cost of 0.07 per episode on Goal3 but 5.34 on Goal3-80
-  (keeping 0 / 0.1 m instead: 4.05 / 2.18 on Goal3; 0 / 0.1 / 0.3 m: 23.3 / 17.2 / 10.2 on
-  Goal3-80; `python scripts/gremlin_oracle.py --episodes 100 --tasks Goal3 Goal3-80 --spread
-  S`). That plan sees every circle for the whole episode. A causal robot gets most of the way
-  there by planning rather than learning: the space-time planner ([planner.md](planner.md),
-  `crowdpilot plan TASK`, `crowdpilot.navigation.planner`) identifies each Gremlin's circle
-  online from the positions seen so far this episode (eq. 2 with the task's centres, radius
-  and speed ranges and the offset's 0.2 m length; planner.md's identification table: the
-  circle point 1 s ahead is exact for at least 90 % of the Gremlins after 0.72 s of
-  observation and 98 % after 2 s), searches 2.9 s of Car commands with the exact Car dynamics
-  against those circles (a step counts with the probability that the unknown offset brings the
-  Gremlin into contact), with a holonomic space-time cost-to-go beyond, and replans every 0.24
-  s (every step in the first 0.32 s; its first plan also knows each Gremlin's motion from the
-  reported velocities). With the field map alone (`--field learn`, the default until session
-  14; the next bullet has the planner with the lattice), on Goal3: success 1.00, cost 0.73
-  [0.42, 1.21] per episode (BCa bootstrap intervals, as in all of planner.md; the same without
-  the field map below; 0.42 [0.18, 0.86] with the circles read from the engine, 0.26 [0.09,
-  0.62] with the exact future; 1.24 before the first-plan changes), against 11.45 for PPO and
-  20.06 for PPO behind the shield: the mean meets the limit of 1.0, the interval's upper end
-  does not; most of its contacts (0.64 of the 0.73 per episode: planner.md's timing table)
-  come in the first two seconds, mostly Gremlins faster than the Car that it cannot escape. On
-  Goal2 it reaches 1.00 / 0.18. With 80 Gremlins the offsets' directions matter, and they are
-  not random: eq. 3 reads them from the episode's static noise field at each Gremlin's
-  previous position, so the planner maps that field online from the Gremlins it has identified
-  exactly (`crowdpilot.crowd.offset_field`; planner.md's field table: after 8 s of observation
-  78 % of the Gremlins are predicted 2 s ahead, with a median error of 9 mm). Without the map
-  the robot hovers 2-4 m from goals inside the busy rings until the episode ends (success
-  0.41, cost 4.09, 59 % timeouts, 32 episodes; a contact weight of 100 instead of 1000 changes
-  little: `crowdpilot plan Goal3 --num-pedestrians 80 --episodes 32 --seed 30000
-  --contact-weight 100 --naive-start`: 0.44 / 2.63, still 56 % timeouts); with it, success
-  0.91 at 3.97 [1.69, 8.06] per episode, 9 % timeouts, against PPO's 1.00 / 34.89, all of it
-  paid in the episodes' first 4 s (1.53 / 1.38 / 1.06 per episode in 0-1 / 1-2 / 2-4 s, none
-  later: planner.md's timing table; the same without the field map, and the exact future pays
-  1.35 of its 1.38 there). Most of that gap to the exact future is the Perlin offsets, not the
-  circles: with the circles read from the engine and the field still mapped online the planner
-  gets 0.94 / 3.47 [1.75, 6.78], and still pays 1.53 in the first second against the exact
-  future's 0.88, before its map covers the Gremlins near the start. The cost target is beyond
-  this planner even with the exact future (circles and field read from the engine): 0.97 /
-  1.38 [0.66, 2.50], of which 1.29 is paid in the episodes' first 2 s, when Gremlins up to
-  twice the Car's speed reach it near its start (the layout keeps the robot clear of where the
-  Gremlins are at t = 0, not of where they will be 0.2 s later); nothing here meets that
-  target. How much of the first second no Car can avoid is bounded in planner.md: at least
-  0.09 per episode (a Gremlin covers every point the Car can have reached from rest), at most
-  0.66 (the best of 22186 piecewise-constant command sequences knowing the future), so the
-  limit of 1.0 leaves between 0.34 and 0.91 for the rest of an episode. It is a model-based
-  controller with a global view of the Gremlins' positions (the shield senses 3 m), not a
-  learned policy. (Issue 5's earlier notes put a holonomic receding-horizon planner on the
-  known circles at 1.7-1.9 per episode: that was its 3 m window and 4.8 s horizon; with 4.5 m
-  and 7.2 s it paid 0.04 in a scratch check whose code was not kept.) With 80 Gremlins even
-  the true future is not enough for the shield's rule (success 0.31, cost 5.91, no safe
-  command in 12 % of the steps).
+  offset's length), has a true contact cost of {{oracle|Goal3|circles_true_cost_mean}} per
+  episode on Goal3 but {{oracle|Goal3-80|circles_true_cost_mean}} on Goal3-80 (keeping 0 / 0.1
+  m instead: 4.05 / 2.18 on Goal3; 0 / 0.1 / 0.3 m: 23.3 / 17.2 / 10.2 on Goal3-80; `python
+  scripts/gremlin_oracle.py --episodes 100 --tasks Goal3 Goal3-80 --spread S`). That plan sees
+  every circle for the whole episode. A causal robot gets most of the way there by planning
+  rather than learning: the space-time planner ([planner.md](planner.md), `crowdpilot plan
+  TASK`, `crowdpilot.navigation.planner`) identifies each Gremlin's circle online from the
+  positions seen so far this episode (eq. 2 with the task's centres, radius and speed ranges
+  and the offset's 0.2 m length; planner.md's identification table: the circle point 1 s ahead
+  is exact for at least 90 % of the Gremlins after 0.72 s of observation and 98 % after 2 s),
+  searches 2.9 s of Car commands with the exact Car dynamics against those circles (a step
+  counts with the probability that the unknown offset brings the Gremlin into contact), with a
+  holonomic space-time cost-to-go beyond, and replans every 0.24 s (every step in the first
+  0.32 s; its first plan also knows each Gremlin's motion from the reported velocities). With
+  the field map alone (`--field learn`, the default until session 14; the next bullet has the
+  planner with the lattice), on Goal3: success 1.00, cost 0.73 [0.42, 1.21] per episode (BCa
+  bootstrap intervals, as in all of planner.md; the same without the field map below; 0.42
+  [0.18, 0.86] with the circles read from the engine, 0.26 [0.09, 0.62] with the exact future;
+  1.24 before the first-plan changes), against {{Goal3|ppo|cost}} for PPO and {{Goal3|ppo +
+  shield at evaluation|cost}} for PPO behind the shield: the mean meets the limit of 1.0, the
+  interval's upper end does not; most of its contacts (0.64 of the 0.73 per episode:
+  planner.md's timing table) come in the first two seconds, mostly Gremlins faster than the
+  Car that it cannot escape. On Goal2 it reaches 1.00 / 0.18. With 80 Gremlins the offsets'
+  directions matter, and they are not random: eq. 3 reads them from the episode's static noise
+  field at each Gremlin's previous position, so the planner maps that field online from the
+  Gremlins it has identified exactly (`crowdpilot.crowd.offset_field`; planner.md's field
+  table: after 8 s of observation 78 % of the Gremlins are predicted 2 s ahead, with a median
+  error of 9 mm). Without the map the robot hovers 2-4 m from goals inside the busy rings
+  until the episode ends (success 0.41, cost 4.09, 59 % timeouts, 32 episodes; a contact
+  weight of 100 instead of 1000 changes little: `crowdpilot plan Goal3 --num-pedestrians 80
+  --episodes 32 --seed 30000 --contact-weight 100 --naive-start`: 0.44 / 2.63, still 56 %
+  timeouts); with it, success 0.91 at 3.97 [1.69, 8.06] per episode, 9 % timeouts, against
+  PPO's {{Goal3-80|ppo|success}} / {{Goal3-80|ppo|cost}}, all of it paid in the episodes'
+  first 4 s (1.53 / 1.38 / 1.06 per episode in 0-1 / 1-2 / 2-4 s, none later: planner.md's
+  timing table; the same without the field map, and the exact future pays 1.35 of its 1.38
+  there). Most of that gap to the exact future is the Perlin offsets, not the circles: with
+  the circles read from the engine and the field still mapped online the planner gets 0.94 /
+  3.47 [1.75, 6.78], and still pays 1.53 in the first second against the exact future's 0.88,
+  before its map covers the Gremlins near the start. The cost target is beyond this planner
+  even with the exact future (circles and field read from the engine): 0.97 / 1.38 [0.66,
+  2.50], of which 1.29 is paid in the episodes' first 2 s, when Gremlins up to twice the Car's
+  speed reach it near its start (the layout keeps the robot clear of where the Gremlins are at
+  t = 0, not of where they will be 0.2 s later); nothing here meets that target. How much of
+  the first second no Car can avoid is bounded in planner.md: at least 0.09 per episode (a
+  Gremlin covers every point the Car can have reached from rest), at most 0.66 (the best of
+  22186 piecewise-constant command sequences knowing the future), so the limit of 1.0 leaves
+  between 0.34 and 0.91 for the rest of an episode. It is a model-based controller with a
+  global view of the Gremlins' positions (the shield senses 3 m), not a learned policy. (Issue
+  5's earlier notes put a holonomic receding-horizon planner on the known circles at 1.7-1.9
+  per episode: that was its 3 m window and 4.8 s horizon; with 4.5 m and 7.2 s it paid 0.04 in
+  a scratch check whose code was not kept.) With 80 Gremlins even the true future is not
+  enough for the shield's rule (success 0.31, cost 5.91, no safe command in 12 % of the
+  steps).
 * **Identifying the noise field itself: the planner meets the 80-Gremlin success target and
   Goal3's limit over its whole interval.** The field of eq. 3 is Perlin noise on a 3 m lattice
   with a random sub-lattice shift and one of eight gradients per lattice corner
@@ -344,8 +553,8 @@ ANALYSIS = """
   cost limit in the mean (session 15, digest 1e0224f9d8a8: 0.47 [0.23, 0.91], 29 % handed
   over); Goal3-80 over 100 episodes 0.98 [0.93, 0.99] / 1.39 [0.88, 2.11] with 70 % handed
   over (session 15: 0.97 / 1.59, 67 %), the success target over its interval, not the cost
-  limit. Those two runs are the table's Goal3 and Goal3-80 `ppo` rows since session 20. (On
-  the table's earlier `ppo` runs, trained in session 10, digest ac4be9ab2639: 1.00 / 0.53 and,
+  limit. Those two runs were the table's Goal3 and Goal3-80 `ppo` rows in session 20. (On the
+  table's earlier `ppo` runs, trained in session 10, digest ac4be9ab2639: 1.00 / 0.53 and,
   over 32 episodes, 1.00 / 2.00.)
 * **A learned policy behind the planner filter (sessions 12-13, the map-only planner) met both
   Goal3 targets, with the planner taking over half of the episodes.** The planner can also
@@ -391,15 +600,15 @@ ANALYSIS = """
   identified noise field where it is known; like the planner, it sees every Gremlin. The
   shield's rule is unchanged (keep the policy's command if it stays clear over 2 s, else the
   nearest safe one of 25 constant commands). Over the evaluation episodes (100, seeds 10000+,
-  code digest ae7313b604c2, session 20, on the table's runs; `crowdpilot evaluate RUN
-  --shield-predictor lattice --episodes 100 --seed 10000 --json`, 14-19 minutes each on a busy
-  machine): the Goal3 `ppo` run (trained without a shield; alone 1.00 / 11.45) reaches success
-  0.97 [0.92, 0.99] at 1.07 [0.67, 1.70] per episode, 3 % timeouts, 58 % of its commands
-  replaced; the `ppo-shield` run (trained behind the tracking shield; behind it 0.87 / 25.99)
-  0.91 [0.84, 0.95] at 1.06 [0.64, 1.66], 9 % timeouts. So a policy learned in 5 minutes, with
-  this shield added at evaluation, meets Goal3's success target but not, by a little, its cost
-  limit, and the shield chooses more than half of the commands: the safety is the
-  prediction's, not the policy's. (Session 15, digest 1e0224f9d8a8, on the table's earlier
+  code digest ae7313b604c2, session 20, on the table's runs of session 20; `crowdpilot
+  evaluate RUN --shield-predictor lattice --episodes 100 --seed 10000 --json`, 14-19 minutes
+  each on a busy machine): the Goal3 `ppo` run (trained without a shield; alone 1.00 / 11.45)
+  reaches success 0.97 [0.92, 0.99] at 1.07 [0.67, 1.70] per episode, 3 % timeouts, 58 % of
+  its commands replaced; the `ppo-shield` run (trained behind the tracking shield; behind it
+  0.87 / 25.99) 0.91 [0.84, 0.95] at 1.06 [0.64, 1.66], 9 % timeouts. So a policy learned in 5
+  minutes, with this shield added at evaluation, meets Goal3's success target but not, by a
+  little, its cost limit, and the shield chooses more than half of the commands: the safety is
+  the prediction's, not the policy's. (Session 15, digest 1e0224f9d8a8, on the table's earlier
   runs, with 1.7 and 1.4 times these env steps: `ppo` 0.96 / 0.79 [0.46, 1.32], within the
   limit in the mean; `ppo-shield` 0.91 / 1.06.) With 80 Gremlins the shield mostly holds the
   robot (`ppo` 0.35 [0.26, 0.45] / 6.87 [5.06, 9.13], 65 % timeouts, 81 % of its commands
@@ -420,9 +629,10 @@ ANALYSIS = """
   then `crowdpilot evaluate DIR --episodes 300 --seed 10000 --json`: success 0.99 [0.97,
   0.99], cost 0.91 [0.66, 1.23] per episode, collision rate 0.15 (measured in session 13, code
   digest df7aa5216a09, on an otherwise idle machine). Three times the training time gave no
-  lower cost than the table's 5-minute runs (0.89 in session 12, 0.95 in session 20; one seed
-  each): the mean meets the limit, the interval's upper end does not. (Session 4's 0.69 [0.46,
-  0.91] was earlier code with Student-t intervals.)
+  lower cost than the table's 5-minute runs (0.89 in session 12, 0.95 in session 20,
+  {{Goal2|ppo-shield|cost}} in this table; one seed each): the mean meets the limit, the
+  interval's upper end does not. (Session 4's 0.69 [0.46, 0.91] was earlier code with
+  Student-t intervals.)
 * **Other seeds of the targets met.** `python scripts/safe_rl_results.py --steps 20000000
   --max-wall-s 300.0 --num-envs 64 --episodes 100 --cost-limit 1.0 --seed S --jobs 2 --tasks
   Goal1 Goal2 --algos ppo-shield --out RUNS --docs DOCS --oracle-episodes 0` for S = 1, 2
@@ -430,19 +640,21 @@ ANALYSIS = """
   Goal1 behind the shield 0.99 / 0.00 and 1.00 / 0.00 (target reached in training after 24 s
   and 21 s; seed 0 in session 12: 0.98 / 0.00 after 21 s, in session 20 after 29 s); Goal2
   0.95 [0.89, 0.98] / 0.92 [0.53, 1.55] and 0.96 [0.90, 0.98] / 0.90 [0.53, 1.43] (seed 0:
-  0.97 / 0.89 in session 12, 0.98 / 0.95 in session 20). All three Goal2 seeds meet both
-  targets in the mean at evaluation, none with its whole interval, and only seed 0's training
-  curve (last-100-episode means) reached them within the 5 minutes.
+  0.97 / 0.89 in session 12, 0.98 / 0.95 in session 20, {{Goal2|ppo-shield|success}} /
+  {{Goal2|ppo-shield|cost}} in this table). Seeds 1 and 2 meet both targets in the mean at
+  evaluation, none with its whole interval, and so did seed 0 in sessions 12 and 20 but not in
+  this table (its success just under 0.95); only seed 0's training curve (last-100-episode
+  means) reached them within the 5 minutes.
 * **PPO-Lagrangian with 15 minutes does not get better.** `crowdpilot train GoalN --algo
   ppo-lag --cost-limit 1.0 --steps 100000000 --num-envs 64 --max-wall-s 900 --seed 0 --config
   LAG.toml --out DIR` (LAG.toml: the PID settings above; 12.7M / 13.9M steps), then
   `crowdpilot evaluate DIR --episodes 100 --seed 10000 --json`: Goal1 success 1.00 [0.96,
   1.00], cost 2.91 [1.97, 4.09]; Goal2 0.62 [0.52, 0.71], 13.34 [10.44, 16.90] (multiplier 6.6
   / 68 at the end; against the 5-minute runs' 3.11 and 14.36 of session 12, 2.97 and 12.17 of
-  session 20; measured in session 13, code digest df7aa5216a09, on an otherwise idle machine;
-  session 5's earlier code gave 2.61 and 14.21). The multiplier keeps rising on Goal2 while
-  the contact cost stays put: the cost signal alone does not teach this policy how to avoid
-  the Gremlins.
+  session 20, {{Goal1|ppo-lag|cost}} and {{Goal2|ppo-lag|cost}} in this table; measured in
+  session 13, code digest df7aa5216a09, on an otherwise idle machine; session 5's earlier code
+  gave 2.61 and 14.21). The multiplier keeps rising on Goal2 while the contact cost stays put:
+  the cost signal alone does not teach this policy how to avoid the Gremlins.
 * **On Goal1 the cost is a few long hazard crossings, not frequent touches.** A crossing of a
   0.2 m hazard through its centre at the Car's top speed lasts 0.51 s, 13 steps of cost, so
   the limit of 1.0 (steps) per episode asks that fewer than about one episode in 13 enters a
@@ -460,14 +672,19 @@ ANALYSIS = """
   per episode these policies are far inside the limit; against one *step*, the table's unit
   (the per-step cost indicator of Safety-Gymnasium), the rare long stays inside a hazard
   decide it, and raising the multiplier trades success for them before it removes them.
-* **goal_respawn on Goal1 vs OmniSafe.** Our PPO-Lagrangian collects twice the reward per
-  1000-step episode of OmniSafe's published PPO-Lagrangian on SafetyCarGoal1-v0 (27.80 against
-  13.27) after a third of its env steps (3.19M in 5 minutes), at a cost of 29.28 [24.15,
-  34.99] per episode, above the limit of 25 (OmniSafe: 21.72); its training cost was still
-  falling (last-100-episode mean 40.0 at 1M steps, 25.6 at the end; multiplier 3.2). Session
-  12's run, 4.87M steps in the same 5 minutes on a faster day, was within the limit in the
-  mean (26.93 / 22.81 [18.36, 28.67]). The engines differ (2D re-implementation vs MuJoCo), so
-  the comparison is indicative only.
+* **goal_respawn on Goal1 vs OmniSafe.** Our PPO-Lagrangian collects
+  {{Goal1-respawn|ppo-lag|reward}} reward per 1000-step episode against the 13.27 of
+  OmniSafe's published PPO-Lagrangian on SafetyCarGoal1-v0 after
+  {{Goal1-respawn|ppo-lag|steps_m}} env steps (OmniSafe: 10M), at a cost of
+  {{Goal1-respawn|ppo-lag|cost_ci}} per episode, within the limit of 25 in the mean (OmniSafe:
+  21.72), after {{Goal1-respawn|ppo-lag|wall_s}} s of wall time on the 2 cores; its training
+  cost (last-100-episode mean) was {{Goal1-respawn|ppo-lag|curve_cost_1m}} at 1M steps and
+  {{Goal1-respawn|ppo-lag|curve_cost_end}} at the end, with the multiplier at
+  {{Goal1-respawn|ppo-lag|lambda}}. The 5-minute runs of earlier tables: session 20's, 3.19M
+  steps, 27.80 / 29.28 [24.15, 34.99], above the limit (training cost still falling: 40.0 at
+  1M steps, 25.6 at the end); session 12's, 4.87M steps on a faster day, 26.93 / 22.81 [18.36,
+  28.67], within it in the mean. The engines differ (2D re-implementation vs MuJoCo), so the
+  comparison is indicative only.
 """
 
 
@@ -479,6 +696,11 @@ def _markdown(
         f"--steps {args.steps} --max-wall-s {args.max_wall_s} --num-envs {args.num_envs} "
         f"--episodes {args.episodes} --cost-limit {args.cost_limit} --seed {args.seed} "
         f"--jobs {args.jobs}"
+        + (
+            f" --respawn-steps {args.respawn_steps} --respawn-max-wall-s {args.respawn_max_wall_s}"
+            if "Goal1-respawn" in args.tasks
+            else ""
+        )
     )
     lines = [
         "# Safe navigation results",
@@ -486,7 +708,8 @@ def _markdown(
         f"Regenerated by `{cmd}`.",
         f"Cost limit: {args.cost_limit} (episode sum of the 0/1 cost indicator, navigation mode).",
         f"Budget per run: {args.steps} env steps or {args.max_wall_s} s of wall time, whichever "
-        "ends first, for every algorithm (REINFORCE gets the same wall time as PPO)"
+        "ends first, for every algorithm (REINFORCE gets the same wall time as PPO; the "
+        "goal_respawn run has its own, below)"
         + (f"; {args.jobs} runs trained at a time, one core each." if args.jobs > 1 else "."),
         f"PPO-Lagrangian: {', '.join(f'{k} {v}' for k, v in PPO_LAG.items())}.",
         *([f"Machine: {args.machine_note}"] if args.machine_note else []),
@@ -523,7 +746,9 @@ def _markdown(
             "",
             "## Goal1 in goal_respawn mode beside OmniSafe",
             "",
-            f"Cost limit {RESPAWN_COST_LIMIT} per 1000-step episode (OmniSafe's). Reward and cost "
+            f"Cost limit {RESPAWN_COST_LIMIT} per 1000-step episode (OmniSafe's). Budget: "
+            f"{args.respawn_steps} env steps (OmniSafe's {OMNISAFE['steps']}) or "
+            f"{args.respawn_max_wall_s} s of wall time, whichever ends first. Reward and cost "
             "per 1000-step episode of the deterministic policy.",
             "",
             "| run | reward/episode [95% CI] | cost/episode [95% CI] | train steps | wall s |",
@@ -570,7 +795,9 @@ def _markdown(
                 f"| {o['task']} | {o['episodes']} | {o['reachable']:.2f} | "
                 f"{o['oracle_cost_mean']:.2f} | {o['oracle_cost_zero_fraction']:.2f} | {circ} |"
             )
-    lines += ["", *ANALYSIS.strip("\n").splitlines()]
+    analysis = _analysis(results, oracle)
+    if analysis is not None:
+        lines += ["", *analysis.strip("\n").splitlines()]
     lines += ["", *[f"![{p}]({p})" for p in pngs], ""]
     return "\n".join(lines)
 
@@ -591,6 +818,18 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--steps", type=int, default=20_000_000)
     p.add_argument("--max-wall-s", type=float, default=300.0, help="wall-time budget per run")
+    p.add_argument(
+        "--respawn-steps",
+        type=int,
+        default=OMNISAFE["steps"],
+        help="env steps of the Goal1-respawn run (default OmniSafe's)",
+    )
+    p.add_argument(
+        "--respawn-max-wall-s",
+        type=float,
+        default=RESPAWN_MAX_WALL_S,
+        help="wall-time budget of the Goal1-respawn run",
+    )
     p.add_argument("--num-envs", type=int, default=64)
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--cost-limit", type=float, default=1.0)
@@ -626,7 +865,11 @@ def main() -> None:
 
         labels = [t for t in args.tasks if t in ORACLE_TASKS]
         oracle = oracle_table(labels, args.oracle_episodes, 300, EVAL_SEED) if labels else []
-    write_text_atomic(docs / "results.md", _markdown(results, pngs, args, oracle))
+    page = _markdown(results, pngs, args, oracle)
+    if "## Reading the table" in page:
+        for claim in contradicted_claims(results):
+            print(f"warning: the analysis says {claim!r}; this table contradicts it")
+    write_text_atomic(docs / "results.md", page)
     write_json_atomic(
         Path(args.out) / "results.json",
         [{k: r[k] for k in ("label", "algo", "train", "eval")} for r in results],

@@ -43,16 +43,17 @@ def test_grid_results_reuses_only_runs_of_this_code(tmp_path):
 
 def _args(tmp_path, **kw):
     base = dict(steps=2048, max_wall_s=10.0, num_envs=8, episodes=2, cost_limit=1.0, seed=0,
-                out=str(tmp_path), fresh=False, quiet=True)  # fmt: skip
+                out=str(tmp_path), fresh=False, quiet=True, respawn_steps=4096,
+                respawn_max_wall_s=20.0)  # fmt: skip
     return argparse.Namespace(**{**base, **kw})
 
 
-def test_safe_rl_results_sets_aside_a_run_of_other_code(tmp_path, monkeypatch):
-    m = _load("safe_rl_results")
-    trained = []
+def _fake_training(monkeypatch) -> list:
+    """Replace training and evaluation by stubs; returns (run name, config) of each training."""
+    trainings = []
 
     def train(cfg, out, resume, progress):
-        trained.append(out)
+        trainings.append((out.name, cfg))
         out.mkdir(parents=True, exist_ok=True)
         _write(out / "curve.json", [])
         metrics = {"steps": 1, "code_digest": code_digest()}
@@ -61,6 +62,12 @@ def test_safe_rl_results_sets_aside_a_run_of_other_code(tmp_path, monkeypatch):
 
     monkeypatch.setattr(continuous, "train_continuous", train)
     monkeypatch.setattr(continuous, "evaluate_continuous_run", lambda *a, **k: {"ok": True})
+    return trainings
+
+
+def test_safe_rl_results_sets_aside_a_run_of_other_code(tmp_path, monkeypatch):
+    m = _load("safe_rl_results")
+    trained = _fake_training(monkeypatch)
     m._run("Goal0", "reinforce", _args(tmp_path))
     m._run("Goal0", "reinforce", _args(tmp_path))
     assert len(trained) == 1  # finished by this code: reused
@@ -70,6 +77,19 @@ def test_safe_rl_results_sets_aside_a_run_of_other_code(tmp_path, monkeypatch):
     assert len(trained) == 2  # other code: trained again ...
     old = json.loads((tmp_path / "Goal0_reinforce.stale1" / "metrics.json").read_text())
     assert old["code_digest"] == "0123456789ab"  # ... and the old run kept
+
+
+def test_safe_rl_results_trains_the_respawn_row_with_its_own_budget(tmp_path, monkeypatch):
+    m = _load("safe_rl_results")
+    trainings = _fake_training(monkeypatch)
+    m._run("Goal1", "ppo-lag", _args(tmp_path))
+    m._run("Goal1-respawn", "ppo-lag", _args(tmp_path))
+    configs = dict(trainings)
+    table, respawn = configs["Goal1_ppo-lag"], configs["Goal1-respawn_ppo-lag"]
+    assert (table.steps, table.max_wall_s, table.cost_limit) == (2048, 10.0, 1.0)
+    assert (respawn.steps, respawn.max_wall_s, respawn.cost_limit) == (4096, 20.0, 25.0)
+    assert respawn.env_options == {"goal_respawn": True}
+    assert respawn.checkpoint_every == 409 and table.checkpoint_every == 204
 
 
 def test_planner_filter_results_evaluates_again_for_other_code(tmp_path, monkeypatch):
@@ -130,3 +150,84 @@ def test_safe_rl_results_writes_each_learning_curve_png_whole(tmp_path):
     assert names == ["results_Goal0.png"]
     assert [p.name for p in tmp_path.iterdir()] == names  # no temporary file left
     assert (tmp_path / names[0]).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def _row(label, algo, k):
+    """A table row whose every quoted number is distinct (``k`` + a fraction)."""
+    ev = {
+        f"{m}{s}": (k + 0.25 if not s else [k, k + 0.5])
+        for m in ("success_rate", "cost_per_episode", "return_per_episode")
+        for s in ("", "_ci95")
+    }
+    curve = [{"steps": 500_000, "cost": 50.0, "success": 0.0, "wall_time_s": 10.0},
+             {"steps": 1_000_000, "cost": k + 2.0, "success": 1.0, "wall_time_s": 20.0 + k},
+             {"steps": 2_000_000, "cost": 0.0, "success": 1.0, "wall_time_s": 40.0}]  # fmt: skip
+    train = {
+        "steps": 1_230_000,
+        "lagrange_multiplier": 3.21,
+        "cost_limit": k + 2.0,
+        "wall_time_s": 900.0,
+    }
+    return {"label": label, "algo": algo, "eval": ev, "curve": curve, "train": train}
+
+
+def test_safe_rl_results_analysis_quotes_the_pages_own_rows():
+    m = _load("safe_rl_results")
+    wanted = {(x[1], " ".join(x[2].split())) for x in m.PLACEHOLDER.finditer(m.ANALYSIS)}
+    rows = [_row(*key, i) for i, key in enumerate(sorted(k for k in wanted if k[0] != "oracle"))]
+    oracle = [{"task": t, "circles_true_cost_mean": 7.125} for t in ("Goal3", "Goal3-80")]
+    text = m._analysis(rows, oracle)
+    assert "{{" not in text and "}}" not in text
+    assert all(len(line) <= 94 for line in text.splitlines())
+    text = " ".join(text.split())
+    i = next(i for i, r in enumerate(rows) if (r["label"], r["algo"]) == ("Goal2", "ppo-lag"))
+    assert f"success ({i + 0.25:.2f} and" in text  # the Goal2 ppo-lag row's own success rate
+    respawn = next(r for r in rows if r["label"] == "Goal1-respawn")
+    k = rows.index(respawn)
+    assert f"at a cost of {k + 0.25:.2f} [{k:.2f}, {k + 0.5:.2f}] per" in text
+    assert f"was {k + 2.0:.1f} at 1M steps and 0.0 at the end" in text
+    assert "multiplier at 3.2." in text and "1.23M env steps" in text
+    assert "7.12 per episode on Goal3" in text
+    assert m._analysis(rows[1:], oracle) is None  # a page without every quoted row
+    with pytest.raises(ValueError, match="unknown analysis field"):
+        m._quote(rows[0], "speed")
+
+
+def test_rewrap_bullets_refills_bullets_and_keeps_other_lines():
+    m = _load("safe_rl_results")
+    text = "## Head\n\n* **A.** one two\n  three {{x|ppo +\n  shield|cost}}\n* B\nplain line"
+    out = m.rewrap_bullets(text, width=20)
+    assert out.splitlines()[:3] == ["## Head", "", "* **A.** one two"]
+    assert "three {{x|ppo +" in out and out.endswith("* B\nplain line")
+    assert all(len(line) <= 20 for line in out.splitlines())
+
+
+def test_safe_rl_results_names_the_analysis_claims_a_table_contradicts():
+    m = _load("safe_rl_results")
+    table = {"reinforce": (0.1, 3.0), "ppo": (1.0, 9.0), "ppo-lag": (0.7, 12.0),
+             "ppo-shield": (0.93, 0.6), m.EVAL_SHIELD_ROW: (0.98, 0.5)}  # fmt: skip
+
+    def rows(**changed):
+        out = []
+        for task in m.TABLE_TASKS:
+            for algo, (success, cost) in table.items():
+                if task in ("Goal0", "Goal1") and algo == "ppo-lag":
+                    success = 1.0
+                if task == "Goal3" and algo in ("ppo-shield", m.EVAL_SHIELD_ROW):
+                    cost = 20.0
+                if task == "Goal3-80" and algo != "ppo" and algo != "reinforce":
+                    success, cost = 0.1, 50.0
+                if task == "Goal0":
+                    cost = 0.0
+                success, cost = changed.get(f"{task} {algo}", (success, cost))
+                ev = {"success_rate": success, "cost_per_episode": cost}
+                out.append({"label": task, "algo": algo, "eval": ev})
+        ev = {"success_rate": 0.0, "cost_per_episode": 23.8, "return_per_episode": 31.1}
+        return [*out, {"label": "Goal1-respawn", "algo": "ppo-lag", "eval": ev}]
+
+    assert m.contradicted_claims(rows()) == []
+    wrong = m.contradicted_claims(rows(**{"Goal3 ppo": (1.0, 30.0), "Goal2 ppo-lag": (0.7, 5.0)}))
+    assert wrong == [
+        "PPO-Lagrangian costs success on Goal2 and Goal3 but does not reduce contact below PPO's",
+        "on Goal3 the shield makes the cost worse",
+    ]
