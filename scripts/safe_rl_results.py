@@ -396,9 +396,19 @@ ANALYSIS = """
   the goal in practically every evaluation episode on every task within the 5-minute budget;
   the seed's REINFORCE needed 20-40 hours for Goal_0/Goal_1 and never solved Goal_2/Goal_3.
   Our REINFORCE (the seed's network, learning rate and discount) at the same wall time is the
-  weakest row on Goal0 and Goal1, and erratic: with one seed it learned the Gremlin tasks'
-  goal-reaching but not Goal0/Goal1's (in sessions 12, 20 and 22 alike; more seeds are needed
-  before reading anything into that).
+  weakest row on Goal0 and Goal1 of this table (success {{Goal0|reinforce|success}} and
+  {{Goal1|reinforce|success}}), but that is its training seed 0, which learned the Gremlin
+  tasks' goal-reaching and not Goal0/Goal1's in sessions 12, 20 and 22 alike. With seeds 1 and
+  2 (session 22, code digest dc599caa75f6, two runs at a time; `python
+  scripts/safe_rl_results.py --steps 20000000 --max-wall-s 300.0 --num-envs 64 --episodes 100
+  --cost-limit 1.0 --seed S --jobs 2 --tasks Goal0 Goal1 Goal2 --algos reinforce --out RUNS
+  --docs DOCS --oracle-episodes 0`) REINFORCE reaches the goal in every evaluation episode of
+  Goal0 (cost 0.00; the target reached in training after 17 s and 13 s, 1.0M and 0.7M steps)
+  and Goal1 (training success >= 0.95 after 49 s and 81 s; cost 11.42 [6.84, 18.72] and 10.41
+  [6.40, 16.94], above PPO's), and Goal2 in 1.00 and 0.99 of them (cost 29.71 and 15.17). So
+  the seed's method reaches the goals in seconds to minutes of batched simulation where the
+  seed needed 20-40 hours; what separates it from PPO is the cost, and one seed in three
+  fails.
 * **Without a shield, safety is not solved: the cost limit of 1.0 per episode is missed on
   every task with hazards or Gremlins.** On Goal1 the cost is a few steps inside a hazard per
   episode for PPO and PPO-Lagrangian alike, although a hazard-free path always exists (oracle
