@@ -182,6 +182,14 @@ def _reach(curve: list[dict], limit: float) -> tuple[int | None, float | None]:
 #: table) or ``{{oracle|LABEL|FIELD}}`` (a row of the oracle table).
 #: A placeholder may be wrapped over lines like the words around it.
 PLACEHOLDER = re.compile(r"\{\{([^{}|\s]+)\|([^{}|]+)\|([^{}|\s]+)\}\}")
+#: Evaluation keys of the quoted metrics.
+EVAL_METRICS = {
+    "success": "success_rate",
+    "cost": "cost_per_episode",
+    "reward": "return_per_episode",
+}
+#: The tasks of the main table (the goal_respawn run has a table of its own).
+TABLE_TASKS = tuple(t for t in TASKS if t != "Goal1-respawn")
 
 
 def _quote(row: dict, field: str) -> str:
@@ -194,11 +202,10 @@ def _quote(row: dict, field: str) -> str:
     ``curve_cost_end``: the training curve's cost (last-100-episode mean) at its first point
     from 1M steps on and at its end.
     """
-    metric = {"success": "success_rate", "cost": "cost_per_episode", "reward": "return_per_episode"}
     base, ci = (field[:-3], True) if field.endswith("_ci") else (field, False)
-    if base in metric:
+    if base in EVAL_METRICS:
         e = row["eval"]
-        return _ci(e, metric[base]) if ci else f"{e[metric[base]]:.2f}"
+        return _ci(e, EVAL_METRICS[base]) if ci else f"{e[EVAL_METRICS[base]]:.2f}"
     curve = row["curve"]
     if field == "steps_m":
         return f"{row['train']['steps'] / 1e6:.2f}M"
@@ -210,10 +217,11 @@ def _quote(row: dict, field: str) -> str:
     if field == "target_s":
         _, wall = _reach(curve, float(row["train"]["cost_limit"]))
         return "not reached" if wall is None else f"{wall:.0f}"
-    if field in ("curve_cost_1m", "curve_cost_end"):
-        costs = [c for c in curve if c.get("cost") is not None]
-        late = [c for c in costs if c["steps"] >= 1_000_000] if field == "curve_cost_1m" else costs
-        return f"{(late[0] if field == 'curve_cost_1m' else late[-1])['cost']:.1f}"
+    costs = [c for c in curve if c.get("cost") is not None]
+    if field == "curve_cost_1m":
+        return f"{next(c for c in costs if c['steps'] >= 1_000_000)['cost']:.1f}"
+    if field == "curve_cost_end":
+        return f"{costs[-1]['cost']:.1f}"
     raise ValueError(f"unknown analysis field {field!r}")
 
 
@@ -309,17 +317,14 @@ CLAIMS: tuple[tuple[str, Any], ...] = (
         ),
     ),
 )
-#: The tasks of the main table.
-TABLE_TASKS = ("Goal0", "Goal1", "Goal2", "Goal3", "Goal3-80")
 
 
 def contradicted_claims(results: list[dict]) -> list[str]:
     """The :data:`CLAIMS` that ``results`` (every row of the page) contradict."""
-    metric = {"success": "success_rate", "cost": "cost_per_episode", "reward": "return_per_episode"}
     rows = {(r["label"], r["algo"]): r["eval"] for r in results}
 
     def q(label: str, algo: str, key: str) -> float:
-        return float(rows[label, algo][metric[key]])
+        return float(rows[label, algo][EVAL_METRICS[key]])
 
     return [text for text, holds in CLAIMS if not holds(q)]
 
