@@ -18,6 +18,10 @@ next regeneration trains them again if that is not just this code); ``--fresh`` 
 over. A row's evaluation is stored in its run (``table_eval.json``, and
 ``table_eval_shield.json`` for the row behind the shield) and reused when the same episodes,
 seed, code and training made it, so the page can be regenerated without evaluating again.
+``--extra-seeds 1 2`` also trains every row of the table (goal_respawn excepted) with those
+training seeds (runs in ``<out>/seed<S>/``, the same budget and evaluation episodes) and adds
+a section with each seed's success and cost, their mean and range, and how many runs meet
+both targets; ``--seed-algos`` picks (and orders) the algorithms of those runs.
 
     python scripts/safe_rl_results.py --steps 20000000 --max-wall-s 300 --jobs 2   # table
     python scripts/safe_rl_results.py --steps 2048 --episodes 4 --tasks Goal0 \
@@ -30,6 +34,7 @@ import argparse
 import json
 import re
 import shutil
+import statistics
 import textwrap
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -80,12 +85,24 @@ SEED = {
 }
 
 
-def _run(label: str, algo: str, args: argparse.Namespace) -> dict:
+def run_dir(out: Path, label: str, algo: str, seed: int, table_seed: int) -> Path:
+    """Directory of the run of row ``label``/``algo`` trained with ``seed``.
+
+    The table's seed (``--seed``) trains into ``out/<label>_<algo>``, every other seed
+    (``--extra-seeds``) into ``out/seed<seed>/<label>_<algo>``.
+    """
+    name = f"{label}_{algo}"
+    return out / name if seed == table_seed else out / f"seed{seed}" / name
+
+
+def _run(label: str, algo: str, args: argparse.Namespace, seed: int | None = None) -> list[dict]:
+    """Train (or reuse) and evaluate one run; its table rows (``seed`` default ``--seed``)."""
     from crowdpilot.learning.continuous import ContinuousTrainConfig, train_continuous
     from crowdpilot.provenance import code_digest, set_aside
 
+    seed = args.seed if seed is None else seed
     task, options = TASKS[label]
-    out = Path(args.out) / f"{label}_{algo}"
+    out = run_dir(Path(args.out), label, algo, seed, args.seed)
     if out.exists() and args.fresh:
         shutil.rmtree(out)
     limit = _limit(label, args)
@@ -97,7 +114,7 @@ def _run(label: str, algo: str, args: argparse.Namespace) -> dict:
         steps=steps,
         num_envs=args.num_envs,
         cost_limit=limit,
-        seed=args.seed,
+        seed=seed,
         env_options=options,
         checkpoint_every=min(max(steps // 10, 1), 500_000),
         n_steps=min(256, max(8, steps // args.num_envs)),
@@ -118,7 +135,7 @@ def _run(label: str, algo: str, args: argparse.Namespace) -> dict:
         train = train_continuous(cfg, out, resume=resume, progress=not args.quiet)
     ev = _evaluated(out, train, args.episodes)
     curve = json.loads((out / "curve.json").read_text())
-    row = {"label": label, "algo": algo, "train": train, "eval": ev, "curve": curve}
+    row = {"label": label, "algo": algo, "seed": seed, "train": train, "eval": ev, "curve": curve}
     rows = [{**row, "wall_s": time.perf_counter() - t0}]
     if algo == "ppo" and label != "Goal1-respawn":
         shielded = _evaluated(out, train, args.episodes, shielded=True)
@@ -225,12 +242,17 @@ def _quote(row: dict, field: str) -> str:
     raise ValueError(f"unknown analysis field {field!r}")
 
 
-def _analysis(results: list[dict], oracle: list[dict]) -> str | None:
+def _analysis(
+    results: list[dict], oracle: list[dict], seed_rows: list[dict] | None = None
+) -> str | None:
     """:data:`ANALYSIS` with its quoted numbers filled in from this page's rows.
 
-    ``None`` when a quoted row is not on the page (a run of some tasks or algorithms only).
+    ``seed_rows`` (the runs of the other training seeds) are quoted as ``ALGO@SEED``, e.g.
+    ``{{Goal0|reinforce@1|success}}``. ``None`` when a quoted row is not on the page (a run
+    of some tasks, algorithms or seeds only).
     """
     rows = {(r["label"], r["algo"]): r for r in results}
+    rows.update({(r["label"], f"{r['algo']}@{r['seed']}"): r for r in seed_rows or []})
     rows.update({("oracle", o["task"]): o for o in oracle})
     if any((m[1], _words(m[2])) not in rows for m in PLACEHOLDER.finditer(ANALYSIS)):
         return None
@@ -319,14 +341,31 @@ CLAIMS: tuple[tuple[str, Any], ...] = (
 )
 
 
-def contradicted_claims(results: list[dict]) -> list[str]:
-    """The :data:`CLAIMS` that ``results`` (every row of the page) contradict."""
+def contradicted_claims(results: list[dict], seed_rows: list[dict] | None = None) -> list[str]:
+    """The :data:`CLAIMS` that ``results`` (every row of the table) contradict.
+
+    ``seed_rows`` (the other training seeds' runs) are the rows ``ALGO@SEED``; a claim about a
+    row the page does not have (a seed not trained) is not checked.
+    """
     rows = {(r["label"], r["algo"]): r["eval"] for r in results}
+    rows.update({(r["label"], f"{r['algo']}@{r['seed']}"): r["eval"] for r in seed_rows or []})
+
+    class MissingSeedRow(Exception):
+        """A claim quotes a run of a training seed that this page did not train."""
 
     def q(label: str, algo: str, key: str) -> float:
+        if "@" in algo and (label, algo) not in rows:
+            raise MissingSeedRow(label, algo)
         return float(rows[label, algo][EVAL_METRICS[key]])
 
-    return [text for text, holds in CLAIMS if not holds(q)]
+    wrong = []
+    for text, holds in CLAIMS:
+        try:
+            if not holds(q):
+                wrong.append(text)
+        except MissingSeedRow:
+            continue
+    return wrong
 
 
 def _words(text: str) -> str:
@@ -703,14 +742,80 @@ ANALYSIS = """
 """
 
 
+def _seed_table(results: list[dict], seed_rows: list[dict], limit: float) -> list[str]:
+    """The section comparing the table's runs with those of the other training seeds.
+
+    One line per task and algorithm of ``seed_rows``: each seed's evaluation success / cost,
+    their mean and range, the runs within both targets (success >= 0.95, cost <= ``limit``)
+    and each seed's training wall seconds to the target (:func:`_reach`).
+    """
+    by_key: dict[tuple[str, str], dict[int, dict]] = {}
+    for r in [*results, *seed_rows]:
+        by_key.setdefault((r["label"], r["algo"]), {})[r["seed"]] = r
+    seeds = sorted({r["seed"] for r in [*results, *seed_rows]})
+    lines = [
+        "",
+        "## Across training seeds",
+        "",
+        f"The table above trained every run with seed {results[0]['seed']}; here the same "
+        f"runs (same budget, code and evaluation episodes) with training seeds "
+        f"{', '.join(str(s) for s in seeds[1:])} as well (`--extra-seeds`). Each seed's cell: "
+        "evaluation success / cost per episode. `mean`: over the seeds (their range in "
+        f"brackets). `within target`: runs with success >= 0.95 and cost <= {limit} at "
+        "evaluation. `wall s to target`: each seed's, as in the table.",
+        "",
+        "| task | algo | "
+        + " | ".join(f"seed {s}" for s in seeds)
+        + " | mean success | mean cost | within target | wall s to target |",
+        "|---|---|" + "---|" * (len(seeds) + 4),
+    ]
+    wanted = dict.fromkeys((r["label"], r["algo"]) for r in seed_rows)
+    for label, algo in sorted(wanted, key=lambda k: (list(TASKS).index(k[0]), _algo_order(k[1]))):
+        runs = by_key[label, algo]
+        if set(runs) != set(seeds):
+            continue
+        evals = [runs[s]["eval"] for s in seeds]
+        succ = [e["success_rate"] for e in evals]
+        cost = [e["cost_per_episode"] for e in evals]
+        met = sum(a >= 0.95 and c <= limit for a, c in zip(succ, cost, strict=True))
+        reach = (
+            ["-"] * len(seeds)
+            if algo == EVAL_SHIELD_ROW
+            else [
+                "not reached" if w is None else f"{w:.0f}"
+                for _, w in (_reach(runs[s]["curve"], limit) for s in seeds)
+            ]
+        )
+        lines.append(
+            f"| {label} | {algo} | "
+            + " | ".join(f"{a:.2f} / {c:.2f}" for a, c in zip(succ, cost, strict=True))
+            + f" | {statistics.fmean(succ):.2f} [{min(succ):.2f}, {max(succ):.2f}]"
+            f" | {statistics.fmean(cost):.2f} [{min(cost):.2f}, {max(cost):.2f}]"
+            f" | {met} of {len(seeds)} | {', '.join(reach)} |"
+        )
+    return lines
+
+
+def _algo_order(algo: str) -> int:
+    """Position of a row's algorithm in the table (the shield-at-evaluation row after ppo)."""
+    order = [*ALGOS[:2], EVAL_SHIELD_ROW, *ALGOS[2:]]
+    return order.index(algo)
+
+
 def _markdown(
-    results: list[dict], pngs: list[str], args: argparse.Namespace, oracle: list[dict]
+    results: list[dict],
+    pngs: list[str],
+    args: argparse.Namespace,
+    oracle: list[dict],
+    seed_rows: list[dict] | None = None,
 ) -> str:
     cmd = (
         "python scripts/safe_rl_results.py "
         f"--steps {args.steps} --max-wall-s {args.max_wall_s} --num-envs {args.num_envs} "
         f"--episodes {args.episodes} --cost-limit {args.cost_limit} --seed {args.seed} "
         f"--jobs {args.jobs}"
+        + (f" --extra-seeds {' '.join(map(str, args.extra_seeds))}" if args.extra_seeds else "")
+        + (f" --seed-algos {' '.join(args.seed_algos)}" if args.seed_algos else "")
         + (
             f" --respawn-steps {args.respawn_steps} --respawn-max-wall-s {args.respawn_max_wall_s}"
             if "Goal1-respawn" in args.tasks
@@ -810,14 +915,16 @@ def _markdown(
                 f"| {o['task']} | {o['episodes']} | {o['reachable']:.2f} | "
                 f"{o['oracle_cost_mean']:.2f} | {o['oracle_cost_zero_fraction']:.2f} | {circ} |"
             )
-    analysis = _analysis(results, oracle)
+    if seed_rows:
+        lines += _seed_table(results, seed_rows, float(args.cost_limit))
+    analysis = _analysis(results, oracle, seed_rows)
     if analysis is not None:
         lines += ["", *analysis.strip("\n").splitlines()]
     lines += ["", *[f"![{p}]({p})" for p in pngs], ""]
     return "\n".join(lines)
 
 
-def _job(item: tuple[str, str, argparse.Namespace]) -> list[dict]:
+def _job(item: tuple[str, str, argparse.Namespace, int]) -> list[dict]:
     return _run(*item)
 
 
@@ -849,6 +956,19 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--cost-limit", type=float, default=1.0)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--extra-seeds",
+        nargs="*",
+        type=int,
+        default=[],
+        help="also train the table's runs with these training seeds (goal_respawn excepted)",
+    )
+    p.add_argument(
+        "--seed-algos",
+        nargs="+",
+        choices=list(ALGOS),
+        help="algorithms trained with the extra seeds (default --algos), in this order",
+    )
     p.add_argument("--tasks", nargs="+", default=list(TASKS), choices=list(TASKS))
     p.add_argument("--algos", nargs="+", default=list(ALGOS), choices=list(ALGOS))
     p.add_argument("--jobs", type=int, default=1, help="runs trained at the same time")
@@ -864,11 +984,20 @@ def main() -> None:
     docs = Path(args.docs)
     docs.mkdir(parents=True, exist_ok=True)
     items = [
-        (t, a, args)
+        (t, a, args, args.seed)
         for t in args.tasks
         for a in (("ppo-lag",) if t == "Goal1-respawn" else args.algos)
+    ] + [
+        (t, a, args, s)
+        for a in args.seed_algos or args.algos
+        for s in args.extra_seeds
+        if s != args.seed
+        for t in args.tasks
+        if t in TABLE_TASKS
     ]
-    results = [r for rows in parallel_map(_job, items, args.jobs) for r in rows]
+    rows_all = [r for rows in parallel_map(_job, items, args.jobs) for r in rows]
+    results = [r for r in rows_all if r["seed"] == args.seed]
+    seed_rows = [r for r in rows_all if r["seed"] != args.seed]
     pngs = _plots(
         [r for r in results if r["label"] != "Goal1-respawn" and r["algo"] != EVAL_SHIELD_ROW],
         docs,
@@ -880,14 +1009,14 @@ def main() -> None:
 
         labels = [t for t in args.tasks if t in ORACLE_TASKS]
         oracle = oracle_table(labels, args.oracle_episodes, 300, EVAL_SEED) if labels else []
-    page = _markdown(results, pngs, args, oracle)
+    page = _markdown(results, pngs, args, oracle, seed_rows)
     if "## Reading the table" in page:
-        for claim in contradicted_claims(results):
+        for claim in contradicted_claims(results, seed_rows):
             print(f"warning: the analysis says {claim!r}; this table contradicts it")
     write_text_atomic(docs / "results.md", page)
     write_json_atomic(
         Path(args.out) / "results.json",
-        [{k: r[k] for k in ("label", "algo", "train", "eval")} for r in results],
+        [{k: r[k] for k in ("label", "algo", "seed", "train", "eval")} for r in rows_all],
     )
     print(f"wrote {docs / 'results.md'} and {len(pngs)} PNGs")
 

@@ -231,3 +231,40 @@ def test_safe_rl_results_names_the_analysis_claims_a_table_contradicts():
         "PPO-Lagrangian costs success on Goal2 and Goal3 but does not reduce contact below PPO's",
         "on Goal3 the shield makes the cost worse",
     ]
+
+
+def test_safe_rl_results_seed_table_summarises_every_seed_of_a_row():
+    m = _load("safe_rl_results")
+    reach = [{"steps": 10, "success": 1.0, "cost": 0.5, "wall_time_s": 17.0}]
+    miss = [{"steps": 10, "success": 0.2, "cost": 0.0, "wall_time_s": 5.0}]
+
+    def row(algo, seed, success, cost, curve):
+        ev = {"success_rate": success, "cost_per_episode": cost}
+        return {"label": "Goal0", "algo": algo, "seed": seed, "eval": ev, "curve": curve}
+
+    table = [row("reinforce", 0, 0.12, 0.0, miss), row("ppo", 0, 1.0, 0.0, reach)]
+    seeds = [row("reinforce", 1, 1.0, 0.0, reach), row("reinforce", 2, 0.99, 2.0, reach),
+             row("ppo", 1, 1.0, 0.0, reach)]  # fmt: skip
+    lines = m._seed_table(table, seeds, limit=1.0)  # ppo lacks seed 2: no line of its own
+    assert "| task | algo | seed 0 | seed 1 | seed 2 | mean success |" in lines[-3]
+    assert lines[-1] == (
+        "| Goal0 | reinforce | 0.12 / 0.00 | 1.00 / 0.00 | 0.99 / 2.00 | 0.70 [0.12, 1.00] "
+        "| 0.67 [0.00, 2.00] | 1 of 3 | not reached, 17, 17 |"
+    )
+    assert "training seeds 1, 2 as well" in " ".join(lines)
+
+
+def test_safe_rl_results_trains_extra_seeds_in_their_own_directories(tmp_path, monkeypatch):
+    m = _load("safe_rl_results")
+    trainings = _fake_training(monkeypatch)
+    (row,) = m._run("Goal0", "reinforce", _args(tmp_path), seed=2)
+    (table,) = m._run("Goal0", "reinforce", _args(tmp_path))
+    assert row["seed"] == 2 and table["seed"] == 0
+    assert [(name, cfg.seed) for name, cfg in trainings] == [
+        ("Goal0_reinforce", 2),
+        ("Goal0_reinforce", 0),
+    ]
+    assert (tmp_path / "seed2" / "Goal0_reinforce" / "metrics.json").is_file()
+    assert (tmp_path / "Goal0_reinforce" / "metrics.json").is_file()
+    seed_rows = [{**row, "curve": []}]
+    assert m._analysis([], [], seed_rows) is None  # the page's own rows are missing
