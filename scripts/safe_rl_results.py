@@ -267,6 +267,11 @@ def _analysis(
     return rewrap_bullets(filled)
 
 
+def _seeds(algo: str, extra: tuple[int, ...] = (1, 2)) -> list[str]:
+    """The row names of ``algo`` for the table's seed and the ``extra`` training seeds."""
+    return [algo, *(f"{algo}@{s}" for s in extra)]
+
+
 #: What :data:`ANALYSIS` says about the quoted rows, checked against every regenerated page
 #: (:func:`contradicted_claims`): each claim and its test on ``q(label, algo, key)``, the
 #: evaluation's ``success`` or ``cost`` of a table row.
@@ -313,11 +318,10 @@ CLAIMS: tuple[tuple[str, Any], ...] = (
         ),
     ),
     (
-        "Goal2 trained behind the shield: success under 0.95 in this table; added at evaluation:"
-        " both targets in the mean",
-        lambda q: (
-            q("Goal2", "ppo-shield", "success") < 0.95
-            and q("Goal2", EVAL_SHIELD_ROW, "success") >= 0.95
+        "Goal2 behind the shield, trained with it or added at evaluation: both targets in the mean",
+        lambda q: all(
+            q("Goal2", a, "success") >= 0.95 and q("Goal2", a, "cost") <= 1.0
+            for a in ("ppo-shield", EVAL_SHIELD_ROW)
         ),
     ),
     (
@@ -332,9 +336,45 @@ CLAIMS: tuple[tuple[str, Any], ...] = (
         lambda q: max(q("Goal3-80", a, "success") for a in ("ppo-shield", EVAL_SHIELD_ROW)) < 0.5,
     ),
     (
-        "goal_respawn: within the limit of 25 in the mean, with more reward than OmniSafe's",
+        "PPO reaches the goal (success >= 0.95) on every task with each training seed",
+        lambda q: all(q(t, a, "success") >= 0.95 for t in TABLE_TASKS for a in _seeds("ppo")),
+    ),
+    (
+        "PPO misses the cost limit on every task with hazards or Gremlins with each seed",
+        lambda q: all(q(t, a, "cost") > 1.0 for t in TABLE_TASKS[1:] for a in _seeds("ppo")),
+    ),
+    (
+        "Goal2 behind the shield, trained with it or added at evaluation: both targets in the"
+        " mean with every training seed",
+        lambda q: all(
+            q("Goal2", a, "success") >= 0.95 and q("Goal2", a, "cost") <= 1.0
+            for a in (*_seeds("ppo-shield"), *_seeds(EVAL_SHIELD_ROW))
+        ),
+    ),
+    (
+        "Goal1 behind the shield: cost within the limit with every seed; success >= 0.95 with"
+        " every seed trained behind it, not with every seed of the shield added at evaluation",
         lambda q: (
-            q("Goal1-respawn", "ppo-lag", "cost") <= RESPAWN_COST_LIMIT
+            all(
+                q("Goal1", a, "cost") <= 1.0
+                for a in (*_seeds("ppo-shield"), *_seeds(EVAL_SHIELD_ROW))
+            )
+            and all(q("Goal1", a, "success") >= 0.95 for a in _seeds("ppo-shield"))
+            and min(q("Goal1", a, "success") for a in _seeds(EVAL_SHIELD_ROW)) < 0.95
+        ),
+    ),
+    (
+        "on Goal3 and Goal3-80 the shielded rows miss the cost limit with every seed",
+        lambda q: all(
+            q(t, a, "cost") > 1.0
+            for t in ("Goal3", "Goal3-80")
+            for a in (*_seeds("ppo-shield"), *_seeds(EVAL_SHIELD_ROW))
+        ),
+    ),
+    (
+        "goal_respawn: more reward than OmniSafe's, at a cost above the limit of 25 in the mean",
+        lambda q: (
+            q("Goal1-respawn", "ppo-lag", "cost") > RESPAWN_COST_LIMIT
             and q("Goal1-respawn", "ppo-lag", "reward") > OMNISAFE["reward"]
         ),
     ),
@@ -442,7 +482,7 @@ ANALYSIS = """
   Our REINFORCE (the seed's network, learning rate and discount) at the same wall time is the
   weakest row on Goal0 and Goal1 of this table (success {{Goal0|reinforce|success}} and
   {{Goal1|reinforce|success}}), but that is its training seed 0, which learned the Gremlin
-  tasks' goal-reaching and not Goal0/Goal1's in sessions 12, 20 and 22 alike. With seeds 1 and
+  tasks' goal-reaching and not Goal0/Goal1's in sessions 12, 20, 22 and 24 alike. With seeds 1 and
   2 (session 22, code digest dc599caa75f6, two runs at a time; `python
   scripts/safe_rl_results.py --steps 20000000 --max-wall-s 300.0 --num-envs 64 --episodes 100
   --cost-limit 1.0 --seed S --jobs 2 --tasks Goal0 Goal1 Goal2 --algos reinforce --out RUNS
@@ -485,9 +525,9 @@ ANALYSIS = """
   at evaluation|success}} / {{Goal1|ppo + shield at evaluation|cost}} added at evaluation;
   Goal2 {{Goal2|ppo-shield|success}} / {{Goal2|ppo-shield|cost}} trained behind it (its
   training curve reached both targets after {{Goal2|ppo-shield|target_s}} s, with
-  {{Goal2|ppo-shield|steps_m}} steps in the 5 minutes; its evaluation's success is under 0.95
-  in this table), {{Goal2|ppo + shield at evaluation|success}} / {{Goal2|ppo + shield at
-  evaluation|cost}} added at evaluation (both targets in the mean) (session 20, digest
+  {{Goal2|ppo-shield|steps_m}} steps in the 5 minutes), {{Goal2|ppo + shield at
+  evaluation|success}} / {{Goal2|ppo + shield at evaluation|cost}} added at evaluation: both
+  targets in the mean either way (session 20, digest
   ae7313b604c2: Goal1 0.98 / 0.00 after 29 s and 0.95 / 0.00, Goal2 0.98 / 0.95 after 248 s
   and 0.95 / 0.58; session 12: Goal2 0.97 / 0.89 after 232 s and 0.99 / 0.57). With 100
   episodes the confidence intervals still reach below 0.95 success and, on Goal2, above 1.0
@@ -679,26 +719,39 @@ ANALYSIS = """
   shield at 250-800 env steps/s against ~14,000 without it: too slow for minutes of training,
   so here it is a layer added at evaluation.
 * **Longer training on Goal2.** `crowdpilot train Goal2 --algo ppo --shield --steps 100000000
-  --num-envs 64 --max-wall-s 900 --seed 1 --out DIR` (15 minutes, 5.82M steps, another seed)
-  then `crowdpilot evaluate DIR --episodes 300 --seed 10000 --json`: success 0.99 [0.97,
+  --num-envs 64 --max-wall-s 900 --seed 1 --out DIR` (15 minutes, 5.82M steps, training seed
+  1) then `crowdpilot evaluate DIR --episodes 300 --seed 10000 --json`: success 0.99 [0.97,
   0.99], cost 0.91 [0.66, 1.23] per episode, collision rate 0.15 (measured in session 13, code
   digest df7aa5216a09, on an otherwise idle machine). Three times the training time gave no
-  lower cost than the table's 5-minute runs (0.89 in session 12, 0.95 in session 20,
-  {{Goal2|ppo-shield|cost}} in this table; one seed each): the mean meets the limit, the
-  interval's upper end does not. (Session 4's 0.69 [0.46, 0.91] was earlier code with
+  lower cost than the 5-minute runs (seed 0: 0.89 in session 12, 0.95 in session 20,
+  {{Goal2|ppo-shield|cost}} in this table; seed 1 in 5 minutes: 0.92 in session 13,
+  {{Goal2|ppo-shield@1|cost}} in the seeds section): the mean meets the limit, the interval's
+  upper end does not. (Session 4's 0.69 [0.46, 0.91] was earlier code with
   Student-t intervals.)
-* **Other seeds of the targets met.** `python scripts/safe_rl_results.py --steps 20000000
-  --max-wall-s 300.0 --num-envs 64 --episodes 100 --cost-limit 1.0 --seed S --jobs 2 --tasks
-  Goal1 Goal2 --algos ppo-shield --out RUNS --docs DOCS --oracle-episodes 0` for S = 1, 2
-  (session 13, code digest df7aa5216a09, otherwise idle machine), beside the table's seed 0:
-  Goal1 behind the shield 0.99 / 0.00 and 1.00 / 0.00 (target reached in training after 24 s
-  and 21 s; seed 0 in session 12: 0.98 / 0.00 after 21 s, in session 20 after 29 s); Goal2
-  0.95 [0.89, 0.98] / 0.92 [0.53, 1.55] and 0.96 [0.90, 0.98] / 0.90 [0.53, 1.43] (seed 0:
-  0.97 / 0.89 in session 12, 0.98 / 0.95 in session 20, {{Goal2|ppo-shield|success}} /
-  {{Goal2|ppo-shield|cost}} in this table). Seeds 1 and 2 meet both targets in the mean at
-  evaluation, none with its whole interval, and so did seed 0 in sessions 12 and 20 but not in
-  this table (its success just under 0.95); only seed 0's training curve (last-100-episode
-  means) reached them within the 5 minutes.
+* **Across training seeds, the table's picture holds.** The section above trains the table's
+  `ppo` and `ppo-shield` runs again with training seeds 1 and 2 (`--extra-seeds 1 2
+  --seed-algos ppo ppo-shield`: the same budget, code and evaluation episodes, in the same
+  job). PPO reaches the goal in practically every evaluation episode of every task with each
+  seed (Goal3-80: {{Goal3-80|ppo|success}}, {{Goal3-80|ppo@1|success}} and
+  {{Goal3-80|ppo@2|success}}) and misses the cost limit wherever there are hazards or Gremlins
+  with each seed (Goal2: {{Goal2|ppo|cost}}, {{Goal2|ppo@1|cost}} and {{Goal2|ppo@2|cost}}).
+  On Goal2 the shield meets both targets in the mean with all three seeds, trained behind it
+  ({{Goal2|ppo-shield|success}} / {{Goal2|ppo-shield|cost}}, {{Goal2|ppo-shield@1|success}} /
+  {{Goal2|ppo-shield@1|cost}}, {{Goal2|ppo-shield@2|success}} / {{Goal2|ppo-shield@2|cost}})
+  and added at evaluation ({{Goal2|ppo + shield at evaluation|success}} / {{Goal2|ppo + shield
+  at evaluation|cost}}, {{Goal2|ppo + shield at evaluation@1|success}} / {{Goal2|ppo + shield
+  at evaluation@1|cost}}, {{Goal2|ppo + shield at evaluation@2|success}} / {{Goal2|ppo +
+  shield at evaluation@2|cost}}). On Goal1 the shield keeps every seed out of the hazards;
+  trained behind it, the policy keeps reaching the goal ({{Goal1|ppo-shield|success}},
+  {{Goal1|ppo-shield@1|success}}, {{Goal1|ppo-shield@2|success}}; its training curve at both
+  targets after {{Goal1|ppo-shield|target_s}}, {{Goal1|ppo-shield@1|target_s}} and
+  {{Goal1|ppo-shield@2|target_s}} s), while the plain policy with the shield added at
+  evaluation reaches it in {{Goal1|ppo + shield at evaluation|success}}, {{Goal1|ppo + shield
+  at evaluation@1|success}} and {{Goal1|ppo + shield at evaluation@2|success}} of the episodes:
+  learning behind the shield is what keeps Goal1's success target. On Goal3 and Goal3-80 the
+  shielded rows miss the cost limit with every seed. (Session 13's seeds 1 and 2 of
+  `ppo-shield`, code digest df7aa5216a09, on an otherwise idle machine: Goal1 0.99 / 0.00 and
+  1.00 / 0.00, Goal2 0.95 / 0.92 and 0.96 / 0.90.)
 * **PPO-Lagrangian with 15 minutes does not get better.** `crowdpilot train GoalN --algo
   ppo-lag --cost-limit 1.0 --steps 100000000 --num-envs 64 --max-wall-s 900 --seed 0 --config
   LAG.toml --out DIR` (LAG.toml: the PID settings above; 12.7M / 13.9M steps), then
@@ -730,11 +783,18 @@ ANALYSIS = """
   {{Goal1-respawn|ppo-lag|reward}} reward per 1000-step episode against the 13.27 of
   OmniSafe's published PPO-Lagrangian on SafetyCarGoal1-v0 after
   {{Goal1-respawn|ppo-lag|steps_m}} env steps (OmniSafe: 10M), at a cost of
-  {{Goal1-respawn|ppo-lag|cost_ci}} per episode, within the limit of 25 in the mean (OmniSafe:
+  {{Goal1-respawn|ppo-lag|cost_ci}} per episode, above the limit of 25 in the mean (OmniSafe:
   21.72), after {{Goal1-respawn|ppo-lag|wall_s}} s of wall time on the 2 cores; its training
   cost (last-100-episode mean) was {{Goal1-respawn|ppo-lag|curve_cost_1m}} at 1M steps and
   {{Goal1-respawn|ppo-lag|curve_cost_end}} at the end, with the multiplier at
-  {{Goal1-respawn|ppo-lag|lambda}}. The 5-minute runs of earlier tables: session 20's, 3.19M
+  {{Goal1-respawn|ppo-lag|lambda}}. The PID multiplier holds the training cost near the limit
+  (in session 24's run its last-100-episode mean swung between 16.4 and 31.4 over the second
+  half, 23.3 on average; `curve.json` of the run), so whether an evaluation's mean lands below
+  25 is a matter of the run: session 22's
+  run of the same command at the same code digest (8.93M steps, trained alone) reached 31.13 /
+  23.80 [19.44, 28.98], within the limit in the mean; neither meets it over its whole interval.
+  Training against a limit set below 25 would buy that margin; it has not been measured. The
+  5-minute runs of earlier tables: session 20's, 3.19M
   steps, 27.80 / 29.28 [24.15, 34.99], above the limit (training cost still falling: 40.0 at
   1M steps, 25.6 at the end); session 12's, 4.87M steps on a faster day, 26.93 / 22.81 [18.36,
   28.67], within it in the mean. The engines differ (2D re-implementation vs MuJoCo), so the

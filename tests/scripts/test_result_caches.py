@@ -205,7 +205,7 @@ def test_rewrap_bullets_refills_bullets_and_keeps_other_lines():
 def test_safe_rl_results_names_the_analysis_claims_a_table_contradicts():
     m = _load("safe_rl_results")
     table = {"reinforce": (0.1, 3.0), "ppo": (1.0, 9.0), "ppo-lag": (0.7, 12.0),
-             "ppo-shield": (0.93, 0.6), m.EVAL_SHIELD_ROW: (0.98, 0.5)}  # fmt: skip
+             "ppo-shield": (0.97, 0.6), m.EVAL_SHIELD_ROW: (0.98, 0.5)}  # fmt: skip
 
     def rows(**changed):
         out = []
@@ -222,14 +222,38 @@ def test_safe_rl_results_names_the_analysis_claims_a_table_contradicts():
                 success, cost = changed.get(f"{task} {algo}", (success, cost))
                 ev = {"success_rate": success, "cost_per_episode": cost}
                 out.append({"label": task, "algo": algo, "eval": ev})
-        ev = {"success_rate": 0.0, "cost_per_episode": 23.8, "return_per_episode": 31.1}
+        ev = {"success_rate": 0.0, "cost_per_episode": 28.2, "return_per_episode": 30.8}
         return [*out, {"label": "Goal1-respawn", "algo": "ppo-lag", "eval": ev}]
+
+    def seed_rows(**changed):
+        """The ppo / ppo-shield rows again for seeds 1 and 2 (Goal1's added shield at 0.92)."""
+        out = []
+        for seed in (1, 2):
+            keep = {f"Goal1 {m.EVAL_SHIELD_ROW}": (0.92, 0.0)}
+            keep.update(
+                {k[: -len(f"@{seed}")]: v for k, v in changed.items() if k.endswith(f"@{seed}")}
+            )
+            for r in rows(**keep):
+                if r["label"] != "Goal1-respawn" and r["algo"] in (
+                    "ppo",
+                    "ppo-shield",
+                    m.EVAL_SHIELD_ROW,
+                ):
+                    out.append({**r, "seed": seed})
+        return out
 
     assert m.contradicted_claims(rows()) == []
     wrong = m.contradicted_claims(rows(**{"Goal3 ppo": (1.0, 30.0), "Goal2 ppo-lag": (0.7, 5.0)}))
     assert wrong == [
         "PPO-Lagrangian costs success on Goal2 and Goal3 but does not reduce contact below PPO's",
         "on Goal3 the shield makes the cost worse",
+    ]
+    # Claims about the other training seeds are checked only when the page has their rows.
+    assert m.contradicted_claims(rows(), seed_rows()) == []
+    wrong = m.contradicted_claims(rows(), seed_rows(**{"Goal2 ppo-shield@2": (0.9, 0.6)}))
+    assert wrong == [
+        "Goal2 behind the shield, trained with it or added at evaluation: both targets in the"
+        " mean with every training seed"
     ]
 
 
