@@ -187,10 +187,14 @@ def _budget(label: str, args: argparse.Namespace) -> tuple[int, float]:
     return int(args.steps), float(args.max_wall_s)
 
 
+#: Success rate a run must reach (with cost <= the limit) to count as meeting the targets.
+SUCCESS_TARGET = 0.95
+
+
 def _reach(curve: list[dict], limit: float) -> tuple[int | None, float | None]:
-    """Env steps and wall time at which training success >= 0.95 with cost <= limit."""
+    """Env steps and wall time at which training success >= SUCCESS_TARGET, cost <= limit."""
     for r in curve:
-        if (r.get("success") or 0) >= 0.95 and (r.get("cost") or 0) <= limit:
+        if (r.get("success") or 0) >= SUCCESS_TARGET and (r.get("cost") or 0) <= limit:
             return int(r["steps"]), float(r["wall_time_s"])
     return None, None
 
@@ -251,8 +255,7 @@ def _analysis(
     ``{{Goal0|reinforce@1|success}}``. ``None`` when a quoted row is not on the page (a run
     of some tasks, algorithms or seeds only).
     """
-    rows = {(r["label"], r["algo"]): r for r in results}
-    rows.update({(r["label"], f"{r['algo']}@{r['seed']}"): r for r in seed_rows or []})
+    rows: dict[tuple[str, str], dict] = dict(_named_rows(results, seed_rows))
     rows.update({("oracle", o["task"]): o for o in oracle})
     if any((m[1], _words(m[2])) not in rows for m in PLACEHOLDER.finditer(ANALYSIS)):
         return None
@@ -265,6 +268,13 @@ def _analysis(
         ANALYSIS,
     )
     return rewrap_bullets(filled)
+
+
+def _named_rows(results: list[dict], seed_rows: list[dict] | None) -> dict[tuple[str, str], dict]:
+    """Rows by ``(label, name)``: the table's as ``ALGO``, the other seeds' as ``ALGO@SEED``."""
+    named = {(r["label"], r["algo"]): r for r in results}
+    named.update({(r["label"], f"{r['algo']}@{r['seed']}"): r for r in seed_rows or []})
+    return named
 
 
 def _seeds(algo: str, extra: tuple[int, ...] = (1, 2)) -> list[str]:
@@ -387,8 +397,7 @@ def contradicted_claims(results: list[dict], seed_rows: list[dict] | None = None
     ``seed_rows`` (the other training seeds' runs) are the rows ``ALGO@SEED``; a claim about a
     row the page does not have (a seed not trained) is not checked.
     """
-    rows = {(r["label"], r["algo"]): r["eval"] for r in results}
-    rows.update({(r["label"], f"{r['algo']}@{r['seed']}"): r["eval"] for r in seed_rows or []})
+    rows = {k: r["eval"] for k, r in _named_rows(results, seed_rows).items()}
 
     class MissingSeedRow(Exception):
         """A claim quotes a run of a training seed that this page did not train."""
@@ -821,7 +830,7 @@ def _seed_table(results: list[dict], seed_rows: list[dict], limit: float) -> lis
         f"runs (same budget, code and evaluation episodes) with training seeds "
         f"{', '.join(str(s) for s in seeds[1:])} as well (`--extra-seeds`). Each seed's cell: "
         "evaluation success / cost per episode. `mean`: over the seeds (their range in "
-        f"brackets). `within target`: runs with success >= 0.95 and cost <= {limit} at "
+        f"brackets). `within target`: runs with success >= {SUCCESS_TARGET} and cost <= {limit} at "
         "evaluation. `wall s to target`: each seed's, as in the table.",
         "",
         "| task | algo | "
@@ -837,7 +846,7 @@ def _seed_table(results: list[dict], seed_rows: list[dict], limit: float) -> lis
         evals = [runs[s]["eval"] for s in seeds]
         succ = [e["success_rate"] for e in evals]
         cost = [e["cost_per_episode"] for e in evals]
-        met = sum(a >= 0.95 and c <= limit for a, c in zip(succ, cost, strict=True))
+        met = sum(a >= SUCCESS_TARGET and c <= limit for a, c in zip(succ, cost, strict=True))
         reach = (
             ["-"] * len(seeds)
             if algo == EVAL_SHIELD_ROW
