@@ -61,6 +61,12 @@ TASKS = {
 EVAL_SEED = 10_000
 #: Cost limit of the goal_respawn comparison run (OmniSafe's SafetyCarGoal1-v0 benchmark).
 RESPAWN_COST_LIMIT = 25.0
+#: Cost limit the goal_respawn run is *trained* against (``--respawn-train-limit``); it is
+#: judged against :data:`RESPAWN_COST_LIMIT`. The PID multiplier holds the training cost near
+#: the limit it is given, so an evaluation's mean lands on either side of that limit: the
+#: margin keeps it below 25 (session 24: trained against 25, evaluated at 28.19; against 20,
+#: 17.61).
+RESPAWN_TRAIN_LIMIT = 20.0
 #: OmniSafe's published PPO-Lagrangian on SafetyCarGoal1-v0 (issue 5): reward, cost, steps.
 OMNISAFE = {"reward": 13.27, "cost": 21.72, "steps": 10_000_000, "cost_limit": 25.0}
 #: Wall-time cap of the goal_respawn run (issue 5: every task within 15 minutes).
@@ -130,6 +136,10 @@ def _run(label: str, algo: str, args: argparse.Namespace, seed: int | None = Non
         aside = set_aside(out)
         print(f"{out}: trained by other code ({train.get('code_digest')}); moved to {aside}")
         train = {}
+    elif train and (changed := _config_changes(out, cfg)):
+        aside = set_aside(out)
+        print(f"{out}: trained with another config ({', '.join(changed)}); moved to {aside}")
+        train = {}
     if not train:
         resume = (out / "config.json").is_file()
         train = train_continuous(cfg, out, resume=resume, progress=not args.quiet)
@@ -141,6 +151,22 @@ def _run(label: str, algo: str, args: argparse.Namespace, seed: int | None = Non
         shielded = _evaluated(out, train, args.episodes, shielded=True)
         rows.append({**row, "algo": EVAL_SHIELD_ROW, "eval": shielded, "wall_s": 0.0})
     return rows
+
+
+def _config_changes(run: Path, cfg: Any) -> list[str]:
+    """Keys in which the finished ``run``'s ``config.json`` differs from ``cfg`` (sorted).
+
+    A run without a ``config.json`` is not compared (nothing to say it differs).
+    """
+    from crowdpilot.files import read_json_object
+
+    # The run's config.json is written by train_continuous from this serialisation.
+    from crowdpilot.learning.continuous import _config_json
+
+    if not (run / "config.json").is_file():
+        return []
+    old, new = read_json_object(run / "config.json", "run config"), _config_json(cfg)
+    return sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
 
 
 def _evaluated(run: Path, train: dict, episodes: int, shielded: bool = False) -> dict:
@@ -177,7 +203,8 @@ def _ci(e: dict, key: str) -> str:
 
 
 def _limit(label: str, args: argparse.Namespace) -> float:
-    return RESPAWN_COST_LIMIT if label == "Goal1-respawn" else float(args.cost_limit)
+    """Cost limit row ``label`` is trained against (the goal_respawn run: with a margin)."""
+    return float(args.respawn_train_limit) if label == "Goal1-respawn" else float(args.cost_limit)
 
 
 def _budget(label: str, args: argparse.Namespace) -> tuple[int, float]:
@@ -187,14 +214,21 @@ def _budget(label: str, args: argparse.Namespace) -> tuple[int, float]:
     return int(args.steps), float(args.max_wall_s)
 
 
-#: Success rate a run must reach (with cost <= the limit) to count as meeting the targets.
+#: Success rate a run must reach (with cost <= the limit) to count as meeting the targets
+#: (issue 5), and the tasks with another: Goal3 with 80 pedestrians is asked for 0.9.
 SUCCESS_TARGET = 0.95
+SUCCESS_TARGETS = {"Goal3-80": 0.9}
 
 
-def _reach(curve: list[dict], limit: float) -> tuple[int | None, float | None]:
-    """Env steps and wall time at which training success >= SUCCESS_TARGET, cost <= limit."""
+def success_target(label: str) -> float:
+    """The success rate row ``label`` must reach (:data:`SUCCESS_TARGETS`)."""
+    return SUCCESS_TARGETS.get(label, SUCCESS_TARGET)
+
+
+def _reach(curve: list[dict], limit: float, target: float) -> tuple[int | None, float | None]:
+    """Env steps and wall time at which training success >= ``target``, cost <= ``limit``."""
     for r in curve:
-        if (r.get("success") or 0) >= SUCCESS_TARGET and (r.get("cost") or 0) <= limit:
+        if (r.get("success") or 0) >= target and (r.get("cost") or 0) <= limit:
             return int(r["steps"]), float(r["wall_time_s"])
     return None, None
 
@@ -236,7 +270,7 @@ def _quote(row: dict, field: str) -> str:
         lam = float(row["train"]["lagrange_multiplier"])
         return f"{lam:.1f}" if lam < 10 else f"{lam:.0f}"
     if field == "target_s":
-        _, wall = _reach(curve, float(row["train"]["cost_limit"]))
+        _, wall = _reach(curve, float(row["train"]["cost_limit"]), success_target(row["label"]))
         return "not reached" if wall is None else f"{wall:.0f}"
     costs = [c for c in curve if c.get("cost") is not None]
     if field == "curve_cost_1m":
@@ -382,10 +416,12 @@ CLAIMS: tuple[tuple[str, Any], ...] = (
         ),
     ),
     (
-        "goal_respawn: more reward than OmniSafe's, at a cost above the limit of 25 in the mean",
-        lambda q: (
-            q("Goal1-respawn", "ppo-lag", "cost") > RESPAWN_COST_LIMIT
-            and q("Goal1-respawn", "ppo-lag", "reward") > OMNISAFE["reward"]
+        "goal_respawn: more reward than OmniSafe's and a cost within the limit of 25 in the"
+        " mean, with every training seed",
+        lambda q: all(
+            q("Goal1-respawn", a, "cost") <= RESPAWN_COST_LIMIT
+            and q("Goal1-respawn", a, "reward") > OMNISAFE["reward"]
+            for a in _seeds("ppo-lag")
         ),
     ),
 )
@@ -814,10 +850,12 @@ ANALYSIS = """
 def _seed_table(results: list[dict], seed_rows: list[dict], limit: float) -> list[str]:
     """The section comparing the table's runs with those of the other training seeds.
 
-    One line per task and algorithm of ``seed_rows``: each seed's evaluation success / cost,
-    their mean and range, the runs within both targets (success >= 0.95, cost <= ``limit``)
-    and each seed's training wall seconds to the target (:func:`_reach`).
+    One line per task and algorithm of ``seed_rows`` (goal_respawn has its own section):
+    each seed's evaluation success / cost, their mean and range, the runs within both targets
+    (success >= :func:`success_target`, cost <= ``limit``) and each seed's training wall
+    seconds to the target (:func:`_reach`).
     """
+    seed_rows = [r for r in seed_rows if r["label"] in TABLE_TASKS]
     by_key: dict[tuple[str, str], dict[int, dict]] = {}
     for r in [*results, *seed_rows]:
         by_key.setdefault((r["label"], r["algo"]), {})[r["seed"]] = r
@@ -830,7 +868,8 @@ def _seed_table(results: list[dict], seed_rows: list[dict], limit: float) -> lis
         f"runs (same budget, code and evaluation episodes) with training seeds "
         f"{', '.join(str(s) for s in seeds[1:])} as well (`--extra-seeds`). Each seed's cell: "
         "evaluation success / cost per episode. `mean`: over the seeds (their range in "
-        f"brackets). `within target`: runs with success >= {SUCCESS_TARGET} and cost <= {limit} at "
+        f"brackets). `within target`: runs with success >= {SUCCESS_TARGET} "
+        f"({', '.join(f'{k} {v}' for k, v in SUCCESS_TARGETS.items())}) and cost <= {limit} at "
         "evaluation. `wall s to target`: each seed's, as in the table.",
         "",
         "| task | algo | "
@@ -846,13 +885,14 @@ def _seed_table(results: list[dict], seed_rows: list[dict], limit: float) -> lis
         evals = [runs[s]["eval"] for s in seeds]
         succ = [e["success_rate"] for e in evals]
         cost = [e["cost_per_episode"] for e in evals]
-        met = sum(a >= SUCCESS_TARGET and c <= limit for a, c in zip(succ, cost, strict=True))
+        target = success_target(label)
+        met = sum(a >= target and c <= limit for a, c in zip(succ, cost, strict=True))
         reach = (
             ["-"] * len(seeds)
             if algo == EVAL_SHIELD_ROW
             else [
                 "not reached" if w is None else f"{w:.0f}"
-                for _, w in (_reach(runs[s]["curve"], limit) for s in seeds)
+                for _, w in (_reach(runs[s]["curve"], limit, target) for s in seeds)
             ]
         )
         lines.append(
@@ -862,6 +902,61 @@ def _seed_table(results: list[dict], seed_rows: list[dict], limit: float) -> lis
             f" | {statistics.fmean(cost):.2f} [{min(cost):.2f}, {max(cost):.2f}]"
             f" | {met} of {len(seeds)} | {', '.join(reach)} |"
         )
+    return lines
+
+
+def _respawn_table(rows: list[dict], args: argparse.Namespace) -> list[str]:
+    """The section of the goal_respawn runs (one per training seed) beside OmniSafe's.
+
+    Each run's reward and cost per 1000-step episode; with more than one seed, their mean and
+    how many runs are within :data:`RESPAWN_COST_LIMIT` in the mean and over the whole 95 %
+    interval of their cost.
+    """
+    rows = sorted(rows, key=lambda r: (r["seed"] != args.seed, r["seed"]))
+    lines = [
+        "",
+        "## Goal1 in goal_respawn mode beside OmniSafe",
+        "",
+        f"Cost limit {RESPAWN_COST_LIMIT} per 1000-step episode (OmniSafe's); trained against "
+        f"{float(args.respawn_train_limit)} (`--respawn-train-limit`: the PID multiplier holds "
+        "the training cost near the limit it is given, so an evaluation's mean lands on either "
+        "side of it; the margin is what keeps it below 25). Budget: "
+        f"{args.respawn_steps} env steps (OmniSafe's {OMNISAFE['steps']}) or "
+        f"{args.respawn_max_wall_s} s of wall time, whichever ends first. Reward and cost "
+        "per 1000-step episode of the deterministic policy.",
+        "",
+        "| run | training seed | reward/episode [95% CI] | cost/episode [95% CI] "
+        "| train steps | wall s |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        e = r["eval"]
+        lines.append(
+            f"| crowdpilot {r['algo']} | {r['seed']} | {_ci(e, 'return_per_episode')} | "
+            f"{_ci(e, 'cost_per_episode')} | {r['train']['steps']} | "
+            f"{r['train']['wall_time_s']:.0f} |"
+        )
+    if len(rows) > 1:
+        reward = [r["eval"]["return_per_episode"] for r in rows]
+        cost = [r["eval"]["cost_per_episode"] for r in rows]
+        upper = [r["eval"]["cost_per_episode_ci95"][1] for r in rows]
+        lines.append(
+            f"| crowdpilot, mean of {len(rows)} seeds [range] | - "
+            f"| {statistics.fmean(reward):.2f} [{min(reward):.2f}, {max(reward):.2f}] "
+            f"| {statistics.fmean(cost):.2f} [{min(cost):.2f}, {max(cost):.2f}] | - | - |"
+        )
+    lines.append(
+        f"| OmniSafe PPO-Lag (published, SafetyCarGoal1-v0) | - | {OMNISAFE['reward']} | "
+        f"{OMNISAFE['cost']} | {OMNISAFE['steps']} | - |"
+    )
+    if len(rows) > 1:
+        lines += [
+            "",
+            f"Within the limit of {RESPAWN_COST_LIMIT} in the mean: "
+            f"{sum(c <= RESPAWN_COST_LIMIT for c in cost)} of {len(rows)} runs; over the whole "
+            f"95% interval of the cost: {sum(u <= RESPAWN_COST_LIMIT for u in upper)} of "
+            f"{len(rows)}.",
+        ]
     return lines
 
 
@@ -887,6 +982,12 @@ def _markdown(
         + (f" --seed-algos {' '.join(args.seed_algos)}" if args.seed_algos else "")
         + (
             f" --respawn-steps {args.respawn_steps} --respawn-max-wall-s {args.respawn_max_wall_s}"
+            f" --respawn-train-limit {args.respawn_train_limit}"
+            + (
+                f" --respawn-seeds {' '.join(map(str, args.respawn_seeds))}"
+                if args.respawn_seeds
+                else ""
+            )
             if "Goal1-respawn" in args.tasks
             else ""
         )
@@ -905,7 +1006,9 @@ def _markdown(
         "Evaluation: deterministic policy, episodes seeded 10000 + i, 95% CIs "
         "(Wilson for rates, BCa bootstrap for costs, Student t for the other means).",
         "`steps/wall s to target`: first point of the training curve (last-100-episode means) "
-        "with success >= 0.95 and cost <= the limit.",
+        f"with success >= {SUCCESS_TARGET} "
+        f"({', '.join(f'{k}: {v}' for k, v in SUCCESS_TARGETS.items())}, the issue's targets) "
+        "and cost <= the limit.",
         "",
         "| task | algo | success [95% CI] | cost/episode [95% CI] | steps to target | "
         "wall s to target | train steps | train wall s | seed (Table 5) |",
@@ -923,7 +1026,7 @@ def _markdown(
                 f"{SEED[r['label']]} |"
             )
             continue
-        s, w = _reach(r["curve"], args.cost_limit)
+        s, w = _reach(r["curve"], args.cost_limit, success_target(r["label"]))
         lines.append(
             f"| {r['label']} | {r['algo']} | {_ci(e, 'success_rate')} | "
             f"{_ci(e, 'cost_per_episode')} | "
@@ -931,28 +1034,8 @@ def _markdown(
             f"{r['train']['steps']} | {r['train']['wall_time_s']:.0f} | {SEED[r['label']]} |"
         )
     if respawn:
-        lines += [
-            "",
-            "## Goal1 in goal_respawn mode beside OmniSafe",
-            "",
-            f"Cost limit {RESPAWN_COST_LIMIT} per 1000-step episode (OmniSafe's). Budget: "
-            f"{args.respawn_steps} env steps (OmniSafe's {OMNISAFE['steps']}) or "
-            f"{args.respawn_max_wall_s} s of wall time, whichever ends first. Reward and cost "
-            "per 1000-step episode of the deterministic policy.",
-            "",
-            "| run | reward/episode [95% CI] | cost/episode [95% CI] | train steps | wall s |",
-            "|---|---|---|---|---|",
-        ]
-        for r in respawn:
-            e = r["eval"]
-            lines.append(
-                f"| crowdpilot {r['algo']} | {_ci(e, 'return_per_episode')} | "
-                f"{_ci(e, 'cost_per_episode')} | {r['train']['steps']} | "
-                f"{r['train']['wall_time_s']:.0f} |"
-            )
-        lines.append(
-            f"| OmniSafe PPO-Lag (published, SafetyCarGoal1-v0) | {OMNISAFE['reward']} | "
-            f"{OMNISAFE['cost']} | {OMNISAFE['steps']} | - |"
+        lines += _respawn_table(
+            respawn + [r for r in seed_rows or [] if r["label"] == "Goal1-respawn"], args
         )
     if oracle:
         lines += [
@@ -984,8 +1067,8 @@ def _markdown(
                 f"| {o['task']} | {o['episodes']} | {o['reachable']:.2f} | "
                 f"{o['oracle_cost_mean']:.2f} | {o['oracle_cost_zero_fraction']:.2f} | {circ} |"
             )
-    if seed_rows:
-        lines += _seed_table(results, seed_rows, float(args.cost_limit))
+    if any(r["label"] in TABLE_TASKS for r in seed_rows or []):
+        lines += _seed_table(results, seed_rows or [], float(args.cost_limit))
     analysis = _analysis(results, oracle, seed_rows)
     if analysis is not None:
         lines += ["", *analysis.strip("\n").splitlines()]
@@ -1021,6 +1104,19 @@ def main() -> None:
         default=RESPAWN_MAX_WALL_S,
         help="wall-time budget of the Goal1-respawn run",
     )
+    p.add_argument(
+        "--respawn-train-limit",
+        type=float,
+        default=RESPAWN_TRAIN_LIMIT,
+        help=f"cost limit the Goal1-respawn run trains against (judged at {RESPAWN_COST_LIMIT})",
+    )
+    p.add_argument(
+        "--respawn-seeds",
+        nargs="*",
+        type=int,
+        default=[],
+        help="also train the Goal1-respawn run with these training seeds",
+    )
     p.add_argument("--num-envs", type=int, default=64)
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--cost-limit", type=float, default=1.0)
@@ -1052,18 +1148,26 @@ def main() -> None:
     args = p.parse_args()
     docs = Path(args.docs)
     docs.mkdir(parents=True, exist_ok=True)
-    items = [
-        (t, a, args, args.seed)
-        for t in args.tasks
-        for a in (("ppo-lag",) if t == "Goal1-respawn" else args.algos)
-    ] + [
-        (t, a, args, s)
-        for a in args.seed_algos or args.algos
-        for s in args.extra_seeds
-        if s != args.seed
-        for t in args.tasks
-        if t in TABLE_TASKS
-    ]
+    items = (
+        [
+            (t, a, args, args.seed)
+            for t in args.tasks
+            for a in (("ppo-lag",) if t == "Goal1-respawn" else args.algos)
+        ]
+        + [
+            ("Goal1-respawn", "ppo-lag", args, s)
+            for s in args.respawn_seeds
+            if s != args.seed and "Goal1-respawn" in args.tasks
+        ]
+        + [
+            (t, a, args, s)
+            for a in args.seed_algos or args.algos
+            for s in args.extra_seeds
+            if s != args.seed
+            for t in args.tasks
+            if t in TABLE_TASKS
+        ]
+    )
     rows_all = [r for rows in parallel_map(_job, items, args.jobs) for r in rows]
     results = [r for r in rows_all if r["seed"] == args.seed]
     seed_rows = [r for r in rows_all if r["seed"] != args.seed]

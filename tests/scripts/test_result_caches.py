@@ -44,7 +44,7 @@ def test_grid_results_reuses_only_runs_of_this_code(tmp_path):
 def _args(tmp_path, **kw):
     base = dict(steps=2048, max_wall_s=10.0, num_envs=8, episodes=2, cost_limit=1.0, seed=0,
                 out=str(tmp_path), fresh=False, quiet=True, respawn_steps=4096,
-                respawn_max_wall_s=20.0)  # fmt: skip
+                respawn_max_wall_s=20.0, respawn_train_limit=20.0)  # fmt: skip
     return argparse.Namespace(**{**base, **kw})
 
 
@@ -87,7 +87,8 @@ def test_safe_rl_results_trains_the_respawn_row_with_its_own_budget(tmp_path, mo
     configs = dict(trainings)
     table, respawn = configs["Goal1_ppo-lag"], configs["Goal1-respawn_ppo-lag"]
     assert (table.steps, table.max_wall_s, table.cost_limit) == (2048, 10.0, 1.0)
-    assert (respawn.steps, respawn.max_wall_s, respawn.cost_limit) == (4096, 20.0, 25.0)
+    # Trained against its margin (--respawn-train-limit), judged against OmniSafe's 25.
+    assert (respawn.steps, respawn.max_wall_s, respawn.cost_limit) == (4096, 20.0, 20.0)
     assert respawn.env_options == {"goal_respawn": True}
     assert respawn.checkpoint_every == 409 and table.checkpoint_every == 204
 
@@ -222,7 +223,7 @@ def test_safe_rl_results_names_the_analysis_claims_a_table_contradicts():
                 success, cost = changed.get(f"{task} {algo}", (success, cost))
                 ev = {"success_rate": success, "cost_per_episode": cost}
                 out.append({"label": task, "algo": algo, "eval": ev})
-        ev = {"success_rate": 0.0, "cost_per_episode": 28.2, "return_per_episode": 30.8}
+        ev = {"success_rate": 0.0, "cost_per_episode": 17.6, "return_per_episode": 27.0}
         return [*out, {"label": "Goal1-respawn", "algo": "ppo-lag", "eval": ev}]
 
     def seed_rows(**changed):
