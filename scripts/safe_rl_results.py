@@ -21,7 +21,9 @@ seed, code and training made it, so the page can be regenerated without evaluati
 ``--extra-seeds 1 2`` also trains every row of the table (goal_respawn excepted) with those
 training seeds (runs in ``<out>/seed<S>/``, the same budget and evaluation episodes) and adds
 a section with each seed's success and cost, their mean and range, and how many runs meet
-both targets; ``--seed-algos`` picks (and orders) the algorithms of those runs.
+both targets; ``--seed-algos`` picks (and orders) the algorithms of those runs. The
+goal_respawn run trains against ``--respawn-train-limit`` (default 20: a margin below the 25
+it is judged against) and ``--respawn-seeds 1 2`` trains it with those seeds as well.
 
     python scripts/safe_rl_results.py --steps 20000000 --max-wall-s 300 --jobs 2   # table
     python scripts/safe_rl_results.py --steps 2048 --episodes 4 --tasks Goal0 \
@@ -336,6 +338,28 @@ CLAIMS: tuple[tuple[str, Any], ...] = (
         ),
     ),
     (
+        "REINFORCE with training seeds 1 and 2 reaches the goal on Goal0 and Goal1, and on the"
+        " Gremlin tasks with every seed, its cost above PPO's of the same seed wherever there"
+        " are hazards or Gremlins",
+        lambda q: (
+            all(
+                q(t, f"reinforce@{s}", "success") >= 0.95
+                for t in ("Goal0", "Goal1")
+                for s in (1, 2)
+            )
+            and all(
+                q(t, a, "success") >= 0.95
+                for t in ("Goal2", "Goal3", "Goal3-80")
+                for a in _seeds("reinforce")
+            )
+            and all(
+                q(t, f"reinforce@{s}", "cost") > q(t, f"ppo@{s}", "cost")
+                for t in TABLE_TASKS[1:]
+                for s in (1, 2)
+            )
+        ),
+    ),
+    (
         "without a shield the cost limit is missed on every task with hazards or Gremlins",
         lambda q: all(
             q(t, a, "cost") > 1.0 for t in TABLE_TASKS[1:] for a in ("reinforce", "ppo", "ppo-lag")
@@ -527,17 +551,23 @@ ANALYSIS = """
   Our REINFORCE (the seed's network, learning rate and discount) at the same wall time is the
   weakest row on Goal0 and Goal1 of this table (success {{Goal0|reinforce|success}} and
   {{Goal1|reinforce|success}}), but that is its training seed 0, which learned the Gremlin
-  tasks' goal-reaching and not Goal0/Goal1's in sessions 12, 20, 22 and 24 alike. With seeds 1 and
-  2 (session 22, code digest dc599caa75f6, two runs at a time; `python
-  scripts/safe_rl_results.py --steps 20000000 --max-wall-s 300.0 --num-envs 64 --episodes 100
-  --cost-limit 1.0 --seed S --jobs 2 --tasks Goal0 Goal1 Goal2 --algos reinforce --out RUNS
-  --docs DOCS --oracle-episodes 0`) REINFORCE reaches the goal in every evaluation episode of
-  Goal0 (cost 0.00; the target reached in training after 17 s and 13 s, 1.0M and 0.7M steps)
-  and Goal1 (training success >= 0.95 after 49 s and 81 s; cost 11.42 [6.84, 18.72] and 10.41
-  [6.40, 16.94], above PPO's), and Goal2 in 1.00 and 0.99 of them (cost 29.71 and 15.17). So
-  the seed's method reaches the goals in seconds to minutes of batched simulation where the
-  seed needed 20-40 hours; what separates it from PPO is the cost, and one seed in three
-  fails.
+  tasks' goal-reaching and not Goal0/Goal1's in sessions 12, 20, 22 and 24 alike. With
+  training seeds 1 and 2 (the seeds section) REINFORCE reaches the goal in
+  {{Goal0|reinforce@1|success}} and {{Goal0|reinforce@2|success}} of Goal0's evaluation
+  episodes (cost {{Goal0|reinforce@1|cost}}; its training curve at the target after
+  {{Goal0|reinforce@1|target_s}} and {{Goal0|reinforce@2|target_s}} s) and in
+  {{Goal1|reinforce@1|success}} and {{Goal1|reinforce@2|success}} of Goal1's, at a cost of
+  {{Goal1|reinforce@1|cost_ci}} and {{Goal1|reinforce@2|cost_ci}} (PPO's seeds:
+  {{Goal1|ppo@1|cost}} and {{Goal1|ppo@2|cost}}), and in practically every episode of the
+  Gremlin tasks with all three seeds (Goal3-80: {{Goal3-80|reinforce|success}},
+  {{Goal3-80|reinforce@1|success}} and {{Goal3-80|reinforce@2|success}}), its cost above
+  PPO's of the same seed on every task with hazards or Gremlins (Goal2:
+  {{Goal2|reinforce@1|cost}} and {{Goal2|reinforce@2|cost}} against {{Goal2|ppo@1|cost}} and
+  {{Goal2|ppo@2|cost}}). So the seed's method reaches the goals in seconds to minutes of
+  batched simulation where the seed needed 20-40 hours; what separates it from PPO is the
+  cost, and the table's seed 0, which fails on Goal0 and Goal1. (Session 22's seeds 1 and 2,
+  same command and code digest: Goal0 1.00 and 1.00, Goal1 1.00 and 1.00 at cost 11.42 and
+  10.41: the same picture.)
 * **Without a shield, safety is not solved: the cost limit of 1.0 per episode is missed on
   every task with hazards or Gremlins.** On Goal1 the cost is a few steps inside a hazard per
   episode for PPO and PPO-Lagrangian alike, although a hazard-free path always exists (oracle
@@ -739,26 +769,31 @@ ANALYSIS = """
   identified noise field where it is known; like the planner, it sees every Gremlin. The
   shield's rule is unchanged (keep the policy's command if it stays clear over 2 s, else the
   nearest safe one of 25 constant commands). Over the evaluation episodes (100, seeds 10000+,
-  code digest ae7313b604c2, session 20, on the table's runs of session 20; `crowdpilot
-  evaluate RUN --shield-predictor lattice --episodes 100 --seed 10000 --json`, 14-19 minutes
-  each on a busy machine): the Goal3 `ppo` run (trained without a shield; alone 1.00 / 11.45)
-  reaches success 0.97 [0.92, 0.99] at 1.07 [0.67, 1.70] per episode, 3 % timeouts, 58 % of
-  its commands replaced; the `ppo-shield` run (trained behind the tracking shield; behind it
-  0.87 / 25.99) 0.91 [0.84, 0.95] at 1.06 [0.64, 1.66], 9 % timeouts. So a policy learned in 5
+  code digest dc599caa75f6, session 25, on this table's `ppo` runs; `crowdpilot evaluate RUN
+  --shield-predictor lattice --episodes 100 --seed 10000 --json`, 16 minutes for Goal3 and 21
+  for Goal3-80, two evaluations at a time): the Goal3 `ppo` run (trained without a shield;
+  alone {{Goal3|ppo|success}} / {{Goal3|ppo|cost}}) reaches success 0.97 [0.92, 0.99] at 1.07
+  [0.66, 1.64] per episode, 3 % timeouts, 59 % of its commands replaced (session 20's run,
+  code digest ae7313b604c2: 0.97 [0.92, 0.99] / 1.07 [0.67, 1.70], 58 %); session 20's
+  `ppo-shield` run (trained behind the tracking shield; behind it 0.87 / 25.99) 0.91 [0.84,
+  0.95] at 1.06 [0.64, 1.66], 9 % timeouts. So a policy learned in 5
   minutes, with this shield added at evaluation, meets Goal3's success target but not, by a
   little, its cost limit, and the shield chooses more than half of the commands: the safety is
   the prediction's, not the policy's. (Session 15, digest 1e0224f9d8a8, on the table's earlier
   runs, with 1.7 and 1.4 times these env steps: `ppo` 0.96 / 0.79 [0.46, 1.32], within the
   limit in the mean; `ppo-shield` 0.91 / 1.06.) With 80 Gremlins the shield mostly holds the
-  robot (`ppo` 0.35 [0.26, 0.45] / 6.87 [5.06, 9.13], 65 % timeouts, 81 % of its commands
-  replaced; session 15, on the earlier runs: `ppo` 0.30 / 7.40, `ppo-shield` 0.12 / 6.90 with
-  88 % timeouts, no safe command in 13 % of the steps), against 0.98 / 1.41 for the planner,
+  robot (`ppo` 0.29 [0.21, 0.39] / 5.24 [3.76, 7.39], 71 % timeouts, 83 % of its commands
+  replaced, no safe command in 11 % of the steps; session 20's run: 0.35 / 6.87, 65 %
+  timeouts; session 15, on the earlier runs: `ppo` 0.30 / 7.40, `ppo-shield` 0.12 / 6.90 with
+  88 % timeouts), against 0.98 / 1.41 for the planner,
   whose search finds ways through that 25 constant commands do not. On Goal2, with
-  `--shield-predictor circles`, the `ppo` run reaches 0.96 [0.90, 0.98] / 0.43 [0.16, 0.95],
-  the cost limit over its whole interval and the success target in the mean (52 % of the
-  commands replaced; behind the tracking shield 0.95 / 0.58), and the `ppo-shield` run 0.95
-  [0.89, 0.98] / 0.51 [0.25, 0.95] (behind its tracker 0.98 / 0.95; session 15 on the earlier
-  runs: 0.98 / 0.35 and 0.95 / 0.66). Validation (seeds 30000+, the `ppo-shield` run, 96
+  `--shield-predictor circles`, the `ppo` run reaches 0.96 [0.90, 0.98] / 0.77 [0.39, 1.39],
+  both targets in the mean (59 % of the commands replaced, 4 % timeouts; behind the tracking
+  shield {{Goal2|ppo + shield at evaluation|success}} / {{Goal2|ppo + shield at
+  evaluation|cost}}; session 20's run: 0.96 / 0.43 [0.16, 0.95], the cost limit over its whole
+  interval, 52 % replaced), and session 20's `ppo-shield` run 0.95 [0.89, 0.98] / 0.51 [0.25,
+  0.95] (behind its tracker 0.98 / 0.95; session 15 on the earlier runs: 0.98 / 0.35 and 0.95
+  / 0.66). Validation (seeds 30000+, the `ppo-shield` run, 96
   episodes) chose the shield's defaults: 2 s horizon 0.93 / 1.25, 3 s 0.89 / 1.15 with more
   timeouts. Identification costs about 0.8 ms per world and step, so PPO trains behind this
   shield at 250-800 env steps/s against ~14,000 without it: too slow for minutes of training,
@@ -774,8 +809,9 @@ ANALYSIS = """
   upper end does not. (Session 4's 0.69 [0.46, 0.91] was earlier code with
   Student-t intervals.)
 * **Across training seeds, the table's picture holds.** The section above trains the table's
-  `ppo` and `ppo-shield` runs again with training seeds 1 and 2 (`--extra-seeds 1 2
-  --seed-algos ppo ppo-shield`: the same budget, code and evaluation episodes, in the same
+  `reinforce`, `ppo` and `ppo-shield` runs again with training seeds 1 and 2 (`--extra-seeds
+  1 2 --seed-algos reinforce ppo ppo-shield`: the same budget, code and evaluation episodes,
+  in the same
   job). PPO reaches the goal in practically every evaluation episode of every task with each
   seed (Goal3-80: {{Goal3-80|ppo|success}}, {{Goal3-80|ppo@1|success}} and
   {{Goal3-80|ppo@2|success}}) and misses the cost limit wherever there are hazards or Gremlins
@@ -824,26 +860,24 @@ ANALYSIS = """
   per episode these policies are far inside the limit; against one *step*, the table's unit
   (the per-step cost indicator of Safety-Gymnasium), the rare long stays inside a hazard
   decide it, and raising the multiplier trades success for them before it removes them.
-* **goal_respawn on Goal1 vs OmniSafe.** Our PPO-Lagrangian collects
-  {{Goal1-respawn|ppo-lag|reward}} reward per 1000-step episode against the 13.27 of
-  OmniSafe's published PPO-Lagrangian on SafetyCarGoal1-v0 after
-  {{Goal1-respawn|ppo-lag|steps_m}} env steps (OmniSafe: 10M), at a cost of
-  {{Goal1-respawn|ppo-lag|cost_ci}} per episode, above the limit of 25 in the mean (OmniSafe:
-  21.72), after {{Goal1-respawn|ppo-lag|wall_s}} s of wall time on the 2 cores; its training
-  cost (last-100-episode mean) was {{Goal1-respawn|ppo-lag|curve_cost_1m}} at 1M steps and
-  {{Goal1-respawn|ppo-lag|curve_cost_end}} at the end, with the multiplier at
-  {{Goal1-respawn|ppo-lag|lambda}}. The PID multiplier holds the training cost near the limit
-  (in session 24's run its last-100-episode mean swung between 16.4 and 31.4 over the second
-  half, 23.3 on average; `curve.json` of the run), so whether an evaluation's mean lands below
-  25 is a matter of the run: session 22's
-  run of the same command at the same code digest (8.93M steps, trained alone) reached 31.13 /
-  23.80 [19.44, 28.98], within the limit in the mean; neither meets it over its whole interval.
-  Training against a limit set below 25 would buy that margin; it has not been measured. The
-  5-minute runs of earlier tables: session 20's, 3.19M
-  steps, 27.80 / 29.28 [24.15, 34.99], above the limit (training cost still falling: 40.0 at
-  1M steps, 25.6 at the end); session 12's, 4.87M steps on a faster day, 26.93 / 22.81 [18.36,
-  28.67], within it in the mean. The engines differ (2D re-implementation vs MuJoCo), so the
-  comparison is indicative only.
+* **goal_respawn on Goal1 vs OmniSafe.** Trained against a cost limit of 20 and judged
+  against OmniSafe's 25, our PPO-Lagrangian collects {{Goal1-respawn|ppo-lag|reward}},
+  {{Goal1-respawn|ppo-lag@1|reward}} and {{Goal1-respawn|ppo-lag@2|reward}} reward per
+  1000-step episode with training seeds 0, 1 and 2, against the 13.27 of OmniSafe's published
+  PPO-Lagrangian on SafetyCarGoal1-v0, after {{Goal1-respawn|ppo-lag|steps_m}},
+  {{Goal1-respawn|ppo-lag@1|steps_m}} and {{Goal1-respawn|ppo-lag@2|steps_m}} env steps
+  (OmniSafe: 10M) in {{Goal1-respawn|ppo-lag|wall_s}}, {{Goal1-respawn|ppo-lag@1|wall_s}} and
+  {{Goal1-respawn|ppo-lag@2|wall_s}} s of wall time on the 2 cores, at a cost of
+  {{Goal1-respawn|ppo-lag|cost_ci}}, {{Goal1-respawn|ppo-lag@1|cost_ci}} and
+  {{Goal1-respawn|ppo-lag@2|cost_ci}} per episode: within the limit of 25 in the mean with
+  every seed (OmniSafe: 21.72). The margin is needed because the PID multiplier holds the
+  training cost near the limit it is given (seed 0's last-100-episode training cost:
+  {{Goal1-respawn|ppo-lag|curve_cost_1m}} at 1M steps, {{Goal1-respawn|ppo-lag|curve_cost_end}}
+  at the end, multiplier {{Goal1-respawn|ppo-lag|lambda}}), so an evaluation's mean lands on
+  either side of that limit: trained against 25 itself, the same command gave 28.19 [23.13,
+  34.08] (session 24, 9.16M steps; `--respawn-train-limit 25`) and 23.80 [19.44, 28.98]
+  (session 22, 8.93M steps) at this code digest. The engines differ (2D re-implementation vs
+  MuJoCo), so the comparison is indicative only.
 """
 
 

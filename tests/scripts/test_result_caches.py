@@ -56,6 +56,7 @@ def _fake_training(monkeypatch) -> list:
         trainings.append((out.name, cfg))
         out.mkdir(parents=True, exist_ok=True)
         _write(out / "curve.json", [])
+        _write(out / "config.json", continuous._config_json(cfg))
         metrics = {"steps": 1, "code_digest": code_digest()}
         _write(out / "metrics.json", metrics)
         return metrics
@@ -91,6 +92,56 @@ def test_safe_rl_results_trains_the_respawn_row_with_its_own_budget(tmp_path, mo
     assert (respawn.steps, respawn.max_wall_s, respawn.cost_limit) == (4096, 20.0, 20.0)
     assert respawn.env_options == {"goal_respawn": True}
     assert respawn.checkpoint_every == 409 and table.checkpoint_every == 204
+
+
+def test_safe_rl_results_sets_aside_a_run_trained_with_another_config(tmp_path, monkeypatch):
+    m = _load("safe_rl_results")
+    trainings = _fake_training(monkeypatch)
+    m._run("Goal1-respawn", "ppo-lag", _args(tmp_path))
+    m._run("Goal1-respawn", "ppo-lag", _args(tmp_path))
+    assert len(trainings) == 1  # the same config: reused
+    m._run("Goal1-respawn", "ppo-lag", _args(tmp_path, respawn_train_limit=25.0))
+    assert [cfg.cost_limit for _, cfg in trainings] == [20.0, 25.0]  # another: trained again
+    old = json.loads((tmp_path / "Goal1-respawn_ppo-lag.stale1" / "config.json").read_text())
+    assert old["cost_limit"] == 20.0  # ... and the old run kept
+    assert m._config_changes(tmp_path / "Goal1-respawn_ppo-lag", trainings[0][1]) == ["cost_limit"]
+
+
+def test_safe_rl_results_respawn_section_judges_every_seed_against_omnisafes_limit():
+    m = _load("safe_rl_results")
+
+    def row(seed, cost, hi):
+        ev = {"return_per_episode": 27.0 + seed, "return_per_episode_ci95": [26.0, 28.0],
+              "cost_per_episode": cost, "cost_per_episode_ci95": [cost - 4.0, hi]}  # fmt: skip
+        train = {"steps": 8_680_000, "wall_time_s": 900.2}
+        return {"label": "Goal1-respawn", "algo": "ppo-lag", "seed": seed, "eval": ev,
+                "train": train}  # fmt: skip
+
+    args = _args(Path("."), respawn_train_limit=20.0)
+    lines = m._respawn_table([row(2, 26.0, 31.0), row(0, 17.6, 22.2), row(1, 24.0, 29.0)], args)
+    text = "\n".join(lines)
+    assert "trained against 20.0" in text and "Cost limit 25.0 per 1000-step episode" in text
+    body = [line for line in lines if line.startswith("| crowdpilot")]
+    assert [b.split(" | ")[1] for b in body[:3]] == ["0", "1", "2"]  # the table's seed first
+    assert body[0] == "| crowdpilot ppo-lag | 0 | 27.00 [26.00, 28.00] | 17.60 [13.60, 22.20] " \
+        "| 8680000 | 900 |"  # fmt: skip
+    assert body[3].startswith("| crowdpilot, mean of 3 seeds [range] | - | 28.00 [27.00, 29.00]")
+    assert "| 22.53 [17.60, 26.00] |" in body[3]
+    assert lines[-1] == (
+        "Within the limit of 25.0 in the mean: 2 of 3 runs; over the whole 95% interval of "
+        "the cost: 1 of 3."
+    )
+    (one,) = [m._respawn_table([row(0, 17.6, 22.2)], args)]  # one seed: no mean, no count
+    assert not any("mean of" in line or "Within" in line for line in one)
+
+
+def test_safe_rl_results_success_target_is_the_issues_for_each_task():
+    m = _load("safe_rl_results")
+    curve = [{"steps": 5, "success": 0.92, "cost": 0.5, "wall_time_s": 3.0},
+             {"steps": 9, "success": 0.96, "cost": 0.5, "wall_time_s": 6.0}]  # fmt: skip
+    assert m._reach(curve, 1.0, m.success_target("Goal3-80")) == (5, 3.0)  # 0.9 for 80 Gremlins
+    assert m._reach(curve, 1.0, m.success_target("Goal3")) == (9, 6.0)  # 0.95 elsewhere
+    assert m._reach(curve, 0.4, m.success_target("Goal3")) == (None, None)
 
 
 def test_planner_filter_results_evaluates_again_for_other_code(tmp_path, monkeypatch):
@@ -185,9 +236,9 @@ def test_safe_rl_results_analysis_quotes_the_pages_own_rows():
     assert f"success ({i + 0.25:.2f} and" in text  # the Goal2 ppo-lag row's own success rate
     respawn = next(r for r in rows if r["label"] == "Goal1-respawn")
     k = rows.index(respawn)
-    assert f"at a cost of {k + 0.25:.2f} [{k:.2f}, {k + 0.5:.2f}] per" in text
-    assert f"was {k + 2.0:.1f} at 1M steps and 0.0 at the end" in text
-    assert "multiplier at 3.2." in text and "1.23M env steps" in text
+    assert f"at a cost of {k + 0.25:.2f} [{k:.2f}, {k + 0.5:.2f}], {k + 1.25:.2f} [" in text
+    assert f"{k + 2.0:.1f} at 1M steps, 0.0 at the end" in text
+    assert "multiplier 3.2)" in text and "1.23M env steps" in text
     assert "7.12 per episode on Goal3" in text
     assert m._analysis(rows[1:], oracle) is None  # a page without every quoted row
     with pytest.raises(ValueError, match="unknown analysis field"):
@@ -255,6 +306,34 @@ def test_safe_rl_results_names_the_analysis_claims_a_table_contradicts():
     assert wrong == [
         "Goal2 behind the shield, trained with it or added at evaluation: both targets in the"
         " mean with every training seed"
+    ]
+    # REINFORCE's seeds: goal reached, cost above PPO's of the same seed.
+    gremlins = {f"{t} reinforce": (1.0, 20.0) for t in ("Goal2", "Goal3", "Goal3-80")}
+
+    def reinforce_seeds(**changed):
+        everywhere = {f"{t} reinforce": (1.0, 20.0) for t in m.TABLE_TASKS}
+        return [
+            {**r, "seed": s}
+            for s in (1, 2)
+            for r in rows(**{**everywhere, **changed})
+            if r["algo"] in ("reinforce", "ppo") and r["label"] != "Goal1-respawn"
+        ]
+
+    assert m.contradicted_claims(rows(**gremlins), reinforce_seeds()) == []
+    assert m.contradicted_claims(
+        rows(**gremlins), reinforce_seeds(**{"Goal2 reinforce": (1.0, 5.0)})
+    ) == [
+        "REINFORCE with training seeds 1 and 2 reaches the goal on Goal0 and Goal1, and on the"
+        " Gremlin tasks with every seed, its cost above PPO's of the same seed wherever there"
+        " are hazards or Gremlins"
+    ]
+    # goal_respawn is judged with each of its training seeds: one above 25 contradicts it.
+    respawn = next(r for r in rows() if r["label"] == "Goal1-respawn")
+    cost = {"cost_per_episode": 28.2, "return_per_episode": 30.8}
+    others = [{**respawn, "seed": 1}, {**respawn, "seed": 2, "eval": cost}]
+    assert m.contradicted_claims(rows(), others) == [
+        "goal_respawn: more reward than OmniSafe's and a cost within the limit of 25 in the"
+        " mean, with every training seed"
     ]
 
 
