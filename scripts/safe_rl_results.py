@@ -781,7 +781,11 @@ ANALYSIS = """
   little, its cost limit, and the shield chooses more than half of the commands: the safety is
   the prediction's, not the policy's. (Session 15, digest 1e0224f9d8a8, on the table's earlier
   runs, with 1.7 and 1.4 times these env steps: `ppo` 0.96 / 0.79 [0.46, 1.32], within the
-  limit in the mean; `ppo-shield` 0.91 / 1.06.) With 80 Gremlins the shield mostly holds the
+  limit in the mean; `ppo-shield` 0.91 / 1.06.) A wider clearance does not close the gap: on
+  validation episodes (seeds 30000+, 32 episodes, the Goal3 `ppo` run, `--shield-margin M`,
+  session 25) 0.05 m (the default) gives 1.00 / 1.22, 0.1 m 0.91 / 0.78, 0.15 m 0.88 / 1.25
+  and 0.2 m 0.81 / 1.63: the robot is held until the time limit more often (timeouts 0 % to 19
+  %) and the cost does not fall with it. With 80 Gremlins the shield mostly holds the
   robot (`ppo` 0.29 [0.21, 0.39] / 5.24 [3.76, 7.39], 71 % timeouts, 83 % of its commands
   replaced, no safe command in 11 % of the steps; session 20's run: 0.35 / 6.87, 65 %
   timeouts; session 15, on the earlier runs: `ppo` 0.30 / 7.40, `ppo-shield` 0.12 / 6.90 with
