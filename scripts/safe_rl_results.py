@@ -977,7 +977,11 @@ def _respawn_table(rows: list[dict], args: argparse.Namespace) -> list[str]:
     if len(rows) > 1:
         reward = [r["eval"]["return_per_episode"] for r in rows]
         cost = [r["eval"]["cost_per_episode"] for r in rows]
-        upper = [r["eval"]["cost_per_episode_ci95"][1] for r in rows]
+        # A run without an interval (too few episodes) counts by its mean.
+        upper = [
+            (r["eval"]["cost_per_episode_ci95"] or [c, c])[1]
+            for r, c in zip(rows, cost, strict=True)
+        ]
         lines.append(
             f"| crowdpilot, mean of {len(rows)} seeds [range] | - "
             f"| {statistics.fmean(reward):.2f} [{min(reward):.2f}, {max(reward):.2f}] "

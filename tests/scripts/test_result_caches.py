@@ -131,6 +131,13 @@ def test_safe_rl_results_respawn_section_judges_every_seed_against_omnisafes_lim
         "Within the limit of 25.0 in the mean: 2 of 3 runs; over the whole 95% interval of "
         "the cost: 1 of 3."
     )
+    no_ci = {
+        **row(1, 24.0, 29.0),
+        "eval": {**row(1, 24.0, 29.0)["eval"], "cost_per_episode_ci95": None},
+    }
+    assert m._respawn_table([row(0, 17.6, 22.2), no_ci], args)[-1].endswith(
+        "interval of the cost: 2 of 2."
+    )
     (one,) = [m._respawn_table([row(0, 17.6, 22.2)], args)]  # one seed: no mean, no count
     assert not any("mean of" in line or "Within" in line for line in one)
 
