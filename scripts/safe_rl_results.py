@@ -890,12 +890,11 @@ ANALYSIS = """
 def _seed_table(results: list[dict], seed_rows: list[dict], limit: float) -> list[str]:
     """The section comparing the table's runs with those of the other training seeds.
 
-    One line per task and algorithm of ``seed_rows`` (goal_respawn has its own section):
-    each seed's evaluation success / cost, their mean and range, the runs within both targets
-    (success >= :func:`success_target`, cost <= ``limit``) and each seed's training wall
-    seconds to the target (:func:`_reach`).
+    One line per task and algorithm of ``seed_rows`` (the table's tasks; goal_respawn has its
+    own section): each seed's evaluation success / cost, their mean and range, the runs within
+    both targets (success >= :func:`success_target`, cost <= ``limit``) and each seed's
+    training wall seconds to the target (:func:`_reach`).
     """
-    seed_rows = [r for r in seed_rows if r["label"] in TABLE_TASKS]
     by_key: dict[tuple[str, str], dict[int, dict]] = {}
     for r in [*results, *seed_rows]:
         by_key.setdefault((r["label"], r["algo"]), {})[r["seed"]] = r
@@ -976,32 +975,30 @@ def _respawn_table(rows: list[dict], args: argparse.Namespace) -> list[str]:
             f"{_ci(e, 'cost_per_episode')} | {r['train']['steps']} | "
             f"{r['train']['wall_time_s']:.0f} |"
         )
-    if len(rows) > 1:
-        reward = [r["eval"]["return_per_episode"] for r in rows]
-        cost = [r["eval"]["cost_per_episode"] for r in rows]
-        # A run without an interval (too few episodes) counts by its mean.
-        upper = [
-            (r["eval"]["cost_per_episode_ci95"] or [c, c])[1]
-            for r, c in zip(rows, cost, strict=True)
-        ]
-        lines.append(
-            f"| crowdpilot, mean of {len(rows)} seeds [range] | - "
-            f"| {statistics.fmean(reward):.2f} [{min(reward):.2f}, {max(reward):.2f}] "
-            f"| {statistics.fmean(cost):.2f} [{min(cost):.2f}, {max(cost):.2f}] | - | - |"
-        )
-    lines.append(
+    omnisafe = (
         f"| OmniSafe PPO-Lag (published, SafetyCarGoal1-v0) | - | {OMNISAFE['reward']} | "
         f"{OMNISAFE['cost']} | {OMNISAFE['steps']} | - |"
     )
-    if len(rows) > 1:
-        lines += [
-            "",
-            f"Within the limit of {RESPAWN_COST_LIMIT} in the mean: "
-            f"{sum(c <= RESPAWN_COST_LIMIT for c in cost)} of {len(rows)} runs; over the whole "
-            f"95% interval of the cost: {sum(u <= RESPAWN_COST_LIMIT for u in upper)} of "
-            f"{len(rows)}.",
-        ]
-    return lines
+    if len(rows) == 1:
+        return [*lines, omnisafe]
+    reward = [r["eval"]["return_per_episode"] for r in rows]
+    cost = [r["eval"]["cost_per_episode"] for r in rows]
+    # A run without an interval (too few episodes) counts by its mean.
+    upper = [
+        (r["eval"]["cost_per_episode_ci95"] or [r["eval"]["cost_per_episode"]] * 2)[1] for r in rows
+    ]
+    return [
+        *lines,
+        f"| crowdpilot, mean of {len(rows)} seeds [range] | - "
+        f"| {statistics.fmean(reward):.2f} [{min(reward):.2f}, {max(reward):.2f}] "
+        f"| {statistics.fmean(cost):.2f} [{min(cost):.2f}, {max(cost):.2f}] | - | - |",
+        omnisafe,
+        "",
+        f"Within the limit of {RESPAWN_COST_LIMIT} in the mean: "
+        f"{sum(c <= RESPAWN_COST_LIMIT for c in cost)} of {len(rows)} runs; over the whole "
+        f"95% interval of the cost: {sum(u <= RESPAWN_COST_LIMIT for u in upper)} of "
+        f"{len(rows)}.",
+    ]
 
 
 def _algo_order(algo: str) -> int:
@@ -1058,7 +1055,8 @@ def _markdown(
         "wall s to target | train steps | train wall s | seed (Table 5) |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
-    respawn = [r for r in results if r["label"] == "Goal1-respawn"]
+    respawn = [r for r in [*results, *(seed_rows or [])] if r["label"] == "Goal1-respawn"]
+    table_seed_rows = [r for r in seed_rows or [] if r["label"] in TABLE_TASKS]
     for r in results:
         if r in respawn:
             continue
@@ -1078,9 +1076,7 @@ def _markdown(
             f"{r['train']['steps']} | {r['train']['wall_time_s']:.0f} | {SEED[r['label']]} |"
         )
     if respawn:
-        lines += _respawn_table(
-            respawn + [r for r in seed_rows or [] if r["label"] == "Goal1-respawn"], args
-        )
+        lines += _respawn_table(respawn, args)
     if oracle:
         lines += [
             "",
@@ -1111,8 +1107,8 @@ def _markdown(
                 f"| {o['task']} | {o['episodes']} | {o['reachable']:.2f} | "
                 f"{o['oracle_cost_mean']:.2f} | {o['oracle_cost_zero_fraction']:.2f} | {circ} |"
             )
-    if any(r["label"] in TABLE_TASKS for r in seed_rows or []):
-        lines += _seed_table(results, seed_rows or [], float(args.cost_limit))
+    if table_seed_rows:
+        lines += _seed_table(results, table_seed_rows, float(args.cost_limit))
     analysis = _analysis(results, oracle, seed_rows)
     if analysis is not None:
         lines += ["", *analysis.strip("\n").splitlines()]
