@@ -161,14 +161,14 @@ def _config_changes(run: Path, cfg: Any) -> list[str]:
     A run without a ``config.json`` is not compared (nothing to say it differs).
     """
     from crowdpilot.files import read_json_object
+    from crowdpilot.learning.common import config_diff
 
     # The run's config.json is written by train_continuous from this serialisation.
-    from crowdpilot.learning.continuous import _config_json
+    from crowdpilot.learning.continuous import config_json
 
     if not (run / "config.json").is_file():
         return []
-    old, new = read_json_object(run / "config.json", "run config"), _config_json(cfg)
-    return sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+    return config_diff(read_json_object(run / "config.json", "run config"), config_json(cfg))
 
 
 def _evaluated(run: Path, train: dict, episodes: int, shielded: bool = False) -> dict:

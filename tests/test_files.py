@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -12,6 +13,7 @@ from crowdpilot.files import (
     store_result,
     stored_result,
     write_atomic,
+    write_gif_atomic,
     write_json_atomic,
     write_text_atomic,
 )
@@ -40,6 +42,22 @@ def test_binary_and_json_writes_replace_the_file_whole(tmp_path):
     assert json.loads((tmp_path / "a.json").read_text(encoding="utf-8")) == {"x": [1, 2.5, None]}
     with pytest.raises(ValueError, match="mode"):
         write_atomic(path, lambda f: None, "a")
+
+
+def test_a_gif_reads_back_frame_for_frame_and_bad_frames_leave_no_file(tmp_path):
+    import imageio.v3 as iio
+
+    frames = np.zeros((3, 8, 10, 3), dtype=np.uint8)
+    for k in range(3):
+        frames[k, :, : 3 * (k + 1)] = (255, 0, 0)  # a red bar growing frame by frame
+    path = tmp_path / "a.gif"
+    write_gif_atomic(path, frames, duration_ms=100.0)
+    back = iio.imread(path)
+    assert back.shape == frames.shape
+    np.testing.assert_array_equal(back, frames)
+    with pytest.raises(ValueError, match=r"b\.gif.*\(F, H, W, 3\)"):
+        write_gif_atomic(tmp_path / "b.gif", frames[..., 0], duration_ms=100.0)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.gif"]
 
 
 @settings(max_examples=30, deadline=None)

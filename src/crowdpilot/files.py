@@ -5,7 +5,8 @@ Design:
     the result scripts' caches and pages) goes through :func:`write_atomic`: the content is
     written to a temporary sibling in the same directory and renamed over the target
     (``os.replace``, atomic on POSIX), so a reader sees the old file or the complete new one,
-    never a half-written one, and a failed write removes its temporary file.
+    never a half-written one, and a failed write removes its temporary file. Animations
+    (:func:`write_gif_atomic`) and figures go the same way in binary mode.
 
     JSON files read back are objects with known keys; :func:`read_json_object` turns a
     damaged one (not UTF-8, not JSON, not an object, a key missing) into a ``ValueError``
@@ -57,6 +58,24 @@ def write_atomic(path: str | Path, write: Callable[[IO[Any]], object], mode: str
 def write_text_atomic(path: str | Path, text: str) -> None:
     """Write ``text`` (UTF-8) to ``path`` atomically (:func:`write_atomic`)."""
     write_atomic(path, lambda f: f.write(text))
+
+
+def write_gif_atomic(path: str | Path, frames: Any, duration_ms: float) -> None:
+    """Write ``frames`` (``(F, H, W, 3)`` uint8 RGB) to ``path`` as a looping GIF, atomically.
+
+    ``duration_ms`` is each frame's display time in milliseconds (imageio's pillow plugin).
+    """
+    import imageio.v3 as iio
+    import numpy as np
+
+    images = np.asarray(frames)
+    if images.ndim != 4 or images.shape[-1] != 3:
+        raise ValueError(f"{path}: GIF frames must have shape (F, H, W, 3), got {images.shape}")
+    write_atomic(
+        path,
+        lambda f: iio.imwrite(f, images, extension=".gif", duration=duration_ms, loop=0),
+        "wb",
+    )
 
 
 def write_json_atomic(path: str | Path, data: Any) -> None:

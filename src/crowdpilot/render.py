@@ -8,14 +8,13 @@ by group; obstacles grey; spawn/goal regions as dashed outlines; optional densit
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from crowdpilot.files import write_gif_atomic
 from crowdpilot.trajectories import Trajectories
 from crowdpilot.world.geometry import Circle, Polygon, Rect
 from crowdpilot.world.scenario import Scenario
@@ -124,7 +123,6 @@ def render_gif(
     Returns:
         The written path.
     """
-    import imageio.v3 as iio
     from matplotlib.collections import EllipseCollection
 
     path = Path(path)
@@ -177,12 +175,5 @@ def render_gif(
     import matplotlib.pyplot as plt
 
     plt.close(fig)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp.gif")
-    os.close(fd)
-    try:
-        iio.imwrite(tmp, np.stack(images), duration=1000.0 / fps, loop=0)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_gif_atomic(path, np.stack(images), duration_ms=1000.0 / fps)
     return path

@@ -12,6 +12,7 @@ from crowdpilot.crowd.offset_field import OffsetFieldMap
 from crowdpilot.crowd.perlin import perlin2, permutation
 from crowdpilot.crowd.perlin_fit import (
     PerlinLatticeFit,
+    _usable_samples,
     lattice_design,
     wrap_angle,
 )
@@ -253,3 +254,18 @@ def test_an_exact_field_extends_to_the_corners_new_samples_reach():
     got, known = fit.angles(test[None])
     assert (test[known[0], 0] < 0).any()  # the west is known now
     assert np.abs(wrap_angle(got[0] - angles(test)))[known[0]].max() < 1e-6
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 10_000), b=st.integers(1, 4), m=st.integers(0, 30))
+def test_usable_samples_are_the_valid_finite_ones_and_their_counts(seed, b, m):
+    rng = np.random.default_rng(seed)
+    flat = rng.normal(size=(b, m, 3))
+    flat[rng.random((b, m, 3)) < 0.2] = np.nan  # empty slots and damaged coordinates
+    flat[rng.random((b, m, 3)) < 0.05] = np.inf
+    valid = rng.random((b, m)) < 0.8
+    pts, ang = flat[..., :2], flat[..., 2]  # the map's strided view, as update() gets it
+    ok, count = _usable_samples(pts, ang, valid)
+    want = valid & np.isfinite(ang) & np.isfinite(pts).all(-1)
+    np.testing.assert_array_equal(ok, want)
+    np.testing.assert_array_equal(count, want.sum(axis=1))

@@ -56,7 +56,7 @@ def _fake_training(monkeypatch) -> list:
         trainings.append((out.name, cfg))
         out.mkdir(parents=True, exist_ok=True)
         _write(out / "curve.json", [])
-        _write(out / "config.json", continuous._config_json(cfg))
+        _write(out / "config.json", continuous.config_json(cfg))
         metrics = {"steps": 1, "code_digest": code_digest()}
         _write(out / "metrics.json", metrics)
         return metrics

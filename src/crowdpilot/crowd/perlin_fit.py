@@ -248,9 +248,8 @@ class PerlinLatticeFit:
                 f"need points (B={b}, M, 2), angles and valid (B, M); got {pts.shape}, "
                 f"{ang.shape}, {vok.shape}"
             )
-        ok = vok & np.isfinite(ang) & np.isfinite(pts).all(-1)
+        ok, count = _usable_samples(pts, ang, vok)
         self._since += 1
-        count = ok.sum(axis=1)
         for w in range(pts.shape[0]):
             if self.exact[w]:
                 if self._since[w] >= self.recheck_every:
@@ -532,6 +531,33 @@ def geometry_params(g: FieldGeometry) -> FloatArray:
         [g.origin_m[0], g.origin_m[1], g.cells_per_metre, g.span_cells, g.frequency,
          g.angle_gain_rad]
     )  # fmt: skip
+
+
+@numba.njit(cache=True)
+def _usable_samples(
+    points: FloatArray, angles: FloatArray, valid: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Samples that are valid with a finite angle and position, ``(B, M)``, and their counts.
+
+    One pass over the ``(B, M)`` slots (a map's samples are mostly empty slots; numpy's
+    ``isfinite(points).all(-1)`` on the strided view took a quarter of a shield step).
+    """
+    b, m = angles.shape
+    ok = np.zeros((b, m), dtype=np.bool_)
+    count = np.zeros(b, dtype=np.int64)
+    for w in range(b):
+        c = 0
+        for j in range(m):
+            if (
+                valid[w, j]
+                and np.isfinite(angles[w, j])
+                and np.isfinite(points[w, j, 0])
+                and np.isfinite(points[w, j, 1])
+            ):
+                ok[w, j] = True
+                c += 1
+        count[w] = c
+    return ok, count
 
 
 @numba.njit(cache=True, inline="always")

@@ -6,13 +6,13 @@ Reads ``RUN/eval_<scenario>_seed<seed>.npz`` written by :func:`crowdpilot.irl.pi
 
 from __future__ import annotations
 
-import os
-import tempfile
 import zipfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from crowdpilot.files import write_atomic, write_gif_atomic
 
 
 def load_eval_paths(path: str | Path) -> dict[str, Any]:
@@ -108,14 +108,10 @@ def render_run(
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, 1.13), ncol=3, frameon=False)
     fig.colorbar(im, ax=ax, fraction=0.025, pad=0.01, label="density (people per cell)")
     out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=out.name, suffix=".tmp" + kind)
-    os.close(fd)
     try:
         if kind == ".png":
-            fig.savefig(tmp, dpi=100)
+            write_atomic(out, lambda f: fig.savefig(f, format="png", dpi=100), "wb")
         else:
-            import imageio.v3 as iio
-
             images = []
             for k in range(1, frames + 1):
                 for line, xy in zip(lines, points, strict=True):
@@ -124,11 +120,7 @@ def render_run(
                 fig.canvas.draw()
                 rgba = np.asarray(fig.canvas.buffer_rgba())  # type: ignore[attr-defined]
                 images.append(rgba[..., :3].copy())
-            iio.imwrite(tmp, np.stack(images), extension=".gif", duration=80, loop=0)
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+            write_gif_atomic(out, np.stack(images), duration_ms=80)
     finally:
         plt.close(fig)
     return out

@@ -315,7 +315,8 @@ def _write_json(path: Path, data: Any) -> None:
     write_json_atomic(path, data)
 
 
-def _config_json(cfg: ContinuousTrainConfig) -> dict[str, Any]:
+def config_json(cfg: ContinuousTrainConfig) -> dict[str, Any]:
+    """``cfg`` as the run's ``config.json`` holds it: the task as its env id, the layout."""
     env_id, _ = _task_name(cfg.task)
     d = asdict(cfg)
     d["net_arch"] = list(cfg.net_arch)
@@ -688,7 +689,7 @@ def train_continuous(
     th.set_num_threads(max(1, int(cfg.torch_threads)))
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    cfg_json = _config_json(cfg)
+    cfg_json = config_json(cfg)
     ext = _ext(cfg.algo)
     ckpt = out / f"checkpoint{ext}"
     final = out / f"model{ext}"

@@ -14,16 +14,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
+
+from crowdpilot.files import write_gif_atomic
 
 
 def cmd_render(args: argparse.Namespace) -> int:
     """Run ``crowdpilot render``; returns the exit status."""
     import gymnasium as gym
-    import imageio.v3 as iio
     import numpy as np
 
     from crowdpilot.envs import resolve_env_id
@@ -60,16 +59,7 @@ def cmd_render(args: argparse.Namespace) -> int:
         if terminated or truncated:
             break
     env.close()
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=out.name, suffix=".tmp.gif")
-    os.close(fd)
-    try:
-        iio.imwrite(
-            tmp, np.stack([np.asarray(f) for f in frames]), duration=1000.0 / args.fps, loop=0
-        )
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_gif_atomic(out, np.stack([np.asarray(f) for f in frames]), 1000.0 / args.fps)
     summary = {
         "task": env_id,
         "policy": args.policy,

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import pickle
 import zipfile
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -51,11 +52,18 @@ def check_resume_config(out: Path, config: dict[str, Any], budget_key: str) -> N
         ValueError: naming the run and the keys that differ (or a corrupt ``config.json``).
     """
     old = read_json_object(out / "config.json", "run config")
-    a = {k: v for k, v in old.items() if k != budget_key}
-    b = {k: v for k, v in config.items() if k != budget_key}
-    if a != b:
-        diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+    if diff := config_diff(old, config, ignore=(budget_key,)):
         raise ValueError(f"{out}: --resume with a different config than the run's ({diff})")
+
+
+def config_diff(old: dict[str, Any], new: dict[str, Any], ignore: Iterable[str] = ()) -> list[str]:
+    """The keys (sorted) whose values differ between two run configs.
+
+    A key only one of them has counts as ``None`` in the other. Keys in ``ignore`` are not
+    compared (e.g. the training budget, which a resume may raise).
+    """
+    keys = (set(old) | set(new)) - set(ignore)
+    return sorted(k for k in keys if old.get(k) != new.get(k))
 
 
 def load_npz(path: Path, what: str) -> dict[str, NDArray[Any]]:
