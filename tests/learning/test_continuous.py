@@ -173,6 +173,77 @@ def test_cli_train_evaluate_render(tmp_path, capsys):
     assert main(["train", "Goal1", "--out", str(tmp_path / "x"), "--config", str(bad)]) == 2
 
 
+def _weights(model):
+    return {k: v.detach().clone() for k, v in model.policy.state_dict().items()}
+
+
+@pytest.mark.parametrize(("src_algo", "algo"), [("ppo", "ppo-lag"), ("reinforce", "reinforce")])
+def test_init_from_copies_the_source_policy_into_a_fresh_model(tmp_path, src_algo, algo):
+    src = tmp_path / "src"
+    m_src = train_continuous(_cfg(algo=src_algo, steps=256), src, progress=False)
+    cfg = _cfg(algo=algo, steps=256, seed=7, task="Goal2", init_from=str(src))
+    record, load = continuous._init_source(cfg)
+    assert record == {
+        "run": str(src),
+        "algo": src_algo,
+        "steps": m_src["steps"],
+        "wall_time_s": m_src["wall_time_s"],
+        "code_digest": m_src["code_digest"],
+    }
+    env = continuous._make_env(cfg, "Goal2", cfg.seed)
+    fresh = continuous._new_model(cfg, env, tmp_path / "new")
+    before = _weights(fresh)
+    load(fresh)
+    after = _weights(fresh)
+    if src_algo == "reinforce":
+        from crowdpilot.learning.reinforce import Reinforce
+
+        want = _weights(Reinforce.load(src / "model.pt"))
+    else:
+        want = continuous._policy_weights(src / "model.zip")
+    assert after.keys() == want.keys()
+    assert all(np.array_equal(after[k].numpy(), want[k].numpy()) for k in want)
+    assert any(not np.array_equal(before[k].numpy(), want[k].numpy()) for k in want)
+
+
+def test_init_from_trains_a_fine_tuned_run_behind_a_shield(tmp_path, capsys):
+    src = tmp_path / "src"
+    assert main(["train", "Goal0", "--algo", "ppo", "--steps", "256", "--num-envs", "4",
+                 "--out", str(src), "--quiet"]) == 0  # fmt: skip
+    out = tmp_path / "tuned"
+    args = ["train", "Goal2", "--algo", "ppo", "--steps", "256", "--num-envs", "4", "--shield",
+            "--init-from", str(src), "--out", str(out), "--quiet"]  # fmt: skip
+    assert main(args) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    src_metrics = json.loads((src / "metrics.json").read_text())
+    assert metrics["init_from"]["run"] == str(src)
+    assert metrics["init_from"]["steps"] == src_metrics["steps"]
+    assert 256 <= metrics["steps"] < 256 + src_metrics["steps"]  # its own steps, from zero
+    assert json.loads((out / "config.json").read_text())["init_from"] == str(src)
+    assert main(["evaluate", str(out), "--episodes", "2", "--json"]) == 0
+
+
+def test_init_from_problems_are_errors_naming_the_source(tmp_path):
+    src = tmp_path / "src"
+    train_continuous(_cfg(algo="ppo", steps=256), src, progress=False)
+    with pytest.raises(ValueError, match=r"'ppo' run cannot initialise a 'sac'"):
+        train_continuous(_cfg(algo="sac", steps=256, init_from=str(src)), tmp_path / "a")
+    with pytest.raises(ValueError, match=r"net_arch \[64, 64\].*\[32\]"):
+        train_continuous(_cfg(steps=256, net_arch=(32,), init_from=str(src)), tmp_path / "b")
+    with pytest.raises(ValueError, match="not a run directory"):
+        train_continuous(_cfg(steps=256, init_from=str(tmp_path / "none")), tmp_path / "c")
+    with pytest.raises(ValueError, match="init_from and curriculum"):
+        _cfg(task="Goal2", curriculum=True, init_from=str(src))
+    (src / "model.zip").rename(src / "kept.zip")  # an unfinished run has no final model
+    with pytest.raises(ValueError, match="needs a finished run"):
+        train_continuous(_cfg(steps=256, init_from=str(src)), tmp_path / "d")
+    (src / "kept.zip").rename(src / "model.zip")
+    (src / "model.zip").write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match=r"model\.zip: corrupt"):
+        train_continuous(_cfg(steps=256, init_from=str(src)), tmp_path / "e")
+    assert not (tmp_path / "e" / "config.json").exists()  # refused before writing the run
+
+
 def test_curriculum_promotes_through_stages(tmp_path):
     cfg = _cfg(task="Goal2", algo="ppo", steps=768, curriculum=True, promote_window=5)
     m = train_continuous(cfg, tmp_path, progress=False)

@@ -48,6 +48,7 @@ _CONT_FLAGS = {
     "curriculum": "curriculum",
     "max_wall_s": "max_wall_s",
     "shield": "shield",
+    "init_from": "init_from",
 }
 #: ``train`` flags of one task family only (argparse dest -> flag); their defaults are
 #: ``None`` (``False`` for switches) so that giving one for the other family is an error.
@@ -59,6 +60,7 @@ _CONT_ONLY = {
     "max_wall_s": "--max-wall-s",
     "shield": "--shield",
     "shield_predictor": "--shield-predictor",
+    "init_from": "--init-from",
     "config": "--config",
 }
 _GRID_ONLY = {
@@ -310,6 +312,13 @@ def add_learning_parsers(sub: Any) -> None:
         help="the shield's pedestrian prediction: track (default; constant turn rate of the "
         "sensed pedestrians), circles or lattice (Gremlin tasks: the space-time planner's "
         "identified circles, and on Goal3 the identified Perlin field)",
+    )
+    p.add_argument(
+        "--init-from",
+        default=None,
+        metavar="RUN",
+        help="start from the final policy weights of the finished run RUN (continuous; "
+        "fine-tuning, e.g. behind a shield: the run counts its own steps and wall time)",
     )
     p.add_argument("--config", default=None, help="TOML/YAML config file (continuous)")
     p.add_argument("--seed", type=non_negative_int, default=None, help="random seed (default 0)")

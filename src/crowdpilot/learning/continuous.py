@@ -29,6 +29,15 @@ on up to the new ``steps`` (an error if the run already has that many). The conf
 unchanged except ``steps``. Without ``--resume`` a directory holding a checkpoint or a finished
 run is refused, never overwritten.
 
+Fine-tuning (``--init-from RUN``, config key ``init_from``): the new run's policy starts with
+the weights of RUN's final model (read as for evaluation, without unpickling) and trains on
+its own task, shield and settings; its optimiser, value estimates outside the policy (SAC's
+entropy coefficient, PPO-Lagrangian's cost critic and multiplier) start fresh. PPO and
+PPO-Lagrangian runs initialise each other (the same actor-critic); SAC and REINFORCE only
+their own kind. The run counts its own steps and wall time from zero; ``metrics.json``'s
+``init_from`` records RUN and the steps, wall time and code digest that trained it, so the
+total is theirs plus the run's.
+
 Curriculum (``--curriculum``, TASK one of Goal1-Goal3): stages Goal0, Goal1, ... up to TASK.
 **Promotion rule**: leave a stage when the last ``promote_window`` (100) training episodes
 have success rate >= ``promote_success`` (0.9) and mean cost <= ``cost_limit``, or when the
@@ -119,6 +128,8 @@ class ContinuousTrainConfig:
             the robot while training; evaluation then uses it too.
         shield_options: :class:`~crowdpilot.navigation.shield.ShieldConfig` fields, e.g.
             ``{"horizon_s": 2.0}``.
+        init_from: A finished run directory whose final policy weights this run starts
+            from (``None``: fresh weights; see the module docstring).
     """
 
     task: str
@@ -157,6 +168,7 @@ class ContinuousTrainConfig:
     max_wall_s: float | None = None
     shield: bool = False
     shield_options: dict[str, Any] = field(default_factory=dict)
+    init_from: str | None = None
 
     def __post_init__(self) -> None:
         """Validate the fields, raising ValueError naming the field."""
@@ -183,6 +195,13 @@ class ContinuousTrainConfig:
             raise ValueError("shield_options must be a table/mapping of ShieldConfig fields")
         if self.shield or self.shield_options:
             make_shield(self.shield_options)  # raises ValueError naming a bad option
+        if self.init_from is not None:
+            if not isinstance(self.init_from, str) or not self.init_from:
+                raise ValueError(f"init_from must be a run directory, got {self.init_from!r}")
+            if self.curriculum:
+                raise ValueError(
+                    "init_from and curriculum are alternatives: the curriculum starts at Goal0"
+                )
         object.__setattr__(self, "net_arch", tuple(int(w) for w in self.net_arch))
 
 
@@ -695,6 +714,7 @@ def train_continuous(
     final = out / f"model{ext}"
     stages = _stages(cfg)
     state = _previous_state(cfg_json, out, resume, ckpt, final, len(stages))
+    init, init_load = _init_source(cfg) if cfg.init_from is not None else (None, None)
     stage = int(state["stage"])
     model: Any = None
     env: Any = None
@@ -739,6 +759,8 @@ def train_continuous(
             env = _make_env(cfg, task, cfg.seed + 1000 * k)
         if model is None:
             model = _new_model(cfg, env, out)
+            if init_load is not None:
+                init_load(model)  # a run that had no checkpoint yet starts from the source
         elif cfg.algo == "reinforce":
             pass
         elif model.get_env() is not env:
@@ -782,6 +804,7 @@ def train_continuous(
         "lagrange_multiplier": getattr(model, "lagrange_multiplier", None),
         "cost_limit": cfg.cost_limit,
         "stages": stages,
+        "init_from": init,
         "code_digest": code,
     }
     _write_json(
@@ -857,8 +880,6 @@ def load_policy(run: str | Path, task: str | None = None) -> Any:
     Raises:
         ValueError: not a run, missing/corrupt model, or another observation layout.
     """
-    import torch as th
-
     run = Path(run)
     cfg = read_run_config(run)
     env_id, _ = _task_name(task or cfg["task"])
@@ -880,21 +901,7 @@ def load_policy(run: str | Path, task: str | None = None) -> Any:
     from crowdpilot.navigation.config import task_config
     from crowdpilot.navigation.env import action_space, observation_space
 
-    try:
-        with zipfile.ZipFile(path) as z:
-            raw = z.read("policy.pth")
-        state = th.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
-    except (
-        zipfile.BadZipFile,
-        KeyError,
-        RuntimeError,
-        EOFError,
-        OSError,
-        pickle.UnpicklingError,
-    ) as exc:
-        raise ValueError(
-            f"{path}: corrupt or unreadable model file ({load_error_reason(exc)})"
-        ) from exc
+    state = _policy_weights(path)
     _, name = _task_name(cfg["task"])
     acts = action_space(task_config(name, **cfg.get("env_options", {})))
     obs_space = observation_space()
@@ -921,6 +928,102 @@ def load_policy(run: str | Path, task: str | None = None) -> Any:
         return np.asarray(a, dtype=np.float64)
 
     return act
+
+
+def _policy_weights(path: Path) -> dict[str, Any]:
+    """The policy's state dict in an SB3 model zip (its ``policy.pth``), never unpickled.
+
+    Raises:
+        ValueError: naming ``path``: not a zip, no ``policy.pth``, unreadable tensors.
+    """
+    import torch as th
+
+    try:
+        with zipfile.ZipFile(path) as z:
+            raw = z.read("policy.pth")
+        state = th.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
+    except (
+        zipfile.BadZipFile,
+        KeyError,
+        RuntimeError,
+        EOFError,
+        OSError,
+        pickle.UnpicklingError,
+    ) as exc:
+        raise ValueError(
+            f"{path}: corrupt or unreadable model file ({load_error_reason(exc)})"
+        ) from exc
+    if not isinstance(state, dict):
+        raise ValueError(f"{path}: corrupt model file (policy.pth is not a state dict)")
+    return state
+
+
+#: Algorithms whose policies have the same parameters (``--init-from`` crosses within one).
+_POLICY_KIND = {
+    "ppo": "actor-critic",
+    "ppo-lag": "actor-critic",
+    "sac": "sac",
+    "reinforce": "reinforce",
+}
+
+
+def _init_source(cfg: ContinuousTrainConfig) -> tuple[dict[str, Any], Any]:
+    """Check ``cfg.init_from`` and say how to load it.
+
+    Returns the record for ``metrics.json`` (``run``, ``algo``, ``steps``, ``wall_time_s``,
+    ``code_digest`` of the source, ``None`` where its metrics do not say) and a function
+    ``load(model)`` that copies the source's final policy weights into a new model.
+
+    Raises:
+        ValueError: naming the source: not a continuous run, another observation layout, a
+            policy of another kind or net_arch, not finished (no final model), corrupt.
+    """
+    src = Path(str(cfg.init_from))
+    src_cfg = read_run_config(src)
+    env_id, _ = _task_name(cfg.task)
+    _check_layout(src_cfg, env_id, src / "config.json")
+    algo = src_cfg["algo"]
+    if _POLICY_KIND.get(algo) != _POLICY_KIND[cfg.algo]:
+        raise ValueError(
+            f"{src}: a {algo!r} run cannot initialise a {cfg.algo!r} policy (--init-from "
+            "crosses only between ppo and ppo-lag)"
+        )
+    arch = list(src_cfg.get("net_arch", [64, 64]))
+    if algo != "reinforce" and arch != list(cfg.net_arch):
+        raise ValueError(
+            f"{src}: its policy has net_arch {arch}, this run's is {list(cfg.net_arch)}"
+        )
+    path = src / f"model{_ext(algo)}"
+    if not path.is_file():
+        raise ValueError(f"{path}: not found: --init-from needs a finished run")
+    metrics = (
+        read_json_object(src / "metrics.json", "training metrics")
+        if (src / "metrics.json").is_file()
+        else {}
+    )
+    record = {
+        "run": str(src),
+        "algo": algo,
+        "steps": metrics.get("steps"),
+        "wall_time_s": metrics.get("wall_time_s"),
+        "code_digest": metrics.get("code_digest"),
+    }
+    if algo == "reinforce":
+        from crowdpilot.learning.reinforce import Reinforce
+
+        weights = Reinforce.load(path).policy.state_dict()
+    else:
+        weights = _policy_weights(path)
+
+    def load(model: Any) -> None:
+        try:
+            model.policy.load_state_dict(weights)
+        except RuntimeError as exc:
+            raise ValueError(
+                f"{path}: weights do not fit this run's policy: {load_error_reason(exc, 160)}"
+            ) from exc
+
+    return record, load
 
 
 def evaluate_continuous_run(
