@@ -55,22 +55,27 @@ def test_each_algorithm_trains_saves_and_evaluates(tmp_path, algo):
         assert m["lagrange_multiplier"] is not None
 
 
-def test_resume_after_interruption_continues_step_count(tmp_path, monkeypatch):
-    cfg = _cfg(algo="ppo-lag", steps=1280, checkpoint_every=256)
+def _train_interrupted(cfg, out, monkeypatch, after_steps=600):
+    """Train ``cfg`` into ``out`` until a KeyboardInterrupt after ``after_steps`` env steps."""
     orig = continuous.Tracker.on_step
 
     def interrupted(self, steps, dones, infos):
-        if steps > 600:
+        if steps > after_steps:
             raise KeyboardInterrupt
         return orig(self, steps, dones, infos)
 
     monkeypatch.setattr(continuous.Tracker, "on_step", interrupted)
     with pytest.raises(KeyboardInterrupt):
-        train_continuous(cfg, tmp_path, progress=False)
+        train_continuous(cfg, out, progress=False)
+    monkeypatch.setattr(continuous.Tracker, "on_step", orig)
+
+
+def test_resume_after_interruption_continues_step_count(tmp_path, monkeypatch):
+    cfg = _cfg(algo="ppo-lag", steps=1280, checkpoint_every=256)
+    _train_interrupted(cfg, tmp_path, monkeypatch)
     state = json.loads((tmp_path / "state.json").read_text())
     assert 600 - 256 <= state["num_timesteps"] <= 600  # at most one interval lost
     assert (tmp_path / "checkpoint.zip").is_file()
-    monkeypatch.setattr(continuous.Tracker, "on_step", orig)
     with pytest.raises(ValueError, match="already holds a run"):
         train_continuous(cfg, tmp_path, progress=False)
     with pytest.raises(ValueError, match="different config"):
@@ -221,6 +226,21 @@ def test_init_from_trains_a_fine_tuned_run_behind_a_shield(tmp_path, capsys):
     assert 256 <= metrics["steps"] < 256 + src_metrics["steps"]  # its own steps, from zero
     assert json.loads((out / "config.json").read_text())["init_from"] == str(src)
     assert main(["evaluate", str(out), "--episodes", "2", "--json"]) == 0
+
+
+def test_an_interrupted_fine_tuned_run_resumes_without_its_source(tmp_path, monkeypatch):
+    import shutil
+
+    src = tmp_path / "src"
+    train_continuous(_cfg(algo="ppo", steps=256), src, progress=False)
+    cfg = _cfg(algo="ppo", steps=1024, checkpoint_every=256, init_from=str(src))
+    out = tmp_path / "tuned"
+    _train_interrupted(cfg, out, monkeypatch)
+    record = json.loads((out / "init_from.json").read_text())
+    assert record["run"] == str(src) and record["steps"] >= 256
+    shutil.rmtree(src)  # its own checkpoint carries the weights on
+    m = train_continuous(cfg, out, resume=True, progress=False)
+    assert m["steps"] == 1024 and m["init_from"] == record
 
 
 def test_init_from_problems_are_errors_naming_the_source(tmp_path):

@@ -19,6 +19,7 @@ file                  content
                       ``code_digest``: the code that trained it, :mod:`crowdpilot.provenance`)
 ``code.json``         digests of the code that trained the run (one more per resume by other
                       code; :func:`crowdpilot.provenance.stamp_run`)
+``init_from.json``    the source of a fine-tuned run (``--init-from``; also in ``metrics.json``)
 ``tb/``               TensorBoard logs (SB3 algorithms)
 ====================  ===========================================================================
 
@@ -714,11 +715,17 @@ def train_continuous(
     final = out / f"model{ext}"
     stages = _stages(cfg)
     state = _previous_state(cfg_json, out, resume, ckpt, final, len(stages))
-    init, init_load = _init_source(cfg) if cfg.init_from is not None else (None, None)
     stage = int(state["stage"])
     model: Any = None
     env: Any = None
     source = ckpt if ckpt.is_file() else final if final.is_file() else None
+    init: dict[str, Any] | None = None
+    init_load: Any = None
+    if cfg.init_from is not None and resume and source is not None:
+        # continues its own weights: the source is not read again (it may be gone)
+        init = read_json_object(out / "init_from.json", "fine-tuning source record")
+    elif cfg.init_from is not None:
+        init, init_load = _init_source(cfg)
     if resume and source is not None:
         # An interrupted run continues from its checkpoint, a finished one from its final
         # model (the same file format), up to the new ``steps``.
@@ -732,6 +739,8 @@ def train_continuous(
             )
     code = stamp_run(out, continues=resume and source is not None)
     _write_json(out / "config.json", cfg_json)
+    if init_load is not None:
+        _write_json(out / "init_from.json", init)
     start = int(state["num_timesteps"])
     curve = [r for r in state["curve"] if r["steps"] <= start]
 
