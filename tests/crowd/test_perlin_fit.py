@@ -13,6 +13,7 @@ from crowdpilot.crowd.perlin import perlin2, permutation
 from crowdpilot.crowd.perlin_fit import (
     PerlinLatticeFit,
     _usable_samples,
+    _weighted_solve,
     lattice_design,
     wrap_angle,
 )
@@ -269,3 +270,25 @@ def test_usable_samples_are_the_valid_finite_ones_and_their_counts(seed, b, m):
     want = valid & np.isfinite(ang) & np.isfinite(pts).all(-1)
     np.testing.assert_array_equal(ok, want)
     np.testing.assert_array_equal(count, want.sum(axis=1))
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), shifts=st.integers(1, 5))
+def test_the_sparse_weighted_solve_equals_the_dense_normal_equations(seed, shifts):
+    rng = np.random.default_rng(seed)
+    lattice = GEO.lattice
+    base = rng.uniform(0.0, lattice - 1.0, (300, 2))  # samples over the whole lattice
+    rows, valid = lattice_design(base, rng.random((shifts, 2)), lattice)
+    truth = rng.normal(size=(shifts, rows.shape[-1]))
+    target = (rows @ truth[..., None])[..., 0] + 1e-3 * rng.normal(size=rows.shape[:2])
+    weight = valid * rng.uniform(0.5, 2.0, valid.shape)
+    aw = rows * weight[..., None]
+    normal = np.swapaxes(aw, 1, 2) @ rows
+    rhs = (np.swapaxes(aw, 1, 2) @ target[..., None])[..., 0]
+    scale = np.trace(normal, axis1=1, axis2=2) / rows.shape[-1]
+    normal += (1e-9 * scale)[:, None, None] * np.eye(rows.shape[-1])
+    dense = np.linalg.solve(normal, rhs[..., None])[..., 0]
+    sparse = _weighted_solve(rows, target, weight)
+    np.testing.assert_allclose(sparse, dense, rtol=1e-5, atol=1e-6)  # ill-conditioned corners
+    covered = np.abs(aw).sum(axis=1) > 0.5  # well-sampled gradient components
+    np.testing.assert_allclose(sparse[covered], truth[covered], atol=0.05)

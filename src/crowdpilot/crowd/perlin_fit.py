@@ -126,11 +126,18 @@ def wrap_angle(a: FloatArray) -> FloatArray:
 
 
 def _weighted_solve(rows: FloatArray, target: FloatArray, weight: FloatArray) -> FloatArray:
-    """Batched weighted least squares ``(C, M, K), (C, M), (C, M) -> (C, K)`` (tiny ridge)."""
-    aw = rows * weight[..., None]
-    awt = np.swapaxes(aw, 1, 2)
-    normal = awt @ rows
-    rhs = (awt @ target[..., None])[..., 0]
+    """Batched weighted least squares ``(C, M, K), (C, M), (C, M) -> (C, K)`` (tiny ridge).
+
+    The normal equations are summed from each row's nonzeros (:func:`_sparse_normal`: a
+    design row touches the 4 corners of one cell, 8 of the ``K`` entries; a pair's
+    difference at most 16), not by a dense product over all ``K``.
+    """
+    rows = np.ascontiguousarray(rows, dtype=np.float64)
+    normal, rhs = _sparse_normal(
+        rows,
+        np.ascontiguousarray(np.broadcast_to(target, rows.shape[:2]), dtype=np.float64),
+        np.ascontiguousarray(np.broadcast_to(weight, rows.shape[:2]), dtype=np.float64),
+    )
     k = rows.shape[-1]
     scale = np.maximum(np.trace(normal, axis1=1, axis2=2) / k, 1e-12)
     normal += (1e-9 * scale)[:, None, None] * np.eye(k)[None]
@@ -531,6 +538,35 @@ def geometry_params(g: FieldGeometry) -> FloatArray:
         [g.origin_m[0], g.origin_m[1], g.cells_per_metre, g.span_cells, g.frequency,
          g.angle_gain_rad]
     )  # fmt: skip
+
+
+@numba.njit(cache=True)
+def _sparse_normal(
+    rows: FloatArray, target: FloatArray, weight: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """``A^T W A`` ``(C, K, K)`` and ``A^T W t`` ``(C, K)`` from the nonzeros of each row of A."""
+    nc, nm, nk = rows.shape
+    normal = np.zeros((nc, nk, nk))
+    rhs = np.zeros((nc, nk))
+    nz = np.empty(nk, dtype=np.int64)
+    for c in range(nc):
+        for m in range(nm):
+            w = weight[c, m]
+            if w == 0.0:
+                continue
+            n = 0
+            for k in range(nk):
+                if rows[c, m, k] != 0.0:
+                    nz[n] = k
+                    n += 1
+            for a in range(n):
+                i = nz[a]
+                wi = w * rows[c, m, i]
+                rhs[c, i] += wi * target[c, m]
+                for b in range(n):
+                    j = nz[b]
+                    normal[c, i, j] += wi * rows[c, m, j]
+    return normal, rhs
 
 
 @numba.njit(cache=True)
