@@ -171,6 +171,9 @@ Design:
       the first second 0.62 against 0.56, after the second 0.25 against 0.56), with the
       circles and the field identified 1.00 / 2.16 against 0.97 / 1.78: no gain beyond the
       noise of 32 episodes, an option for further study.
+      Both widened together (``--primitives grid5 --beam 1024``; session 26, digest
+      fbda282bbb61): the exact future 1.00 / 1.06 [0.44, 2.34], the lattice 1.00 / 1.56
+      [0.66, 3.38], so neither a wider beam nor more primitives is the lever here.
     * the first 0.2 s with the lattice (session 21; 32 validation episodes, seed 30000; cost
       in the first / the next second; ``python scripts/planner_first_steps.py switch A B K``
       drives the Car by planner A for the first K steps and by B after, both observing every
