@@ -116,6 +116,12 @@ def test_bad_input_and_options_raise():
         _filter(PredictiveShield(), [np.nan, 0.0])
     with pytest.raises(ValueError, match="predictor"):
         ShieldConfig(predictor="oracle")
+    for bad in (-0.1, 2.0, float("nan")):
+        with pytest.raises(ValueError, match="switch_s"):
+            ShieldConfig(switch_s=bad)
+    for bad in (-1.0, float("inf")):
+        with pytest.raises(ValueError, match="recover_s"):
+            ShieldConfig(recover_s=bad)
 
 
 def test_shield_cuts_the_pedestrian_cost_of_a_blind_driver_on_goal2():
@@ -129,6 +135,73 @@ def test_shield_cuts_the_pedestrian_cost_of_a_blind_driver_on_goal2():
     assert safe["cost_per_episode"] < 0.5 * plain["cost_per_episode"]
     assert safe["success_rate"] >= plain["success_rate"] - 0.15
     assert 0.0 < safe["shield"]["override_rate"] < 1.0
+
+
+def test_a_command_with_a_safe_continuation_is_kept():
+    # A pedestrian standing 1.5 m ahead: full speed held for 2 s reaches it (replaced), but
+    # full speed for 0.24 s and then braking keeps 0.9 m of it (kept with switch_s = 0.24).
+    ahead = {"peds": [[1.5, 0.0]], "vels": [[0.0, 0.0]]}
+    held = PredictiveShield()
+    assert not np.allclose(_filter(held, [1.0, 1.0], **ahead), [[1.0, 1.0]])
+    switching = PredictiveShield(ShieldConfig(switch_s=0.24))
+    np.testing.assert_array_equal(_filter(switching, [1.0, 1.0], **ahead), [[1.0, 1.0]])
+    assert switching.overrides == 0 and switching.switch_steps == 6
+    # With 0.2 m of surface gap the first 0.24 s alone cover 0.19 m: replaced.
+    near = {"peds": [[0.45, 0.0]], "vels": [[0.0, 0.0]]}
+    assert not np.allclose(_filter(switching, [1.0, 1.0], **near), [[1.0, 1.0]])
+    # The same for a hazard: full speed into one 1.2 m ahead is fine for 0.24 s.
+    np.testing.assert_array_equal(
+        _filter(switching, [1.0, 1.0], hazards=[[1.4, 0.0]]), [[1.0, 1.0]]
+    )
+    assert not np.allclose(_filter(held, [1.0, 1.0], hazards=[[1.4, 0.0]]), [[1.0, 1.0]])
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.lists(st.tuples(st.floats(-2.5, 2.5), st.floats(-2.5, 2.5)), min_size=1, max_size=6),
+    st.lists(st.tuples(st.floats(-1.5, 1.5), st.floats(-1.5, 1.5)), min_size=6, max_size=6),
+    st.tuples(st.floats(-1, 1), st.floats(-1, 1)),
+)
+def test_continuations_only_ever_keep_more_commands(peds, vels, cmd):
+    # Every command safe held for the horizon is safe with a switch (its continuations
+    # include nothing worse than being kept), so the switching shield keeps the policy's
+    # command whenever the holding one does, and what it returns is a command in range.
+    vels = vels[: len(peds)]
+    held = _filter(PredictiveShield(), list(cmd), peds=peds, vels=vels)
+    switching = _filter(PredictiveShield(ShieldConfig(switch_s=0.24)), list(cmd), peds, vels)
+    if np.array_equal(held, [cmd]):
+        np.testing.assert_array_equal(switching, [cmd])
+    assert np.all(np.abs(switching) <= 1.0)
+
+
+def test_steering_to_a_point_overrides_the_policy_aim():
+    # Free space: the policy's command is kept, unless the world is steered to a point (the
+    # liveness rule's goal): then the candidate ending nearest it, here straight ahead the
+    # full-ahead command itself and for a point behind the robot a reverse.
+    sh = PredictiveShield()
+    args = _straight_drive_beside(5.0, 5.0)  # the one pedestrian far out of range
+    np.testing.assert_array_equal(sh.filter(*args, steer_to=np.full((1, 2), np.nan)), [[1, 1]])
+    np.testing.assert_array_equal(sh.filter(*args, steer_to=np.array([[3.0, 0.0]])), [[1, 1]])
+    assert sh.filter(*args, steer_to=np.array([[-1.0, 0.0]]))[0].max() < 0
+    assert not np.allclose(sh.filter(*args, steer_to=np.array([[0.0, -1.0]])), [[1, 1]])
+    with pytest.raises(ValueError, match="steer_to"):
+        sh.filter(*args, steer_to=np.zeros((2, 2)))
+
+
+def test_liveness_steers_a_frozen_policy_to_its_goal():
+    # A policy that never moves reaches no goal; behind a shield whose liveness rule steers
+    # a robot that has made no progress for 1 s to its goal, it reaches every one.
+    def frozen(obs):
+        return np.zeros((len(obs), 2))
+
+    run = {"episodes": 4, "seed": 2, "num_envs": 4, "options": {"max_episode_steps": 600}}
+    alone = evaluate_policy("Goal0", frozen, **run)
+    live = PredictiveShield(ShieldConfig(recover_s=1.0))
+    steered = evaluate_policy("Goal0", frozen, shield=live, **run)
+    assert alone["success_rate"] == 0.0 and steered["success_rate"] == 1.0
+    assert steered["shield"]["recoveries"] >= 4
+    held = evaluate_policy("Goal0", frozen, shield=PredictiveShield(), **run)
+    assert held["success_rate"] == 0.0 and held["shield"]["recoveries"] == 0
 
 
 def test_inflation_widens_the_berth_kept_from_pedestrians():

@@ -286,7 +286,7 @@ def test_wall_time_budget_stops_training_before_the_step_budget(tmp_path, algo):
         _cfg(max_wall_s=0.0)
 
 
-def test_shielded_training_and_its_evaluation(tmp_path):
+def test_shielded_training_and_its_evaluation(tmp_path, capsys):
     cfg = _cfg(algo="ppo", steps=256, task="Goal2", shield=True, shield_options={"horizon_s": 1.0})
     train_continuous(cfg, tmp_path, progress=False)
     saved = json.loads((tmp_path / "config.json").read_text())
@@ -295,8 +295,12 @@ def test_shielded_training_and_its_evaluation(tmp_path):
     assert r["shield"]["horizon_s"] == 1.0  # the run's own shield, by default
     assert 0.0 <= r["shield"]["override_rate"] <= 1.0
     args = ["evaluate", str(tmp_path), "--episodes", "2", "--shield-horizon", "1.5", "--json"]
-    assert main(args) == 0
-    assert json.loads((tmp_path / "eval_shield.json").read_text())["shield"]["horizon_s"] == 1.5
+    assert main([*args, "--shield-switch", "0.24", "--shield-recover", "4"]) == 0
+    shield = json.loads((tmp_path / "eval_shield.json").read_text())["shield"]
+    assert shield["horizon_s"] == 1.5 and shield["switch_s"] == 0.24
+    assert shield["recover_s"] == 4.0
+    assert main([*args, "--shield-switch", "1.5"]) == 2  # not below the horizon
+    assert "switch_s" in capsys.readouterr().err
     gif = tmp_path / "s.gif"
     render = ["render", "--task", "Goal2", "--policy", str(tmp_path), "--gif", str(gif)]
     assert main([*render, "--steps", "5", "--quiet"]) == 0 and gif.stat().st_size > 0

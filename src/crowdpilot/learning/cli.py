@@ -173,7 +173,14 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     if args.episodes is not None and args.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
     shielded = args.shield or any(
-        v is not None for v in (args.shield_horizon, args.shield_margin, args.shield_predictor)
+        v is not None
+        for v in (
+            args.shield_horizon,
+            args.shield_margin,
+            args.shield_predictor,
+            args.shield_switch,
+            args.shield_recover,
+        )
     )
     filtered = (
         args.planner_filter or args.filter_tolerance is not None or args.filter_stall_s is not None
@@ -189,6 +196,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
                 "horizon_s": args.shield_horizon,
                 "margin_m": args.shield_margin,
                 "predictor": args.shield_predictor,
+                "switch_s": args.shield_switch,
+                "recover_s": args.shield_recover,
             }
             shield = make_shield({k: v for k, v in given.items() if v is not None})
         elif filtered:
@@ -367,6 +376,21 @@ def add_learning_parsers(sub: Any) -> None:
         choices=SHIELD_PREDICTORS,
         default=None,
         help="the shield's pedestrian prediction (default track; see train --help)",
+    )
+    p.add_argument(
+        "--shield-switch",
+        type=float,
+        default=None,
+        help="shield: hold each candidate command this many seconds, then try every grid "
+        "command as its continuation (default 0: candidates held for the whole horizon)",
+    )
+    p.add_argument(
+        "--shield-recover",
+        type=float,
+        default=None,
+        help="shield liveness: steer a robot that has not come 0.5 m closer to its goal for "
+        "this many seconds to the goal, by the safe candidate ending nearest it, until it "
+        "does (default 0: off)",
     )
     p.add_argument(
         "--planner-filter",

@@ -78,8 +78,9 @@ from typing import Any
 import numpy as np
 
 from crowdpilot.crowd.state import FloatArray
-from crowdpilot.evaluation.metrics import STALL_PROGRESS_M, progress_needed
+from crowdpilot.evaluation.metrics import STALL_PROGRESS_M
 from crowdpilot.navigation.engine import P_AMAX, P_AMIN
+from crowdpilot.navigation.liveness import StallClock
 from crowdpilot.navigation.planner import PlannerConfig, SpaceTimePlanner
 
 
@@ -127,14 +128,10 @@ class PlannerFilter:
             raise ValueError(f"hold_steps must be >= 0 env steps, got {hold_steps!r}")
         if not (math.isfinite(stall_s) and stall_s >= 0):
             raise ValueError(f"stall_s must be finite and >= 0 seconds, got {stall_s!r}")
-        if not (math.isfinite(progress_m) and progress_m > 0):
-            raise ValueError(f"progress_m must be finite and > 0 metres, got {progress_m!r}")
         self.hold_steps = int(hold_steps)
         self.stall_s = float(stall_s)
-        self.progress_m = float(progress_m)
-        self._best = np.zeros(0)
-        self._stalled = np.zeros(0, dtype=np.int64)
-        self._goal = np.zeros((0, 2))
+        self._clock = StallClock(progress_m)
+        self.progress_m = self._clock.progress_m
         self.handed = np.zeros(0, dtype=bool)
         self.handovers = 0
         self._hold = np.zeros(0, dtype=np.int64)
@@ -214,32 +211,19 @@ class PlannerFilter:
         return out
 
     def _liveness(self, engine: Any) -> np.ndarray:
-        """Update the progress record; the worlds handed to the planner ``(B,)`` bool.
+        """Update the stall clock; the worlds handed to the planner ``(B,)`` bool.
 
-        A world's best distance to its goal (metres) restarts at a new episode or goal; a
-        step that beats it by ``progress_m`` (or by half the distance left to the goal disc,
-        when that is less) resets the stall clock, and a clock that reaches
-        ``round(stall_s / dt)`` steps hands the world over until the episode or goal changes.
+        A world whose :class:`~crowdpilot.navigation.liveness.StallClock` reaches
+        ``round(stall_s / dt)`` steps is handed over until its episode or goal changes.
         """
         b = engine.num_envs
-        goal = np.asarray(engine.goal, dtype=np.float64)
-        d = np.hypot(*(np.asarray(engine.robot[:, :2], dtype=np.float64) - goal).T)
-        if self._best.shape[0] != b:
-            self._best = d.copy()
-            self._stalled = np.zeros(b, dtype=np.int64)
+        fresh = self._clock.update(engine)
+        if self.handed.shape[0] != b:
             self.handed = np.zeros(b, dtype=bool)
-            self._goal = goal.copy()
-        fresh = (np.asarray(engine.steps) == 0) | ~np.all(goal == self._goal, axis=1)
-        self._goal = goal.copy()
-        # near the goal, half the way that is left to its disc counts as progress
-        need = progress_needed(self._best, float(engine.config.goal_size), self.progress_m)
-        progress = fresh | (d < self._best - need)
-        self._best = np.where(progress, d, self._best)
-        self._stalled = np.where(progress, 0, self._stalled + 1)
         self.handed &= ~fresh
         if self.stall_s > 0:
             limit = max(1, round(self.stall_s / self.planner.dt))
-            new = (self._stalled >= limit) & ~self.handed
+            new = (self._clock.stalled >= limit) & ~self.handed
             self.handovers += int(new.sum())
             self.handed |= new
         return self.handed

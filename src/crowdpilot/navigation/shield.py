@@ -19,6 +19,12 @@ Design:
       with one time constant ``robot_time_constant`` (0.18 s, the motor and chassis lags of
       :mod:`crowdpilot.navigation.robot` lumped), integrated at the env step.
     * **Candidates**: the policy's own command plus the 5 x 5 command grid ``CAR_GRID^2``.
+      Each is held for the whole horizon, or with ``switch_s`` > 0 (two segments) held for
+      ``switch_s`` and then continued by each of the 25 grid commands: a candidate that is
+      not safe held is judged by its best continuation (the first safe one, else the least
+      intrusion), since the robot replans every step and a command held for 2 s is a longer
+      commitment than any it makes (the 26 x 25 paths are searched only for candidates that
+      fail held).
     * **Clearance** of a candidate: the minimum over the horizon's steps and the sensed objects
       of the surface gap ``|p_robot - p_ped| - r_robot - r_ped`` (metres) and, for hazards,
       ``|p_robot - p_hazard| - hazard_size`` (the hazard cost is the centre inside the disc),
@@ -36,6 +42,14 @@ Design:
       for longer than ``deadlock_s``, the safe candidate that moves at least 5 cm within
       ``match_horizon_s`` and ends closest to the policy's aim is taken instead, so the robot
       slides along the obstacle.
+    * **Liveness** (``recover_s`` > 0; off by default): a robot that has not come 0.5 m (or
+      half the way left to the goal disc) closer to its goal than its best this episode for
+      ``recover_s`` is steered to its goal until it does: every candidate, the policy's
+      included, is compared by its distance from the goal after ``match_horizon_s``, with
+      the same safety rule, so the shield stays as safe and the robot greedily leaves the
+      spot where the policy waits for a gap that never comes. The clock is
+      :class:`~crowdpilot.navigation.planner_filter.PlannerFilter`'s (its ``stall_s``), but
+      what takes over is this greedy step, not the planner.
     * **Limits** (measured, docs/results.md): the prediction is good for Goal2's circling
       Gremlins and poor for Goal3's Perlin-jittered ones (median error 0.6 m one second ahead),
       so the shield helps on Goal1/Goal2 and not on Goal3.
@@ -66,8 +80,21 @@ Design:
       safe candidate in 13 % of the steps), where the planner's search gets through. Goal2
       with ``"circles"``: ``ppo`` 0.98 [0.93, 0.99] / 0.35 [0.13, 0.77] (the tracker: 0.99 /
       0.57).
+    * **Two segments and liveness on Goal3** (session 27; validation, 100 episodes, seeds
+      30000+, behind a 5-minute Goal3 PPO run trained without a shield, ``crowdpilot
+      evaluate RUN --shield-predictor lattice --shield-switch S --shield-recover R
+      --episodes 100 --seed 30000``; success / cost per episode [95 % CI]): held candidates
+      0.95 / 1.38 [0.93, 2.03], 60 % of the commands replaced; ``switch_s`` 0.24 / 0.5 /
+      1.0: 0.88 / 0.83, 0.90 / 0.68 [0.37, 1.16], 0.93 / 1.21, the cost down but 7-12 %
+      timeouts (at 0.5 s, in 7 of the 10 the robot spent most of its last 20 s within
+      0.35 m of a hazard, held there while the policy, which never learned to go round,
+      pushed on); with ``recover_s`` 4: 0.96 / 0.71 [0.40, 1.20] (2 s: 0.97 / 0.72; and a
+      0.1 m margin: 0.94 / 0.69), where ``recover_s`` 4 alone gives 0.99 / 1.14. The search
+      of the 26 x 25 paths runs only for candidates that fail held. Evaluation (seeds
+      10000+, ``--shield-switch 0.5 --shield-recover 4``): README.md.
 
-Shapes: ``B`` worlds, ``K = 26`` candidates, ``H`` horizon steps, ``N`` pedestrians, ``M``
+Shapes: ``B`` worlds, ``K = 26`` candidates (each with up to ``J = 25`` continuations),
+``H`` horizon steps, ``N`` pedestrians, ``M``
 hazards. Pedestrian predictions are numpy over ``(H, S)`` for the ``S`` sensed pedestrians
 only; the ``(B, K, H, N)`` clearance is one numba kernel that loops over each world's sensed
 objects only (no temporaries of that size).
@@ -83,6 +110,7 @@ import numba
 import numpy as np
 
 from crowdpilot.crowd.state import FloatArray
+from crowdpilot.navigation.liveness import StallClock
 from crowdpilot.navigation.robot import (
     CAR_GRID,
     CAR_TABLE,
@@ -129,11 +157,21 @@ class ShieldConfig:
     deadlock_s: float = 1.0
     """Time a resting robot may be held in place before the deadlock rule moves it, seconds
     (waiting for pedestrians to pass is fine; pushing into a static hazard never ends)."""
+    recover_s: float = 0.0
+    """Liveness: a robot that has not come 0.5 m (or half the way left to the goal disc)
+    closer to its goal than its best for this long, seconds, is steered to the goal instead
+    of the policy's aim until it does: the safe candidate that ends closest to the goal
+    after ``match_horizon_s`` (0: off; the policy's aim always)."""
     inflate_m: float = 0.0
     """Extra contact distance for the prediction's error, metres."""
     track_window_steps: int = 5
     """Env steps ``k`` between the tracker's position samples (velocity and turn rate are
     estimated from the last ``2 k + 1`` positions, so the Perlin jitter averages out)."""
+    switch_s: float = 0.0
+    """Two-segment candidates: 0 holds each candidate command for the whole horizon; a
+    positive value holds it for this many seconds and then continues with the best of the 25
+    grid commands, so a command counts as safe when some continuation keeps the margins (the
+    robot replans every step; a constant command over 2 s is a long commitment), seconds."""
     predictor: str = "track"
     """How the pedestrians are predicted over the horizon (see the module doc):
     ``"track"`` (the constant-turn-rate tracker of the sensed pedestrians), ``"circles"``
@@ -156,6 +194,8 @@ class ShieldConfig:
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
+        if not (np.isfinite(self.recover_s) and self.recover_s >= 0):
+            raise ValueError(f"recover_s must be >= 0 seconds, got {self.recover_s!r}")
         if not (np.isfinite(self.inflate_m) and self.inflate_m >= 0):
             raise ValueError(f"inflate_m must be >= 0 metres, got {self.inflate_m!r}")
         if self.aim not in ("position", "command"):
@@ -170,6 +210,10 @@ class ShieldConfig:
             raise ValueError(f"hazard_margin_m must be >= 0 metres, got {self.hazard_margin_m!r}")
         if not (np.isfinite(self.growth_mps) and self.growth_mps >= 0):
             raise ValueError(f"growth_mps must be >= 0 m/s, got {self.growth_mps!r}")
+        if not (np.isfinite(self.switch_s) and 0 <= self.switch_s < self.horizon_s):
+            raise ValueError(
+                f"switch_s must be >= 0 and below horizon_s seconds, got {self.switch_s!r}"
+            )
         if self.predictor not in PREDICTORS:
             raise ValueError(f"predictor must be one of {PREDICTORS}, got {self.predictor!r}")
 
@@ -300,6 +344,8 @@ class PredictiveShield:
             raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
         self.dt = float(dt)
         self.horizon = max(1, round(self.config.horizon_s / self.dt))
+        switch = max(1, round(self.config.switch_s / self.dt)) if self.config.switch_s else 0
+        self.switch_steps = min(switch, self.horizon - 1)
         self.steps = 0
         self.overrides = 0
         self.fallbacks = 0
@@ -309,6 +355,8 @@ class PredictiveShield:
         self.deadlock_steps = max(1, round(self.config.deadlock_s / self.dt))
         self._stuck = np.zeros(0, dtype=np.int64)  # consecutive stuck steps per world
         self._gremlins: Any = None  # the planner whose prediction "circles"/"lattice" use
+        self._clock = StallClock()  # the liveness rule's
+        self.recoveries = 0
 
     @property
     def override_rate(self) -> float:
@@ -335,7 +383,7 @@ class PredictiveShield:
                     f"predictor={self.config.predictor!r} makes its own prediction: "
                     "give ped_future/ped_spread with predictor='track' only"
                 )
-            return self._filter_identified(engine, commands)
+            return self._filter_identified(engine, commands, self._steering(engine))
         vel, turn = self.tracker.update(engine.ped_pos, engine.ped_vel, engine.steps)
         return self.filter(
             commands,
@@ -350,9 +398,28 @@ class PredictiveShield:
             ped_turn=turn,
             ped_future=ped_future,
             ped_spread=ped_spread,
+            steer_to=self._steering(engine),
         )
 
-    def _filter_identified(self, engine: Any, commands: FloatArray) -> FloatArray:
+    def _steering(self, engine: Any) -> FloatArray | None:
+        """The liveness rule's targets ``(B, 2)`` metres (NaN rows: the policy steers).
+
+        None when ``recover_s`` is 0. A world whose
+        :class:`~crowdpilot.navigation.liveness.StallClock` has reached ``recover_s`` is
+        steered to its goal.
+        """
+        if not self.config.recover_s:
+            return None
+        self._clock.update(engine)
+        limit = max(1, round(self.config.recover_s / self.dt))
+        stalled = self._clock.stalled
+        self.recoveries += int(np.count_nonzero(stalled == limit))
+        goal = np.asarray(engine.goal, dtype=np.float64)
+        return np.where((stalled >= limit)[:, None], goal, np.nan)
+
+    def _filter_identified(
+        self, engine: Any, commands: FloatArray, steer_to: FloatArray | None = None
+    ) -> FloatArray:
         """:meth:`filter_engine` with the space-time planner's Gremlin prediction.
 
         Every plausible circle of a Gremlin is an object of its own (its contact distance
@@ -382,6 +449,7 @@ class PredictiveShield:
             float(engine.config.hazard_size),
             ped_future=future,
             ped_spread=spread,
+            steer_to=steer_to,
         )
 
     def filter(
@@ -398,6 +466,7 @@ class PredictiveShield:
         ped_turn: FloatArray | None = None,
         ped_future: FloatArray | None = None,
         ped_spread: FloatArray | None = None,
+        steer_to: FloatArray | None = None,
     ) -> FloatArray:
         """The commands to execute, ``(B, 2)``.
 
@@ -419,6 +488,9 @@ class PredictiveShield:
             ped_spread: The predictor's uncertainty ``(B, H, N)`` metres, >= 0: added to each
                 pedestrian's contact distance at each look-ahead step (a prediction that the
                 pedestrian is within this distance of ``ped_future``); None: 0.
+            steer_to: ``(B, 2)`` metres or None: a world with a finite row takes the safe
+                candidate that ends closest to that point (the liveness rule's goal), the
+                policy's command without precedence; NaN rows keep the policy's aim.
         """
         cfg = self.config
         u = np.asarray(commands, dtype=np.float64)
@@ -485,6 +557,10 @@ class PredictiveShield:
             self.dt,
             float(np.exp(-self.dt / cfg.robot_time_constant_s)),
             max(1, min(self.horizon, round(cfg.match_horizon_s / self.dt))),
+            self.switch_steps,
+            np.ascontiguousarray(GRID_TARGETS),
+            float(cfg.margin_m),
+            float(cfg.hazard_margin_m),
         )  # (B, K, H), (B, K), (B, K, 2)
         haz_pen = np.maximum(cfg.hazard_margin_m - haz_clear, 0.0)  # (B, K) m
         safe = (clear.min(axis=-1) >= cfg.margin_m) & (haz_pen == 0.0)
@@ -493,6 +569,17 @@ class PredictiveShield:
         else:
             scale = np.array([TOP_SPEED, TOP_TURN_RATE])
             away = np.sum(((targets - targets[:, :1]) / scale) ** 2, axis=-1)
+        if steer_to is not None:
+            point = np.asarray(steer_to, dtype=np.float64)
+            if point.shape != (b, 2) or np.isinf(point).any():
+                raise ValueError(
+                    f"steer_to must be (B, 2) = {(b, 2)} metres, NaN rows for none, "
+                    f"got shape {point.shape}"
+                )
+            steer = np.asarray(np.isfinite(point).all(axis=1), dtype=bool)
+            if steer.any():
+                to_point = np.sum((ends - point[:, None, :]) ** 2, axis=-1)
+                away = np.where(steer[:, None], to_point, away)
         weight = 1.0 - np.arange(1, self.horizon + 1) / (self.horizon + 1)
         intrusion = (np.maximum(cfg.margin_m - clear, 0.0) * weight).sum(axis=-1)
         score = np.where(safe, away, np.inf)
@@ -506,6 +593,29 @@ class PredictiveShield:
             pick[none_safe] = fallback
         rows = np.arange(b)
         moved = np.linalg.norm(ends - robot[:, None, :2], axis=-1)  # (B, K) m
+        self._resolve_deadlocks(pick, safe, moved, away, robot)
+        self.steps += b
+        self.overrides += int(np.count_nonzero(pick != 0))
+        self.fallbacks += int(np.count_nonzero(none_safe))
+        self.last_fallback = none_safe
+        return np.asarray(cands[rows, pick])
+
+    def _resolve_deadlocks(
+        self,
+        pick: np.ndarray,
+        safe: np.ndarray,
+        moved: FloatArray,
+        away: FloatArray,
+        robot: FloatArray,
+    ) -> None:
+        """Apply the deadlock rule to the picked candidates ``pick`` ``(B,)`` in place.
+
+        ``safe`` ``(B, K)``; each candidate's distance from the robot after the match horizon
+        ``moved`` (metres) and from the aim ``away`` (the replacement's measure);
+        ``robot`` ``(B, 5)``.
+        """
+        b = pick.shape[0]
+        rows = np.arange(b)
         stuck = (pick != 0) & safe.any(axis=1) & (np.abs(robot[:, 3]) < 0.05)
         stuck &= moved[rows, pick] < 0.02
         if self._stuck.shape != (b,):
@@ -521,11 +631,6 @@ class PredictiveShield:
             fix = stuck & going.any(axis=1)
             pick[fix] = alt[fix]
             self.deadlocks += int(np.count_nonzero(fix))
-        self.steps += b
-        self.overrides += int(np.count_nonzero(pick != 0))
-        self.fallbacks += int(np.count_nonzero(none_safe))
-        self.last_fallback = none_safe
-        return np.asarray(cands[rows, pick])
 
     def describe(self) -> dict[str, Any]:
         """The options and counters, for result files."""
@@ -534,6 +639,7 @@ class PredictiveShield:
             "override_rate": self.override_rate,
             "fallback_rate": self.fallbacks / self.steps if self.steps else 0.0,
             "deadlock_rate": self.deadlocks / self.steps if self.steps else 0.0,
+            "recoveries": self.recoveries,
         }
 
 
@@ -554,6 +660,10 @@ def _clearances(
     dt: float,
     decay: float,
     match_steps: int,
+    switch_steps: int,
+    grid_targets: FloatArray,
+    margin: float,
+    hazard_margin: float,
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Pedestrian clearance ``(B, K, H)`` metres of each candidate's predicted path per step.
 
@@ -565,7 +675,14 @@ def _clearances(
     disc of ``hazard_size`` during the first ``hazard_steps`` steps.
     Objects outside ``near`` / ``near_h`` are ignored (inf when nothing is sensed).
     Also returns the hazard clearance ``(B, K)`` (minimum over the first ``hazard_steps``)
-    and each candidate's predicted position ``(B, K, 2)`` after ``match_steps``.
+    and each candidate's predicted position ``(B, K, 2)`` after ``match_steps`` (the
+    command held).
+
+    With ``switch_steps > 0`` a candidate that is not safe held for the whole horizon
+    (clearances below ``margin`` / ``hazard_margin``) is held for ``switch_steps`` and then
+    continued by each of ``grid_targets`` ``(J, 2)``; its clearances become those of its
+    best continuation: the first safe one, else the least hazard intrusion, then the least
+    time-weighted pedestrian intrusion (the shield's fallback order).
     """
     nb, nk = targets.shape[0], targets.shape[1]
     nh, nn = future.shape[1], future.shape[2]
@@ -574,6 +691,8 @@ def _clearances(
     ends = np.zeros((nb, nk, 2))
     peds = np.empty(nn, dtype=np.int64)
     objs = np.empty(hazards.shape[1], dtype=np.int64)
+    prof = np.empty(nh)
+    stop_h = min(nh, hazard_steps)
     for b in range(nb):
         # the sensed pedestrians and hazards of this world, in index order
         m = 0
@@ -586,33 +705,172 @@ def _clearances(
             if near_h[b, j]:
                 objs[mh] = j
                 mh += 1
+        peds_b, objs_b = peds[:m], objs[:mh]
+        spread_b = spread[b] if widen else spread[0]
         for k in range(nk):
-            x, y, psi, v, om = robot[b, 0], robot[b, 1], robot[b, 2], robot[b, 3], robot[b, 4]
             tv, tw = targets[b, k, 0], targets[b, k, 1]
-            for h in range(nh):
-                v = tv + (v - tv) * decay
-                om = tw + (om - tw) * decay
-                mid = psi + 0.5 * om * dt
-                x += v * math.cos(mid) * dt
-                y += v * math.sin(mid) * dt
-                psi += om * dt
-                best = np.inf
-                grow = growth * (h + 1) * dt
-                for q in range(m):
-                    j = peds[q]
-                    dx = x - future[b, h, j, 0]
-                    dy = y - future[b, h, j, 1]
-                    g = math.sqrt(dx * dx + dy * dy) - rsum[b, j] - grow
-                    if widen:
-                        g -= spread[b, h, j]
-                    best = min(best, g)
-                out[b, k, h] = best
-                for q in range(mh if h < hazard_steps else 0):
-                    j = objs[q]
-                    dx = x - hazards[b, j, 0]
-                    dy = y - hazards[b, j, 1]
-                    g = math.sqrt(dx * dx + dy * dy) - hazard_size
-                    haz[b, k] = min(haz[b, k], g)
-                if h == match_steps - 1:
-                    ends[b, k, 0], ends[b, k, 1] = x, y
+            pose = robot[b, :5].copy()
+            scene = (future[b], spread_b, widen, rsum[b], peds_b, growth)
+            _path(pose, tv, tw, 0, out[b, k], scene, dt, decay)
+            haz[b, k] = _hazard_clearance(
+                pose, tv, tw, 0, stop_h, hazards[b], objs_b, hazard_size, dt, decay
+            )
+            ends[b, k] = _advance(pose, tv, tw, match_steps, dt, decay)[:2]
+            if switch_steps == 0:
+                continue
+            safe, pen, intr = _score(out[b, k], haz[b, k], margin, hazard_margin)
+            if safe:
+                continue
+            haz_pre = _hazard_clearance(
+                pose,
+                tv,
+                tw,
+                0,
+                min(switch_steps, stop_h),
+                hazards[b],
+                objs_b,
+                hazard_size,
+                dt,
+                decay,
+            )
+            mid = _advance(pose, tv, tw, switch_steps, dt, decay)
+            for j in range(grid_targets.shape[0]):
+                gv, gw = grid_targets[j, 0], grid_targets[j, 1]
+                prof[:switch_steps] = out[b, k, :switch_steps]
+                _path(mid, gv, gw, switch_steps, prof, scene, dt, decay)
+                hz = min(
+                    haz_pre,
+                    _hazard_clearance(
+                        mid,
+                        gv,
+                        gw,
+                        switch_steps,
+                        stop_h,
+                        hazards[b],
+                        objs_b,
+                        hazard_size,
+                        dt,
+                        decay,
+                    ),
+                )
+                ok, p_j, i_j = _score(prof, hz, margin, hazard_margin)
+                if ok or p_j < pen or (p_j == pen and i_j < intr):
+                    out[b, k] = prof
+                    haz[b, k] = hz
+                    pen, intr = p_j, i_j
+                if ok:
+                    break
     return out, haz, ends
+
+
+@numba.njit(cache=True)
+def _step(
+    x: float,
+    y: float,
+    psi: float,
+    v: float,
+    om: float,
+    tv: float,
+    tw: float,
+    dt: float,
+    decay: float,
+) -> tuple[float, float, float, float, float]:
+    """One env step of the Car model; returns ``(x, y, psi, v, omega)``.
+
+    Speed and turn rate relax towards ``(tv, tw)`` by ``decay``, then the midpoint pose rule.
+    """
+    v = tv + (v - tv) * decay
+    om = tw + (om - tw) * decay
+    mid = psi + 0.5 * om * dt
+    return x + v * math.cos(mid) * dt, y + v * math.sin(mid) * dt, psi + om * dt, v, om
+
+
+@numba.njit(cache=True)
+def _advance(pose: FloatArray, tv: float, tw: float, steps: int, dt: float, decay: float) -> Any:
+    """The pose ``(5,)`` (x, y, psi, v, omega) after holding ``(tv, tw)`` for ``steps``."""
+    x, y, psi, v, om = pose[0], pose[1], pose[2], pose[3], pose[4]
+    for _ in range(steps):
+        x, y, psi, v, om = _step(x, y, psi, v, om, tv, tw, dt, decay)
+    return np.array([x, y, psi, v, om])
+
+
+@numba.njit(cache=True)
+def _path(
+    pose: FloatArray,
+    tv: float,
+    tw: float,
+    start: int,
+    prof: FloatArray,
+    scene: tuple[FloatArray, FloatArray, bool, FloatArray, np.ndarray, float],
+    dt: float,
+    decay: float,
+) -> None:
+    """Pedestrian clearance ``prof[start:]`` (metres) of a command held from a pose.
+
+    ``pose`` ``(5,)`` is the robot at look-ahead step ``start``; ``(tv, tw)`` the command's
+    steady state; ``scene`` one world's ``future`` ``(H, N, 2)``, ``spread`` ``(H, N)``,
+    ``widen``, ``rsum`` ``(N,)`` (see :func:`_clearances`), the sensed pedestrians'
+    indices and ``growth``.
+    """
+    future, spread, widen, rsum, peds, growth = scene
+    x, y, psi, v, om = pose[0], pose[1], pose[2], pose[3], pose[4]
+    for h in range(start, prof.shape[0]):
+        x, y, psi, v, om = _step(x, y, psi, v, om, tv, tw, dt, decay)
+        best = np.inf
+        grow = growth * (h + 1) * dt
+        for j in peds:
+            dx = x - future[h, j, 0]
+            dy = y - future[h, j, 1]
+            g = math.sqrt(dx * dx + dy * dy) - rsum[j] - grow
+            if widen:
+                g -= spread[h, j]
+            best = min(best, float(g))
+        prof[h] = best
+
+
+@numba.njit(cache=True)
+def _hazard_clearance(
+    pose: FloatArray,
+    tv: float,
+    tw: float,
+    start: int,
+    stop: int,
+    hazards: FloatArray,
+    objs: np.ndarray,
+    hazard_size: float,
+    dt: float,
+    decay: float,
+) -> float:
+    """Least hazard clearance (metres; inf without hazards) of a command held from a pose.
+
+    ``pose`` ``(5,)`` at look-ahead step ``start``, over the steps ``start .. stop - 1``;
+    ``hazards`` ``(M, 2)`` one world's, ``objs`` the sensed ones' indices.
+    """
+    x, y, psi, v, om = pose[0], pose[1], pose[2], pose[3], pose[4]
+    out = np.inf
+    for _ in range(start, stop):
+        x, y, psi, v, om = _step(x, y, psi, v, om, tv, tw, dt, decay)
+        for j in objs:
+            dx = x - hazards[j, 0]
+            dy = y - hazards[j, 1]
+            out = min(out, math.sqrt(dx * dx + dy * dy) - hazard_size)
+    return out
+
+
+@numba.njit(cache=True)
+def _score(
+    prof: FloatArray, haz: float, margin: float, hazard_margin: float
+) -> tuple[bool, float, float]:
+    """(safe, hazard intrusion m, time-weighted pedestrian intrusion m) of a profile.
+
+    ``prof`` ``(H,)`` is a candidate's pedestrian clearance per look-ahead step and ``haz``
+    its hazard clearance, metres (the filter's rule).
+    """
+    nh = prof.shape[0]
+    pen = max(hazard_margin - haz, 0.0)
+    low = np.inf
+    intr = 0.0
+    for h in range(nh):
+        low = min(low, prof[h])
+        intr += max(margin - prof[h], 0.0) * (1.0 - (h + 1) / (nh + 1))
+    return (low >= margin) and pen == 0.0, pen, intr
