@@ -91,7 +91,11 @@ Design:
       pushed on); with ``recover_s`` 4: 0.96 / 0.71 [0.40, 1.20] (2 s: 0.97 / 0.72; and a
       0.1 m margin: 0.94 / 0.69), where ``recover_s`` 4 alone gives 0.99 / 1.14. The search
       of the 26 x 25 paths runs only for candidates that fail held. Evaluation (seeds
-      10000+, ``--shield-switch 0.5 --shield-recover 4``): README.md.
+      10000+, ``--shield-switch 0.5 --shield-recover 4``): README.md. Limit: the
+      continuation also relaxes the hazard check, so behind the tracker on Goal1 (a PPO
+      run, evaluation seeds) the robot drives up to hazards' edges and stalls there:
+      success 0.93 held, 0.80 with ``switch_s`` 0.5, 0.95 with ``recover_s`` 4 alone, 0.86
+      with both (cost 0.00 in each); keeping the held check for hazards is the next step.
 
 Shapes: ``B`` worlds, ``K = 26`` candidates (each with up to ``J = 25`` continuations),
 ``H`` horizon steps, ``N`` pedestrians, ``M``
