@@ -149,11 +149,10 @@ def test_a_command_with_a_safe_continuation_is_kept():
     # With 0.2 m of surface gap the first 0.24 s alone cover 0.19 m: replaced.
     near = {"peds": [[0.45, 0.0]], "vels": [[0.0, 0.0]]}
     assert not np.allclose(_filter(switching, [1.0, 1.0], **near), [[1.0, 1.0]])
-    # The same for a hazard: full speed into one 1.2 m ahead is fine for 0.24 s.
-    np.testing.assert_array_equal(
-        _filter(switching, [1.0, 1.0], hazards=[[1.4, 0.0]]), [[1.0, 1.0]]
-    )
-    assert not np.allclose(_filter(held, [1.0, 1.0], hazards=[[1.4, 0.0]]), [[1.0, 1.0]])
+    # The static hazards keep the held check: full speed at one 1.2 m ahead is replaced by
+    # both (braking for it later would leave the robot at its edge, where it stalls).
+    for shield in (held, switching):
+        assert not np.allclose(_filter(shield, [1.0, 1.0], hazards=[[1.4, 0.0]]), [[1.0, 1.0]])
 
 
 @settings(max_examples=60, deadline=None)

@@ -21,10 +21,11 @@ Design:
     * **Candidates**: the policy's own command plus the 5 x 5 command grid ``CAR_GRID^2``.
       Each is held for the whole horizon, or with ``switch_s`` > 0 (two segments) held for
       ``switch_s`` and then continued by each of the 25 grid commands: a candidate that is
-      not safe held is judged by its best continuation (the first safe one, else the least
-      intrusion), since the robot replans every step and a command held for 2 s is a longer
-      commitment than any it makes (the 26 x 25 paths are searched only for candidates that
-      fail held).
+      not safe from the pedestrians held is judged by its best continuation (the first safe
+      one, else the least intrusion), since the robot replans every step and a command held
+      for 2 s is a longer commitment than any it makes (the 26 x 25 paths are searched only
+      for candidates that fail held). The static hazards keep the held check: relaxed, it
+      lets a policy that aims through a hazard drive up to its edge and stall there.
     * **Clearance** of a candidate: the minimum over the horizon's steps and the sensed objects
       of the surface gap ``|p_robot - p_ped| - r_robot - r_ped`` (metres) and, for hazards,
       ``|p_robot - p_hazard| - hazard_size`` (the hazard cost is the centre inside the disc),
@@ -91,11 +92,11 @@ Design:
       pushed on); with ``recover_s`` 4: 0.96 / 0.71 [0.40, 1.20] (2 s: 0.97 / 0.72; and a
       0.1 m margin: 0.94 / 0.69), where ``recover_s`` 4 alone gives 0.99 / 1.14. The search
       of the 26 x 25 paths runs only for candidates that fail held. Evaluation (seeds
-      10000+, ``--shield-switch 0.5 --shield-recover 4``): README.md. Limit: the
-      continuation also relaxes the hazard check, so behind the tracker on Goal1 (a PPO
-      run, evaluation seeds) the robot drives up to hazards' edges and stalls there:
-      success 0.93 held, 0.80 with ``switch_s`` 0.5, 0.95 with ``recover_s`` 4 alone, 0.86
-      with both (cost 0.00 in each); keeping the held check for hazards is the next step.
+      10000+, ``--shield-switch 0.5 --shield-recover 4``): README.md. These validation
+      numbers are of a first version whose continuations relaxed the hazard check too:
+      behind the tracker on Goal1 (a PPO run, evaluation seeds) its robot drove up to
+      hazards' edges and stalled there (success 0.93 held, 0.80 with ``switch_s`` 0.5, 0.86
+      with ``recover_s`` 4 as well), so the hazards keep the held check (0.95 with both).
 
 Shapes: ``B`` worlds, ``K = 26`` candidates (each with up to ``J = 25`` continuations),
 ``H`` horizon steps, ``N`` pedestrians, ``M``
@@ -682,11 +683,12 @@ def _clearances(
     and each candidate's predicted position ``(B, K, 2)`` after ``match_steps`` (the
     command held).
 
-    With ``switch_steps > 0`` a candidate that is not safe held for the whole horizon
-    (clearances below ``margin`` / ``hazard_margin``) is held for ``switch_steps`` and then
-    continued by each of ``grid_targets`` ``(J, 2)``; its clearances become those of its
-    best continuation: the first safe one, else the least hazard intrusion, then the least
-    time-weighted pedestrian intrusion (the shield's fallback order).
+    With ``switch_steps > 0`` a candidate that is not safe from the pedestrians held for
+    the whole horizon (clearance below ``margin``) but is from the hazards (``hazard_margin``)
+    is held for ``switch_steps`` and then continued by each of ``grid_targets`` ``(J, 2)``;
+    its clearances become those of its best continuation: the first safe one, else the least
+    hazard intrusion, then the least time-weighted pedestrian intrusion (the shield's
+    fallback order).
     """
     nb, nk = targets.shape[0], targets.shape[1]
     nh, nn = future.shape[1], future.shape[2]
@@ -723,7 +725,7 @@ def _clearances(
             if switch_steps == 0:
                 continue
             safe, pen, intr = _score(out[b, k], haz[b, k], margin, hazard_margin)
-            if safe:
+            if safe or pen > 0.0:  # the static hazards keep the held check
                 continue
             haz_pre = _hazard_clearance(
                 pose,
