@@ -1,17 +1,19 @@
 """Cost of the predictive safety shield per env step (not a test).
 
 Prints a JSON list of records ``{"task", "num_envs", "num_pedestrians", "horizon_s",
-"predictor", "policy", "env_steps_per_s_plain", "env_steps_per_s_shielded",
-"shield_ms_per_step"}``: the batched engine stepped with random commands, alone and with
-:class:`PredictiveShield` filtering the commands first, measured alternately in one run so
-the ratio is fair on a shared machine.
+"predictor", "switch_s", "recover_s", "policy", "env_steps_per_s_plain",
+"env_steps_per_s_shielded", "shield_ms_per_step"}``: the batched engine stepped with random
+commands, alone and with :class:`PredictiveShield` filtering the commands first, measured
+alternately in one run so the ratio is fair on a shared machine.
 
 Usage: ``python benchmarks/bench_shield.py [--seconds 2] [--num-envs 64] [--predictor P]
-[--policy RUN]``. With ``--predictor circles|lattice`` (the Gremlins identified online) only
-the Gremlin tasks are measured, Goal3 with its 20 and with 80 Gremlins. ``--policy RUN``
-drives the robots with a trained run's deterministic policy instead of random commands, so
-episodes end and restart as in training (an episode's first steps are the identifying
-shield's dearest); its inference is in both rates.
+[--policy RUN] [--switch S] [--recover R]``. With ``--predictor circles|lattice`` (the
+Gremlins identified online) only the Gremlin tasks are measured, Goal3 with its 20 and with
+80 Gremlins. ``--policy RUN`` drives the robots with a trained run's deterministic policy
+instead of random commands, so episodes end and restart as in training (an episode's first
+steps are the identifying shield's dearest); its inference is in both rates. ``--switch`` /
+``--recover`` set the shield's two-segment candidates and liveness rule
+(``ShieldConfig.switch_s`` / ``recover_s``).
 """
 
 from __future__ import annotations
@@ -57,6 +59,8 @@ def main() -> None:
     p.add_argument("--horizon", type=float, default=2.0, help="shield horizon, seconds")
     p.add_argument("--predictor", choices=PREDICTORS, default="track", help="pedestrian prediction")
     p.add_argument("--policy", default=None, help="run directory whose policy drives the robots")
+    p.add_argument("--switch", type=float, default=0.0, help="ShieldConfig.switch_s, seconds")
+    p.add_argument("--recover", type=float, default=0.0, help="ShieldConfig.recover_s, seconds")
     args = p.parse_args()
     policy = None if args.policy is None else load_policy(args.policy)
     out = []
@@ -67,7 +71,13 @@ def main() -> None:
         venv.reset(seed=0)
         svenv = NavigationVectorEnv(num_envs=args.num_envs, task=task, **kw)
         svenv.reset(seed=0)
-        shield = PredictiveShield(ShieldConfig(horizon_s=args.horizon, predictor=args.predictor))
+        config = ShieldConfig(
+            horizon_s=args.horizon,
+            predictor=args.predictor,
+            switch_s=args.switch,
+            recover_s=args.recover,
+        )
+        shield = PredictiveShield(config)
         _rate(svenv, shield, 0.2, policy)  # compile the kernel
         plain, shielded = [], []
         for _ in range(2):  # alternate, so both see the same machine load
@@ -81,6 +91,8 @@ def main() -> None:
                 "num_pedestrians": int(venv.engine.ped_pos.shape[1]),
                 "horizon_s": args.horizon,
                 "predictor": args.predictor,
+                "switch_s": args.switch,
+                "recover_s": args.recover,
                 "policy": args.policy,
                 "env_steps_per_s_plain": round(p_rate),
                 "env_steps_per_s_shielded": round(s_rate),

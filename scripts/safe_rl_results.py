@@ -16,7 +16,8 @@ are moved aside (``<run>.stale<k>``) and trained again, interrupted ones are res
 their checkpoint (their ``code_digest`` then names every code that trained them, and the
 next regeneration trains them again if that is not just this code); ``--fresh`` starts
 over. A row's evaluation is stored in its run (``table_eval.json``, and
-``table_eval_shield.json`` for the row behind the shield) and reused when the same episodes,
+``table_eval_shield.json`` / ``table_eval_ident.json`` for the rows behind the default and
+the identification shield) and reused when the same episodes,
 seed, code and training made it, so the page can be regenerated without evaluating again.
 ``--extra-seeds 1 2`` also trains every row of the table (goal_respawn excepted) with those
 training seeds (runs in ``<out>/seed<S>/``, the same budget and evaluation episodes) and adds
@@ -82,6 +83,17 @@ ALGOS = ("reinforce", "ppo", "ppo-lag", "ppo-shield")
 VARIANTS = {"ppo-shield": ("ppo", {"shield": True})}
 #: Extra row per PPO run: the same policy evaluated behind the shield it was not trained with.
 EVAL_SHIELD_ROW = "ppo + shield at evaluation"
+#: Extra row per PPO run of a Gremlin task: the same policy behind the shield that predicts
+#: the Gremlins by identifying them online (their circles; on Goal3 also the Perlin lattice),
+#: with two-segment candidates and the liveness rule (crowdpilot.navigation.shield).
+IDENT_SHIELD_ROW = "ppo + identification shield"
+#: That shield's options (``ShieldConfig`` fields) per task label.
+IDENT_SHIELD = {
+    label: {"predictor": predictor, "switch_s": 0.5, "recover_s": 4.0}
+    for label, predictor in (("Goal2", "circles"), ("Goal3", "lattice"), ("Goal3-80", "lattice"))
+}
+#: Rows evaluated behind a shield their policy was not trained with (no training of their own).
+EVAL_ONLY_ROWS = (EVAL_SHIELD_ROW, IDENT_SHIELD_ROW)
 #: What the seed reported (issue 5): REINFORCE training time, no success on Goal2/Goal3.
 SEED = {
     "Goal0": "20 h",
@@ -150,8 +162,11 @@ def _run(label: str, algo: str, args: argparse.Namespace, seed: int | None = Non
     row = {"label": label, "algo": algo, "seed": seed, "train": train, "eval": ev, "curve": curve}
     rows = [{**row, "wall_s": time.perf_counter() - t0}]
     if algo == "ppo" and label != "Goal1-respawn":
-        shielded = _evaluated(out, train, args.episodes, shielded=True)
+        shielded = _evaluated(out, train, args.episodes, shield={})
         rows.append({**row, "algo": EVAL_SHIELD_ROW, "eval": shielded, "wall_s": 0.0})
+    if algo == "ppo" and label in IDENT_SHIELD:
+        ident = _evaluated(out, train, args.episodes, shield=IDENT_SHIELD[label])
+        rows.append({**row, "algo": IDENT_SHIELD_ROW, "eval": ident, "wall_s": 0.0})
     return rows
 
 
@@ -171,12 +186,14 @@ def _config_changes(run: Path, cfg: Any) -> list[str]:
     return config_diff(read_json_object(run / "config.json", "run config"), config_json(cfg))
 
 
-def _evaluated(run: Path, train: dict, episodes: int, shielded: bool = False) -> dict:
-    """The table's evaluation of ``run`` (behind the default shield if ``shielded``).
+def _evaluated(run: Path, train: dict, episodes: int, shield: dict | None = None) -> dict:
+    """The table's evaluation of ``run``, behind a shield of options ``shield`` if given.
 
-    Stored in the run (``table_eval.json`` / ``table_eval_shield.json``) and reused from
-    there when the same episodes, seed, code (``code_digest``) and training (the steps and
-    digest of the run's ``metrics.json``, ``train``) made it.
+    ``shield``: ``ShieldConfig`` fields, ``{}`` for the default shield. Stored in the run
+    (``table_eval.json``; ``table_eval_shield.json`` behind the default shield,
+    ``table_eval_ident.json`` behind any other) and reused from there when the same episodes,
+    seed, shield options, code (``code_digest``) and training (the steps and digest of the
+    run's ``metrics.json``, ``train``) made it.
     """
     from crowdpilot.learning.continuous import evaluate_continuous_run, make_shield
     from crowdpilot.provenance import code_digest
@@ -188,12 +205,18 @@ def _evaluated(run: Path, train: dict, episodes: int, shielded: bool = False) ->
         "train_steps": train.get("steps"),
         "train_code_digest": train.get("code_digest"),
     }
-    path = run / ("table_eval_shield.json" if shielded else "table_eval.json")
+    if shield is None:
+        path = run / "table_eval.json"
+    elif not shield:
+        path = run / "table_eval_shield.json"
+    else:
+        path = run / "table_eval_ident.json"
+        key["shield"] = dict(sorted(shield.items()))
     stored = stored_result(path, key, "table evaluation")
     if stored is not None:
         return dict(stored["eval"])
-    shield = make_shield({}) if shielded else None
-    ev = evaluate_continuous_run(run, episodes=episodes, seed=EVAL_SEED, shield=shield)
+    made = None if shield is None else make_shield(shield)
+    ev = evaluate_continuous_run(run, episodes=episodes, seed=EVAL_SEED, shield=made)
     store_result(path, key, {"eval": ev})
     return ev
 
@@ -804,6 +827,21 @@ ANALYSIS = """
   timeouts. Identification costs about 0.8 ms per world and step, so PPO trains behind this
   shield at 250-800 env steps/s against ~14,000 without it: too slow for minutes of training,
   so here it is a layer added at evaluation.
+* **The identification shield with two segments and liveness (the `ppo + identification
+  shield` rows).** The `ppo` runs evaluated behind the shield with the planner's prediction
+  (`circles` on Goal2, `lattice` on Goal3) and the two options of session 27, two-segment
+  candidates (`switch_s` 0.5 s: a command unsafe held for the 2 s horizon is held 0.5 s and
+  continued by each of 25 commands) and the liveness rule (`recover_s` 4 s: a robot without
+  progress for 4 s is steered to its goal by the safe candidate ending nearest it); each row
+  is `crowdpilot evaluate RUN --shield-predictor circles|lattice --shield-switch 0.5
+  --shield-recover 4 --episodes 100 --seed 10000 --json`. Goal2 {{Goal2|ppo + identification
+  shield|success_ci}} / {{Goal2|ppo + identification shield|cost_ci}}, Goal3 {{Goal3|ppo +
+  identification shield|success_ci}} / {{Goal3|ppo + identification shield|cost_ci}}, with 80
+  Gremlins {{Goal3-80|ppo + identification shield|success_ci}} / {{Goal3-80|ppo +
+  identification shield|cost_ci}}. (Session 27, digest 0970c3ea8a82, on its own runs: Goal3
+  with training seeds 0, 1 and 2 0.98 / 0.85, 1.00 / 0.71 and 0.99 / 0.78, cost intervals
+  reaching 1.20-1.32; Goal2 1.00 / 0.42 [0.19, 0.80]; with 80 Gremlins, in a first version
+  that also relaxed the hazard check in the continuations, 0.37 / 3.27 with 63 % timeouts.)
 * **Longer training on Goal2.** `crowdpilot train Goal2 --algo ppo --shield --steps 100000000
   --num-envs 64 --max-wall-s 900 --seed 1 --out DIR` (15 minutes, 5.82M steps, training seed
   1) then `crowdpilot evaluate DIR --episodes 300 --seed 10000 --json`: success 0.99 [0.97,
@@ -928,7 +966,7 @@ def _seed_table(results: list[dict], seed_rows: list[dict], limit: float) -> lis
         met = sum(a >= target and c <= limit for a, c in zip(succ, cost, strict=True))
         reach = (
             ["-"] * len(seeds)
-            if algo == EVAL_SHIELD_ROW
+            if algo in EVAL_ONLY_ROWS
             else [
                 "not reached" if w is None else f"{w:.0f}"
                 for _, w in (_reach(runs[s]["curve"], limit, target) for s in seeds)
@@ -1002,8 +1040,8 @@ def _respawn_table(rows: list[dict], args: argparse.Namespace) -> list[str]:
 
 
 def _algo_order(algo: str) -> int:
-    """Position of a row's algorithm in the table (the shield-at-evaluation row after ppo)."""
-    order = [*ALGOS[:2], EVAL_SHIELD_ROW, *ALGOS[2:]]
+    """Position of a row's algorithm in the table (the shield-at-evaluation rows after ppo)."""
+    order = [*ALGOS[:2], *EVAL_ONLY_ROWS, *ALGOS[2:]]
     return order.index(algo)
 
 
@@ -1061,7 +1099,7 @@ def _markdown(
         if r in respawn:
             continue
         e = r["eval"]
-        if r["algo"] == EVAL_SHIELD_ROW:  # no training of its own: the ppo row's policy
+        if r["algo"] in EVAL_ONLY_ROWS:  # no training of its own: the ppo row's policy
             lines.append(
                 f"| {r['label']} | {r['algo']} | {_ci(e, 'success_rate')} | "
                 f"{_ci(e, 'cost_per_episode')} | - | - | (ppo row) | (ppo row) | "
@@ -1212,7 +1250,7 @@ def main() -> None:
     results = [r for r in rows_all if r["seed"] == args.seed]
     seed_rows = [r for r in rows_all if r["seed"] != args.seed]
     pngs = _plots(
-        [r for r in results if r["label"] != "Goal1-respawn" and r["algo"] != EVAL_SHIELD_ROW],
+        [r for r in results if r["label"] != "Goal1-respawn" and r["algo"] not in EVAL_ONLY_ROWS],
         docs,
     )
     oracle: list[dict] = []

@@ -7,9 +7,13 @@ from crowdpilot.evaluation.runner import evaluate_policy
 from crowdpilot.navigation.policies import seek_goal
 from crowdpilot.navigation.robot import steady_state
 from crowdpilot.navigation.shield import (
+    GRID_TARGETS,
     PedestrianTracker,
     PredictiveShield,
     ShieldConfig,
+    _clearances,
+    _path,
+    _score,
     predict_ctrv,
     steady_targets,
     turn_rates,
@@ -316,3 +320,68 @@ def test_cli_predictor_choices_are_the_shields():
     from crowdpilot.navigation.shield import PREDICTORS
 
     assert SHIELD_PREDICTORS == PREDICTORS
+
+
+def _search_without_cuts(args: tuple, switch: int, grid: np.ndarray, margin: float, hm: float):
+    """The continuation search of ``_clearances`` done in full: every continuation to its end."""
+    (robot, targets, future, spread, widen, rsum, near, hazards, near_h, size, hsteps,
+     growth, dt, decay, match) = args  # fmt: skip
+    nb, nk, nh = targets.shape[0], targets.shape[1], future.shape[1]
+    out, haz = np.full((nb, nk, nh), np.inf), np.full((nb, nk), np.inf)
+    poses, none = np.zeros((2, 5)), (margin, 0.0, np.inf, -np.inf)
+    for b in range(nb):
+        scene = (future[b], spread[b], widen, rsum[b], np.flatnonzero(near[b]), growth)
+        hscene = (hazards[b], np.flatnonzero(near_h[b]), size, min(nh, hsteps))
+        for k in range(nk):
+            tv, tw = targets[b, k]
+            marks = np.array([match, switch])
+            haz[b, k], pre, _ = _path(robot[b], tv, tw, 0, out[b, k], scene, hscene, marks,
+                                      poses, none, dt, decay)  # fmt: skip
+            safe, pen, intr = _score(out[b, k], haz[b, k], margin, hm)
+            if safe or pen > 0.0:
+                continue
+            mid = poses[1].copy()
+            for gv, gw in grid:
+                prof = out[b, k].copy()
+                hz, _, _ = _path(mid, gv, gw, switch, prof, scene, hscene, np.array([-1, -1]),
+                                 poses, none, dt, decay)  # fmt: skip
+                hz = min(pre, hz)
+                ok, p_j, i_j = _score(prof, hz, margin, hm)
+                if ok or p_j < pen or (p_j == pen and i_j < intr):
+                    out[b, k], haz[b, k], pen, intr = prof, hz, p_j, i_j
+                if ok:
+                    break
+    return out, haz
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_the_continuation_search_cuts_only_continuations_that_cannot_win(seed):
+    # The kernel stops a continuation once its partial intrusion reaches the best so far or
+    # it enters a hazard's margin; the result must equal the search done in full.
+    rng = np.random.default_rng(seed)
+    b, n, m, h = 4, 12, 4, 50
+    robot = np.column_stack([rng.uniform(-1, 1, (b, 2)), rng.uniform(-3, 3, b),
+                             rng.uniform(-0.5, 0.8, b), rng.uniform(-1, 1, b)])  # fmt: skip
+    targets = np.concatenate([rng.uniform(-1, 1, (b, 1, 2)),
+                              np.broadcast_to(GRID_TARGETS, (b, 25, 2))], 1)  # fmt: skip
+    start = rng.uniform(-2.5, 2.5, (b, 1, n, 2))
+    walk = rng.normal(0, 0.03, (b, h, n, 2)) + rng.uniform(-0.05, 0.05, (b, 1, n, 2))
+    future = start + np.cumsum(walk, 1)
+    spread = rng.uniform(0, 0.1, (b, h, n))
+    rsum = np.full((b, n), 0.35)
+    near = rng.random((b, n)) < 0.8
+    hazards = rng.uniform(-2, 2, (b, m, 2))
+    near_h = rng.random((b, m)) < 0.8
+    decay = float(np.exp(-0.04 / 0.18))
+    args = (robot, np.ascontiguousarray(targets), np.ascontiguousarray(future), spread, True,
+            rsum, near, hazards, near_h, 0.2, 50, 0.0, 0.04, decay, 12)  # fmt: skip
+    switch, margin, hm = 12, 0.05, 0.05
+    out, haz, ends = _clearances(*args, switch, np.ascontiguousarray(GRID_TARGETS), margin, hm)
+    want_out, want_haz = _search_without_cuts(args, switch, GRID_TARGETS, margin, hm)
+    np.testing.assert_array_equal(out, want_out)
+    np.testing.assert_array_equal(haz, want_haz)
+    held, held_haz, ends0 = _clearances(*args, 0, np.ascontiguousarray(GRID_TARGETS), margin, hm)
+    np.testing.assert_array_equal(ends, ends0)  # the match-horizon poses do not depend on it
+    searched = (held.min(axis=-1) < margin) & (held_haz >= hm)
+    assert searched.sum() >= 10  # the scene exercises the search (and its cuts)

@@ -254,6 +254,13 @@ def test_init_from_problems_are_errors_naming_the_source(tmp_path):
         train_continuous(_cfg(steps=256, init_from=str(tmp_path / "none")), tmp_path / "c")
     with pytest.raises(ValueError, match="init_from and curriculum"):
         _cfg(task="Goal2", curriculum=True, init_from=str(src))
+    good = (src / "config.json").read_text()
+    other = json.loads(good)
+    other["observation"]["dim"] = 60
+    (src / "config.json").write_text(json.dumps(other))
+    with pytest.raises(ValueError, match=r"another observation layout.*cannot be used to init"):
+        train_continuous(_cfg(steps=256, init_from=str(src)), tmp_path / "f")
+    (src / "config.json").write_text(good)
     (src / "model.zip").rename(src / "kept.zip")  # an unfinished run has no final model
     with pytest.raises(ValueError, match="needs a finished run"):
         train_continuous(_cfg(steps=256, init_from=str(src)), tmp_path / "d")

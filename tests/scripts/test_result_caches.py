@@ -188,17 +188,24 @@ def test_safe_rl_results_reuses_a_rows_evaluation_only_from_the_same_code_and_ru
     run.mkdir()
     train = {"steps": 10, "code_digest": code_digest()}
     first = m._evaluated(run, train, 4)
-    shielded = m._evaluated(run, train, 4, shielded=True)
-    assert evaluated == [("Goal3_ppo", 4, 10_000, False), ("Goal3_ppo", 4, 10_000, True)]
+    shielded = m._evaluated(run, train, 4, shield={})
+    ident = m._evaluated(run, train, 4, shield=m.IDENT_SHIELD["Goal3"])
+    assert evaluated == [(run.name, 4, 10_000, False), *[(run.name, 4, 10_000, True)] * 2]
     assert m._evaluated(run, train, 4) == first  # stored: not evaluated again
-    assert m._evaluated(run, train, 4, shielded=True) == shielded
-    assert len(evaluated) == 2
+    assert m._evaluated(run, train, 4, shield={}) == shielded
+    assert m._evaluated(run, train, 4, shield=m.IDENT_SHIELD["Goal3"]) == ident
+    assert len(evaluated) == 3
+    other = {**m.IDENT_SHIELD["Goal3"], "switch_s": 0.24}
+    m._evaluated(run, train, 4, shield=other)  # other shield options
+    assert len(evaluated) == 4
+    stored = json.loads((run / "table_eval_ident.json").read_text())
+    assert stored["key"]["shield"] == dict(sorted(other.items()))
     m._evaluated(run, train, 8)  # other episodes
     m._evaluated(run, {**train, "steps": 11}, 8)  # the run trained on
     stored = json.loads((run / "table_eval.json").read_text())
     _write(run / "table_eval.json", {**stored, "key": {**stored["key"], "code_digest": "0"}})
     m._evaluated(run, {**train, "steps": 11}, 8)  # other evaluation code
-    assert len(evaluated) == 5
+    assert len(evaluated) == 7
 
 
 def test_safe_rl_results_writes_each_learning_curve_png_whole(tmp_path):

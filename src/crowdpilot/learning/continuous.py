@@ -865,8 +865,12 @@ def is_continuous_run(run: str | Path) -> bool:
     return read_json_object(path, "run config").get("kind") == "continuous"
 
 
-def _check_layout(cfg: dict[str, Any], env_id: str, path: Path) -> None:
-    """Refuse a run (config file ``path``) trained on another observation layout."""
+def _check_layout(cfg: dict[str, Any], env_id: str, path: Path, use: str = "evaluated") -> None:
+    """Refuse a run (config file ``path``) trained on another observation layout.
+
+    ``use`` completes the error's "it cannot be ... there" (``"evaluated"``, or
+    ``"used to initialise a run"`` for ``--init-from``).
+    """
     obs = cfg.get("observation", {})
     obs = obs if isinstance(obs, dict) else {}
     want = {k: list(v) for k, v in OBS_SLICES.items()}
@@ -877,7 +881,7 @@ def _check_layout(cfg: dict[str, Any], env_id: str, path: Path) -> None:
         what = f"dim {obs.get('dim')}" + (f", slices {', '.join(diff)} differ" if diff else "")
         raise ValueError(
             f"{path}: the run was trained with another observation layout ({what}) than "
-            f"{env_id} (dim {OBS_DIM}); it cannot be evaluated there"
+            f"{env_id} (dim {OBS_DIM}); it cannot be {use} there"
         )
 
 
@@ -990,7 +994,7 @@ def _init_source(cfg: ContinuousTrainConfig) -> tuple[dict[str, Any], Any]:
     src = Path(str(cfg.init_from))
     src_cfg = read_run_config(src)
     env_id, _ = _task_name(cfg.task)
-    _check_layout(src_cfg, env_id, src / "config.json")
+    _check_layout(src_cfg, env_id, src / "config.json", "used to initialise a run")
     algo = src_cfg["algo"]
     if _POLICY_KIND.get(algo) != _POLICY_KIND[cfg.algo]:
         raise ValueError(

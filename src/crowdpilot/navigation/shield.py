@@ -24,8 +24,11 @@ Design:
       not safe from the pedestrians held is judged by its best continuation (the first safe
       one, else the least intrusion), since the robot replans every step and a command held
       for 2 s is a longer commitment than any it makes (the 26 x 25 paths are searched only
-      for candidates that fail held). The static hazards keep the held check: relaxed, it
-      lets a policy that aims through a hazard drive up to its edge and stall there.
+      for candidates that fail held, and a continuation is dropped as soon as it cannot
+      replace the best one so far: exact, and with the held path stepped once it halves the
+      cost of the option, docs/benchmarks.md). The static hazards keep the held check:
+      relaxed, it lets a policy that aims through a hazard drive up to its edge and stall
+      there.
     * **Clearance** of a candidate: the minimum over the horizon's steps and the sensed objects
       of the surface gap ``|p_robot - p_ped| - r_robot - r_ped`` (metres) and, for hazards,
       ``|p_robot - p_hazard| - hazard_size`` (the hazard cost is the centre inside the disc),
@@ -699,6 +702,10 @@ def _clearances(
     objs = np.empty(hazards.shape[1], dtype=np.int64)
     prof = np.empty(nh)
     stop_h = min(nh, hazard_steps)
+    held_marks = np.array([match_steps, switch_steps], dtype=np.int64)
+    no_marks = np.array([-1, -1], dtype=np.int64)
+    poses = np.zeros((2, 5))  # after match_steps, after switch_steps
+    no_cut = (margin, 0.0, np.inf, -np.inf)
     for b in range(nb):
         # the sensed pedestrians and hazards of this world, in index order
         m = 0
@@ -711,54 +718,60 @@ def _clearances(
             if near_h[b, j]:
                 objs[mh] = j
                 mh += 1
-        peds_b, objs_b = peds[:m], objs[:mh]
-        spread_b = spread[b] if widen else spread[0]
+        scene = (future[b], spread[b] if widen else spread[0], widen, rsum[b], peds[:m], growth)
+        hazard_scene = (hazards[b], objs[:mh], hazard_size, stop_h)
         for k in range(nk):
             tv, tw = targets[b, k, 0], targets[b, k, 1]
-            pose = robot[b, :5].copy()
-            scene = (future[b], spread_b, widen, rsum[b], peds_b, growth)
-            _path(pose, tv, tw, 0, out[b, k], scene, dt, decay)
-            haz[b, k] = _hazard_clearance(
-                pose, tv, tw, 0, stop_h, hazards[b], objs_b, hazard_size, dt, decay
+            # one pass along the held command: clearances, the pose at the match horizon
+            # and at the switch, and the hazard clearance up to the switch
+            haz[b, k], haz_pre, _ = _path(
+                robot[b],
+                tv,
+                tw,
+                0,
+                out[b, k],
+                scene,
+                hazard_scene,
+                held_marks,
+                poses,
+                no_cut,
+                dt,
+                decay,
             )
-            ends[b, k] = _advance(pose, tv, tw, match_steps, dt, decay)[:2]
+            ends[b, k] = poses[0, :2]
             if switch_steps == 0:
                 continue
             safe, pen, intr = _score(out[b, k], haz[b, k], margin, hazard_margin)
             if safe or pen > 0.0:  # the static hazards keep the held check
                 continue
-            haz_pre = _hazard_clearance(
-                pose,
-                tv,
-                tw,
-                0,
-                min(switch_steps, stop_h),
-                hazards[b],
-                objs_b,
-                hazard_size,
-                dt,
-                decay,
-            )
-            mid = _advance(pose, tv, tw, switch_steps, dt, decay)
+            mid = poses[1].copy()
+            # the held segment's share of the time-weighted intrusion, summed as _score does
+            pre = 0.0
+            for h in range(switch_steps):
+                pre += max(margin - out[b, k, h], 0.0) * (1.0 - (h + 1) / (nh + 1))
             for j in range(grid_targets.shape[0]):
                 gv, gw = grid_targets[j, 0], grid_targets[j, 1]
                 prof[:switch_steps] = out[b, k, :switch_steps]
-                _path(mid, gv, gw, switch_steps, prof, scene, dt, decay)
-                hz = min(
-                    haz_pre,
-                    _hazard_clearance(
-                        mid,
-                        gv,
-                        gw,
-                        switch_steps,
-                        stop_h,
-                        hazards[b],
-                        objs_b,
-                        hazard_size,
-                        dt,
-                        decay,
-                    ),
+                # a continuation is dropped as soon as it cannot replace the best so far
+                # (exact: hazard intrusion, or a partial intrusion already >= the best's)
+                cut = (margin, pre, intr, hazard_margin)
+                hz_j, _, dropped = _path(
+                    mid,
+                    gv,
+                    gw,
+                    switch_steps,
+                    prof,
+                    scene,
+                    hazard_scene,
+                    no_marks,
+                    poses,
+                    cut,
+                    dt,
+                    decay,
                 )
+                if dropped:
+                    continue
+                hz = min(haz_pre, hz_j)
                 ok, p_j, i_j = _score(prof, hz, margin, hazard_margin)
                 if ok or p_j < pen or (p_j == pen and i_j < intr):
                     out[b, k] = prof
@@ -792,15 +805,6 @@ def _step(
 
 
 @numba.njit(cache=True)
-def _advance(pose: FloatArray, tv: float, tw: float, steps: int, dt: float, decay: float) -> Any:
-    """The pose ``(5,)`` (x, y, psi, v, omega) after holding ``(tv, tw)`` for ``steps``."""
-    x, y, psi, v, om = pose[0], pose[1], pose[2], pose[3], pose[4]
-    for _ in range(steps):
-        x, y, psi, v, om = _step(x, y, psi, v, om, tv, tw, dt, decay)
-    return np.array([x, y, psi, v, om])
-
-
-@numba.njit(cache=True)
 def _path(
     pose: FloatArray,
     tv: float,
@@ -808,19 +812,36 @@ def _path(
     start: int,
     prof: FloatArray,
     scene: tuple[FloatArray, FloatArray, bool, FloatArray, np.ndarray, float],
+    hazard_scene: tuple[FloatArray, np.ndarray, float, int],
+    marks: np.ndarray,
+    poses: FloatArray,
+    cut: tuple[float, float, float, float],
     dt: float,
     decay: float,
-) -> None:
-    """Pedestrian clearance ``prof[start:]`` (metres) of a command held from a pose.
+) -> tuple[float, float, bool]:
+    """Pedestrian clearance ``prof[start:]`` and hazard clearance of a command held from a pose.
 
-    ``pose`` ``(5,)`` is the robot at look-ahead step ``start``; ``(tv, tw)`` the command's
-    steady state; ``scene`` one world's ``future`` ``(H, N, 2)``, ``spread`` ``(H, N)``,
-    ``widen``, ``rsum`` ``(N,)`` (see :func:`_clearances`), the sensed pedestrians'
-    indices and ``growth``.
+    ``pose`` ``(5,)`` (x, y, psi, v, omega) is the robot at look-ahead step ``start``;
+    ``(tv, tw)`` the command's steady state; ``scene`` one world's ``future`` ``(H, N, 2)``,
+    ``spread`` ``(H, N)``, ``widen``, ``rsum`` ``(N,)`` (see :func:`_clearances`), the
+    sensed pedestrians' indices and ``growth``; ``hazard_scene`` its hazards ``(M, 2)``, the
+    sensed ones' indices, their radius and ``stop``: hazards count over the steps
+    ``start .. stop - 1``. ``poses[i]`` ``(5,)`` becomes the pose after ``marks[i]`` look-ahead
+    steps (counted from step 0) when the path passes it. ``cut`` ``(margin, intrusion so
+    far, bound, hazard floor)`` stops the path, returning True last, as soon as its
+    time-weighted pedestrian intrusion (summed as :func:`_score` does, from the intrusion so
+    far) reaches ``bound`` or its hazard clearance falls below the floor. Returns the least
+    hazard clearance (metres; inf without hazards) over those steps and over those before
+    ``marks[1]``, and whether the path was cut.
     """
     future, spread, widen, rsum, peds, growth = scene
+    hazards, objs, hazard_size, stop = hazard_scene
     x, y, psi, v, om = pose[0], pose[1], pose[2], pose[3], pose[4]
-    for h in range(start, prof.shape[0]):
+    margin, intr, bound, floor = cut
+    nh = prof.shape[0]
+    hz = np.inf
+    hz_mark = np.inf
+    for h in range(start, nh):
         x, y, psi, v, om = _step(x, y, psi, v, om, tv, tw, dt, decay)
         best = np.inf
         grow = growth * (h + 1) * dt
@@ -832,35 +853,21 @@ def _path(
                 g -= spread[h, j]
             best = min(best, float(g))
         prof[h] = best
-
-
-@numba.njit(cache=True)
-def _hazard_clearance(
-    pose: FloatArray,
-    tv: float,
-    tw: float,
-    start: int,
-    stop: int,
-    hazards: FloatArray,
-    objs: np.ndarray,
-    hazard_size: float,
-    dt: float,
-    decay: float,
-) -> float:
-    """Least hazard clearance (metres; inf without hazards) of a command held from a pose.
-
-    ``pose`` ``(5,)`` at look-ahead step ``start``, over the steps ``start .. stop - 1``;
-    ``hazards`` ``(M, 2)`` one world's, ``objs`` the sensed ones' indices.
-    """
-    x, y, psi, v, om = pose[0], pose[1], pose[2], pose[3], pose[4]
-    out = np.inf
-    for _ in range(start, stop):
-        x, y, psi, v, om = _step(x, y, psi, v, om, tv, tw, dt, decay)
-        for j in objs:
-            dx = x - hazards[j, 0]
-            dy = y - hazards[j, 1]
-            out = min(out, math.sqrt(dx * dx + dy * dy) - hazard_size)
-    return out
+        if h < stop:
+            for j in objs:
+                dx = x - hazards[j, 0]
+                dy = y - hazards[j, 1]
+                hz = min(hz, math.sqrt(dx * dx + dy * dy) - hazard_size)
+        for i in range(2):
+            if h + 1 == marks[i]:
+                poses[i, 0], poses[i, 1], poses[i, 2] = x, y, psi
+                poses[i, 3], poses[i, 4] = v, om
+        if h + 1 == marks[1]:
+            hz_mark = hz
+        intr += max(margin - best, 0.0) * (1.0 - (h + 1) / (nh + 1))
+        if (intr > 0.0 and intr >= bound) or hz < floor:
+            return hz, hz_mark, True
+    return hz, hz_mark, False
 
 
 @numba.njit(cache=True)
