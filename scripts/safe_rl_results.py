@@ -792,15 +792,15 @@ ANALYSIS = """
   identified noise field where it is known; like the planner, it sees every Gremlin. The
   shield's rule is unchanged (keep the policy's command if it stays clear over 2 s, else the
   nearest safe one of 25 constant commands). Over the evaluation episodes (100, seeds 10000+,
-  code digest dc599caa75f6, session 25, on this table's runs; `crowdpilot evaluate RUN
-  --shield-predictor lattice --episodes 100 --seed 10000 --json`, 16 minutes for Goal3 and 21
-  for Goal3-80, two evaluations at a time): the Goal3 `ppo` run (trained without a shield;
-  alone {{Goal3|ppo|success}} / {{Goal3|ppo|cost}}) reaches success 0.97 [0.92, 0.99] at 1.07
-  [0.66, 1.64] per episode, 3 % timeouts, 59 % of its commands replaced (session 20's run,
+  code digest dc599caa75f6, session 25, on session 25's runs of this table, without the
+  options of the next bullet; `crowdpilot evaluate RUN --shield-predictor lattice --episodes
+  100 --seed 10000 --json`, 16 minutes for Goal3 and 21 for Goal3-80, two evaluations at a
+  time): the Goal3 `ppo` run (trained without a shield; alone 1.00 / 10.62) reached success
+  0.97 [0.92, 0.99] at 1.07 [0.66, 1.64] per episode, 3 % timeouts, 59 % of its commands
+  replaced (session 20's run,
   code digest ae7313b604c2: 0.97 [0.92, 0.99] / 1.07 [0.67, 1.70], 58 %); the `ppo-shield`
-  run (trained behind the tracking shield; behind it {{Goal3|ppo-shield|success}} /
-  {{Goal3|ppo-shield|cost}}) 0.91 [0.84, 0.95] at 1.16 [0.71, 1.79], 9 % timeouts (session
-  20's: 0.91 / 1.06). So a policy learned in 5
+  run (trained behind the tracking shield; behind it 0.90 / 24.95) 0.91 [0.84, 0.95] at 1.16
+  [0.71, 1.79], 9 % timeouts (session 20's: 0.91 / 1.06). So a policy learned in 5
   minutes, with this shield added at evaluation, meets Goal3's success target but not, by a
   little, its cost limit, and the shield chooses more than half of the commands: the safety is
   the prediction's, not the policy's. (Session 15, digest 1e0224f9d8a8, on the table's earlier
@@ -817,10 +817,9 @@ ANALYSIS = """
   whose search finds ways through that 25 constant commands do not. On Goal2, with
   `--shield-predictor circles`, the `ppo` run reaches 0.96 [0.90, 0.98] / 0.77 [0.39, 1.39],
   both targets in the mean (59 % of the commands replaced, 4 % timeouts; behind the tracking
-  shield {{Goal2|ppo + shield at evaluation|success}} / {{Goal2|ppo + shield at
-  evaluation|cost}}; session 20's run: 0.96 / 0.43 [0.16, 0.95], the cost limit over its whole
+  shield 0.95 / 0.85; session 20's run: 0.96 / 0.43 [0.16, 0.95], the cost limit over its whole
   interval, 52 % replaced), and the `ppo-shield` run 0.97 [0.92, 0.99] / 0.77 [0.40, 1.36]
-  (behind its tracker {{Goal2|ppo-shield|success}} / {{Goal2|ppo-shield|cost}}; session 20's
+  (behind its tracker 0.97 / 0.91; session 20's
   run: 0.95 / 0.51 [0.25, 0.95]; session 15 on the earlier runs: 0.98 / 0.35 and 0.95 /
   0.66). Validation (seeds 30000+, the `ppo-shield` run, 96
   episodes) chose the shield's defaults: 2 s horizon 0.93 / 1.25, 3 s 0.89 / 1.15 with more
