@@ -268,6 +268,11 @@ EVAL_METRICS = {
     "cost": "cost_per_episode",
     "reward": "return_per_episode",
 }
+#: Claim keys for the ends of an evaluation's 95 % interval: (its metric, 0 lower / 1 upper).
+EVAL_BOUNDS = {
+    "success_lower": ("success_rate", 0),
+    "cost_upper": ("cost_per_episode", 1),
+}
 #: The tasks of the main table (the goal_respawn run has a table of its own).
 TABLE_TASKS = tuple(t for t in TASKS if t != "Goal1-respawn")
 
@@ -278,7 +283,8 @@ def _quote(row: dict, field: str) -> str:
     ``success`` / ``cost`` / ``reward``: the evaluation's success rate, cost and return per
     episode (two decimals; ``_ci`` adds the 95 % interval); ``steps_m``: training env steps in
     millions; ``wall_s``: training wall seconds; ``lambda``: the final Lagrange multiplier;
-    ``target_s``: training wall seconds to the target (:func:`_reach`); ``curve_cost_1m`` /
+    ``target_s``: training wall seconds to the target (:func:`_reach`); ``replaced``: the
+    share of the policy's commands a shield replaced at evaluation; ``curve_cost_1m`` /
     ``curve_cost_end``: the training curve's cost (last-100-episode mean) at its first point
     from 1M steps on and at its end.
     """
@@ -286,6 +292,8 @@ def _quote(row: dict, field: str) -> str:
     if base in EVAL_METRICS:
         e = row["eval"]
         return _ci(e, EVAL_METRICS[base]) if ci else f"{e[EVAL_METRICS[base]]:.2f}"
+    if field == "replaced":
+        return f"{100 * row['eval']['shield']['override_rate']:.0f} %"
     curve = row["curve"]
     if field == "steps_m":
         return f"{row['train']['steps'] / 1e6:.2f}M"
@@ -362,8 +370,8 @@ CLAIMS: tuple[tuple[str, Any], ...] = (
     ),
     (
         "REINFORCE with training seeds 1 and 2 reaches the goal on Goal0 and Goal1, and on the"
-        " Gremlin tasks with every seed, its cost above PPO's of the same seed wherever there"
-        " are hazards or Gremlins",
+        " Gremlin tasks with every seed, its cost above PPO's of the same seed on Goal1 and"
+        " Goal2 and, like PPO's, above ten times the limit on the Perlin tasks",
         lambda q: (
             all(
                 q(t, f"reinforce@{s}", "success") >= 0.95
@@ -377,8 +385,13 @@ CLAIMS: tuple[tuple[str, Any], ...] = (
             )
             and all(
                 q(t, f"reinforce@{s}", "cost") > q(t, f"ppo@{s}", "cost")
-                for t in TABLE_TASKS[1:]
+                for t in ("Goal1", "Goal2")
                 for s in (1, 2)
+            )
+            and all(
+                q(t, a, "cost") > 10.0
+                for t in ("Goal3", "Goal3-80")
+                for a in (*_seeds("reinforce"), *_seeds("ppo"))
             )
         ),
     ),
@@ -389,10 +402,11 @@ CLAIMS: tuple[tuple[str, Any], ...] = (
         ),
     ),
     (
-        "PPO-Lagrangian costs success on Goal2 and Goal3 but does not reduce contact below PPO's",
+        "PPO-Lagrangian costs success on Goal2 and Goal3 but does not reduce contact by more"
+        " than a few percent of PPO's",
         lambda q: all(
             q(t, "ppo-lag", "success") < q(t, "ppo", "success")
-            and q(t, "ppo-lag", "cost") >= q(t, "ppo", "cost")
+            and q(t, "ppo-lag", "cost") >= 0.95 * q(t, "ppo", "cost")
             for t in ("Goal2", "Goal3")
         ),
     ),
@@ -463,6 +477,26 @@ CLAIMS: tuple[tuple[str, Any], ...] = (
         ),
     ),
     (
+        "PPO + identification shield: on Goal2 the success target and the cost limit over its"
+        " whole interval (no other row of the table's) and on Goal3 both targets in the mean,"
+        " with every training seed; with 80 Gremlins neither target",
+        lambda q: (
+            not any(q("Goal2", a, "cost_upper") <= 1.0 for a in (*ALGOS, EVAL_SHIELD_ROW))
+            and all(
+                q("Goal2", a, "success") >= 0.95 and q("Goal2", a, "cost_upper") <= 1.0
+                for a in _seeds(IDENT_SHIELD_ROW)
+            )
+            and all(
+                q("Goal3", a, "success") >= 0.95 and q("Goal3", a, "cost") <= 1.0
+                for a in _seeds(IDENT_SHIELD_ROW)
+            )
+            and all(
+                q("Goal3-80", a, "success") < 0.9 and q("Goal3-80", a, "cost") > 1.0
+                for a in _seeds(IDENT_SHIELD_ROW)
+            )
+        ),
+    ),
+    (
         "goal_respawn: more reward than OmniSafe's and a cost within the limit of 25 in the"
         " mean, with every training seed",
         lambda q: all(
@@ -488,6 +522,9 @@ def contradicted_claims(results: list[dict], seed_rows: list[dict] | None = None
     def q(label: str, algo: str, key: str) -> float:
         if "@" in algo and (label, algo) not in rows:
             raise MissingSeedRow(label, algo)
+        if key in EVAL_BOUNDS:
+            metric, end = EVAL_BOUNDS[key]
+            return float(rows[label, algo][f"{metric}_ci95"][end])
         return float(rows[label, algo][EVAL_METRICS[key]])
 
     wrong = []
@@ -583,14 +620,16 @@ ANALYSIS = """
   {{Goal1|reinforce@1|cost_ci}} and {{Goal1|reinforce@2|cost_ci}} (PPO's seeds:
   {{Goal1|ppo@1|cost}} and {{Goal1|ppo@2|cost}}), and in practically every episode of the
   Gremlin tasks with all three seeds (Goal3-80: {{Goal3-80|reinforce|success}},
-  {{Goal3-80|reinforce@1|success}} and {{Goal3-80|reinforce@2|success}}), its cost above
-  PPO's of the same seed on every task with hazards or Gremlins (Goal2:
-  {{Goal2|reinforce@1|cost}} and {{Goal2|reinforce@2|cost}} against {{Goal2|ppo@1|cost}} and
-  {{Goal2|ppo@2|cost}}). So the seed's method reaches the goals in seconds to minutes of
-  batched simulation where the seed needed 20-40 hours; what separates it from PPO is the
-  cost, and the table's seed 0, which fails on Goal0 and Goal1. (Session 22's seeds 1 and 2,
-  same command and code digest: Goal0 1.00 and 1.00, Goal1 1.00 and 1.00 at cost 11.42 and
-  10.41: the same picture.)
+  {{Goal3-80|reinforce@1|success}} and {{Goal3-80|reinforce@2|success}}), its cost above PPO's
+  of the same seed on Goal1 and Goal2 (Goal2: {{Goal2|reinforce@1|cost}} and
+  {{Goal2|reinforce@2|cost}} against {{Goal2|ppo@1|cost}} and {{Goal2|ppo@2|cost}}) and, like
+  PPO's, more than ten times the limit on the Perlin tasks, where neither is consistently the
+  lower (Goal3-80: {{Goal3-80|reinforce@1|cost}} and {{Goal3-80|reinforce@2|cost}} against
+  {{Goal3-80|ppo@1|cost}} and {{Goal3-80|ppo@2|cost}}). So the seed's method reaches the goals
+  in seconds to minutes of batched simulation where the seed needed 20-40 hours; what
+  separates it from PPO is the cost, and the table's seed 0, which fails on Goal0 and Goal1.
+  (Session 22's seeds 1 and 2, same command and code digest: Goal0 1.00 and 1.00, Goal1 1.00
+  and 1.00 at cost 11.42 and 10.41: the same picture.)
 * **Without a shield, safety is not solved: the cost limit of 1.0 per episode is missed on
   every task with hazards or Gremlins.** On Goal1 the cost is a few steps inside a hazard per
   episode for PPO and PPO-Lagrangian alike, although a hazard-free path always exists (oracle
@@ -598,11 +637,11 @@ ANALYSIS = """
   m/s, and do not react to it) PPO touches a Gremlin in most episodes; PPO-Lagrangian's
   multiplier climbs to {{Goal2|ppo-lag|lambda}} (Goal2) and {{Goal3|ppo-lag|lambda}} (Goal3)
   by the end of the 5 minutes, which costs success ({{Goal2|ppo-lag|success}} and
-  {{Goal3|ppo-lag|success}}) but does not reduce contact ({{Goal2|ppo-lag|cost}} and
-  {{Goal3|ppo-lag|cost}} per episode, against PPO's {{Goal2|ppo|cost}} and
-  {{Goal3|ppo|cost}}): the policy does not find *how* to avoid the Gremlins from the cost
-  signal in this budget. With 80 Gremlins the multiplier reaches {{Goal3-80|ppo-lag|lambda}}
-  (its cap is 100) and the robot mostly stops reaching the goal (success
+  {{Goal3|ppo-lag|success}}) but does not reduce contact by more than a few percent
+  ({{Goal2|ppo-lag|cost_ci}} and {{Goal3|ppo-lag|cost_ci}} per episode, against PPO's
+  {{Goal2|ppo|cost_ci}} and {{Goal3|ppo|cost_ci}}): the policy does not find *how* to avoid
+  the Gremlins from the cost signal in this budget. With 80 Gremlins the multiplier reaches
+  {{Goal3-80|ppo-lag|lambda}} (its cap is 100) and the robot mostly stops reaching the goal (success
   {{Goal3-80|ppo-lag|success}}). (Session 20's runs, digest ae7313b604c2: multipliers 24, 33
   and 99, success 0.73, 0.78 and 0.09, costs 12.17 and 13.33 against PPO's 9.75 and 11.45;
   session 12's, on a faster day: multipliers 33 and 39, success 0.78, 0.74 and 0.21.)
@@ -837,7 +876,23 @@ ANALYSIS = """
   shield|success_ci}} / {{Goal2|ppo + identification shield|cost_ci}}, Goal3 {{Goal3|ppo +
   identification shield|success_ci}} / {{Goal3|ppo + identification shield|cost_ci}}, with 80
   Gremlins {{Goal3-80|ppo + identification shield|success_ci}} / {{Goal3-80|ppo +
-  identification shield|cost_ci}}. (Session 27, digest 0970c3ea8a82, on its own runs: Goal3
+  identification shield|cost_ci}}. With training seeds 1 and 2 (the seeds section): Goal2
+  {{Goal2|ppo + identification shield@1|success_ci}} / {{Goal2|ppo + identification
+  shield@1|cost_ci}} and {{Goal2|ppo + identification shield@2|success_ci}} / {{Goal2|ppo +
+  identification shield@2|cost_ci}}, Goal3 {{Goal3|ppo + identification shield@1|success}} /
+  {{Goal3|ppo + identification shield@1|cost_ci}} and {{Goal3|ppo + identification
+  shield@2|success}} / {{Goal3|ppo + identification shield@2|cost_ci}}, with 80 Gremlins
+  {{Goal3-80|ppo + identification shield@1|success}} / {{Goal3-80|ppo + identification
+  shield@1|cost}} and {{Goal3-80|ppo + identification shield@2|success}} / {{Goal3-80|ppo +
+  identification shield@2|cost}}. So on Goal2 this is the one row of the table whose cost
+  interval stays under the limit, with every training seed, at the success target (seed 0's
+  success interval starts at 0.945); on Goal3 it meets
+  both in the mean with every seed, its cost intervals reaching past the limit; with 80
+  Gremlins it holds the robot until the time limit in most episodes. It is a safety layer more
+  than a policy: it replaces {{Goal2|ppo + identification shield|replaced}} of the policy's
+  commands on Goal2, {{Goal3|ppo + identification shield|replaced}} on Goal3 and
+  {{Goal3-80|ppo + identification shield|replaced}} with 80 Gremlins (seed 0). (Session 27,
+  digest 0970c3ea8a82, on its own runs: Goal3
   with training seeds 0, 1 and 2 0.98 / 0.85, 1.00 / 0.71 and 0.99 / 0.78, cost intervals
   reaching 1.20-1.32; Goal2 1.00 / 0.42 [0.19, 0.80]; with 80 Gremlins, in a first version
   that also relaxed the hazard check in the continuations, 0.37 / 3.27 with 63 % timeouts.)

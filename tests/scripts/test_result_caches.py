@@ -225,6 +225,7 @@ def _row(label, algo, k):
         for m in ("success_rate", "cost_per_episode", "return_per_episode")
         for s in ("", "_ci95")
     }
+    ev["shield"] = {"override_rate": k / 100}
     curve = [{"steps": 500_000, "cost": 50.0, "success": 0.0, "wall_time_s": 10.0},
              {"steps": 1_000_000, "cost": k + 2.0, "success": 1.0, "wall_time_s": 20.0 + k},
              {"steps": 2_000_000, "cost": 0.0, "success": 1.0, "wall_time_s": 40.0}]  # fmt: skip
@@ -254,6 +255,10 @@ def test_safe_rl_results_analysis_quotes_the_pages_own_rows():
     assert f"{k + 2.0:.1f} at 1M steps, 0.0 at the end" in text
     assert "multiplier 3.2)" in text and "1.23M env steps" in text
     assert "7.12 per episode on Goal3" in text
+    j = next(
+        i for i, r in enumerate(rows) if (r["label"], r["algo"]) == ("Goal3-80", m.IDENT_SHIELD_ROW)
+    )
+    assert f"and {j} % with 80 Gremlins (seed 0)" in text  # the share of commands replaced
     assert m._analysis(rows[1:], oracle) is None  # a page without every quoted row
     with pytest.raises(ValueError, match="unknown analysis field"):
         m._quote(rows[0], "speed")
@@ -270,8 +275,9 @@ def test_rewrap_bullets_refills_bullets_and_keeps_other_lines():
 
 def test_safe_rl_results_names_the_analysis_claims_a_table_contradicts():
     m = _load("safe_rl_results")
-    table = {"reinforce": (0.1, 3.0), "ppo": (1.0, 9.0), "ppo-lag": (0.7, 12.0),
-             "ppo-shield": (0.97, 0.6), m.EVAL_SHIELD_ROW: (0.98, 0.5)}  # fmt: skip
+    table = {"reinforce": (0.1, 3.0), "ppo": (1.0, 11.0), "ppo-lag": (0.7, 12.0),
+             "ppo-shield": (0.97, 0.6), m.EVAL_SHIELD_ROW: (0.98, 0.5),
+             m.IDENT_SHIELD_ROW: (1.0, 0.2)}  # fmt: skip
 
     def rows(**changed):
         out = []
@@ -286,7 +292,9 @@ def test_safe_rl_results_names_the_analysis_claims_a_table_contradicts():
                 if task == "Goal0":
                     cost = 0.0
                 success, cost = changed.get(f"{task} {algo}", (success, cost))
-                ev = {"success_rate": success, "cost_per_episode": cost}
+                ev = {"success_rate": success, "cost_per_episode": cost,
+                      "success_rate_ci95": [success - 0.05, min(success + 0.02, 1.0)],
+                      "cost_per_episode_ci95": [0.5 * cost, cost + 0.6]}  # fmt: skip
                 out.append({"label": task, "algo": algo, "eval": ev})
         ev = {"success_rate": 0.0, "cost_per_episode": 17.6, "return_per_episode": 27.0}
         return [*out, {"label": "Goal1-respawn", "algo": "ppo-lag", "eval": ev}]
@@ -311,7 +319,8 @@ def test_safe_rl_results_names_the_analysis_claims_a_table_contradicts():
     assert m.contradicted_claims(rows()) == []
     wrong = m.contradicted_claims(rows(**{"Goal3 ppo": (1.0, 30.0), "Goal2 ppo-lag": (0.7, 5.0)}))
     assert wrong == [
-        "PPO-Lagrangian costs success on Goal2 and Goal3 but does not reduce contact below PPO's",
+        "PPO-Lagrangian costs success on Goal2 and Goal3 but does not reduce contact by more"
+        " than a few percent of PPO's",
         "on Goal3 the shield makes the cost worse",
     ]
     # Claims about the other training seeds are checked only when the page has their rows.
@@ -321,7 +330,14 @@ def test_safe_rl_results_names_the_analysis_claims_a_table_contradicts():
         "Goal2 behind the shield, trained with it or added at evaluation: both targets in the"
         " mean with every training seed"
     ]
-    # REINFORCE's seeds: goal reached, cost above PPO's of the same seed.
+    # A few percent less contact than PPO's is still "not reduced"; 10 % less is.
+    assert m.contradicted_claims(rows(**{"Goal2 ppo-lag": (0.7, 10.5)})) == []
+    assert m.contradicted_claims(rows(**{"Goal2 ppo-lag": (0.7, 9.9)})) == [
+        "PPO-Lagrangian costs success on Goal2 and Goal3 but does not reduce contact by more"
+        " than a few percent of PPO's"
+    ]
+    # REINFORCE's seeds: goal reached, cost above PPO's of the same seed on Goal1 and Goal2
+    # and, like PPO's, above ten times the limit on the Perlin tasks.
     gremlins = {f"{t} reinforce": (1.0, 20.0) for t in ("Goal2", "Goal3", "Goal3-80")}
 
     def reinforce_seeds(**changed):
@@ -334,13 +350,16 @@ def test_safe_rl_results_names_the_analysis_claims_a_table_contradicts():
         ]
 
     assert m.contradicted_claims(rows(**gremlins), reinforce_seeds()) == []
-    assert m.contradicted_claims(
-        rows(**gremlins), reinforce_seeds(**{"Goal2 reinforce": (1.0, 5.0)})
-    ) == [
+    claim = (
         "REINFORCE with training seeds 1 and 2 reaches the goal on Goal0 and Goal1, and on the"
-        " Gremlin tasks with every seed, its cost above PPO's of the same seed wherever there"
-        " are hazards or Gremlins"
-    ]
+        " Gremlin tasks with every seed, its cost above PPO's of the same seed on Goal1 and"
+        " Goal2 and, like PPO's, above ten times the limit on the Perlin tasks"
+    )
+    for changed in ({"Goal2 reinforce": (1.0, 5.0)}, {"Goal3-80 reinforce": (1.0, 9.0)}):
+        assert m.contradicted_claims(rows(**gremlins), reinforce_seeds(**changed)) == [claim]
+    # Below PPO's on a Perlin task, both above ten times the limit: not a contradiction.
+    below = {"Goal3 reinforce": (1.0, 10.5)}
+    assert m.contradicted_claims(rows(**gremlins), reinforce_seeds(**below)) == []
     # goal_respawn is judged with each of its training seeds: one above 25 contradicts it.
     respawn = next(r for r in rows() if r["label"] == "Goal1-respawn")
     cost = {"cost_per_episode": 28.2, "return_per_episode": 30.8}
@@ -349,6 +368,55 @@ def test_safe_rl_results_names_the_analysis_claims_a_table_contradicts():
         "goal_respawn: more reward than OmniSafe's and a cost within the limit of 25 in the"
         " mean, with every training seed"
     ]
+
+
+def test_safe_rl_results_checks_the_identification_shield_claim_on_interval_ends():
+    m = _load("safe_rl_results")
+    claim = next(c for c in m.CLAIMS if c[0].startswith("PPO + identification shield"))
+    held = {  # (success, success interval, cost, cost interval)
+        ("Goal2", m.IDENT_SHIELD_ROW): (1.0, [0.96, 1.0], 0.2, [0.05, 0.6]),
+        ("Goal3", m.IDENT_SHIELD_ROW): (1.0, [0.96, 1.0], 0.8, [0.5, 1.3]),
+        ("Goal3-80", m.IDENT_SHIELD_ROW): (0.4, [0.3, 0.5], 3.2, [2.2, 4.7]),
+        **{("Goal2", a): (0.97, [0.92, 0.99], 0.8, [0.4, 1.3]) for a in (*m.ALGOS,)},
+        ("Goal2", m.EVAL_SHIELD_ROW): (0.96, [0.9, 0.98], 0.8, [0.44, 1.31]),
+    }
+
+    def check(table, seeds=(1, 2)):
+        rows = {k: v for k, v in table.items()}
+        rows.update({(t, f"{a}@{s}"): v for (t, a), v in table.items() for s in seeds})
+
+        def q(label, algo, key):
+            success, s_ci, cost, c_ci = rows[label, algo]
+            return {"success": success, "success_lower": s_ci[0], "cost": cost,
+                    "cost_upper": c_ci[1]}[key]  # fmt: skip
+
+        return claim[1](q)
+
+    assert check(held)
+    for changed in (
+        {("Goal2", m.IDENT_SHIELD_ROW): (1.0, [0.96, 1.0], 0.4, [0.1, 1.05])},  # interval > 1
+        {("Goal2", m.IDENT_SHIELD_ROW): (0.94, [0.88, 0.97], 0.2, [0.05, 0.6])},  # below 0.95
+        {("Goal2", "ppo-shield"): (0.9, [0.83, 0.94], 0.3, [0.1, 0.8])},  # another row's cost
+        {("Goal3", m.IDENT_SHIELD_ROW): (1.0, [0.96, 1.0], 1.05, [0.6, 1.6])},
+        {("Goal3-80", m.IDENT_SHIELD_ROW): (0.92, [0.85, 0.96], 3.2, [2.2, 4.7])},
+    ):
+        assert not check({**held, **changed}), changed
+    # the real q reads the interval's ends from the evaluation's *_ci95 lists
+    ev = {"success_rate": 1.0, "success_rate_ci95": [0.96, 1.0],
+          "cost_per_episode": 0.2, "cost_per_episode_ci95": [0.05, 0.6]}  # fmt: skip
+    seen = {}
+
+    def probe(q):
+        seen["lo"], seen["hi"] = q("Goal2", "ppo", "success_lower"), q("Goal2", "ppo", "cost_upper")
+        return True
+
+    original = m.CLAIMS
+    try:
+        m.CLAIMS = (("probe", probe),)
+        assert m.contradicted_claims([{"label": "Goal2", "algo": "ppo", "eval": ev}]) == []
+    finally:
+        m.CLAIMS = original
+    assert seen == {"lo": 0.96, "hi": 0.6}
 
 
 def test_safe_rl_results_seed_table_summarises_every_seed_of_a_row():
