@@ -748,7 +748,7 @@ def _clearances(
             # the held segment's share of the time-weighted intrusion, summed as _score does
             pre = 0.0
             for h in range(switch_steps):
-                pre += max(margin - out[b, k, h], 0.0) * (1.0 - (h + 1) / (nh + 1))
+                pre += _intrusion(margin, out[b, k, h], h, nh)
             for j in range(grid_targets.shape[0]):
                 gv, gw = grid_targets[j, 0], grid_targets[j, 1]
                 prof[:switch_steps] = out[b, k, :switch_steps]
@@ -864,10 +864,21 @@ def _path(
                 poses[i, 3], poses[i, 4] = v, om
         if h + 1 == marks[1]:
             hz_mark = hz
-        intr += max(margin - best, 0.0) * (1.0 - (h + 1) / (nh + 1))
+        intr += _intrusion(margin, best, h, nh)
         if (intr > 0.0 and intr >= bound) or hz < floor:
             return hz, hz_mark, True
     return hz, hz_mark, False
+
+
+@numba.njit(cache=True, inline="always")
+def _intrusion(margin: float, clearance: float, h: int, nh: int) -> float:
+    """Time-weighted intrusion (metres) of look-ahead step ``h`` of ``nh`` into the margin.
+
+    ``max(margin - clearance, 0) * (1 - (h + 1) / (nh + 1))``: near contacts weigh more
+    (they are more certain). :func:`_score` and the continuation search's partial sums both
+    use it, so a cut on a partial sum is exact.
+    """
+    return max(margin - clearance, 0.0) * (1.0 - (h + 1) / (nh + 1))
 
 
 @numba.njit(cache=True)
@@ -885,5 +896,5 @@ def _score(
     intr = 0.0
     for h in range(nh):
         low = min(low, prof[h])
-        intr += max(margin - prof[h], 0.0) * (1.0 - (h + 1) / (nh + 1))
+        intr += _intrusion(margin, prof[h], h, nh)
     return (low >= margin) and pen == 0.0, pen, intr
