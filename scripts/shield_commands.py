@@ -78,17 +78,16 @@ def record(steps: int, num_envs: int, cases: list[str] | None = None) -> dict[st
 
 def compare(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> tuple[list[dict], bool]:
     """Per-case comparison records and whether the two records are bitwise equal."""
-    rows = []
-    same = set(a) == set(b)
+    rows: list[dict] = []
     for key in sorted(set(a) | set(b)):
         if key not in a or key not in b:
             rows.append({"case": key, "equal": False, "missing_in": "A" if key not in a else "B"})
             continue
-        equal = a[key].shape == b[key].shape and np.array_equal(a[key], b[key])
-        diff = float(np.abs(a[key] - b[key]).max()) if a[key].shape == b[key].shape else None
-        rows.append({"case": key, "equal": bool(equal), "max_abs_diff": diff})
-        same = same and equal
-    return rows, same
+        shaped = a[key].shape == b[key].shape
+        diff = float(np.abs(a[key] - b[key]).max()) if shaped else None
+        rows.append({"case": key, "equal": shaped and np.array_equal(a[key], b[key]),
+                     "max_abs_diff": diff})  # fmt: skip
+    return rows, all(r["equal"] for r in rows)
 
 
 def _load(path: str) -> dict[str, np.ndarray]:

@@ -1,16 +1,11 @@
 """Known answers of the space-time contact bound of scripts/gremlin_oracle.py."""
 
-import importlib.util
 import math
-from pathlib import Path
 
 import numpy as np
+from script_loader import load_script
 
-_PATH = Path(__file__).resolve().parents[2] / "scripts" / "gremlin_oracle.py"
-_spec = importlib.util.spec_from_file_location("gremlin_oracle", _PATH)
-assert _spec is not None and _spec.loader is not None
-oracle = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(oracle)
+oracle = load_script("gremlin_oracle")
 
 CELL, DT_STEPS = 0.0666, 3
 

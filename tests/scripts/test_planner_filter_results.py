@@ -1,21 +1,12 @@
 """scripts/planner_filter_results.py: the page shows each policy's three evaluations."""
 
 import argparse
-import importlib.util
-import sys
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[2]
+from script_loader import load_script
 
 
 def _load():
-    sys.path.insert(0, str(ROOT / "scripts"))
-    spec = importlib.util.spec_from_file_location(
-        "planner_filter_results", ROOT / "scripts" / "planner_filter_results.py"
-    )
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("planner_filter_results")
 
 
 def _eval(success, cost, override=None, handed=None):

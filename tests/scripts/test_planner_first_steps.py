@@ -1,17 +1,11 @@
 """scripts/planner_first_steps.py: the handover driver and the prediction-coverage check."""
 
-import importlib.util
-from pathlib import Path
-
 import pytest
+from script_loader import load_script
 
 from crowdpilot.navigation.planner import PlannerConfig
 
-_PATH = Path(__file__).resolve().parents[2] / "scripts" / "planner_first_steps.py"
-_spec = importlib.util.spec_from_file_location("planner_first_steps", _PATH)
-assert _spec is not None and _spec.loader is not None
-fs = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(fs)
+fs = load_script("planner_first_steps")
 
 SMALL = {"num_pedestrians": 12}
 

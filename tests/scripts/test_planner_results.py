@@ -1,23 +1,12 @@
 """scripts/planner_results.py: evaluates rows, reuses matching result files, writes the page."""
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
-
-ROOT = Path(__file__).resolve().parents[2]
+from script_loader import load_script
 
 
 def _load():
-    spec = importlib.util.spec_from_file_location(
-        "planner_results", ROOT / "scripts" / "planner_results.py"
-    )
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["planner_results"] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("planner_results")
 
 
 def test_rows_are_evaluated_once_then_reused(tmp_path, monkeypatch):

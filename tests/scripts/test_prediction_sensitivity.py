@@ -1,17 +1,11 @@
 """scripts/prediction_sensitivity.py: its "exact" future is the simulator's, and its error."""
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
+from script_loader import load_script
 
 from crowdpilot.navigation.env import NavigationVectorEnv
 
-_PATH = Path(__file__).resolve().parents[2] / "scripts" / "prediction_sensitivity.py"
-_spec = importlib.util.spec_from_file_location("prediction_sensitivity", _PATH)
-assert _spec is not None and _spec.loader is not None
-sens = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(sens)
+sens = load_script("prediction_sensitivity")
 
 
 def test_exact_future_is_what_the_gremlins_then_do_whatever_the_robot_does():

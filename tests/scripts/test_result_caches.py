@@ -1,27 +1,16 @@
 """The result scripts reuse a stored run or evaluation only when the same code made it."""
 
 import argparse
-import importlib.util
 import json
-import sys
 from dataclasses import asdict
 from pathlib import Path
 
 import pytest
+from script_loader import load_script as _load
 
 import crowdpilot.learning.continuous as continuous
 from crowdpilot.learning.grid import GridTrainConfig
 from crowdpilot.provenance import code_digest
-
-ROOT = Path(__file__).resolve().parents[2]
-
-
-def _load(name):
-    sys.path.insert(0, str(ROOT / "scripts"))
-    spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def _write(path: Path, data) -> None:
@@ -377,12 +366,12 @@ def test_safe_rl_results_checks_the_identification_shield_claim_on_interval_ends
         ("Goal2", m.IDENT_SHIELD_ROW): (1.0, [0.96, 1.0], 0.2, [0.05, 0.6]),
         ("Goal3", m.IDENT_SHIELD_ROW): (1.0, [0.96, 1.0], 0.8, [0.5, 1.3]),
         ("Goal3-80", m.IDENT_SHIELD_ROW): (0.4, [0.3, 0.5], 3.2, [2.2, 4.7]),
-        **{("Goal2", a): (0.97, [0.92, 0.99], 0.8, [0.4, 1.3]) for a in (*m.ALGOS,)},
+        **{("Goal2", a): (0.97, [0.92, 0.99], 0.8, [0.4, 1.3]) for a in m.ALGOS},
         ("Goal2", m.EVAL_SHIELD_ROW): (0.96, [0.9, 0.98], 0.8, [0.44, 1.31]),
     }
 
     def check(table, seeds=(1, 2)):
-        rows = {k: v for k, v in table.items()}
+        rows = dict(table)
         rows.update({(t, f"{a}@{s}"): v for (t, a), v in table.items() for s in seeds})
 
         def q(label, algo, key):

@@ -1,22 +1,14 @@
 """scripts/shield_commands.py: a record is reproducible and a changed command is reported."""
 
-import importlib.util
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
-
-ROOT = Path(__file__).resolve().parents[2]
+from script_loader import load_script
 
 
 def _load():
-    spec = importlib.util.spec_from_file_location(
-        "shield_commands", ROOT / "scripts" / "shield_commands.py"
-    )
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("shield_commands")
 
 
 def test_a_record_is_reproducible_and_a_changed_command_is_reported(tmp_path, capsys):
