@@ -154,6 +154,22 @@ Design:
     the Car (up to 1.5 m/s against 0.785 m/s) reaching it in the first 2 s, where the search
     already predicts them from the first plan.
 
+    The limit is within reach of a Car that knows the future, so given the exact future this
+    planner is limited by its search (session 30, ``python scripts/early_search.py
+    --episodes 32 --seed 10000 [--baseline | --online]``, the exact-future row's 32
+    episodes): one beam search per episode over the whole episode (up to 15 s), 25 wheel
+    commands each held 0.12 s, 16384 nodes per layer ranked by contact steps so far plus a
+    holonomic space-time cost-to-go, finds command sequences that cost 0.84 per episode
+    replayed in the engine (success 1.00; 0.69 in the first second, 0.16 in the next), no
+    more than this planner's on any episode, where this planner pays 1.38 (0.88, 0.41;
+    success 0.97); on 32 validation episodes (``--seed 30000``) 0.38 against 1.13 (success
+    1.00 against 0.94), again no more on any episode. With 4096 nodes the search's sequences
+    cost 1.59 and did not all reach the goal within 15 s (2.34 with this planner driving
+    on). Run once on this planner's own prediction at step 5 (when the lattice is known) and
+    driven open loop, the same search pays 9.88: 15 s of set-valued prediction is too loose
+    to drive blind. A closed-loop search that wide (about 22 s per search on two cores) is
+    the open follow-up.
+
     Tried on Goal3 with 80 Gremlins and not kept (32 validation episodes each, ``crowdpilot
     plan Goal3 --num-pedestrians 80 --episodes 32 --seed 30000 [--circles true]``, digest
     df7aa5216a09; success / cost per episode):
