@@ -42,7 +42,14 @@ Design:
     python scripts/early_search.py --episodes 32 --seed 10000 --seconds 15 --beam 16384 --online
 
 Prints one JSON line: the mean searched cost, the replayed cost per second (first five) and
-per episode, the success rate and the per-episode costs.
+per episode with its 95 % interval, the success rate and the per-episode costs; progress on
+stderr.
+
+Measured (session 30, two cores; cost per episode, success): over the 100 evaluation episodes
+(``--episodes 100``, 32 minutes) 0.69 [0.40, 1.14], 1.00, against the exact-future planner's
+1.31 [0.85, 2.01] (docs/planner.md); on their first 32 0.84 against ``--baseline``'s 1.38
+(0.97), on 32 validation episodes (``--seed 30000``) 0.38 against 1.13 (0.94); with
+``--online`` on the first 32, 9.88 (0.97). Details in the planner's module docstring.
 """
 
 from __future__ import annotations
@@ -413,7 +420,8 @@ def continue_episodes(
     t = 0
     while alive.any():
         scripted = t < lengths
-        if cfg.circles == "true" and cfg.field == "true" and scripted.all():
+        exact = cfg.circles == "true" and cfg.field == "true"
+        if exact and not (alive & ~scripted).any():  # the exact planner needs no history
             command = padded[:, t]
         else:
             command = np.where(scripted[:, None], padded[:, min(t, longest - 1)],

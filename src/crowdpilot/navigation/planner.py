@@ -163,12 +163,14 @@ Design:
     replayed in the engine (success 1.00; 0.69 in the first second, 0.16 in the next), no
     more than this planner's on any episode, where this planner pays 1.38 (0.88, 0.41;
     success 0.97); on 32 validation episodes (``--seed 30000``) 0.38 against 1.13 (success
-    1.00 against 0.94), again no more on any episode. With 4096 nodes the search's sequences
-    cost 1.59 and did not all reach the goal within 15 s (2.34 with this planner driving
-    on). Run once on this planner's own prediction at step 5 (when the lattice is known) and
-    driven open loop, the same search pays 9.88: 15 s of set-valued prediction is too loose
-    to drive blind. A closed-loop search that wide (about 22 s per search on two cores) is
-    the open follow-up.
+    1.00 against 0.94), again no more on any episode; over the 100 evaluation episodes
+    (``--episodes 100``, 32 minutes) 0.69 [0.40, 1.14] per episode (0.52 in the first
+    second, 0.15 in the next), success 1.00 [0.96, 1.00], where this planner with the exact
+    future pays 1.31 [0.85, 2.01]. With 4096 nodes the search's sequences cost 1.59 and did
+    not all reach the goal within 15 s (2.34 with this planner driving on). Run once on this
+    planner's own prediction at step 5 (when the lattice is known) and driven open loop, the
+    same search pays 9.88: 15 s of set-valued prediction is too loose to drive blind. A
+    closed-loop search that wide (about 20 s per search on two cores) is the open follow-up.
 
     Tried on Goal3 with 80 Gremlins and not kept (32 validation episodes each, ``crowdpilot
     plan Goal3 --num-pedestrians 80 --episodes 32 --seed 30000 [--circles true]``, digest
