@@ -92,11 +92,10 @@ def record(episodes: int, seed: int, steps: int) -> dict[str, Any]:
     Returns ``robot`` ``(E, 10)`` (the engine's state row), ``goal`` ``(E, 2)``, ``hazards``
     ``(E, M, 2)``, ``peds`` ``(E, steps + 1, N, 2)`` (index 0 the reset, metres), ``reach``
     ``(E, steps + 1, N)`` (robot plus Gremlin radius, metres, per step; inactive Gremlins
-    ``-inf``), ``params`` and
-    ``iparams`` (the engine's).
+    ``-inf``), ``params`` and ``iparams`` (the engine's).
     """
     venv, e = _venv(episodes, seed)
-    if not np.all(e.iparams[eng.I_COSTMASK] >> np.array([eng.C_VASE]) & 1 == 0):
+    if (int(e.iparams[eng.I_COSTMASK]) >> eng.C_VASE) & 1:
         raise ValueError("the search assumes vase contact is not a cost term")
     peds = np.empty((episodes, steps + 1, *e.ped_pos.shape[1:]))
     peds[:, 0] = e.ped_pos
@@ -284,7 +283,7 @@ def _lookup(value: np.ndarray, k: int, states: np.ndarray, cell: float, half: fl
         if 0 <= i0 < n and 0 <= j0 < n:
             out[j] = value[k, i0, j0]
         else:
-            out[j] = max(math.hypot(goal[0] - states[j, 0], goal[1] - states[j, 1]), 0.0) / step
+            out[j] = math.hypot(goal[0] - states[j, 0], goal[1] - states[j, 1]) / step
     return out
 
 
@@ -373,17 +372,38 @@ def search(
     return out
 
 
+def _padded(sequences: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Command sequences ``(n_i, 2)`` as one zero-padded array ``(S, max(1, max n_i), 2)``,
+    and their lengths ``(S,)``."""
+    lengths = np.array([len(s) for s in sequences], dtype=np.int64)
+    padded = np.zeros((len(sequences), max(1, int(lengths.max())), 2))
+    for i, s in enumerate(sequences):
+        padded[i, : len(s)] = s
+    return padded, lengths
+
+
+def _tally(e: Any, alive: np.ndarray, cost: np.ndarray, success: np.ndarray, t: int) -> np.ndarray:
+    """After env step ``t``: add each live world's cost to its second's bin of ``cost``
+    ``(B, S)``, mark goals in ``success``, end finished worlds in ``alive``; returns the
+    step's cost ``(B,)`` (0 for worlds that had ended)."""
+    c = np.where(alive, e.costs[:, eng.C_COST], 0.0)
+    cost[:, t // round(1.0 / e.config.dt)] += c
+    success |= alive & e.flags[:, eng.F_GOAL]
+    alive &= ~e.done
+    return c
+
+
 def replay(seed: int, sequences: list[np.ndarray]) -> np.ndarray:
     """The engine's cost of each episode ``seed + i`` driven by ``sequences[i]`` ``(n_i, 2)``.
 
     Counts the steps of the sequence only (and none after the episode ended), ``(E,)``.
     """
     venv, e = _venv(len(sequences), seed)
-    lengths = np.array([len(s) for s in sequences])
+    padded, lengths = _padded(sequences)
     cost = np.zeros(len(sequences))
     alive = np.ones(len(sequences), dtype=bool)
     for t in range(int(lengths.max())):
-        e.step(np.stack([s[min(t, len(s) - 1)] if len(s) else np.zeros(2) for s in sequences]))
+        e.step(padded[:, t])
         alive &= t < lengths
         cost += np.where(alive, e.costs[:, eng.C_COST], 0.0)
         alive &= ~e.done
@@ -405,38 +425,33 @@ def continue_episodes(
     venv, e = _venv(episodes, seed, leaves)
     cfg = planner or PlannerConfig(circles="true", field="true")
     plan = SpaceTimePlanner(cfg)
-    per_s = round(1.0 / e.config.dt)
-    horizon = int(e.iparams[eng.I_MAXSTEPS])
-    cost = np.zeros((episodes * leaves, -(-horizon // per_s)))
+    cost = np.zeros((episodes * leaves, _seconds(e)))
     replayed = np.zeros(episodes * leaves)
     success = np.zeros(episodes * leaves, dtype=bool)
     alive = np.ones(episodes * leaves, dtype=bool)
-    flat = [s for row in sequences for s in row]
-    lengths = np.array([len(s) for s in flat])
-    longest = max(1, int(lengths.max()))
-    padded = np.zeros((len(flat), longest, 2))
-    for i, s in enumerate(flat):
-        padded[i, : len(s)] = s
+    padded, lengths = _padded([s for row in sequences for s in row])
+    exact = cfg.circles == "true" and cfg.field == "true"  # needs no history: skip it when idle
     t = 0
     while alive.any():
         scripted = t < lengths
-        exact = cfg.circles == "true" and cfg.field == "true"
-        if exact and not (alive & ~scripted).any():  # the exact planner needs no history
+        if exact and not (alive & ~scripted).any():
             command = padded[:, t]
         else:
-            command = np.where(scripted[:, None], padded[:, min(t, longest - 1)],
+            command = np.where(scripted[:, None], padded[:, min(t, padded.shape[1] - 1)],
                                plan.filter_engine(e))  # fmt: skip
         e.step(command)
-        c = np.where(alive, e.costs[:, eng.C_COST], 0.0)
-        cost[:, t // per_s] += c
-        replayed += np.where(scripted, c, 0.0)
-        success |= alive & e.flags[:, eng.F_GOAL]
-        alive &= ~e.done
+        replayed += np.where(scripted, _tally(e, alive, cost, success, t), 0.0)
         t += 1
     venv.close()
     shape = (episodes, leaves)
     return {"cost_per_second": cost.reshape(*shape, -1), "replayed": replayed.reshape(shape),
             "total": cost.sum(1).reshape(shape), "success": success.reshape(shape)}  # fmt: skip
+
+
+def _seconds(e: Any) -> int:
+    """Whole seconds an episode of engine ``e`` can last (bins of the cost per second)."""
+    per_s = round(1.0 / e.config.dt)
+    return -(-int(e.iparams[eng.I_MAXSTEPS]) // per_s)
 
 
 def _summary(total: np.ndarray, success: np.ndarray) -> dict[str, Any]:
@@ -506,11 +521,12 @@ def online(
     venv, e = _venv(episodes, seed)
     plan = SpaceTimePlanner(PlannerConfig())
     horizon = round(seconds / e.config.dt)
-    per_s = round(1.0 / e.config.dt)
-    cost = np.zeros((episodes, -(-int(e.iparams[eng.I_MAXSTEPS]) // per_s)))
+    cost = np.zeros((episodes, _seconds(e)))
     success = np.zeros(episodes, dtype=bool)
     alive = np.ones(episodes, dtype=bool)
     seqs: list[np.ndarray | None] = [None] * episodes
+    script = np.zeros((episodes, horizon, 2))  # each world's searched commands, from ``began``
+    length = np.zeros(episodes, dtype=np.int64)
     began = np.zeros(episodes, dtype=np.int64)
     searched = np.full(episodes, np.nan)
     search_s = 0.0
@@ -535,17 +551,16 @@ def online(
                       "iparams": e.iparams}  # fmt: skip
                 best = search(ep, 0, horizon, phase_steps=phase_steps, beam=beam)[0]
                 seqs[w], began[w], searched[w] = best[3], t, best[0]
+                script[w, : len(best[3])], length[w] = best[3], len(best[3])
             search_s += time.perf_counter() - s0
-        for w in np.flatnonzero(alive):
-            seq = seqs[w]
-            if seq is not None and t - began[w] < len(seq):
-                command[w] = seq[t - began[w]]
+        k = t - began
+        on = (k < length) & alive
+        command[on] = script[on, k[on]]
         e.step(command)
-        cost[:, t // per_s] += np.where(alive, e.costs[:, eng.C_COST], 0.0)
-        success |= alive & e.flags[:, eng.F_GOAL]
-        bar.update(int((alive & e.done).sum()))
+        ended = int((alive & e.done).sum())
+        _tally(e, alive, cost, success, t)
+        bar.update(ended)
         bar.set_postfix(searched=int(np.isfinite(searched).sum()), step=t)
-        alive &= ~e.done
         t += 1
     bar.close()
     venv.close()
