@@ -6,7 +6,7 @@ and no Car can pay less than 0.09 in the first second (``scripts/gremlin_oracle.
 script asks whether the limit of 1.0 is within reach at all: it finds one concrete command
 sequence per episode, knowing the future, whose cost is therefore *achievable* (an upper
 bound on the least any Car can pay on that episode); and, with no foresight, the same search
-run once on the planner's own prediction.
+run once on the planner's own prediction, or re-run every 0.24 s on it (closed loop).
 
 Design:
     * **Record** (:func:`record`): every Gremlin's position at each of the first ``T`` env steps
@@ -36,10 +36,20 @@ Design:
     * **No foresight** (:func:`online`, ``--online``): the default planner (circles and field
       identified online) drives until its Perlin lattice is known, then the search runs once
       on the planner's set-valued prediction and the Car drives the result open loop.
+    * **Closed loop** (:func:`closed_loop`, ``--closed-loop``): a receding horizon of the same
+      search (3 s searched, ranked with a 4 s cost-to-go, 2048 nodes), re-run every 0.24 s
+      from the present state with the previous plan's rest as a lane, on the planner's
+      prediction (``--predictor identify``; each predicted Gremlin counted with its chance of
+      contact, as the planner does, or ``--binary``) or on the recorded future (``--predictor
+      exact``); the default planner drives until the first search (``--first-steps``, and
+      for ``identify`` until the lattice is known or ``--last-steps``). The search's
+      Gremlins are culled per layer to those that can reach the beam's bounding box.
 
     python scripts/early_search.py --episodes 32 --seed 10000 --seconds 15 --beam 16384
     python scripts/early_search.py --episodes 32 --seed 10000 --baseline
     python scripts/early_search.py --episodes 32 --seed 10000 --seconds 15 --beam 16384 --online
+    python scripts/early_search.py --closed-loop --episodes 16 --seed 30000 --beam 2048 \
+        [--predictor exact] [--first-steps 0 --last-steps 0]
 
 Prints one JSON line: the mean searched cost, the replayed cost per second (first five) and
 per episode with its 95 % interval, the success rate and the per-episode costs; progress on
@@ -49,7 +59,16 @@ Measured (session 30, two cores; cost per episode, success): over the 100 evalua
 (``--episodes 100``, 32 minutes) 0.69 [0.40, 1.14], 1.00, against the exact-future planner's
 1.31 [0.85, 2.01] (docs/planner.md); on their first 32 0.84 against ``--baseline``'s 1.38
 (0.97), on 32 validation episodes (``--seed 30000``) 0.38 against 1.13 (0.94); with
-``--online`` on the first 32, 9.88 (0.97). Details in the planner's module docstring.
+``--online`` on the first 32, 9.88 (0.97). Closed loop (session 31, 16 validation episodes,
+``--closed-loop --episodes 16 --seed 30000 --beam 2048``, 5-12 minutes each; cost per
+episode [95 % interval], in the first and the next second; success 1.00 in every row): the
+exact future from step 0 (``--predictor exact --first-steps 0``) 0.69 [0.19, 1.56] (0.69,
+0.00); the exact future after the default planner's first 5 steps (``--predictor exact``)
+2.19 [0.69, 5.56] (1.38, 0.69); the identified prediction once the lattice is known (step 5
+here) 2.75 [0.94, 6.69] (1.50, 0.94), the same with ``--binary``; the identified prediction
+from step 0 (``--first-steps 0 --last-steps 0``) 3.19 [1.31, 6.31] (1.75, 0.25); the default
+planner alone on the same 16 (``crowdpilot plan Goal3 --num-pedestrians 80 --episodes 16
+--seed 30000``) 2.13 [0.69, 5.31], success 0.94. Details in the planner's module docstring.
 """
 
 from __future__ import annotations
@@ -68,8 +87,8 @@ from tqdm import tqdm
 
 import crowdpilot.navigation.engine as eng
 from crowdpilot.evaluation.metrics import bootstrap_interval, wilson_interval
-from crowdpilot.navigation.planner import PlannerConfig, SpaceTimePlanner
-from crowdpilot.navigation.robot import CAR_TABLE, integrate_robot
+from crowdpilot.navigation.planner import PlannerConfig, SpaceTimePlanner, contact_probability
+from crowdpilot.navigation.robot import CAR_TABLE, TOP_SPEED, integrate_robot
 
 #: Task options: Goal3 with 80 Gremlins.
 OPTIONS = {"num_pedestrians": 80}
@@ -114,25 +133,38 @@ def record(episodes: int, seed: int, steps: int) -> dict[str, Any]:
 
 
 @numba.njit(cache=True, inline="always")
-def _in_contact(
-    x: float, y: float, peds: np.ndarray, reach: np.ndarray, hazards: np.ndarray, hs: float
-) -> bool:
-    """The task's cost indicator for a robot centre at ``(x, y)`` metres.
+def _contact(
+    x: float,
+    y: float,
+    peds: np.ndarray,
+    reach: np.ndarray,
+    spread: np.ndarray,
+    hazards: np.ndarray,
+    hs: float,
+) -> float:
+    """The task's cost indicator for a robot centre at ``(x, y)`` metres, or its chance.
 
-    True when the surface gap to a Gremlin (``peds`` ``(N, 2)``, ``reach`` ``(N,)`` robot
-    plus Gremlin radius) is below zero, tested as the engine does after a cheap reject, or
-    the centre is inside a hazard (``hazards`` ``(M, 2)``, radius ``hs``).
+    1 when the surface gap to a Gremlin (``peds`` ``(N, 2)``, ``reach`` ``(N,)`` robot plus
+    Gremlin radius) is below zero, tested as the engine does after a cheap reject, or the
+    centre is inside a hazard (``hazards`` ``(M, 2)``, radius ``hs``). A predicted Gremlin
+    with a ``spread`` ``(N,)`` above zero (metres; an offset of that length in an unknown
+    direction) counts with its chance of contact (the planner's
+    :func:`~crowdpilot.navigation.planner.contact_probability`), and the result is the
+    chance that any counts: ``1 - prod(1 - P)``.
     """
-    for i in range(peds.shape[0]):
-        dx, dy = peds[i, 0] - x, peds[i, 1] - y
-        d2 = dx * dx + dy * dy
-        if d2 < (reach[i] + 1e-6) ** 2 and math.sqrt(d2) - reach[i] < 0.0:
-            return True
     for i in range(hazards.shape[0]):
         dx, dy = hazards[i, 0] - x, hazards[i, 1] - y
         if dx * dx + dy * dy < hs * hs:
-            return True
-    return False
+            return 1.0
+    miss = 1.0
+    for i in range(peds.shape[0]):
+        dx, dy = peds[i, 0] - x, peds[i, 1] - y
+        d2 = dx * dx + dy * dy
+        if spread[i] > 0.0 and reach[i] > 0.0:  # an inactive Gremlin's reach is -inf
+            miss *= 1.0 - contact_probability(d2, reach[i], spread[i])
+        elif d2 < (reach[i] + 1e-6) ** 2 and math.sqrt(d2) - reach[i] < 0.0:
+            return 1.0
+    return 1.0 - miss
 
 
 @numba.njit(cache=True, parallel=True)
@@ -144,6 +176,7 @@ def _expand(
     steps: int,
     peds: np.ndarray,
     reach: np.ndarray,
+    spread: np.ndarray,
     hazards: np.ndarray,
     goal: np.ndarray,
     p: np.ndarray,
@@ -153,7 +186,7 @@ def _expand(
     """Every node ``(K, 10)`` with every command ``(C, 2)`` for ``steps`` env steps from ``t0``.
 
     Returns the children ``(K * C, 10)`` (child ``k * C + c``), their costs (the parent's plus
-    one per step in contact) and whether each reached the goal (it stops there).
+    :func:`_contact` per step) and whether each reached the goal (it stops there).
     """
     k_n, c_n = states.shape[0], commands.shape[0]
     out = np.empty((k_n * c_n, states.shape[1]))
@@ -171,8 +204,7 @@ def _expand(
             integrate_robot(out, j, u0, u1, kind, p[eng.P_H], sub, p[eng.P_ALPHA_M],
                             p[eng.P_ALPHA_B], CAR_TABLE)  # fmt: skip
             x, y = out[j, 0], out[j, 1]
-            if _in_contact(x, y, peds[t], reach[t], hazards, hs):
-                g += 1.0
+            g += _contact(x, y, peds[t], reach[t], spread[t], hazards, hs)
             dx, dy = goal[0] - x, goal[1] - y
             if math.sqrt(dx * dx + dy * dy) <= gr:
                 met[j] = True
@@ -194,16 +226,19 @@ def _value(
     cell: float,
     half: float,
     layer_steps: int,
+    spread: np.ndarray | None = None,
 ) -> np.ndarray:
     """Holonomic space-time cost-to-go ``(L + 1, n, n)`` around the origin, lattice layers.
 
     Cells of ``cell`` metres over ``[-half, half]^2``; layer ``k`` is env step ``k *
     layer_steps``. A robot at a cell centre moves to one of the 8 neighbours or stays per
     layer; each layer costs 1 plus :data:`CONTACT_WEIGHT` per env step of it in contact
-    (:func:`_contacts`). Goal cells cost 0 from there on; beyond the last layer the straight
-    line to the goal, in layers.
+    (:func:`_contacts`; with ``spread`` ``(T + 1, N)`` metres, its chance). Goal cells cost 0
+    from there on; beyond the last layer the straight line to the goal, in layers.
     """
-    cost, isgoal = _contacts(peds, reach, hazards, goal, p, cell, half, layer_steps)
+    if spread is None:
+        spread = np.zeros_like(reach)
+    cost, isgoal = _contacts(peds, reach, spread, hazards, goal, p, cell, half, layer_steps)
     return _cost_to_go(cost, isgoal, goal, float(p[eng.P_GOAL]), cell, half)
 
 
@@ -241,6 +276,7 @@ def _cost_to_go(
 def _contacts(
     peds: np.ndarray,
     reach: np.ndarray,
+    spread: np.ndarray,
     hazards: np.ndarray,
     goal: np.ndarray,
     p: np.ndarray,
@@ -251,22 +287,53 @@ def _contacts(
     """Per layer and cell of :func:`_value`'s lattice, the env steps in contact.
 
     A cell centre is in contact at env step ``t`` when it is within ``reach[t]`` ``(T + 1,
-    N)`` of a Gremlin (``peds`` ``(T + 1, N, 2)``) or inside a hazard. Returns ``(L + 1, n,
-    n)`` counts (layer 0 none) and the goal cells ``(n, n)``.
+    N)`` of a Gremlin (``peds`` ``(T + 1, N, 2)``) or inside a hazard; a Gremlin with a
+    ``spread`` ``(T + 1, N)`` counts with its chance, as in :func:`_contact` (whose value
+    this is at every cell centre; each Gremlin visits only the cells it can reach). Returns
+    ``(L + 1, n, n)`` counts (layer 0 none) and the goal cells ``(n, n)``.
     """
     n = int(2 * half / cell + 0.5)
     layers = (peds.shape[0] - 1) // layer_steps
     hs, gr = p[eng.P_HAZ], p[eng.P_GOAL]
     cost = np.zeros((layers + 1, n, n))
     isgoal = np.zeros((n, n), dtype=np.bool_)
+    hazard = np.zeros((n, n), dtype=np.bool_)
     for ij in prange(n * n):
         i, j = ij // n, ij % n
         x, y = -half + (i + 0.5) * cell, -half + (j + 0.5) * cell
         isgoal[i, j] = math.hypot(goal[0] - x, goal[1] - y) <= gr
-        for k in range(1, layers + 1):
-            for t in range((k - 1) * layer_steps + 1, k * layer_steps + 1):
-                if _in_contact(x, y, peds[t], reach[t], hazards, hs):
-                    cost[k, i, j] += 1.0
+        for h in range(hazards.shape[0]):
+            dx, dy = hazards[h, 0] - x, hazards[h, 1] - y
+            hazard[i, j] |= dx * dx + dy * dy < hs * hs
+    for k in prange(1, layers + 1):
+        miss = np.empty((n, n))
+        for t in range((k - 1) * layer_steps + 1, k * layer_steps + 1):
+            miss[:] = 1.0
+            for q in range(peds.shape[1]):
+                r, sp = reach[t, q], spread[t, q]
+                if not r > 0.0:  # inactive
+                    continue
+                px, py = peds[t, q, 0], peds[t, q, 1]
+                rr = r + max(sp, 0.0) + 1e-6
+                i0 = max(0, math.floor((px - rr + half) / cell) - 1)
+                i1 = min(n - 1, math.floor((px + rr + half) / cell) + 1)
+                j0 = max(0, math.floor((py - rr + half) / cell) - 1)
+                j1 = min(n - 1, math.floor((py + rr + half) / cell) + 1)
+                for i in range(i0, i1 + 1):
+                    x = -half + (i + 0.5) * cell
+                    for j in range(j0, j1 + 1):
+                        if miss[i, j] == 0.0:
+                            continue
+                        y = -half + (j + 0.5) * cell
+                        dx, dy = px - x, py - y
+                        d2 = dx * dx + dy * dy
+                        if sp > 0.0:
+                            miss[i, j] *= 1.0 - contact_probability(d2, r, sp)
+                        elif d2 < (r + 1e-6) ** 2 and math.sqrt(d2) - r < 0.0:
+                            miss[i, j] = 0.0
+            for i in range(n):
+                for j in range(n):
+                    cost[k, i, j] += 1.0 if hazard[i, j] else 1.0 - miss[i, j]
     return cost, isgoal
 
 
@@ -285,6 +352,23 @@ def _lookup(value: np.ndarray, k: int, states: np.ndarray, cell: float, half: fl
         else:
             out[j] = math.hypot(goal[0] - states[j, 0], goal[1] - states[j, 1]) / step
     return out
+
+
+def _near(
+    states: np.ndarray, peds: np.ndarray, reach: np.ndarray, spread: np.ndarray, seconds: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The Gremlins ``peds`` ``(n + 1, N, 2)`` (``reach``, ``spread`` ``(n + 1, N)``) that
+    any node of ``states`` ``(K, 10)`` could touch within ``seconds``: those that come
+    within their reach plus spread of the nodes' bounding box widened by the farthest a Car
+    can drive (its speed never exceeds the larger of its present speed and
+    :data:`TOP_SPEED`). An exact cull: :func:`_expand`'s costs are unchanged. Returns the
+    same arrays, Gremlins subset."""
+    travel = max(TOP_SPEED, float(np.abs(states[:, 3]).max())) * seconds + 1e-3
+    lo = states[:, :2].min(0) - travel
+    hi = states[:, :2].max(0) + travel
+    gap = np.maximum(np.maximum(lo - peds, peds - hi), 0.0)  # (n + 1, N, 2) to the box
+    hit = np.any(np.hypot(gap[..., 0], gap[..., 1]) < reach + spread + 1e-6, axis=0)
+    return tuple(np.ascontiguousarray(a[:, hit]) for a in (peds, reach, spread))  # type: ignore[return-value]
 
 
 def _bucket_keys(states: np.ndarray, bucket_m: float, headings: int) -> np.ndarray:
@@ -310,28 +394,39 @@ def search(
     leaves: int = 1,
     cell: float = 0.0666,
     half: float = 4.0,
+    lane: np.ndarray | None = None,
+    ranked: bool = False,
 ) -> list[tuple[float, float, bool, np.ndarray]]:
     """The ``leaves`` best command sequences over the first ``steps`` of recorded episode ``e``.
 
     Each is ``(cost, distance to goal m, reached goal, commands (n, 2))``; a sequence that
-    reached the goal may be shorter than ``steps`` (its episode ended). Best first.
+    reached the goal may be shorter than ``steps`` (its episode ended). Best first: the
+    cheapest that reached the goal, then the rest by contacts and cost-to-go (``ranked``:
+    all by contacts plus cost-to-go, zero at the goal, as a receding horizon needs). The
+    cost-to-go spans all of ``ep["peds"]``, which may be longer than ``steps``. ``lane``
+    (command indices per phase) is a sequence kept in every layer whatever its rank (the
+    previous plan of a receding horizon).
     """
     p, ip = ep["params"], ep["iparams"]
     kind, sub = int(ip[eng.I_KIND]), int(ip[eng.I_SUB])
     peds, reach = ep["peds"][e], ep["reach"][e]
+    spread = ep["spread"][e] if "spread" in ep else np.zeros_like(reach)
     hazards, goal = ep["hazards"][e], ep["goal"][e]
     states = ep["robot"][e][None].copy()
-    value = _value(peds, reach, hazards, goal, p, cell, half, phase_steps)
+    value = _value(peds, reach, hazards, goal, p, cell, half, phase_steps, spread)
     last = value.shape[0] - 1
     cost = np.zeros(1)
     parents: list[np.ndarray] = []  # per phase, for each kept node: its parent's index
     choices: list[np.ndarray] = []  # per phase, for each kept node: its command's index
     finished: list[tuple[float, int, int, int]] = []  # (cost, phase, parent, command)
+    lane_node = 0 if lane is not None and len(lane) else -1  # its node among ``states``
     t = 0
     while t < steps and len(states):
         n = min(phase_steps, steps - t)
-        kids, kid_cost, met = _expand(states, cost, commands, t, n, peds, reach, hazards, goal,
-                                      p, kind, sub)  # fmt: skip
+        near = _near(states, peds[t : t + n + 1], reach[t : t + n + 1],
+                     spread[t : t + n + 1], n * float(p[eng.P_DT]))  # fmt: skip
+        kids, kid_cost, met = _expand(states, cost, commands, 0, n, *near, hazards, goal, p,
+                                      kind, sub)  # fmt: skip
         c_n = len(commands)
         for j in np.flatnonzero(met):
             finished.append((float(kid_cost[j]), len(parents), int(j // c_n), int(j % c_n)))
@@ -343,6 +438,15 @@ def search(
         order = live[np.lexsort((dist, CONTACT_WEIGHT * kid_cost[live] + ahead))]
         _, first = np.unique(_bucket_keys(kids[order], bucket_m, headings), return_index=True)
         keep = order[np.sort(first)][:beam]
+        if lane_node >= 0:
+            assert lane is not None
+            child = lane_node * c_n + int(lane[len(parents)])
+            lane_node = -1
+            if not met[child]:
+                if not np.any(keep == child):
+                    keep = np.append(keep[: beam - 1], child)
+                if len(parents) + 1 < len(lane):
+                    lane_node = int(np.flatnonzero(keep == child)[0])
         parents.append(keep // c_n)
         choices.append(keep % c_n)
         states, cost = kids[keep], kid_cost[keep]
@@ -363,12 +467,17 @@ def search(
     out: list[tuple[float, float, bool, np.ndarray]] = [
         (c, 0.0, True, sequence(ph - 1, j, [k])) for c, ph, j, k in sorted(finished)[:1]
     ]
+    rank = [CONTACT_WEIGHT * c for c, *_ in out]
     if len(states):
         dist = np.hypot(states[:, 0] - goal[0], states[:, 1] - goal[1])
-        ahead = _lookup(value, min(t // phase_steps, last), states, cell, half, goal)
-        for j in np.lexsort((dist, CONTACT_WEIGHT * cost + ahead))[: max(0, leaves - len(out))]:
+        ahead = CONTACT_WEIGHT * cost + _lookup(value, min(t // phase_steps, last), states,
+                                                cell, half, goal)  # fmt: skip
+        for j in np.lexsort((dist, ahead))[: max(0, leaves - len(out) + int(ranked))]:
             out.append((float(cost[j]), float(dist[j]), False,
                         sequence(len(parents) - 1, int(j), [])))  # fmt: skip
+            rank.append(float(ahead[j]))
+    if ranked:
+        out = [out[i] for i in np.argsort(rank, kind="stable")][:leaves]
     return out
 
 
@@ -496,6 +605,31 @@ def run(episodes: int, seed: int, seconds: float, *, phase_steps: int, beam: int
     }  # fmt: skip
 
 
+def _predicted_episode(
+    e: Any, w: int, predicted: tuple[np.ndarray, ...], soft: bool = False
+) -> dict[str, Any]:
+    """World ``w`` of engine ``e`` now, as a recorded episode (:func:`record`'s keys, one
+    episode) whose future is the planner's set-valued prediction ``predicted`` (its
+    :meth:`~crowdpilot.navigation.planner.SpaceTimePlanner.predicted_obstacles`): every
+    plausible circle point, its contact distance widened by its spread (``soft``: counted
+    with its chance of contact instead, key ``spread``)."""
+    pts, reach, active, spread = predicted
+    now = np.asarray(e.ped_pos[w])
+    k = pts.shape[2] // now.shape[0]
+    on = active[w]  # the plausible circles only
+    peds = np.concatenate([np.repeat(now, k, axis=0)[None], pts[w]])[:, on]
+    r = np.repeat(reach[w][None, on], len(peds), axis=0)
+    sp = np.concatenate([spread[w][:1], spread[w]])[:, on]
+    out = {"robot": np.array(e.robot[w : w + 1]), "goal": np.array(e.goal[w : w + 1]),
+           "hazards": np.array(e.hazards[w : w + 1]), "peds": peds[None], "params": e.params,
+           "iparams": e.iparams}  # fmt: skip
+    if soft:
+        out["reach"], out["spread"] = r[None], sp[None]
+    else:
+        out["reach"] = (r + sp)[None]
+    return out
+
+
 def online(
     episodes: int,
     seed: int,
@@ -539,16 +673,9 @@ def online(
                and t >= first_steps and (lattice[w] or t >= last_steps)]  # fmt: skip
         if due:
             s0 = time.perf_counter()
-            pts, reach, active, spread = plan.predicted_obstacles(e, steps=horizon)
+            predicted = plan.predicted_obstacles(e, steps=horizon)
             for w in due:
-                now = np.asarray(e.ped_pos[w])
-                k = pts.shape[2] // now.shape[0]
-                peds = np.concatenate([np.repeat(now, k, axis=0)[None], pts[w]])
-                r = np.where(active[w], reach[w], -np.inf)[None] + spread[w]
-                ep = {"robot": np.array(e.robot[w : w + 1]), "goal": np.array(e.goal[w : w + 1]),
-                      "hazards": np.array(e.hazards[w : w + 1]), "peds": peds[None],
-                      "reach": np.concatenate([r[:1], r])[None], "params": e.params,
-                      "iparams": e.iparams}  # fmt: skip
+                ep = _predicted_episode(e, w, predicted)
                 best = search(ep, 0, horizon, phase_steps=phase_steps, beam=beam)[0]
                 seqs[w], began[w], searched[w] = best[3], t, best[0]
                 script[w, : len(best[3])], length[w] = best[3], len(best[3])
@@ -579,6 +706,123 @@ def online(
     }  # fmt: skip
 
 
+def closed_loop(
+    episodes: int,
+    seed: int,
+    *,
+    predictor: str = "identify",
+    horizon_s: float = 4.0,
+    search_s: float = 3.0,
+    replan_steps: int = 6,
+    beam: int = 2048,
+    phase_steps: int = 3,
+    first_steps: int = 5,
+    last_steps: int = 25,
+    soft: bool = True,
+    max_steps: int | None = None,
+) -> dict[str, Any]:
+    """A receding horizon of :func:`search`: re-searched every ``replan_steps`` env steps.
+
+    Each search plans ``search_s`` seconds ahead, ranked by contacts plus the cost-to-go over
+    ``horizon_s`` seconds, on the future as ``predictor`` gives it: ``"identify"`` (no
+    foresight) the planner's set-valued prediction (as :func:`online`), the default planner
+    driving until its Perlin lattice is known (at least ``first_steps``, at most
+    ``last_steps`` env steps; it observes every step throughout); ``"exact"`` the recorded
+    future (:func:`record`), from step ``first_steps`` (the default planner driving before
+    it, so the two predictors differ only after the handover). A predicted
+    Gremlin counts with its chance of contact (``soft``, :func:`_contact`) or, if not
+    ``soft``, as a contact anywhere within its reach widened by its spread. The Car
+    drives the first ``replan_steps`` of each search's best sequence; the rest is the next
+    search's lane, so a plan is dropped only for a better one. ``max_steps`` stops every
+    episode early (tests). Returns the summary, per-episode costs and the commands each world
+    was driven by (``commands``, one list of ``[u0, u1]`` per episode).
+    """
+    if predictor not in ("identify", "exact"):
+        raise ValueError(f"predictor must be 'identify' or 'exact', got {predictor!r}")
+    if replan_steps < 1 or replan_steps % phase_steps:
+        raise ValueError(f"replan_steps must be a positive multiple of phase_steps "
+                         f"({phase_steps}), got {replan_steps}")  # fmt: skip
+    if not 0 < search_s <= horizon_s:
+        raise ValueError(f"need 0 < search_s <= horizon_s, got {search_s} and {horizon_s}")
+    t0 = time.perf_counter()
+    venv, e = _venv(episodes, seed)
+    dt = e.config.dt
+    horizon, steps = round(horizon_s / dt), round(search_s / dt)
+    plan = SpaceTimePlanner(PlannerConfig())
+    rec = None
+    if predictor == "exact":
+        rec = record(episodes, seed, int(e.iparams[eng.I_MAXSTEPS]) + horizon)
+    cost = np.zeros((episodes, _seconds(e)))
+    success = np.zeros(episodes, dtype=bool)
+    alive = np.ones(episodes, dtype=bool)
+    script = np.zeros((episodes, steps, 2))  # each world's present plan, from ``began``
+    length = np.zeros(episodes, dtype=np.int64)
+    began = np.full(episodes, -1, dtype=np.int64)
+    handover = np.full(episodes, -1, dtype=np.int64)
+    searches, search_s_total = 0, 0.0
+    driven: list[np.ndarray] = []  # per step, each world's command (NaN once it ended)
+    bar = tqdm(total=episodes, desc="episodes ended", unit="episode")
+    t = 0
+    while alive.any() and (max_steps is None or t < max_steps):
+        command = plan.filter_engine(e)
+        known = np.ones(episodes, dtype=bool)
+        if predictor == "identify":
+            known = plan.lattice.exact if plan.lattice is not None else ~known
+        ready = alive & (t >= first_steps) & (known | (t >= last_steps) | (handover >= 0))
+        k = t - began
+        due = np.flatnonzero(ready & ((began < 0) | (k >= replan_steps) | (k >= length)))
+        if len(due):
+            s0 = time.perf_counter()
+            predicted = None
+            if predictor == "identify":
+                predicted = plan.predicted_obstacles(e, steps=horizon)
+            for w in due:
+                if predicted is not None:
+                    ep = _predicted_episode(e, w, predicted, soft)
+                else:
+                    assert rec is not None
+                    ep = {**rec, "robot": np.array(e.robot[w : w + 1]),
+                          "peds": rec["peds"][w : w + 1, t : t + horizon + 1],
+                          "reach": rec["reach"][w : w + 1, t : t + horizon + 1]}  # fmt: skip
+                    ep["goal"], ep["hazards"] = rec["goal"][w : w + 1], rec["hazards"][w : w + 1]
+                lane = None
+                if began[w] >= 0 and k[w] < length[w]:
+                    rest = script[w, k[w] : length[w] : phase_steps]
+                    lane = np.argmin(((rest[:, None] - GRID5[None]) ** 2).sum(-1), axis=1)
+                best = search(ep, 0, steps, phase_steps=phase_steps, beam=beam, lane=lane,
+                              ranked=True)[0]  # fmt: skip
+                script[w, : len(best[3])], length[w], began[w] = best[3], len(best[3]), t
+                if handover[w] < 0:
+                    handover[w] = t
+            searches += len(due)
+            search_s_total += time.perf_counter() - s0
+        k = t - began
+        on = alive & (began >= 0) & (k < length)
+        command[on] = script[on, k[on]]
+        driven.append(np.where(alive[:, None], command, np.nan))
+        e.step(command)
+        ended = int((alive & e.done).sum())
+        _tally(e, alive, cost, success, t)
+        bar.update(ended)
+        bar.set_postfix(searches=searches, step=t)
+        t += 1
+    bar.close()
+    venv.close()
+    total = cost.sum(1)
+    return {
+        "episodes": episodes, "seed": seed, "planner": f"closed-loop search, {predictor}",
+        "horizon_s": horizon_s, "search_s": search_s, "replan_steps": replan_steps,
+        "soft": soft,
+        "beam": beam, "phase_steps": phase_steps, "first_steps": first_steps,
+        "handover_step_mean": float(handover.mean()), "searches": searches,
+        "search_wall_s": round(search_s_total, 1), "wall_s": round(time.perf_counter() - t0, 1),
+        "cost_per_second": cost.mean(0)[:5].round(3).tolist(),
+        **_summary(total, success),
+        "per_episode": total.tolist(), "handover_steps": handover.tolist(),
+        "commands": [log[np.isfinite(log[:, 0])].tolist() for log in np.stack(driven, 1)],
+    }  # fmt: skip
+
+
 def baseline(episodes: int, seed: int) -> dict[str, Any]:
     """The exact-future planner alone on the same episodes (its cost per episode and second)."""
     t0 = time.perf_counter()
@@ -604,6 +848,23 @@ def main() -> None:
     ap.add_argument("--online", action="store_true",
                     help="no foresight: the identified planner, then one search on its "
                     "prediction")  # fmt: skip
+    ap.add_argument("--closed-loop", action="store_true",
+                    help="re-search every --replan-steps on --predictor's future")  # fmt: skip
+    ap.add_argument("--predictor", choices=("identify", "exact"), default="identify",
+                    help="closed loop: the planner's prediction or the recorded one")  # fmt: skip
+    ap.add_argument("--horizon", type=float, default=4.0, help="closed loop: cost-to-go, s")
+    ap.add_argument("--search-seconds", type=float, default=3.0,
+                    help="closed loop: searched time per search, s")  # fmt: skip
+    ap.add_argument("--replan-steps", type=int, default=6,
+                    help="closed loop: env steps between searches")  # fmt: skip
+    ap.add_argument("--last-steps", type=int, default=25,
+                    help="closed loop, identify: search from this step even if the Perlin "
+                    "lattice is not yet known")  # fmt: skip
+    ap.add_argument("--binary", action="store_true",
+                    help="closed loop: a predicted Gremlin's widened disc is a contact "
+                    "(default: its chance of contact)")  # fmt: skip
+    ap.add_argument("--first-steps", type=int, default=5,
+                    help="closed loop: env steps before the first search")  # fmt: skip
     ap.add_argument("--baseline", action="store_true",
                     help="run the exact-future planner alone instead")  # fmt: skip
     a = ap.parse_args()
@@ -612,6 +873,17 @@ def main() -> None:
             ap.error(f"--{name.replace('_', '-')} must be at least 1, got {getattr(a, name)}")
     if not (math.isfinite(a.seconds) and a.seconds > 0):
         ap.error(f"--seconds must be a positive number, got {a.seconds}")
+    if a.closed_loop:
+        try:
+            out = closed_loop(a.episodes, a.seed, predictor=a.predictor, horizon_s=a.horizon,
+                              search_s=a.search_seconds, replan_steps=a.replan_steps,
+                              beam=a.beam, phase_steps=a.phase_steps,
+                              first_steps=a.first_steps, last_steps=a.last_steps,
+                              soft=not a.binary)  # fmt: skip
+        except ValueError as err:
+            ap.error(str(err))
+        print(json.dumps({k: v for k, v in out.items() if k != "commands"}))
+        return
     if a.online:
         out = online(a.episodes, a.seed, seconds=a.seconds, beam=a.beam,
                      phase_steps=a.phase_steps)  # fmt: skip

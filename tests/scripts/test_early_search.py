@@ -99,3 +99,64 @@ def test_online_hands_over_to_one_search_once_the_lattice_is_known(m):
     lo, hi = out["cost_ci95"]
     assert lo <= out["cost_per_episode"] <= hi and 0 <= out["success_ci95"][0] <= 1
     assert m.online(2, 10_000, **kw)["commands"] == out["commands"]
+
+
+def test_a_lane_is_kept_in_every_layer_even_with_a_beam_of_one(m, recorded):
+    idx = np.array([4, 12, 20, 3, 7, 24, 0, 18])  # 8 phases of 3 env steps
+    ((cost, _, reached, seq),) = m.search(recorded, 0, 24, beam=1, lane=idx)
+    assert not reached and np.array_equal(seq, np.repeat(m.GRID5[idx], 3, axis=0))
+    assert m.replay(10_000, [seq]).tolist() == [cost]
+    ((_, _, _, own),) = m.search(recorded, 0, 24, beam=1)  # its own best instead
+    assert not np.array_equal(own, seq)
+
+
+def test_ranked_search_prefers_the_goal_when_it_is_free(m, recorded):
+    ep = _empty(recorded)
+    ep["goal"][0] = ep["robot"][0][:2] + 0.5 * np.array([np.cos(ep["robot"][0][2]),
+                                                         np.sin(ep["robot"][0][2])])  # fmt: skip
+    found = m.search(ep, 0, 25, beam=64, leaves=3, ranked=True)
+    assert found[0][2] and found[0][0] == 0.0  # nothing live can beat it: pruned
+
+
+@pytest.mark.parametrize("predictor", ["exact", "identify"])
+def test_closed_loop_searches_on_schedule_and_its_costs_are_the_engines(m, predictor):
+    kw = {"predictor": predictor, "first_steps": 2, "replan_steps": 6, "horizon_s": 0.6,
+          "search_s": 0.36, "beam": 16, "max_steps": 14}  # fmt: skip
+    if predictor == "identify":
+        kw["last_steps"] = 6
+    out = m.closed_loop(2, 10_000, **kw)
+    hand = out["handover_steps"]
+    assert all(2 <= s <= 6 for s in hand)
+    # a search at handover, then every 6 steps (sooner only if a plan ran out)
+    assert out["searches"] >= sum(1 + (13 - s) // 6 for s in hand)
+    assert all(len(c) == 14 for c in out["commands"])
+    assert np.allclose(m.replay(10_000, [np.array(c) for c in out["commands"]]),
+                       out["per_episode"])  # fmt: skip
+    again = m.closed_loop(2, 10_000, **kw)
+    assert again["commands"] == out["commands"] and again["searches"] == out["searches"]
+
+
+def test_closed_loop_rejects_a_replan_period_off_the_command_grid(m, monkeypatch, capsys):
+    with pytest.raises(ValueError, match="replan_steps"):
+        m.closed_loop(1, 10_000, replan_steps=4)
+    monkeypatch.setattr("sys.argv", ["early_search.py", "--closed-loop", "--replan-steps", "4"])
+    with pytest.raises(SystemExit):
+        m.main()
+    assert "replan_steps" in capsys.readouterr().err
+
+
+def test_lattice_contacts_are_the_contact_chance_at_every_cell_centre(m, recorded):
+    peds, reach = recorded["peds"][0][:7], recorded["reach"][0][:7].copy()
+    rng = np.random.default_rng(0)
+    spread = np.where(rng.random(reach.shape) < 0.5, 0.2, 0.0)  # half soft, half exact
+    reach[:, ::7] = -np.inf  # some inactive
+    hazards, goal, p = recorded["hazards"][0], recorded["goal"][0], recorded["params"]
+    cell, half = 0.25, 3.0
+    cost, _ = m._contacts(peds, reach, spread, hazards, goal, p, cell, half, 3)
+    n = cost.shape[1]
+    xs = -half + (np.arange(n) + 0.5) * cell
+    for k in (1, 2):
+        want = [[sum(m._contact(x, y, peds[t], reach[t], spread[t], hazards, p[m.eng.P_HAZ])
+                     for t in range(3 * k - 2, 3 * k + 1)) for y in xs] for x in xs]  # fmt: skip
+        assert np.allclose(cost[k], want, rtol=0, atol=1e-12)
+    assert 0 < cost[1:].max() <= 3 and np.any((cost[1:] > 0) & (cost[1:] < 1))

@@ -169,8 +169,22 @@ Design:
     future pays 1.31 [0.85, 2.01]. With 4096 nodes the search's sequences cost 1.59 and did
     not all reach the goal within 15 s (2.34 with this planner driving on). Run once on this
     planner's own prediction at step 5 (when the lattice is known) and driven open loop, the
-    same search pays 9.88: 15 s of set-valued prediction is too loose to drive blind. A
-    closed-loop search that wide (about 20 s per search on two cores) is the open follow-up.
+    same search pays 9.88: 15 s of set-valued prediction is too loose to drive blind. Closed
+    loop (session 31, ``python scripts/early_search.py --closed-loop --episodes 16 --seed
+    30000 --beam 2048``: the search over 3 s, ranked with a 4 s cost-to-go, re-run every
+    0.24 s with the previous plan as a lane; 16 validation episodes; cost per episode, in the
+    first and the next second; success 1.00 in each): with the exact future from step 0 it
+    pays 0.69 [0.19, 1.56] (0.69, 0.00), so a receding horizon of 2048 nodes keeps the
+    whole-episode search's gain; with the exact future only after this planner's first 5
+    steps (0.2 s, identified) 2.19 [0.69, 5.56] (1.38, 0.69); on this planner's own
+    prediction once the lattice is known (step 5) 2.75 [0.94, 6.69] (1.50, 0.94; the same
+    with each predicted Gremlin's widened disc as a contact instead of its chance), and from
+    step 0 3.19 [1.31, 6.31]; this planner alone on the same episodes 2.13 [0.69, 5.31]
+    (success 0.94). So the first 0.2 s, before the field is identified, decide most of what
+    is left: on two of the episodes (seeds 30010, 30011) the planner's first five steps
+    leave 10 and 16 contacts even for a search that knows the rest of the future, against 4
+    and 3 from step 0. A wider search after them buys nothing; what the first steps need is
+    foresight the observations of 0.2 s do not give.
 
     Tried on Goal3 with 80 Gremlins and not kept (32 validation episodes each, ``crowdpilot
     plan Goal3 --num-pedestrians 80 --episodes 32 --seed 30000 [--circles true]``, digest
