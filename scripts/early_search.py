@@ -61,12 +61,15 @@ Measured (session 30, two cores; cost per episode, success): over the 100 evalua
 (0.97), on 32 validation episodes (``--seed 30000``) 0.38 against 1.13 (0.94); with
 ``--online`` on the first 32, 9.88 (0.97). Closed loop (session 31, 16 validation episodes,
 ``--closed-loop --episodes 16 --seed 30000 --beam 2048``, 5-12 minutes each; cost per
-episode [95 % interval], in the first and the next second; success 1.00 in every row): the
+episode [95 % interval], in the first and the next second; success 1.00 unless said): the
 exact future from step 0 (``--predictor exact --first-steps 0``) 0.69 [0.19, 1.56] (0.69,
 0.00); the exact future after the default planner's first 5 steps (``--predictor exact``)
 2.19 [0.69, 5.56] (1.38, 0.69); the identified prediction once the lattice is known (step 5
 here) 2.75 [0.94, 6.69] (1.50, 0.94), the same with ``--binary``; the identified prediction
-from step 0 (``--first-steps 0 --last-steps 0``) 3.19 [1.31, 6.31] (1.75, 0.25); the default
+from step 0 (``--first-steps 0 --last-steps 0``) 3.19 [1.31, 6.31] (1.75, 0.25); the exact
+future for the first search only, then the identified prediction (``--first-steps 0
+--exact-until 6``) 1.94 [0.88, 4.00] (0.69, 0.25), with ``--margin 0.1`` 4.44 [2.06, 9.31]
+(2.00, 1.56) at success 0.50 (27 minutes: the robot hovers); the default
 planner alone on the same 16 (``crowdpilot plan Goal3 --num-pedestrians 80 --episodes 16
 --seed 30000``) 2.13 [0.69, 5.31], success 0.94. Details in the planner's module docstring.
 """
@@ -719,6 +722,8 @@ def closed_loop(
     first_steps: int = 5,
     last_steps: int = 25,
     soft: bool = True,
+    exact_until: int = 0,
+    margin_m: float = 0.0,
     max_steps: int | None = None,
 ) -> dict[str, Any]:
     """A receding horizon of :func:`search`: re-searched every ``replan_steps`` env steps.
@@ -731,7 +736,11 @@ def closed_loop(
     future (:func:`record`), from step ``first_steps`` (the default planner driving before
     it, so the two predictors differ only after the handover). A predicted
     Gremlin counts with its chance of contact (``soft``, :func:`_contact`) or, if not
-    ``soft``, as a contact anywhere within its reach widened by its spread. The Car
+    ``soft``, as a contact anywhere within its reach widened by its spread. With
+    ``exact_until`` above 0, searches before that env step see the recorded future whatever
+    the ``predictor`` (what foresight in an episode's first steps alone is worth).
+    ``margin_m`` (metres) widens every predicted Gremlin beyond the planner's own margin
+    (not the recorded future's). The Car
     drives the first ``replan_steps`` of each search's best sequence; the rest is the next
     search's lane, so a plan is dropped only for a better one. ``max_steps`` stops every
     episode early (tests). Returns the summary, per-episode costs and the commands each world
@@ -742,6 +751,8 @@ def closed_loop(
     if replan_steps < 1 or replan_steps % phase_steps:
         raise ValueError(f"replan_steps must be a positive multiple of phase_steps "
                          f"({phase_steps}), got {replan_steps}")  # fmt: skip
+    if not (math.isfinite(margin_m) and margin_m >= 0):
+        raise ValueError(f"margin_m must be a length >= 0 in metres, got {margin_m}")
     if not 0 < search_s <= horizon_s:
         raise ValueError(f"need 0 < search_s <= horizon_s, got {search_s} and {horizon_s}")
     t0 = time.perf_counter()
@@ -750,7 +761,7 @@ def closed_loop(
     horizon, steps = round(horizon_s / dt), round(search_s / dt)
     plan = SpaceTimePlanner(PlannerConfig())
     rec = None
-    if predictor == "exact":
+    if predictor == "exact" or exact_until > 0:
         rec = record(episodes, seed, int(e.iparams[eng.I_MAXSTEPS]) + horizon)
     cost = np.zeros((episodes, _seconds(e)))
     success = np.zeros(episodes, dtype=bool)
@@ -765,8 +776,9 @@ def closed_loop(
     t = 0
     while alive.any() and (max_steps is None or t < max_steps):
         command = plan.filter_engine(e)
+        exact = predictor == "exact" or t < exact_until
         known = np.ones(episodes, dtype=bool)
-        if predictor == "identify":
+        if not exact:
             known = plan.lattice.exact if plan.lattice is not None else ~known
         ready = alive & (t >= first_steps) & (known | (t >= last_steps) | (handover >= 0))
         k = t - began
@@ -774,11 +786,12 @@ def closed_loop(
         if len(due):
             s0 = time.perf_counter()
             predicted = None
-            if predictor == "identify":
+            if not exact:
                 predicted = plan.predicted_obstacles(e, steps=horizon)
             for w in due:
                 if predicted is not None:
                     ep = _predicted_episode(e, w, predicted, soft)
+                    ep["reach"] = ep["reach"] + margin_m
                 else:
                     assert rec is not None
                     ep = {**rec, "robot": np.array(e.robot[w : w + 1]),
@@ -812,7 +825,7 @@ def closed_loop(
     return {
         "episodes": episodes, "seed": seed, "planner": f"closed-loop search, {predictor}",
         "horizon_s": horizon_s, "search_s": search_s, "replan_steps": replan_steps,
-        "soft": soft,
+        "soft": soft, "exact_until": exact_until, "margin_m": margin_m,
         "beam": beam, "phase_steps": phase_steps, "first_steps": first_steps,
         "handover_step_mean": float(handover.mean()), "searches": searches,
         "search_wall_s": round(search_s_total, 1), "wall_s": round(time.perf_counter() - t0, 1),
@@ -860,6 +873,11 @@ def main() -> None:
     ap.add_argument("--last-steps", type=int, default=25,
                     help="closed loop, identify: search from this step even if the Perlin "
                     "lattice is not yet known")  # fmt: skip
+    ap.add_argument("--exact-until", type=int, default=0,
+                    help="closed loop: searches before this env step see the recorded "
+                    "future")  # fmt: skip
+    ap.add_argument("--margin", type=float, default=0.0,
+                    help="closed loop: extra widening of predicted Gremlins, m")  # fmt: skip
     ap.add_argument("--binary", action="store_true",
                     help="closed loop: a predicted Gremlin's widened disc is a contact "
                     "(default: its chance of contact)")  # fmt: skip
@@ -879,7 +897,8 @@ def main() -> None:
                               search_s=a.search_seconds, replan_steps=a.replan_steps,
                               beam=a.beam, phase_steps=a.phase_steps,
                               first_steps=a.first_steps, last_steps=a.last_steps,
-                              soft=not a.binary)  # fmt: skip
+                              soft=not a.binary, exact_until=a.exact_until,
+                              margin_m=a.margin)  # fmt: skip
         except ValueError as err:
             ap.error(str(err))
         print(json.dumps({k: v for k, v in out.items() if k != "commands"}))

@@ -136,9 +136,13 @@ def test_closed_loop_searches_on_schedule_and_its_costs_are_the_engines(m, predi
     assert again["commands"] == out["commands"] and again["searches"] == out["searches"]
 
 
-def test_closed_loop_rejects_a_replan_period_off_the_command_grid(m, monkeypatch, capsys):
+def test_closed_loop_rejects_a_replan_period_off_the_command_grid_and_a_bad_margin(
+    m, monkeypatch, capsys
+):
     with pytest.raises(ValueError, match="replan_steps"):
         m.closed_loop(1, 10_000, replan_steps=4)
+    with pytest.raises(ValueError, match="margin_m"):
+        m.closed_loop(1, 10_000, margin_m=float("nan"))
     monkeypatch.setattr("sys.argv", ["early_search.py", "--closed-loop", "--replan-steps", "4"])
     with pytest.raises(SystemExit):
         m.main()
@@ -160,3 +164,11 @@ def test_lattice_contacts_are_the_contact_chance_at_every_cell_centre(m, recorde
                      for t in range(3 * k - 2, 3 * k + 1)) for y in xs] for x in xs]  # fmt: skip
         assert np.allclose(cost[k], want, rtol=0, atol=1e-12)
     assert 0 < cost[1:].max() <= 3 and np.any((cost[1:] > 0) & (cost[1:] < 1))
+
+
+def test_closed_loop_with_foresight_at_the_start_searches_from_step_zero(m):
+    kw = {"first_steps": 0, "horizon_s": 0.6, "search_s": 0.36, "beam": 16, "max_steps": 8}
+    # without foresight the first search waits for the Perlin lattice (here at least 2 steps)
+    assert m.closed_loop(1, 10_000, **kw)["handover_steps"][0] >= 2
+    out = m.closed_loop(1, 10_000, exact_until=3, **kw)
+    assert out["handover_steps"] == [0] and out["exact_until"] == 3 and out["searches"] == 2

@@ -173,18 +173,22 @@ Design:
     loop (session 31, ``python scripts/early_search.py --closed-loop --episodes 16 --seed
     30000 --beam 2048``: the search over 3 s, ranked with a 4 s cost-to-go, re-run every
     0.24 s with the previous plan as a lane; 16 validation episodes; cost per episode, in the
-    first and the next second; success 1.00 in each): with the exact future from step 0 it
-    pays 0.69 [0.19, 1.56] (0.69, 0.00), so a receding horizon of 2048 nodes keeps the
-    whole-episode search's gain; with the exact future only after this planner's first 5
-    steps (0.2 s, identified) 2.19 [0.69, 5.56] (1.38, 0.69); on this planner's own
+    first and the next second): with the exact future from step 0 it pays 0.69 [0.19, 1.56]
+    (0.69, 0.00), so a receding horizon of 2048 nodes keeps the whole-episode search's gain;
+    with the exact future only after this planner's first 5 steps (0.2 s, identified) 2.19
+    [0.69, 5.56] (1.38, 0.69); with it only for the first search (the first 0.24 s) and this
+    planner's prediction after, 1.94 [0.88, 4.00] (0.69, 0.25); on this planner's own
     prediction once the lattice is known (step 5) 2.75 [0.94, 6.69] (1.50, 0.94; the same
     with each predicted Gremlin's widened disc as a contact instead of its chance), and from
-    step 0 3.19 [1.31, 6.31]; this planner alone on the same episodes 2.13 [0.69, 5.31]
-    (success 0.94). So the first 0.2 s, before the field is identified, decide most of what
-    is left: on two of the episodes (seeds 30010, 30011) the planner's first five steps
-    leave 10 and 16 contacts even for a search that knows the rest of the future, against 4
-    and 3 from step 0. A wider search after them buys nothing; what the first steps need is
-    foresight the observations of 0.2 s do not give.
+    step 0 3.19 [1.31, 6.31]; success 1.00 in each. This planner alone pays 2.13 [0.69, 5.31]
+    on the same episodes (success 0.94). Both ends matter: the first 0.2 s, before the field
+    is identified, cost about 1.5 per episode even to a search that knows the rest of the
+    future (on seeds 30010 and 30011 the first five steps leave 10 and 16 contacts, against
+    4 and 3 from step 0), and the identified prediction after them costs about 1.25 more
+    than the exact one to a search this aggressive; widening every predicted Gremlin by 0.1
+    m more (``--margin 0.1``) makes it worse, 4.44 [2.06, 9.31] at success 0.50 (blocked
+    escapes in the first second, then hovering). So a wider search is not the lever without
+    foresight: the first steps need foresight that 0.2 s of observations do not give.
 
     Tried on Goal3 with 80 Gremlins and not kept (32 validation episodes each, ``crowdpilot
     plan Goal3 --num-pedestrians 80 --episodes 32 --seed 30000 [--circles true]``, digest
