@@ -184,11 +184,15 @@ Design:
     on the same episodes (success 0.94). Both ends matter: the first 0.2 s, before the field
     is identified, cost about 1.5 per episode even to a search that knows the rest of the
     future (on seeds 30010 and 30011 the first five steps leave 10 and 16 contacts, against
-    4 and 3 from step 0), and the identified prediction after them costs about 1.25 more
-    than the exact one to a search this aggressive; widening every predicted Gremlin by 0.1
-    m more (``--margin 0.1``) makes it worse, 4.44 [2.06, 9.31] at success 0.50 (blocked
-    escapes in the first second, then hovering). So a wider search is not the lever without
-    foresight: the first steps need foresight that 0.2 s of observations do not give.
+    4 and 3 from step 0), and after them the identified prediction costs about 1.25 more
+    than the exact one, though not by missing Gremlins when it matters: on seeds 30002 and
+    30012 the contacts at 7.3 s and 11.8 s were predicted exactly (error and spread 0) 4 s
+    ahead, and taken because the search found no contact-free continuation on the route the
+    robot had come by (the exact future's run took other routes and paid 0 on both).
+    Widening every predicted Gremlin by 0.1 m more (``--margin 0.1``) is worse, 4.44 [2.06,
+    9.31] at success 0.50 (blocked escapes in the first second, then hovering). So a wider
+    search is not the lever without foresight: the first steps need foresight that 0.2 s of
+    observations do not give.
 
     Tried on Goal3 with 80 Gremlins and not kept (32 validation episodes each, ``crowdpilot
     plan Goal3 --num-pedestrians 80 --episodes 32 --seed 30000 [--circles true]``, digest
