@@ -475,6 +475,7 @@ def search(
         dist = np.hypot(states[:, 0] - goal[0], states[:, 1] - goal[1])
         ahead = CONTACT_WEIGHT * cost + _lookup(value, min(t // phase_steps, last), states,
                                                 cell, half, goal)  # fmt: skip
+        # ranked: one live sequence more, which may outrank the finished one
         for j in np.lexsort((dist, ahead))[: max(0, leaves - len(out) + int(ranked))]:
             out.append((float(cost[j]), float(dist[j]), False,
                         sequence(len(parents) - 1, int(j), [])))  # fmt: skip
@@ -740,9 +741,9 @@ def closed_loop(
     ``exact_until`` above 0, searches before that env step see the recorded future whatever
     the ``predictor`` (what foresight in an episode's first steps alone is worth).
     ``margin_m`` (metres) widens every predicted Gremlin beyond the planner's own margin
-    (not the recorded future's). The Car
-    drives the first ``replan_steps`` of each search's best sequence; the rest is the next
-    search's lane, so a plan is dropped only for a better one. ``max_steps`` stops every
+    (not the recorded future's). The Car drives the first ``replan_steps`` of each search's
+    best sequence; the rest is the next search's lane, so a plan is dropped only for a
+    better one. ``max_steps`` stops every
     episode early (tests). Returns the summary, per-episode costs and the commands each world
     was driven by (``commands``, one list of ``[u0, u1]`` per episode).
     """
@@ -777,9 +778,10 @@ def closed_loop(
     while alive.any() and (max_steps is None or t < max_steps):
         command = plan.filter_engine(e)
         exact = predictor == "exact" or t < exact_until
-        known = np.ones(episodes, dtype=bool)
+        known = np.ones(episodes, dtype=bool)  # the future the search sees is good enough
         if not exact:
-            known = plan.lattice.exact if plan.lattice is not None else ~known
+            lattice = plan.lattice
+            known = lattice.exact if lattice is not None else np.zeros(episodes, dtype=bool)
         ready = alive & (t >= first_steps) & (known | (t >= last_steps) | (handover >= 0))
         k = t - began
         due = np.flatnonzero(ready & ((began < 0) | (k >= replan_steps) | (k >= length)))
@@ -795,9 +797,9 @@ def closed_loop(
                 else:
                     assert rec is not None
                     ep = {**rec, "robot": np.array(e.robot[w : w + 1]),
+                          "goal": rec["goal"][w : w + 1], "hazards": rec["hazards"][w : w + 1],
                           "peds": rec["peds"][w : w + 1, t : t + horizon + 1],
                           "reach": rec["reach"][w : w + 1, t : t + horizon + 1]}  # fmt: skip
-                    ep["goal"], ep["hazards"] = rec["goal"][w : w + 1], rec["hazards"][w : w + 1]
                 lane = None
                 if began[w] >= 0 and k[w] < length[w]:
                     rest = script[w, k[w] : length[w] : phase_steps]
