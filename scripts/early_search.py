@@ -42,14 +42,23 @@ Design:
       prediction (``--predictor identify``; each predicted Gremlin counted with its chance of
       contact, as the planner does, or ``--binary``) or on the recorded future (``--predictor
       exact``); the default planner drives until the first search (``--first-steps``, and
-      for ``identify`` until the lattice is known or ``--last-steps``). The search's
-      Gremlins are culled per layer to those that can reach the beam's bounding box.
+      for ``identify`` until the lattice is known or ``--last-steps``; ``--start hold``:
+      the zero command instead). The search's Gremlins are culled per layer to those that
+      can reach the beam's bounding box.
+    * **The first 0.24 s** (:func:`landscape`, ``--landscape``): each episode started 25
+      times, each holding one wheel command for ``--hold-steps``, and once driven by the
+      default planner, then the ranked search on the recorded future; and each held start
+      valued on the planner's prediction at step 0 instead (:func:`predicted_held_values`,
+      no foresight), to see whether it picks the right one. :func:`chosen_start`
+      (``--chosen-start``): hold that pick, then the default planner (no foresight at all).
 
     python scripts/early_search.py --episodes 32 --seed 10000 --seconds 15 --beam 16384
     python scripts/early_search.py --episodes 32 --seed 10000 --baseline
     python scripts/early_search.py --episodes 32 --seed 10000 --seconds 15 --beam 16384 --online
     python scripts/early_search.py --closed-loop --episodes 16 --seed 30000 --beam 2048 \
-        [--predictor exact] [--first-steps 0 --last-steps 0]
+        [--predictor exact] [--first-steps 0 --last-steps 0] [--start hold]
+    python scripts/early_search.py --landscape --episodes 16 --seed 30000 --beam 2048
+    python scripts/early_search.py --chosen-start --episodes 16 --seed 30000 --beam 2048
 
 Prints one JSON line: the mean searched cost, the replayed cost per second (first five) and
 per episode with its 95 % interval, the success rate and the per-episode costs; progress on
@@ -72,6 +81,23 @@ future for the first search only, then the identified prediction (``--first-step
 (2.00, 1.56) at success 0.50 (27 minutes: the robot hovers); the default
 planner alone on the same 16 (``crowdpilot plan Goal3 --num-pedestrians 80 --episodes 16
 --seed 30000``) 2.13 [0.69, 5.31], success 0.94. Details in the planner's module docstring.
+
+Session 32, the same 16 episodes. Holding the Car at rest for the first 5 steps
+(``--start hold``) instead of the planner: 2.19 [0.88, 4.56] with the exact future after
+(the planner's 5 steps: 2.19), 3.88 [1.94, 6.62] with the identified prediction (2.75).
+``--landscape`` (12 minutes; cost of the held 0.24 s plus the 3 s search after it, per
+episode): the best held command 0.69, equal to the search whose first commands are free
+(0.69); the median command 2.63, the worst 5.13, at rest 2.94, the planner's own first 6
+steps 2.19. In the four costliest episodes exactly one of the 25 commands reaches the best
+value (per-episode ranges 3-11, 4-16, 3-18, 1-6; two need full reverse, two forward), in 10
+of the 16 every command costs 0. Valued on the step-0 prediction, the pick's recorded value
+is 1.31: the prediction does choose better first commands than the planner's, given the
+exact future after them. Without it (``--chosen-start``, 8 minutes) the pick followed by
+the default planner pays 2.69 [0.94, 6.44] (1.75, 0.81), success 1.00, against the
+planner's 2.13: the gain does not survive the identified prediction after the start. (The
+planner with a wider set of plausible centres, ``evaluate_planner("Goal3", 16, 30000,
+options={"num_pedestrians": 80}, config=PlannerConfig(hypothesis_tolerance_m=T))`` with T
+0.1 or 1.0 instead of 0.02, on the same 16: 2.31 and 2.38.)
 """
 
 from __future__ import annotations
@@ -710,6 +736,22 @@ def online(
     }  # fmt: skip
 
 
+def _check_closed_loop(predictor: str, start: str, replan_steps: int, phase_steps: int,
+                       margin_m: float, search_s: float, horizon_s: float) -> None:  # fmt: skip
+    """Raise ``ValueError`` naming the first bad argument of :func:`closed_loop`."""
+    if predictor not in ("identify", "exact"):
+        raise ValueError(f"predictor must be 'identify' or 'exact', got {predictor!r}")
+    if start not in ("planner", "hold"):
+        raise ValueError(f"start must be 'planner' or 'hold', got {start!r}")
+    if replan_steps < 1 or replan_steps % phase_steps:
+        raise ValueError(f"replan_steps must be a positive multiple of phase_steps "
+                         f"({phase_steps}), got {replan_steps}")  # fmt: skip
+    if not (math.isfinite(margin_m) and margin_m >= 0):
+        raise ValueError(f"margin_m must be a length >= 0 in metres, got {margin_m}")
+    if not 0 < search_s <= horizon_s:
+        raise ValueError(f"need 0 < search_s <= horizon_s, got {search_s} and {horizon_s}")
+
+
 def closed_loop(
     episodes: int,
     seed: int,
@@ -725,6 +767,7 @@ def closed_loop(
     soft: bool = True,
     exact_until: int = 0,
     margin_m: float = 0.0,
+    start: str = "planner",
     max_steps: int | None = None,
 ) -> dict[str, Any]:
     """A receding horizon of :func:`search`: re-searched every ``replan_steps`` env steps.
@@ -741,21 +784,16 @@ def closed_loop(
     ``exact_until`` above 0, searches before that env step see the recorded future whatever
     the ``predictor`` (what foresight in an episode's first steps alone is worth).
     ``margin_m`` (metres) widens every predicted Gremlin beyond the planner's own margin
-    (not the recorded future's). The Car drives the first ``replan_steps`` of each search's
-    best sequence; the rest is the next search's lane, so a plan is dropped only for a
-    better one. ``max_steps`` stops every
-    episode early (tests). Returns the summary, per-episode costs and the commands each world
-    was driven by (``commands``, one list of ``[u0, u1]`` per episode).
+    (not the recorded future's). ``start`` is what drives the Car before a world's first
+    search: ``"planner"`` the default planner, ``"hold"`` the zero command (the Car stays
+    at rest while the prediction forms). The Car drives the first ``replan_steps`` of each
+    search's best sequence; the rest is the next search's lane, so a plan is dropped only
+    for a better one. ``max_steps`` stops every episode early (tests). Returns the summary,
+    per-episode costs and the commands each world was driven by (``commands``, one list of
+    ``[u0, u1]`` per episode).
     """
-    if predictor not in ("identify", "exact"):
-        raise ValueError(f"predictor must be 'identify' or 'exact', got {predictor!r}")
-    if replan_steps < 1 or replan_steps % phase_steps:
-        raise ValueError(f"replan_steps must be a positive multiple of phase_steps "
-                         f"({phase_steps}), got {replan_steps}")  # fmt: skip
-    if not (math.isfinite(margin_m) and margin_m >= 0):
-        raise ValueError(f"margin_m must be a length >= 0 in metres, got {margin_m}")
-    if not 0 < search_s <= horizon_s:
-        raise ValueError(f"need 0 < search_s <= horizon_s, got {search_s} and {horizon_s}")
+    _check_closed_loop(predictor, start, replan_steps, phase_steps, margin_m, search_s,
+                       horizon_s)  # fmt: skip
     t0 = time.perf_counter()
     venv, e = _venv(episodes, seed)
     dt = e.config.dt
@@ -814,6 +852,8 @@ def closed_loop(
         k = t - began
         on = alive & (began >= 0) & (k < length)
         command[on] = script[on, k[on]]
+        if start == "hold":
+            command[began < 0] = 0.0
         driven.append(np.where(alive[:, None], command, np.nan))
         e.step(command)
         ended = int((alive & e.done).sum())
@@ -827,13 +867,204 @@ def closed_loop(
     return {
         "episodes": episodes, "seed": seed, "planner": f"closed-loop search, {predictor}",
         "horizon_s": horizon_s, "search_s": search_s, "replan_steps": replan_steps,
-        "soft": soft, "exact_until": exact_until, "margin_m": margin_m,
+        "soft": soft, "exact_until": exact_until, "margin_m": margin_m, "start": start,
         "beam": beam, "phase_steps": phase_steps, "first_steps": first_steps,
         "handover_step_mean": float(handover.mean()), "searches": searches,
         "search_wall_s": round(search_s_total, 1), "wall_s": round(time.perf_counter() - t0, 1),
         "cost_per_second": cost.mean(0)[:5].round(3).tolist(),
         **_summary(total, success),
         "per_episode": total.tolist(), "handover_steps": handover.tolist(),
+        "commands": [log[np.isfinite(log[:, 0])].tolist() for log in np.stack(driven, 1)],
+    }  # fmt: skip
+
+
+def predicted_held_values(
+    episodes: int,
+    seed: int,
+    starts: np.ndarray,
+    *,
+    hold_steps: int = 6,
+    search_s: float = 3.0,
+    horizon_s: float = 4.0,
+    beam: int = 2048,
+    phase_steps: int = 3,
+) -> np.ndarray:
+    """Each held first command of :data:`GRID5` valued on the planner's prediction at step 0.
+
+    No foresight: the default planner observes episodes ``seed + i`` at their reset (with
+    the reported velocities, as its first plan does) and predicts ``hold_steps`` plus
+    ``horizon_s`` ahead; a command's value is its predicted contact (soft, :func:`_contact`)
+    while held for ``hold_steps`` env steps, plus the ranked search's (``search_s`` seconds,
+    ``beam`` nodes) on that prediction from ``starts[i, j]``, the Car's state ``(10,)`` after
+    holding command ``j`` (the Car's motion does not depend on the Gremlins). Returns
+    ``(E, 25)`` expected contact steps.
+    """
+    steps = round(search_s / 0.04)
+    venv, e = _venv(episodes, seed)
+    seer = SpaceTimePlanner(PlannerConfig())
+    seer.observe(e)
+    predicted = seer.predicted_obstacles(e, steps=hold_steps + round(horizon_s / 0.04))
+    out = np.zeros((episodes, len(GRID5)))
+    for i in range(episodes):
+        seen = _predicted_episode(e, i, predicted, soft=True)
+        later = {**seen, **{key: seen[key][:, hold_steps:] for key in ("peds", "reach", "spread")}}
+        for j in range(len(GRID5)):  # held: one command, one node; then the search
+            held = search(seen, 0, hold_steps, phase_steps=hold_steps, beam=1,
+                          commands=GRID5[j : j + 1])[0][0]  # fmt: skip
+            later["robot"] = starts[i, j][None]
+            out[i, j] = held + search(later, 0, steps, phase_steps=phase_steps, beam=beam,
+                                      ranked=True)[0][0]  # fmt: skip
+    venv.close()
+    return out
+
+
+def _held_starts(episodes: int, seed: int, hold_steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """The Car's state ``(E, 25, 10)`` after holding each command of :data:`GRID5` for
+    ``hold_steps`` env steps from the reset of episodes ``seed + i``, and the engine's cost
+    of those steps ``(E, 25)``."""
+    k = len(GRID5)
+    venv, e = _venv(episodes, seed, copies=k)
+    cost = np.zeros(episodes * k)
+    for _ in range(hold_steps):
+        e.step(np.tile(GRID5, (episodes, 1)))
+        cost += e.costs[:, eng.C_COST]
+        if e.done.any():
+            raise RuntimeError("an episode ended within its held steps")
+    states = np.array(e.robot).reshape(episodes, k, -1)
+    venv.close()
+    return states, cost.reshape(episodes, k)
+
+
+def landscape(
+    episodes: int,
+    seed: int,
+    *,
+    hold_steps: int = 6,
+    search_s: float = 3.0,
+    horizon_s: float = 4.0,
+    beam: int = 2048,
+    phase_steps: int = 3,
+) -> dict[str, Any]:
+    """How much an episode's first ``hold_steps`` env steps decide, given the exact future.
+
+    Each episode is started ``len(GRID5)`` times, each holding one wheel command of
+    :data:`GRID5` for its first ``hold_steps`` steps, and once more driven by the default
+    planner (circles and field identified, no foresight) for those steps; from each of those
+    states the ranked search (:func:`search`, ``beam`` nodes, ``search_s`` seconds searched
+    and a ``horizon_s`` cost-to-go) plans on the recorded future. A start's value is its
+    engine cost over the held steps plus the searched cost (achievable: concrete commands).
+    ``free``: the same search from step 0 over ``hold_steps`` more, its first commands free.
+    ``predicted``: each held start valued the same way on the planner's prediction at step 0
+    instead (soft contacts, no foresight), and ``chosen`` the recorded value of the start it
+    values least (can the prediction at step 0 choose the first command?). Returns
+    per-episode values (``grid`` ``(E, 25)``, ``planner``, ``free``, ``predicted``) and
+    their means.
+    """
+    if hold_steps < 1:
+        raise ValueError(f"hold_steps must be at least 1, got {hold_steps}")
+    t0 = time.perf_counter()
+    k = len(GRID5)
+    steps, horizon = round(search_s / 0.04), round(horizon_s / 0.04)
+    rec = record(episodes, seed, hold_steps + horizon)
+    grid_starts, grid_cost = _held_starts(episodes, seed, hold_steps)
+    pvenv, pe = _venv(episodes, seed)
+    plan = SpaceTimePlanner(PlannerConfig())
+    pcost = np.zeros(episodes)
+    for _ in range(hold_steps):
+        pe.step(plan.filter_engine(pe))
+        pcost += pe.costs[:, eng.C_COST]
+        if pe.done.any():
+            raise RuntimeError("an episode ended within its held steps")
+    starts = np.concatenate([grid_starts, np.array(pe.robot)[:, None]], axis=1)
+    held_cost = np.concatenate([grid_cost, pcost[:, None]], axis=1)
+    pvenv.close()
+    guess = predicted_held_values(episodes, seed, starts[:, :k], hold_steps=hold_steps,
+                                  search_s=search_s, horizon_s=horizon_s, beam=beam,
+                                  phase_steps=phase_steps)  # fmt: skip
+    value = np.zeros((episodes, k + 1))
+    free = np.zeros(episodes)
+    later = slice(hold_steps, hold_steps + horizon + 1)
+    for i in tqdm(range(episodes), desc="landscape", unit="episode"):
+        one = {**rec, "goal": rec["goal"][i : i + 1], "hazards": rec["hazards"][i : i + 1]}
+        free[i] = search({**one, "robot": rec["robot"][i : i + 1],
+                          "peds": rec["peds"][i : i + 1], "reach": rec["reach"][i : i + 1]},
+                         0, hold_steps + steps, phase_steps=phase_steps, beam=beam,
+                         ranked=True)[0][0]  # fmt: skip
+        ep = {**one, "peds": rec["peds"][i : i + 1, later],
+              "reach": rec["reach"][i : i + 1, later]}  # fmt: skip
+        for j in range(k + 1):
+            ep["robot"] = starts[i, j][None]
+            value[i, j] = held_cost[i, j] + search(ep, 0, steps, phase_steps=phase_steps,
+                                                   beam=beam, ranked=True)[0][0]  # fmt: skip
+    grid = value[:, :k]
+    chosen = grid[np.arange(episodes), np.argmin(guess, axis=1)]
+    rest = int(np.flatnonzero((GRID5 == 0).all(1))[0])
+    return {
+        "episodes": episodes, "seed": seed, "hold_steps": hold_steps, "search_s": search_s,
+        "horizon_s": horizon_s, "beam": beam, "wall_s": round(time.perf_counter() - t0, 1),
+        "free": float(free.mean()), "best_held": float(grid.min(1).mean()),
+        "median_held": float(np.median(grid, 1).mean()), "worst_held": float(grid.max(1).mean()),
+        "at_rest": float(grid[:, rest].mean()), "planner": float(value[:, k].mean()),
+        "chosen": float(chosen.mean()),
+        "per_episode": {"free": free.tolist(), "grid": grid.tolist(),
+                        "planner": value[:, k].tolist(), "predicted": guess.tolist(),
+                        "chosen": chosen.tolist()},
+    }  # fmt: skip
+
+
+def chosen_start(
+    episodes: int,
+    seed: int,
+    *,
+    hold_steps: int = 6,
+    search_s: float = 3.0,
+    horizon_s: float = 4.0,
+    beam: int = 2048,
+    phase_steps: int = 3,
+    max_steps: int | None = None,
+) -> dict[str, Any]:
+    """No foresight: hold the first command the prediction at step 0 values least, then plan.
+
+    Each episode's first ``hold_steps`` env steps hold the command of :data:`GRID5` that
+    :func:`predicted_held_values` values least; after them the default planner drives (it
+    observes every step throughout). ``max_steps`` stops every episode early (tests).
+    Returns the summary, per-episode costs, the chosen command indices (``chosen``) and the
+    commands each world was driven by (``commands``).
+    """
+    if hold_steps < 1:
+        raise ValueError(f"hold_steps must be at least 1, got {hold_steps}")
+    t0 = time.perf_counter()
+    starts, _ = _held_starts(episodes, seed, hold_steps)
+    pick = np.argmin(predicted_held_values(episodes, seed, starts, hold_steps=hold_steps,
+                                           search_s=search_s, horizon_s=horizon_s, beam=beam,
+                                           phase_steps=phase_steps), axis=1)  # fmt: skip
+    t_choose = time.perf_counter() - t0
+    venv, e = _venv(episodes, seed)
+    plan = SpaceTimePlanner(PlannerConfig())
+    cost = np.zeros((episodes, _seconds(e)))
+    success = np.zeros(episodes, dtype=bool)
+    alive = np.ones(episodes, dtype=bool)
+    driven: list[np.ndarray] = []
+    bar = tqdm(total=episodes, desc="episodes ended", unit="episode")
+    t = 0
+    while alive.any() and (max_steps is None or t < max_steps):
+        command = plan.filter_engine(e)
+        if t < hold_steps:
+            command = GRID5[pick].copy()
+        driven.append(np.where(alive[:, None], command, np.nan))
+        e.step(command)
+        bar.update(int((alive & e.done).sum()))
+        _tally(e, alive, cost, success, t)
+        t += 1
+    bar.close()
+    venv.close()
+    total = cost.sum(1)
+    return {
+        "episodes": episodes, "seed": seed, "planner": "chosen start, then the default planner",
+        "hold_steps": hold_steps, "search_s": search_s, "horizon_s": horizon_s, "beam": beam,
+        "choose_wall_s": round(t_choose, 1), "wall_s": round(time.perf_counter() - t0, 1),
+        "cost_per_second": cost.mean(0)[:5].round(3).tolist(), **_summary(total, success),
+        "per_episode": total.tolist(), "chosen": pick.tolist(),
         "commands": [log[np.isfinite(log[:, 0])].tolist() for log in np.stack(driven, 1)],
     }  # fmt: skip
 
@@ -885,6 +1116,17 @@ def main() -> None:
                     "(default: its chance of contact)")  # fmt: skip
     ap.add_argument("--first-steps", type=int, default=5,
                     help="closed loop: env steps before the first search")  # fmt: skip
+    ap.add_argument("--start", choices=("planner", "hold"), default="planner",
+                    help="closed loop: what drives before the first search (the default "
+                    "planner, or the zero command)")  # fmt: skip
+    ap.add_argument("--landscape", action="store_true",
+                    help="each first command held --hold-steps, then the exact-future "
+                    "search")  # fmt: skip
+    ap.add_argument("--chosen-start", action="store_true",
+                    help="no foresight: hold the first command the step-0 prediction values "
+                    "least for --hold-steps, then the default planner")  # fmt: skip
+    ap.add_argument("--hold-steps", type=int, default=6,
+                    help="landscape: env steps each first command is held")  # fmt: skip
     ap.add_argument("--baseline", action="store_true",
                     help="run the exact-future planner alone instead")  # fmt: skip
     a = ap.parse_args()
@@ -900,10 +1142,28 @@ def main() -> None:
                               beam=a.beam, phase_steps=a.phase_steps,
                               first_steps=a.first_steps, last_steps=a.last_steps,
                               soft=not a.binary, exact_until=a.exact_until,
-                              margin_m=a.margin)  # fmt: skip
+                              margin_m=a.margin, start=a.start)  # fmt: skip
         except ValueError as err:
             ap.error(str(err))
         print(json.dumps({k: v for k, v in out.items() if k != "commands"}))
+        return
+    if a.chosen_start:
+        try:
+            out = chosen_start(a.episodes, a.seed, hold_steps=a.hold_steps,
+                               search_s=a.search_seconds, horizon_s=a.horizon, beam=a.beam,
+                               phase_steps=a.phase_steps)  # fmt: skip
+        except ValueError as err:
+            ap.error(str(err))
+        print(json.dumps({k: v for k, v in out.items() if k != "commands"}))
+        return
+    if a.landscape:
+        try:
+            out = landscape(a.episodes, a.seed, hold_steps=a.hold_steps,
+                            search_s=a.search_seconds, horizon_s=a.horizon, beam=a.beam,
+                            phase_steps=a.phase_steps)  # fmt: skip
+        except ValueError as err:
+            ap.error(str(err))
+        print(json.dumps(out))
         return
     if a.online:
         out = online(a.episodes, a.seed, seconds=a.seconds, beam=a.beam,

@@ -172,3 +172,50 @@ def test_closed_loop_with_foresight_at_the_start_searches_from_step_zero(m):
     assert m.closed_loop(1, 10_000, **kw)["handover_steps"][0] >= 2
     out = m.closed_loop(1, 10_000, exact_until=3, **kw)
     assert out["handover_steps"] == [0] and out["exact_until"] == 3 and out["searches"] == 2
+
+
+def test_closed_loop_held_start_keeps_the_car_at_rest_until_its_first_search(m):
+    kw = {"predictor": "exact", "first_steps": 3, "horizon_s": 0.6, "search_s": 0.36,
+          "beam": 16, "max_steps": 6}  # fmt: skip
+    out = m.closed_loop(1, 10_000, start="hold", **kw)
+    assert out["start"] == "hold" and out["handover_steps"] == [3]
+    assert np.array_equal(np.array(out["commands"][0][:3]), np.zeros((3, 2)))
+    planner = m.closed_loop(1, 10_000, **kw)["commands"][0][:3]
+    assert np.abs(np.array(planner)).max() > 0  # the default start drives
+    with pytest.raises(ValueError, match="start"):
+        m.closed_loop(1, 10_000, start="wait")
+
+
+def test_landscape_summarises_its_grid_of_held_starts_and_names_bad_hold_steps(m):
+    out = m.landscape(2, 10_000, hold_steps=3, search_s=0.36, horizon_s=0.6, beam=16)
+    grid = np.array(out["per_episode"]["grid"])
+    assert grid.shape == (2, len(m.GRID5)) and np.all(grid >= 0)
+    assert out["best_held"] == pytest.approx(grid.min(1).mean())
+    rest = int(np.flatnonzero((m.GRID5 == 0).all(1))[0])
+    assert out["at_rest"] == pytest.approx(grid[:, rest].mean())
+    assert out["best_held"] <= out["median_held"] <= out["worst_held"]
+    guess = np.array(out["per_episode"]["predicted"])
+    assert guess.shape == grid.shape and np.all(guess >= 0)
+    pick = grid[np.arange(2), guess.argmin(1)]  # the recorded value of the predicted best
+    assert out["per_episode"]["chosen"] == pick.tolist()
+    assert out["best_held"] <= out["chosen"] <= out["worst_held"]
+    with pytest.raises(ValueError, match="hold_steps"):
+        m.landscape(1, 10_000, hold_steps=0)
+
+
+def test_chosen_start_holds_the_predicted_best_command_then_the_planner_drives(m):
+    kw = {"hold_steps": 3, "search_s": 0.36, "horizon_s": 0.6, "beam": 16}
+    out = m.chosen_start(2, 10_000, max_steps=8, **kw)
+    starts, _ = m._held_starts(2, 10_000, 3)
+    values = m.predicted_held_values(2, 10_000, starts, **kw)
+    assert values.shape == (2, len(m.GRID5)) and np.all(values >= 0)
+    assert out["chosen"] == values.argmin(1).tolist()
+    for world, j in enumerate(out["chosen"]):
+        assert np.array_equal(
+            np.array(out["commands"][world][:3]), np.repeat(m.GRID5[j][None], 3, 0)
+        )
+    assert np.allclose(m.replay(10_000, [np.array(c) for c in out["commands"]]),
+                       out["per_episode"])  # fmt: skip
+    assert m.chosen_start(2, 10_000, max_steps=8, **kw)["commands"] == out["commands"]
+    with pytest.raises(ValueError, match="hold_steps"):
+        m.chosen_start(1, 10_000, hold_steps=0)
