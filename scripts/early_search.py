@@ -532,6 +532,11 @@ def _tally(e: Any, alive: np.ndarray, cost: np.ndarray, success: np.ndarray, t: 
     return c
 
 
+def _driven_commands(driven: list[np.ndarray]) -> list[list[list[float]]]:
+    """Per-step command logs ``(B, 2)`` (NaN once a world ended) as each world's commands."""
+    return [log[np.isfinite(log[:, 0])].tolist() for log in np.stack(driven, 1)]
+
+
 def replay(seed: int, sequences: list[np.ndarray]) -> np.ndarray:
     """The engine's cost of each episode ``seed + i`` driven by ``sequences[i]`` ``(n_i, 2)``.
 
@@ -874,7 +879,7 @@ def closed_loop(
         "cost_per_second": cost.mean(0)[:5].round(3).tolist(),
         **_summary(total, success),
         "per_episode": total.tolist(), "handover_steps": handover.tolist(),
-        "commands": [log[np.isfinite(log[:, 0])].tolist() for log in np.stack(driven, 1)],
+        "commands": _driven_commands(driven),
     }  # fmt: skip
 
 
@@ -1065,7 +1070,7 @@ def chosen_start(
         "choose_wall_s": round(t_choose, 1), "wall_s": round(time.perf_counter() - t0, 1),
         "cost_per_second": cost.mean(0)[:5].round(3).tolist(), **_summary(total, success),
         "per_episode": total.tolist(), "chosen": pick.tolist(),
-        "commands": [log[np.isfinite(log[:, 0])].tolist() for log in np.stack(driven, 1)],
+        "commands": _driven_commands(driven),
     }  # fmt: skip
 
 
