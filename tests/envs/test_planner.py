@@ -77,6 +77,9 @@ def test_contact_probability_known_values():
     assert contact_probability(0.5**2 - 0.2**2, 0.5, 0.2) == pytest.approx(0.5)
     assert contact_probability(0.3**2, 0.5, 0.0) == 1.0
     assert contact_probability(0.6**2, 0.5, 0.0) == 0.0
+    for spread in (0.0, 0.2):  # an inactive Gremlin (reach -inf) or a NaN reach never touches
+        assert contact_probability(0.0, -np.inf, spread) == 0.0
+        assert contact_probability(0.01, np.nan, spread) == 0.0
 
 
 @settings(max_examples=30, deadline=None)

@@ -810,8 +810,11 @@ def contact_probability(d2: float, reach: float, spread: float) -> float:
     The circle point is ``sqrt(d2)`` metres from the robot; the Gremlin touches it (centre
     distance below ``reach`` metres) when its offset of length ``spread``
     points in a uniformly random direction: ``alpha / pi`` with ``alpha`` the half-angle of
-    the offsets that reach (law of cosines); 0/1 outside ``reach -+ spread``.
+    the offsets that reach (law of cosines); 0/1 outside ``reach -+ spread``. 0 for a
+    ``reach`` that is not positive (an inactive Gremlin's is ``-inf``) or NaN.
     """
+    if not reach > 0.0:
+        return 0.0
     if spread <= 0.0:
         return 1.0 if d2 < reach * reach else 0.0
     hi = reach + spread
