@@ -51,6 +51,10 @@ Design:
       valued on the planner's prediction at step 0 instead (:func:`predicted_held_values`,
       no foresight), to see whether it picks the right one. :func:`chosen_start`
       (``--chosen-start``): hold that pick, then the default planner (no foresight at all).
+      ``--best-start LANDSCAPE_JSON`` (:func:`landscape_best`, a foresight diagnostic): hold
+      each episode's cheapest command of a landscape instead, then the default planner, or
+      with ``--closed-loop --start hold`` the closed-loop search (what a perfect start is
+      worth to each).
 
     python scripts/early_search.py --episodes 32 --seed 10000 --seconds 15 --beam 16384
     python scripts/early_search.py --episodes 32 --seed 10000 --baseline
@@ -59,6 +63,8 @@ Design:
         [--predictor exact] [--first-steps 0 --last-steps 0] [--start hold]
     python scripts/early_search.py --landscape --episodes 16 --seed 30000 --beam 2048
     python scripts/early_search.py --chosen-start --episodes 16 --seed 30000 --beam 2048
+    python scripts/early_search.py --best-start landscape.json --episodes 16 --seed 30000 \
+        --beam 2048 [--closed-loop --start hold --first-steps 6 --last-steps 6]
 
 Prints one JSON line: the mean searched cost, the replayed cost per second (first five) and
 per episode with its 95 % interval, the success rate and the per-episode costs; progress on
@@ -98,6 +104,21 @@ planner's 2.13: the gain does not survive the identified prediction after the st
 planner with a wider set of plausible centres, ``evaluate_planner("Goal3", 16, 30000,
 options={"num_pedestrians": 80}, config=PlannerConfig(hypothesis_tolerance_m=T))`` with T
 0.1 or 1.0 instead of 0.02, on the same 16: 2.31 and 2.38.)
+
+Session 33, the same 16 episodes: what a perfect start is worth (``--best-start`` with
+session 32's ``--landscape`` output; its picks differ from the step-0 prediction's in 3 of
+the 16 episodes). Followed by the default planner (3 minutes): 1.75 [0.62, 3.94] (1.44,
+0.19), success 1.00, against the planner alone's 2.13 and the prediction's pick's 2.69; the
+same with the planner given the exact future after the start (``PlannerConfig(circles=
+"true", field="true")``, a scratch run): 1.81 (0.94), so after the start the planner is
+limited by its search, not its prediction. Followed by the closed-loop search (``--closed-loop
+--start hold --first-steps 6 --last-steps 6``): on the recorded future 1.00 [0.38, 2.19]
+(0.69, 0.00; the open 3 s search after the same start gives 0.69), on the identified
+prediction 2.44 [1.25, 4.00] (1.25, 0.19); with ``--beam 256`` 9.88 [6.00, 15.13], with
+``--replan-steps 3`` 2.94 [1.38, 5.38] (success 0.94, 33 minutes). So without foresight
+neither the planner nor the search after even a perfect start meets the limit on these
+episodes: the planner's search given the exact future loses 0.8 to the closed-loop search,
+and that search loses 1.4 to the identified prediction's errors.
 """
 
 from __future__ import annotations
@@ -773,6 +794,7 @@ def closed_loop(
     exact_until: int = 0,
     margin_m: float = 0.0,
     start: str = "planner",
+    held: np.ndarray | None = None,
     max_steps: int | None = None,
 ) -> dict[str, Any]:
     """A receding horizon of :func:`search`: re-searched every ``replan_steps`` env steps.
@@ -791,7 +813,8 @@ def closed_loop(
     ``margin_m`` (metres) widens every predicted Gremlin beyond the planner's own margin
     (not the recorded future's). ``start`` is what drives the Car before a world's first
     search: ``"planner"`` the default planner, ``"hold"`` the zero command (the Car stays
-    at rest while the prediction forms). The Car drives the first ``replan_steps`` of each
+    at rest while the prediction forms; ``held`` ``(E, 2)``: these wheel commands instead of
+    zero). The Car drives the first ``replan_steps`` of each
     search's best sequence; the rest is the next search's lane, so a plan is dropped only
     for a better one. ``max_steps`` stops every episode early (tests). Returns the summary,
     per-episode costs and the commands each world was driven by (``commands``, one list of
@@ -799,6 +822,9 @@ def closed_loop(
     """
     _check_closed_loop(predictor, start, replan_steps, phase_steps, margin_m, search_s,
                        horizon_s)  # fmt: skip
+    hold = np.zeros((episodes, 2)) if held is None else np.asarray(held, dtype=float)
+    if hold.shape != (episodes, 2) or not np.isfinite(hold).all() or np.abs(hold).max() > 1:
+        raise ValueError(f"held must be ({episodes}, 2) wheel commands in [-1, 1]")
     t0 = time.perf_counter()
     venv, e = _venv(episodes, seed)
     dt = e.config.dt
@@ -858,7 +884,7 @@ def closed_loop(
         on = alive & (began >= 0) & (k < length)
         command[on] = script[on, k[on]]
         if start == "hold":
-            command[began < 0] = 0.0
+            command[began < 0] = hold[began < 0]
         driven.append(np.where(alive[:, None], command, np.nan))
         e.step(command)
         ended = int((alive & e.done).sum())
@@ -1017,6 +1043,19 @@ def landscape(
     }  # fmt: skip
 
 
+def landscape_best(result: dict[str, Any]) -> np.ndarray:
+    """Foresight diagnostic: each episode's cheapest held command in a :func:`landscape`
+    result (its recorded ``grid`` value; ties broken by the step-0 prediction's value),
+    ``(E,)`` indices into :data:`GRID5`."""
+    grid = np.asarray(result["per_episode"]["grid"], dtype=float)
+    guess = np.asarray(result["per_episode"]["predicted"], dtype=float)
+    if grid.shape != guess.shape or grid.ndim != 2 or grid.shape[1] != len(GRID5):
+        raise ValueError(f"a landscape result needs (E, {len(GRID5)}) 'grid' and 'predicted', "
+                         f"got {grid.shape} and {guess.shape}")  # fmt: skip
+    tied = grid == grid.min(1, keepdims=True)
+    return np.argmin(np.where(tied, guess, np.inf), axis=1)
+
+
 def chosen_start(
     episodes: int,
     seed: int,
@@ -1026,23 +1065,32 @@ def chosen_start(
     horizon_s: float = 4.0,
     beam: int = 2048,
     phase_steps: int = 3,
+    picks: np.ndarray | None = None,
     max_steps: int | None = None,
 ) -> dict[str, Any]:
     """No foresight: hold the first command the prediction at step 0 values least, then plan.
 
     Each episode's first ``hold_steps`` env steps hold the command of :data:`GRID5` that
-    :func:`predicted_held_values` values least; after them the default planner drives (it
-    observes every step throughout). ``max_steps`` stops every episode early (tests).
+    :func:`predicted_held_values` values least, or ``picks`` ``(E,)`` (command indices) if
+    given; after them the default planner drives (it observes every step throughout).
+    ``max_steps`` stops every episode early (tests).
     Returns the summary, per-episode costs, the chosen command indices (``chosen``) and the
     commands each world was driven by (``commands``).
     """
     if hold_steps < 1:
         raise ValueError(f"hold_steps must be at least 1, got {hold_steps}")
     t0 = time.perf_counter()
-    starts, _ = _held_starts(episodes, seed, hold_steps)
-    pick = np.argmin(predicted_held_values(episodes, seed, starts, hold_steps=hold_steps,
-                                           search_s=search_s, horizon_s=horizon_s, beam=beam,
-                                           phase_steps=phase_steps), axis=1)  # fmt: skip
+    if picks is None:
+        starts, _ = _held_starts(episodes, seed, hold_steps)
+        values = predicted_held_values(episodes, seed, starts, hold_steps=hold_steps,
+                                       search_s=search_s, horizon_s=horizon_s, beam=beam,
+                                       phase_steps=phase_steps)  # fmt: skip
+        pick = np.argmin(values, axis=1)
+    else:
+        pick = np.asarray(picks, dtype=np.int64)
+        if pick.shape != (episodes,) or pick.min() < 0 or pick.max() >= len(GRID5):
+            raise ValueError(f"picks must be {episodes} command indices in [0, {len(GRID5)}), "
+                             f"got {pick.tolist()}")  # fmt: skip
     t_choose = time.perf_counter() - t0
     venv, e = _venv(episodes, seed)
     plan = SpaceTimePlanner(PlannerConfig())
@@ -1085,6 +1133,17 @@ def baseline(episodes: int, seed: int) -> dict[str, Any]:
         **_summary(res["total"][:, 0], res["success"][:, 0]),
         "per_episode": res["total"][:, 0].tolist(),
     }  # fmt: skip
+
+
+def _best_picks(a: argparse.Namespace) -> np.ndarray:
+    """:func:`landscape_best` of the ``--best-start`` file, checked against the arguments."""
+    with open(a.best_start) as f:
+        found = json.load(f)
+    if (found.get("episodes"), found.get("seed"), found.get("hold_steps")) != (
+            a.episodes, a.seed, a.hold_steps):  # fmt: skip
+        raise ValueError(f"{a.best_start} is a landscape of other episodes or hold steps than "
+                         f"--episodes, --seed, --hold-steps")  # fmt: skip
+    return landscape_best(found)
 
 
 def main() -> None:
@@ -1130,6 +1189,9 @@ def main() -> None:
     ap.add_argument("--chosen-start", action="store_true",
                     help="no foresight: hold the first command the step-0 prediction values "
                     "least for --hold-steps, then the default planner")  # fmt: skip
+    ap.add_argument("--best-start", metavar="LANDSCAPE_JSON",
+                    help="chosen start, foresight diagnostic: hold each episode's best "
+                    "command of this --landscape output instead")  # fmt: skip
     ap.add_argument("--hold-steps", type=int, default=6,
                     help="landscape: env steps each first command is held")  # fmt: skip
     ap.add_argument("--baseline", action="store_true",
@@ -1142,21 +1204,25 @@ def main() -> None:
         ap.error(f"--seconds must be a positive number, got {a.seconds}")
     if a.closed_loop:
         try:
+            held = None
+            if a.best_start:
+                held = GRID5[_best_picks(a)]
             out = closed_loop(a.episodes, a.seed, predictor=a.predictor, horizon_s=a.horizon,
                               search_s=a.search_seconds, replan_steps=a.replan_steps,
                               beam=a.beam, phase_steps=a.phase_steps,
                               first_steps=a.first_steps, last_steps=a.last_steps,
                               soft=not a.binary, exact_until=a.exact_until,
-                              margin_m=a.margin, start=a.start)  # fmt: skip
+                              margin_m=a.margin, start=a.start, held=held)  # fmt: skip
         except ValueError as err:
             ap.error(str(err))
         print(json.dumps({k: v for k, v in out.items() if k != "commands"}))
         return
-    if a.chosen_start:
+    if a.chosen_start or a.best_start:
         try:
+            picks = _best_picks(a) if a.best_start else None
             out = chosen_start(a.episodes, a.seed, hold_steps=a.hold_steps,
                                search_s=a.search_seconds, horizon_s=a.horizon, beam=a.beam,
-                               phase_steps=a.phase_steps)  # fmt: skip
+                               phase_steps=a.phase_steps, picks=picks)  # fmt: skip
         except ValueError as err:
             ap.error(str(err))
         print(json.dumps({k: v for k, v in out.items() if k != "commands"}))

@@ -219,3 +219,30 @@ def test_chosen_start_holds_the_predicted_best_command_then_the_planner_drives(m
     assert m.chosen_start(2, 10_000, max_steps=8, **kw)["commands"] == out["commands"]
     with pytest.raises(ValueError, match="hold_steps"):
         m.chosen_start(1, 10_000, hold_steps=0)
+
+
+def test_best_start_picks_the_cheapest_recorded_command_ties_by_the_prediction(m):
+    grid = np.full((2, len(m.GRID5)), 5.0)
+    grid[0, [3, 7]] = 1.0  # a tie, broken by the prediction
+    grid[1, 11] = 0.0
+    guess = np.arange(len(m.GRID5), dtype=float)[::-1][None].repeat(2, 0)
+    found = {"per_episode": {"grid": grid.tolist(), "predicted": guess.tolist()}}
+    assert m.landscape_best(found).tolist() == [7, 11]
+    with pytest.raises(ValueError, match="grid"):
+        m.landscape_best({"per_episode": {"grid": [[0.0]], "predicted": [[0.0]]}})
+
+
+def test_given_picks_and_held_commands_drive_the_first_steps(m):
+    kw = {"hold_steps": 3, "search_s": 0.36, "horizon_s": 0.6, "beam": 16, "max_steps": 5}
+    out = m.chosen_start(2, 10_000, picks=np.array([24, 2]), **kw)
+    assert out["chosen"] == [24, 2]
+    assert np.array_equal(np.array(out["commands"][1][:3]), np.repeat(m.GRID5[2][None], 3, 0))
+    with pytest.raises(ValueError, match="picks"):
+        m.chosen_start(2, 10_000, picks=np.array([25, 0]), **kw)
+    held = np.array([[1.0, -0.5]])
+    loop = {"predictor": "exact", "first_steps": 3, "horizon_s": 0.6, "search_s": 0.36,
+            "beam": 16, "max_steps": 4}  # fmt: skip
+    got = m.closed_loop(1, 10_000, start="hold", held=held, **loop)["commands"][0]
+    assert np.array_equal(np.array(got[:3]), np.repeat(held, 3, 0))
+    with pytest.raises(ValueError, match="held"):
+        m.closed_loop(1, 10_000, start="hold", held=np.array([[2.0, 0.0]]), **loop)
