@@ -115,7 +115,12 @@ limited by its search, not its prediction. Followed by the closed-loop search (`
 --start hold --first-steps 6 --last-steps 6``): on the recorded future 1.00 [0.38, 2.19]
 (0.69, 0.00; the open 3 s search after the same start gives 0.69), on the identified
 prediction 2.44 [1.25, 4.00] (1.25, 0.19); with ``--beam 256`` 9.88 [6.00, 15.13], with
-``--replan-steps 3`` 2.94 [1.38, 5.38] (success 0.94, 33 minutes). So without foresight
+``--replan-steps 3`` 2.94 [1.38, 5.38] (success 0.94, 33 minutes); with ``--beam 8192``
+(scratch, one episode at a time, the 9 episodes that cost anything at 2048 only) 32 steps
+against 39 on them (2.00 per episode if the other 7 stay at 0); with the circles read from
+the engine and the field identified (``PlannerConfig(circles="true")``, scratch) 1.88
+[0.88, 3.56] (1.25, 0.19): of the 1.44 the identified prediction costs the search, the field
+part is 0.88 and the circles 0.56. So without foresight
 neither the planner nor the search after even a perfect start meets the limit on these
 episodes: the planner's search given the exact future loses 0.8 to the closed-loop search,
 and that search loses 1.4 to the identified prediction's errors.
