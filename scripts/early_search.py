@@ -120,7 +120,10 @@ prediction 2.44 [1.25, 4.00] (1.25, 0.19); with ``--beam 256`` 9.88 [6.00, 15.13
 against 39 on them (2.00 per episode if the other 7 stay at 0); with the circles read from
 the engine and the field identified (``PlannerConfig(circles="true")``, scratch) 1.88
 [0.88, 3.56] (1.25, 0.19): of the 1.44 the identified prediction costs the search, the field
-part is 0.88 and the circles 0.56. So without foresight
+part is 0.88 and the circles 0.56. A floor of 0.05 m on the spread of every field-predicted
+Gremlin (``PlannerConfig(field_spread_m=0.05)``, scratch, 30 minutes) more than halves the
+first second (0.75 instead of 1.25) but the Car then hovers: 2.25 [0.75, 6.13] at success
+0.88 (1.25 at 0.88 with the circles from the engine). So without foresight
 neither the planner nor the search after even a perfect start meets the limit on these
 episodes: the planner's search given the exact future loses 0.8 to the closed-loop search,
 and that search loses 1.4 to the identified prediction's errors.
