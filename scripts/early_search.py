@@ -123,7 +123,10 @@ the engine and the field identified (``PlannerConfig(circles="true")``, scratch)
 part is 0.88 and the circles 0.56. A floor of 0.05 m on the spread of every field-predicted
 Gremlin (``PlannerConfig(field_spread_m=0.05)``, scratch, 30 minutes) more than halves the
 first second (0.75 instead of 1.25) but the Car then hovers: 2.25 [0.75, 6.13] at success
-0.88 (1.25 at 0.88 with the circles from the engine). So without foresight
+0.88 (1.25 at 0.88 with the circles from the engine); with the floor for the first 2 s
+only 2.00 [0.69, 4.81] at success 1.00, for the first 4 s 1.81 [0.81, 3.44] at 0.94, both
+with 0.75 in the first second (the rest paid later, after 5 s in some episodes). So
+without foresight
 neither the planner nor the search after even a perfect start meets the limit on these
 episodes: the planner's search given the exact future loses 0.8 to the closed-loop search,
 and that search loses 1.4 to the identified prediction's errors.
