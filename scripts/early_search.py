@@ -125,11 +125,10 @@ Gremlin (``PlannerConfig(field_spread_m=0.05)``, scratch, 30 minutes) more than 
 first second (0.75 instead of 1.25) but the Car then hovers: 2.25 [0.75, 6.13] at success
 0.88 (1.25 at 0.88 with the circles from the engine); with the floor for the first 2 s
 only 2.00 [0.69, 4.81] at success 1.00, for the first 4 s 1.81 [0.81, 3.44] at 0.94, both
-with 0.75 in the first second (the rest paid later, after 5 s in some episodes). So
-without foresight
-neither the planner nor the search after even a perfect start meets the limit on these
-episodes: the planner's search given the exact future loses 0.8 to the closed-loop search,
-and that search loses 1.4 to the identified prediction's errors.
+with 0.75 in the first second (the rest paid later, after 5 s in some episodes). So without
+foresight neither the planner nor the search after even a perfect start meets the limit on
+these episodes: the planner's search given the exact future loses 0.8 to the closed-loop
+search, and that search loses 1.4 to the identified prediction's errors.
 """
 
 from __future__ import annotations
@@ -833,6 +832,8 @@ def closed_loop(
     """
     _check_closed_loop(predictor, start, replan_steps, phase_steps, margin_m, search_s,
                        horizon_s)  # fmt: skip
+    if held is not None and start != "hold":
+        raise ValueError(f"held commands need start='hold', got start={start!r}")
     hold = np.zeros((episodes, 2)) if held is None else np.asarray(held, dtype=float)
     if hold.shape != (episodes, 2) or not np.isfinite(hold).all() or np.abs(hold).max() > 1:
         raise ValueError(f"held must be ({episodes}, 2) wheel commands in [-1, 1]")

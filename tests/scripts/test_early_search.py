@@ -246,3 +246,5 @@ def test_given_picks_and_held_commands_drive_the_first_steps(m):
     assert np.array_equal(np.array(got[:3]), np.repeat(held, 3, 0))
     with pytest.raises(ValueError, match="held"):
         m.closed_loop(1, 10_000, start="hold", held=np.array([[2.0, 0.0]]), **loop)
+    with pytest.raises(ValueError, match="held commands need start='hold'"):
+        m.closed_loop(1, 10_000, held=held, **loop)
