@@ -3,6 +3,8 @@
 import json
 import subprocess
 import sys
+from dataclasses import replace
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -283,6 +285,8 @@ def test_config_is_validated():
         PlannerConfig(primitives="all")
     with pytest.raises(ValueError, match="lattice_tolerance_rad"):
         PlannerConfig(lattice_tolerance_rad=0.0)
+    with pytest.raises(ValueError, match="field_spread_until_s"):
+        PlannerConfig(field_spread_until_s=float("nan"))
 
 
 def test_grid_primitives_keep_the_basic_ones_under_their_indices():
@@ -388,7 +392,8 @@ def test_plan_cli_writes_the_metrics(tmp_path):
     proc = subprocess.run(
         [sys.executable, "-m", "crowdpilot.cli", "plan", "Goal0", "--episodes", "2",
          "--num-envs", "2", "--json", "--out", str(out), "--beam", "32",
-         "--contact-weight", "50", "--naive-start", "--terminal", "crowd", "--field", "none"],
+         "--contact-weight", "50", "--naive-start", "--terminal", "crowd", "--field", "none",
+         "--field-spread", "0.05", "--field-spread-until", "1"],
         capture_output=True, text=True, timeout=600,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
@@ -403,16 +408,21 @@ def test_plan_cli_writes_the_metrics(tmp_path):
     assert res["planner"]["terminal"] == "crowd"
     assert not res["planner"]["start_from_velocity"]
     assert res["planner"]["field"] == "none"
+    assert res["planner"]["field_spread_m"] == 0.05
+    assert res["planner"]["field_spread_until_s"] == 1.0
 
 
-def test_plan_cli_refuses_the_true_field_without_the_true_circles():
-    proc = subprocess.run(
-        [sys.executable, "-m", "crowdpilot.cli", "plan", "Goal3", "--episodes", "1",
-         "--field", "true"],
-        capture_output=True, text=True, timeout=600,
-    )  # fmt: skip
-    assert proc.returncode != 0
-    assert "circles='true'" in proc.stderr
+def test_plan_cli_names_bad_planner_options():
+    for flags, named in (
+        (["--field", "true"], "circles='true'"),
+        (["--field-spread-until", "-1"], "field_spread_until_s must be None or a time >= 0"),
+    ):
+        proc = subprocess.run(
+            [sys.executable, "-m", "crowdpilot.cli", "plan", "Goal3", "--episodes", "1", *flags],
+            capture_output=True, text=True, timeout=600,
+        )  # fmt: skip
+        assert proc.returncode != 0
+        assert named in proc.stderr
 
 
 def _drive(task, config, steps, worlds=2, seed=4, **options):
@@ -448,6 +458,25 @@ def test_learned_field_narrows_the_mapped_gremlins_and_no_field_does_not():
     assert planner.field_map is None and (planner.predicted_obstacles(e)[3] == 0.2).all()
     e, planner = _drive("Goal2", PlannerConfig(), 5)  # no Perlin offsets on Goal2
     assert planner.field_map is None and (planner.predicted_obstacles(e)[3] == 0.0).all()
+
+
+def test_field_spread_floor_widens_the_mapped_gremlins_while_it_lasts():
+    config = PlannerConfig(field_spread_m=0.05, field_spread_until_s=1.0)
+    e, planner = _drive("Goal3", config, 40)  # 1.6 s: the floor is over
+    late = planner.predicted_obstacles(e)[3]
+    planner.config = replace(config, field_spread_m=0.0)
+    none = planner.predicted_obstacles(e)[3]
+    planner.config = replace(config, field_spread_until_s=None)
+    held = planner.predicted_obstacles(e)[3]
+    assert np.array_equal(late, none)
+    mapped = none < 0.2  # the unmapped keep sigma
+    assert (none[mapped] < 0.05).any() and (held[mapped] >= 0.05).all()
+    assert np.array_equal(held[~mapped], none[~mapped])
+    assert np.array_equal(held[mapped], np.maximum(none[mapped], 0.05))
+    # per world: each world's own episode time decides
+    planner.config = config
+    floor = planner._field_floor(SimpleNamespace(steps=np.array([24, 25])))
+    assert floor.tolist() == [0.05, 0.0]  # 0.96 s and 1.00 s
 
 
 def test_lattice_field_identifies_the_episodes_field_and_predicts_its_future():

@@ -471,6 +471,19 @@ def add_learning_parsers(sub: Any) -> None:
         "--circles true: the exact future, a diagnostic bound)",
     )
     p.add_argument(
+        "--field-spread",
+        type=float,
+        default=None,
+        help="least widening of a Gremlin the field map predicts, metres (default 0: the "
+        "map's own error estimate)",
+    )
+    p.add_argument(
+        "--field-spread-until",
+        type=float,
+        default=None,
+        help="hold --field-spread only for an episode's first seconds (default: throughout)",
+    )
+    p.add_argument(
         "--naive-start",
         action="store_true",
         help="plan an episode's first steps without the reported velocities, the smoothness "
@@ -498,6 +511,10 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         given["terminal"] = args.terminal
     if args.field is not None:
         given["field"] = args.field
+    if args.field_spread is not None:
+        given["field_spread_m"] = args.field_spread
+    if args.field_spread_until is not None:
+        given["field_spread_until_s"] = args.field_spread_until
     if args.naive_start:
         given.update(start_from_velocity=False, early_replan_steps=0, smooth_weight=0.0)
     options = {} if args.num_pedestrians is None else {"num_pedestrians": args.num_pedestrians}

@@ -254,6 +254,18 @@ Design:
       within the noise of the runs without it. The present offset is informative for only
       0.2-0.5 s (it turns at a median 2 rad/s), shorter than the ~1 s a Car needs to get
       out of a fast Gremlin's way.
+    * session 34 (digest a37fd2d6bc27; the same 32 validation episodes, where this planner
+      pays 0.97 / 1.44, with the circles read from the engine 1.00 / 1.22 and given the
+      exact future 0.94 / 1.13): a floor of 0.05 m on the spread of every field-predicted
+      Gremlin (``--field-spread 0.05``), which more than halved the closed-loop search's
+      first second after a perfect start (``scripts/early_search.py``), gives 0.84 / 1.69
+      throughout (the Car hovers), 1.00 / 1.56 for the first second only
+      (``--field-spread-until 1``) and 0.97 / 1.84 for the first 2 s; no margin
+      (``PlannerConfig(margin_m=0.0)``) 1.00 / 1.41, with the exact future 0.97 / 1.16;
+      primitives held 3 steps instead of 6 over the same horizon (``primitive_steps=3,
+      layers=24``) 0.38 / 6.59, with the exact future 0.53 / 3.97: 63 % and 47 % of the
+      episodes time out (longest stall 26 s and 22 s against 8 s), and the time limit is
+      where most of their cost is paid (3.81 of 6.59 after 8 s).
 
 Shapes: ``B`` worlds, ``N`` Gremlins, ``M`` hazards, ``H`` predicted steps, ``P`` primitives.
 """
@@ -401,6 +413,10 @@ class PlannerConfig:
     field_spread_m: float = 0.0
     """Least widening of a Gremlin's contact distance at steps the map predicts, metres
     (the map's own error estimate is used where it is larger)."""
+    field_spread_until_s: float | None = None
+    """The floor ``field_spread_m`` holds only while a world's episode time is below this,
+    seconds (None: the whole episode). The map is least certain early, when a wider set
+    costs little; later the wider set makes the Car wait for gaps that are open."""
     field_turn_per_m: float = 3.0
     """Assumed steepness of the field's angle (rad/m) for the map's error estimates."""
 
@@ -452,6 +468,11 @@ class PlannerConfig:
             v = float(getattr(self, name))
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
+        until = self.field_spread_until_s
+        if until is not None and not (math.isfinite(until) and until >= 0):
+            raise ValueError(
+                f"field_spread_until_s must be None or a time >= 0 seconds, got {until!r}"
+            )
         if not (math.isfinite(self.lattice_tolerance_rad) and self.lattice_tolerance_rad > 0):
             raise ValueError(
                 f"lattice_tolerance_rad must be > 0 radians, got {self.lattice_tolerance_rad!r}"
@@ -626,7 +647,7 @@ class SpaceTimePlanner:
         ``P`` hypotheses per Gremlin, Gremlin ``j``'s at ``j P .. j P + P - 1``), which are
         active ``(B, K)`` and the spread of each predicted centre ``(B, H, K)`` metres
         (``spread_m``; where the offset field map predicts the Gremlin, the map's error
-        estimate, at least ``field_spread_m``).
+        estimate, at least ``field_spread_m`` while ``field_spread_until_s`` lasts).
         """
         c = self.config
         b, n = self._shape
@@ -648,7 +669,7 @@ class SpaceTimePlanner:
             known = err < self.identifier.sigma
             here = known[..., None] & (np.arange(pts.shape[3]) == slot[..., None])[:, None]
             pts = np.where(here[..., None], fut[:, :, :, None], pts)
-            widened = np.maximum(err, c.field_spread_m)[..., None]
+            widened = np.maximum(err, self._field_floor(engine)[:, None, None])[..., None]
             spread = np.where(here, widened, spread)
         k, h = n * pts.shape[3], times.shape[1]
         return (
@@ -657,6 +678,15 @@ class SpaceTimePlanner:
             active.reshape(b, k),
             spread.reshape(b, h, k),
         )
+
+    def _field_floor(self, engine: Any) -> FloatArray:
+        """Each world's least field-predicted spread now, ``(B,)`` metres."""
+        c = self.config
+        b = self._shape[0]
+        if c.field_spread_until_s is None:
+            return np.full(b, c.field_spread_m)
+        now = np.asarray(engine.steps) * self.dt
+        return np.where(now < c.field_spread_until_s, c.field_spread_m, 0.0)
 
     def _field_prediction(self, engine: Any, times: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Gremlin positions with their Perlin offsets and their error estimates.
