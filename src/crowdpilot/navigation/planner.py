@@ -260,7 +260,7 @@ Design:
       exact future 0.94 / 1.13): a floor of 0.05 m on the spread of every field-predicted
       Gremlin (``--field-spread 0.05``), which more than halved the closed-loop search's
       first second after a perfect start (``scripts/early_search.py``), gives 0.84 / 1.69
-      throughout (the Car hovers), 1.00 / 1.56 for the first second only
+      throughout (16 % of the episodes time out), 1.00 / 1.56 for the first second only
       (``--field-spread-until 1``) and 0.97 / 1.84 for the first 2 s; no margin
       (``PlannerConfig(margin_m=0.0)``) 1.00 / 1.41, with the exact future 0.97 / 1.16;
       primitives held 3 steps instead of 6 over the same horizon (``primitive_steps=3,
@@ -416,8 +416,8 @@ class PlannerConfig:
     (the map's own error estimate is used where it is larger)."""
     field_spread_until_s: float | None = None
     """The floor ``field_spread_m`` holds only while a world's episode time is below this,
-    seconds (None: the whole episode). The map is least certain early, when a wider set
-    costs little; later the wider set makes the Car wait for gaps that are open."""
+    seconds (None: the whole episode). For study: on Goal3 with 80 Gremlins neither form
+    of the floor helps this planner (module doc, session 34)."""
     field_turn_per_m: float = 3.0
     """Assumed steepness of the field's angle (rad/m) for the map's error estimates."""
 
