@@ -9,7 +9,9 @@ anything else is evaluated. The table shows the metrics of
 evaluation (no training: the planner is a model-based controller); a second table says when
 in the episodes each row's cost was paid (stored with the row, ``cost_by_time``).
 
-    python scripts/planner_results.py --episodes 100 --seed 10000
+    python scripts/planner_results.py --episodes 100 --seed 10000 [--jobs 2]
+
+``--jobs 2`` evaluates two rows at a time, each on one of the two cores (the same results).
 """
 
 from __future__ import annotations
@@ -17,10 +19,13 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import multiprocessing
 import sys
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
+import numba
 import numpy as np
 
 from crowdpilot.evaluation.metrics import cost_by_time
@@ -93,26 +98,56 @@ def _inputs(res: dict[str, Any]) -> dict[str, Any]:
             "bins_s": res.get("cost_by_time", {}).get("bins_s")}  # fmt: skip
 
 
-def run(episodes: int, seed: int, out_dir: Path, num_envs: int) -> list[dict[str, Any]]:
-    """Evaluate (or reuse) every row; returns the results in row order."""
+def _evaluate_row(job: tuple[str, str, dict[str, Any], dict[str, Any], int, int, int, int]
+                  ) -> dict[str, Any]:  # fmt: skip
+    """One row's evaluation with its ``cost_by_time``; ``threads``: numba threads to use."""
+    _name, task, opts, popts, n, seed, num_envs, threads = job
+    if threads > 0:
+        numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+    recs: list[Any] = []
+    res = evaluate_planner(task, n, seed, num_envs, opts, PlannerConfig(**popts),
+                           records_out=recs)  # fmt: skip
+    res["cost_by_time"] = {
+        "bins_s": list(TIMING_BINS_S),
+        "cost_per_episode": cost_by_time(recs, TIMING_BINS_S).tolist(),
+    }
+    return res
+
+
+def run(episodes: int, seed: int, out_dir: Path, num_envs: int, jobs: int = 1
+        ) -> list[dict[str, Any]]:  # fmt: skip
+    """Evaluate (or reuse) every row; returns the results in row order.
+
+    ``jobs > 1``: the rows to evaluate run in that many worker processes at once, each with
+    its share of numba's threads (the results are the same: the planner's commands do not
+    depend on the thread count).
+    """
     out_dir.mkdir(parents=True, exist_ok=True)
-    results = []
+    found: dict[str, dict[str, Any]] = {}
+    todo = []
     for name, task, opts, popts in ROWS:
         cfg = PlannerConfig(**popts)
-        path = out_dir / f"{name}.json"
         n = min(episodes, EPISODES.get(name, episodes))
-        res = stored_result(path, _wanted(task, opts, cfg, n, seed), "planner row", _inputs)
+        res = stored_result(out_dir / f"{name}.json", _wanted(task, opts, cfg, n, seed),
+                            "planner row", _inputs)  # fmt: skip
         if res is None:
             print(f"evaluating {name} ({n} episodes)", flush=True)
-            recs: list[Any] = []
-            res = evaluate_planner(task, n, seed, num_envs, opts, cfg, records_out=recs)
-            res["cost_by_time"] = {
-                "bins_s": list(TIMING_BINS_S),
-                "cost_per_episode": cost_by_time(recs, TIMING_BINS_S).tolist(),
-            }
-            write_json_atomic(path, res)
-        results.append({"name": name, **res})
-    return results
+            todo.append((name, task, opts, popts, n, seed, num_envs, 0))
+        else:
+            found[name] = res
+    if jobs > 1 and len(todo) > 1:
+        share = max(1, numba.config.NUMBA_NUM_THREADS // jobs)
+        todo = [(*job[:-1], share) for job in todo]
+        # spawned, not forked: a fork of a process whose numba kernels ran OpenMP aborts
+        spawn = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=spawn) as pool:
+            done = list(pool.map(_evaluate_row, todo))
+    else:
+        done = [_evaluate_row(job) for job in todo]
+    for job, res in zip(todo, done, strict=True):
+        write_json_atomic(out_dir / f"{job[0]}.json", res)
+        found[job[0]] = res
+    return [{"name": name, **found[name]} for name, *_ in ROWS]
 
 
 def _num(x: float | None, fmt: str = "{:.2f}") -> str:
@@ -509,6 +544,9 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--seed", type=int, default=10_000)
     ap.add_argument("--num-envs", type=int, default=16)
+    ap.add_argument(
+        "--jobs", type=int, default=1, help="rows evaluated at the same time (worker processes)"
+    )
     ap.add_argument("--out-dir", default="runs/planner")
     ap.add_argument("--page", default="docs/planner.md")
     ap.add_argument(
@@ -517,7 +555,9 @@ def main() -> None:
         help="how the evaluation wall times were measured (printed on the page)",
     )
     args = ap.parse_args()
-    results = run(args.episodes, args.seed, Path(args.out_dir), args.num_envs)
+    if args.jobs < 1:
+        ap.error(f"--jobs must be >= 1, got {args.jobs}")
+    results = run(args.episodes, args.seed, Path(args.out_dir), args.num_envs, args.jobs)
     ident = identification_table()
     field = field_table()
     n80 = min(args.episodes, EPISODES["Goal3-80_exact"])

@@ -41,6 +41,19 @@ def test_rows_are_evaluated_once_then_reused(tmp_path, monkeypatch):
     assert "Wall times: a busy afternoon." in noted and "Wall times:" not in text
 
 
+def test_rows_in_worker_processes_give_the_same_results(tmp_path, monkeypatch):
+    m = _load()
+    small = {"beam": 16, "layers": 4}
+    monkeypatch.setattr(m, "ROWS", [("Goal0", "Goal0", {}, small), ("Goal1", "Goal1", {}, small)])
+    alone = m.run(2, 7, tmp_path / "alone", 2)
+    together = m.run(2, 7, tmp_path / "together", 2, jobs=2)
+    for a, b in zip(alone, together, strict=True):
+        a.pop("wall_s"), b.pop("wall_s")
+    assert [r["name"] for r in together] == ["Goal0", "Goal1"]
+    assert alone == together
+    assert sorted(p.name for p in (tmp_path / "together").iterdir()) == ["Goal0.json", "Goal1.json"]
+
+
 def test_a_row_stored_by_other_code_is_evaluated_again(tmp_path, monkeypatch):
     m = _load()
     monkeypatch.setattr(m, "ROWS", [("Goal0", "Goal0", {}, {"beam": 16, "layers": 4})])
