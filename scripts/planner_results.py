@@ -19,14 +19,17 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
-import multiprocessing
 import sys
-from concurrent.futures import ProcessPoolExecutor
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import numba
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import safe_rl_results as srl
 
 from crowdpilot.evaluation.metrics import cost_by_time
 from crowdpilot.files import store_result, stored_result, write_json_atomic, write_text_atomic
@@ -98,12 +101,13 @@ def _inputs(res: dict[str, Any]) -> dict[str, Any]:
             "bins_s": res.get("cost_by_time", {}).get("bins_s")}  # fmt: skip
 
 
-def _evaluate_row(job: tuple[str, str, dict[str, Any], dict[str, Any], int, int, int, int]
-                  ) -> dict[str, Any]:  # fmt: skip
-    """One row's evaluation with its ``cost_by_time``; ``threads``: numba threads to use."""
-    _name, task, opts, popts, n, seed, num_envs, threads = job
+def _evaluate_row(
+    job: tuple[str, str, dict[str, Any], dict[str, Any], int, int, int], threads: int = 0
+) -> dict[str, Any]:
+    """One row's evaluation with its ``cost_by_time`` (``threads`` > 0: numba threads)."""
+    _name, task, opts, popts, n, seed, num_envs = job
     if threads > 0:
-        numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+        numba.set_num_threads(threads)
     recs: list[Any] = []
     res = evaluate_planner(task, n, seed, num_envs, opts, PlannerConfig(**popts),
                            records_out=recs)  # fmt: skip
@@ -132,18 +136,12 @@ def run(episodes: int, seed: int, out_dir: Path, num_envs: int, jobs: int = 1
                             "planner row", _inputs)  # fmt: skip
         if res is None:
             print(f"evaluating {name} ({n} episodes)", flush=True)
-            todo.append((name, task, opts, popts, n, seed, num_envs, 0))
+            todo.append((name, task, opts, popts, n, seed, num_envs))
         else:
             found[name] = res
-    if jobs > 1 and len(todo) > 1:
-        share = max(1, numba.config.NUMBA_NUM_THREADS // jobs)
-        todo = [(*job[:-1], share) for job in todo]
-        # spawned, not forked: a fork of a process whose numba kernels ran OpenMP aborts
-        spawn = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=spawn) as pool:
-            done = list(pool.map(_evaluate_row, todo))
-    else:
-        done = [_evaluate_row(job) for job in todo]
+    jobs = min(jobs, len(todo))
+    share = max(1, numba.config.NUMBA_NUM_THREADS // jobs) if jobs > 1 else 0
+    done = srl.parallel_map(partial(_evaluate_row, threads=share), todo, jobs, spawn=True)
     for job, res in zip(todo, done, strict=True):
         write_json_atomic(out_dir / f"{job[0]}.json", res)
         found[job[0]] = res
@@ -265,8 +263,7 @@ def _cached_oracle(
 ) -> tuple[Any, dict[str, Any], dict[str, Any] | None]:
     """``gremlin_oracle``, the cache key of its first-second results for ``episodes`` from
     ``seed`` (inputs and code digest), and the result stored at ``path`` if its key matches."""
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    import gremlin_oracle as go
+    import gremlin_oracle as go  # a sibling script (scripts/ is on sys.path, above)
 
     key = {"episodes": episodes, "seed": seed, "steps": FLOOR_STEPS,
            "plans": [[g, list(p)] for g, p in go.EARLY_PLANS],

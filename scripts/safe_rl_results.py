@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import re
 import shutil
 import statistics
@@ -1212,11 +1213,16 @@ def _job(item: tuple[str, str, argparse.Namespace, int]) -> list[dict]:
     return _run(*item)
 
 
-def parallel_map(fn: Any, items: list[Any], jobs: int) -> list[Any]:
-    """``[fn(i) for i in items]``, in ``jobs`` worker processes when ``jobs > 1``."""
+def parallel_map(fn: Any, items: list[Any], jobs: int, spawn: bool = False) -> list[Any]:
+    """``[fn(i) for i in items]``, in ``jobs`` worker processes when ``jobs > 1``.
+
+    ``spawn``: start the workers as fresh interpreters instead of forks (needed once this
+    process has run numba's OpenMP kernels: a fork of it aborts).
+    """
     if jobs <= 1:
         return [fn(i) for i in items]
-    with ProcessPoolExecutor(max_workers=jobs) as pool:
+    context = multiprocessing.get_context("spawn") if spawn else None
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=context) as pool:
         return list(pool.map(fn, items))
 
 
