@@ -393,7 +393,7 @@ def test_plan_cli_writes_the_metrics(tmp_path):
         [sys.executable, "-m", "crowdpilot.cli", "plan", "Goal0", "--episodes", "2",
          "--num-envs", "2", "--json", "--out", str(out), "--beam", "32",
          "--contact-weight", "50", "--naive-start", "--terminal", "crowd", "--field", "none",
-         "--field-spread", "0.05", "--field-spread-until", "1"],
+         "--field-spread", "0.05", "--field-spread-until", "1", "--per-episode"],
         capture_output=True, text=True, timeout=600,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
@@ -410,6 +410,9 @@ def test_plan_cli_writes_the_metrics(tmp_path):
     assert res["planner"]["field"] == "none"
     assert res["planner"]["field_spread_m"] == 0.05
     assert res["planner"]["field_spread_until_s"] == 1.0
+    assert [r["seed"] for r in res["per_episode"]] == [10_000, 10_001]
+    assert res["cost_per_episode"] == sum(r["cost_per_episode"] for r in res["per_episode"]) / 2
+    assert sum(res["cost_by_second"]) == pytest.approx(res["cost_per_episode"])
 
 
 def test_plan_cli_names_bad_planner_options():

@@ -1,3 +1,4 @@
+import json
 import math
 
 import numpy as np
@@ -10,6 +11,7 @@ from crowdpilot.evaluation.metrics import (
     bootstrap_interval,
     cost_by_time,
     cost_events,
+    episode_details,
     longest_stall,
     mean_interval,
     progress_needed,
@@ -75,6 +77,26 @@ def test_cost_by_time_known_answers():
             cost_by_time([ep], bad)
     with pytest.raises(ValueError, match="at least one episode"):
         cost_by_time([], [0.0, 1.0])
+
+
+def test_episode_details_known_answers():
+    ok, late = _line_episode(steps=10), _line_episode(steps=30, success=False)
+    late.costs[:] = 0.0
+    late.costs[[0, 25, 29]] = 1.0  # t = 0 s, 1.0 s and 1.16 s
+    d = episode_details([ok, late], first_seed=500)
+    assert [r["seed"] for r in d["per_episode"]] == [500, 501]
+    first, second = d["per_episode"]
+    assert first["cost_per_episode"] == 2.0 and first["success_rate"] == 1.0
+    assert first["time_to_goal"] == pytest.approx(0.4)
+    assert second["cost_per_episode"] == 3.0 and second["timeout_rate"] == 1.0
+    assert second["time_to_goal"] is None  # does not qualify: null, not NaN
+    assert first["min_time_to_collision"] is None
+    # The longest episode lasts 1.2 s: two 1 s bins, the per-episode means of their costs.
+    assert d["cost_by_second"] == [pytest.approx((2.0 + 1.0) / 2), pytest.approx(2.0 / 2)]
+    json.dumps(d, allow_nan=False)  # every value is plain JSON
+    assert sum(d["cost_by_second"]) * 2 == sum(r["cost_per_episode"] for r in d["per_episode"])
+    with pytest.raises(ValueError, match="at least one episode"):
+        episode_details([], 0)
 
 
 def test_cost_events_known_answers():

@@ -1,4 +1,5 @@
 import json
+import math
 
 import numpy as np
 import pytest
@@ -154,6 +155,16 @@ def test_cli_train_evaluate_render(tmp_path, capsys):
     assert out["task"] == "crowdpilot/Goal1-v0" and out["episodes"] == 2
     assert main(["evaluate", str(run), "--task", "Goal2", "--episodes", "2", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["task"] == "crowdpilot/Goal2-v0"
+    args = ["evaluate", str(run), "--episodes", "3", "--seed", "3", "--per-episode", "--json"]
+    assert main(args) == 0
+    per = json.loads(capsys.readouterr().out)
+    rows = per["per_episode"]
+    assert [r["seed"] for r in rows] == [3, 4, 5]
+    for key in ("cost_per_episode", "success_rate", "episode_length"):
+        assert per[key] == pytest.approx(sum(r[key] for r in rows) / 3)
+    assert sum(per["cost_by_second"]) == pytest.approx(per["cost_per_episode"])
+    longest = max(r["episode_length"] for r in rows) * 0.04  # Goal1: 0.04 s per env step
+    assert len(per["cost_by_second"]) == max(1, math.ceil(longest - 1e-9))
     gif = tmp_path / "p.gif"
     assert (
         main(

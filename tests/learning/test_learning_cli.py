@@ -129,6 +129,14 @@ def test_finished_grid_run_resumes_to_more_episodes_and_is_never_overwritten(tmp
         assert len(z["returns"]) == 35
 
 
+def test_per_episode_is_for_continuous_runs_only(tmp_path, capsys):
+    run = tmp_path / "g"
+    assert main(["train", "GridGoal0", "--episodes", "3", "--out", str(run), "--quiet"]) == 0
+    assert main(["evaluate", str(run), "--episodes", "2", "--per-episode"]) == 2
+    assert "--per-episode" in capsys.readouterr().err
+    assert not (run / "eval.json").exists()
+
+
 def test_dqn_resume_is_a_clear_error(tmp_path, capsys):
     out = tmp_path / "d"
     args = ["train", "GridGoal1", "--algo", "dqn", "--episodes", "2", "--out", str(out)]

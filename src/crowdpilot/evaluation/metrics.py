@@ -49,7 +49,10 @@ key                              unit    per-episode value (episodes it averages
 
 plus ``episodes`` (count); ``evaluate_policy`` (what the continuous-task evaluators call)
 adds ``code_digest``, the :func:`crowdpilot.provenance.code_digest` of the code that
-evaluated.
+evaluated. :func:`episode_details` (``crowdpilot evaluate/plan --per-episode``) adds
+``per_episode`` (one object per episode, in order: its ``seed`` and every metric's value,
+``null`` where the episode does not qualify) and ``cost_by_second`` (element ``i``: the cost
+per episode paid in the ``i``-th second, ``[i, i + 1)`` s, up to the longest episode).
 Proportions use the Wilson score interval. The zero-inflated counts
 and times (:data:`BOOTSTRAP_KEYS`: the cost and the proximity times, zero in most episodes
 and large in a few; also the longest stall and the intervention rate, bounded below and
@@ -422,6 +425,26 @@ def episode_values(ep: EpisodeRecord) -> dict[str, float]:
         "intervention_rate": nan if layer is None or not ep.steps else float(np.mean(layer)),
         "handover_rate": nan if ep.handed_over is None else float(ep.handed_over),
     }
+
+
+def episode_details(episodes: Sequence[EpisodeRecord], first_seed: int) -> dict[str, Any]:
+    """Each episode's metric values and the cost per episode by second (module docstring).
+
+    ``first_seed``: the seed of ``episodes[0]`` (episode ``i`` was seeded ``first_seed + i``).
+    Returns ``{"per_episode": [...], "cost_by_second": [...]}``.
+
+    Raises:
+        ValueError: no episodes.
+    """
+    if len(episodes) == 0:
+        raise ValueError("episode_details needs at least one episode")
+    rows = [
+        {"seed": first_seed + i, **{k: _none(v) for k, v in episode_values(ep).items()}}
+        for i, ep in enumerate(episodes)
+    ]
+    longest = max(ep.steps * ep.dt for ep in episodes)
+    edges = [float(s) for s in range(max(1, math.ceil(longest - 1e-9)) + 1)]
+    return {"per_episode": rows, "cost_by_second": cost_by_time(episodes, edges).tolist()}
 
 
 def _none(x: float) -> float | None:

@@ -15,7 +15,12 @@ from typing import Any
 
 import numpy as np
 
-from crowdpilot.evaluation.metrics import EpisodeRecord, summarize, time_to_collision
+from crowdpilot.evaluation.metrics import (
+    EpisodeRecord,
+    episode_details,
+    summarize,
+    time_to_collision,
+)
 from crowdpilot.navigation.engine import (
     C_COST,
     C_OBSTACLE,
@@ -192,6 +197,7 @@ def evaluate_policy(
     shield: Any = None,
     progress: bool = False,
     records_out: list[EpisodeRecord] | None = None,
+    per_episode: bool = False,
 ) -> dict[str, Any]:
     """:func:`record_episodes` then :func:`~crowdpilot.evaluation.metrics.summarize`.
 
@@ -199,7 +205,9 @@ def evaluate_policy(
     code that produced it). With a ``shield``, it also has ``shield``: its options,
     ``override_rate`` (the fraction of the policy's commands it replaced) and
     ``fallback_rate`` (the fraction of steps without a safe candidate). A ``records_out``
-    list receives the recorded episodes (for metrics beyond the summary).
+    list receives the recorded episodes (for metrics beyond the summary). ``per_episode``
+    adds :func:`~crowdpilot.evaluation.metrics.episode_details` (``per_episode``,
+    ``cost_by_second``).
     """
     code = code_digest()  # before playing: the code that was loaded
     recs = record_episodes(
@@ -210,6 +218,8 @@ def evaluate_policy(
         records_out.extend(recs)
     out = summarize(recs)
     out["code_digest"] = code
+    if per_episode:
+        out.update(episode_details(recs, seed))
     if shield is not None:
         out["shield"] = shield.describe()
     return out

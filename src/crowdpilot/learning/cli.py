@@ -212,11 +212,13 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             seed=args.seed,
             shield=shield,
             progress=True,
+            per_episode=args.per_episode,
         )
     else:
-        if args.task is not None or shielded or filtered:
+        if args.task is not None or shielded or filtered or args.per_episode:
             raise ValueError(
-                "--task, --shield and --planner-filter are only for continuous-task runs"
+                "--task, --shield, --planner-filter and --per-episode are only for "
+                "continuous-task runs"
             )
         episodes = args.episodes if args.episodes is not None else 200
         result = evaluate_run(args.run, episodes=episodes, seed=args.seed)
@@ -413,6 +415,12 @@ def add_learning_parsers(sub: Any) -> None:
         "moves) after this many seconds without 0.5 m of progress towards the goal (or half "
         "the way left to the goal disc) (default 4.0; 0 never)",
     )
+    p.add_argument(
+        "--per-episode",
+        action="store_true",
+        help="continuous runs: also give each episode's values (per_episode) and the cost "
+        "per episode in each second (cost_by_second)",
+    )
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=_cmd_evaluate)
 
@@ -489,6 +497,12 @@ def add_learning_parsers(sub: Any) -> None:
         help="plan an episode's first steps without the reported velocities, the smoothness "
         "residuals and the early replanning (for comparison)",
     )
+    p.add_argument(
+        "--per-episode",
+        action="store_true",
+        help="also give each episode's values (per_episode) and the cost per episode in each "
+        "second (cost_by_second)",
+    )
     p.add_argument("--out", default=None, help="also write the JSON result here (atomically)")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=_cmd_plan)
@@ -526,6 +540,7 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         options=options,
         config=PlannerConfig(**given),
         progress=True,
+        per_episode=args.per_episode,
     )
     if args.out:
         write_json_atomic(Path(args.out), result)

@@ -1048,6 +1048,7 @@ def evaluate_continuous_run(
     env_options: dict[str, Any] | None = None,
     shield: Any = None,
     progress: bool = False,
+    per_episode: bool = False,
 ) -> dict[str, Any]:
     """Evaluate a run's final policy: the metrics of :mod:`crowdpilot.evaluation.metrics`.
 
@@ -1056,6 +1057,8 @@ def evaluate_continuous_run(
     ``{"cost_terms": ["hazard", "pedestrian"]}`` to score a run trained with a wider cost).
     ``shield``: a :class:`~crowdpilot.navigation.shield.PredictiveShield` filtering the
     policy's commands; a run trained with ``shield = true`` gets its own shield by default.
+    ``per_episode`` adds each episode's values and the cost by second
+    (:func:`~crowdpilot.evaluation.metrics.episode_details`).
     """
     from crowdpilot.evaluation.runner import evaluate_policy
 
@@ -1074,6 +1077,7 @@ def evaluate_continuous_run(
         options=options,
         shield=shield,
         progress=progress,
+        per_episode=per_episode,
     )
     return {"task": env_id, "algo": cfg["algo"], "run": str(run), "seed": seed, **res}
 

@@ -1290,6 +1290,7 @@ def evaluate_planner(
     config: PlannerConfig | None = None,
     progress: bool = False,
     records_out: list[Any] | None = None,
+    per_episode: bool = False,
 ) -> dict[str, Any]:
     """Evaluate the planner on ``task`` with the metrics of every evaluator.
 
@@ -1297,7 +1298,9 @@ def evaluate_planner(
     ``seed + i``) and summarises them with :mod:`crowdpilot.evaluation.metrics`; the result
     also has ``task``, ``seed``, ``options`` and ``planner`` (options and counters).
     ``progress`` shows a bar of finished episodes on stderr; a ``records_out`` list receives
-    the recorded episodes (:class:`~crowdpilot.evaluation.metrics.EpisodeRecord`).
+    the recorded episodes (:class:`~crowdpilot.evaluation.metrics.EpisodeRecord`);
+    ``per_episode`` adds each episode's values and the cost by second
+    (:func:`~crowdpilot.evaluation.metrics.episode_details`).
     """
     from crowdpilot.evaluation.runner import evaluate_policy
     from crowdpilot.learning.continuous import _task_name
@@ -1311,7 +1314,7 @@ def evaluate_planner(
 
     res = evaluate_policy(
         env_id, idle, episodes, seed=seed, num_envs=num_envs, options=options, shield=planner,
-        progress=progress, records_out=records_out,
+        progress=progress, records_out=records_out, per_episode=per_episode,
     )  # fmt: skip
     res["planner"] = res.pop("shield")
     for key in ("intervention_rate", "handover_rate"):  # the planner drives: no safety layer
