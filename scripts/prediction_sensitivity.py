@@ -38,11 +38,15 @@ from __future__ import annotations
 import argparse
 import copy
 import json
-from concurrent.futures import ProcessPoolExecutor
+import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import safe_rl_results as srl
 
 from crowdpilot.evaluation.runner import evaluate_policy
 from crowdpilot.files import read_json_object, write_text_atomic
@@ -264,12 +268,7 @@ def main() -> None:
     ap.add_argument("--docs", default="docs")
     ap.add_argument("--jobs", type=int, default=1, help="tasks evaluated at the same time")
     args = ap.parse_args()
-    jobs = [(label, args) for label in args.tasks]
-    if args.jobs > 1:
-        with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-            done = list(pool.map(_task, jobs))
-    else:
-        done = [_task(j) for j in jobs]
+    done = srl.parallel_map(_task, [(label, args) for label in args.tasks], args.jobs)
     table = [r for _, _, task_rows, _ in done for r in task_rows]
     errors = {label: err for label, err, _, _ in done}
     runs = {label: run for label, _, _, run in done}
