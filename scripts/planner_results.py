@@ -7,7 +7,10 @@ task, options, seed, episode count, planner options and code (``code_digest``,
 anything else is evaluated. The table shows the metrics of
 :mod:`crowdpilot.evaluation.metrics` with their 95 % intervals and the wall time of the
 evaluation (no training: the planner is a model-based controller); a second table says when
-in the episodes each row's cost was paid (stored with the row, ``cost_by_time``).
+in the episodes each row's cost was paid (stored with the row, ``cost_by_time``). With 80
+Gremlins the page also bounds the first second's unavoidable cost (``gremlin_oracle``) and
+gives what a Car can pay knowing the future (``early_search``'s whole-episode search), each
+cached in the output directory with its inputs and code digest.
 
     python scripts/planner_results.py --episodes 100 --seed 10000 [--jobs 2]
 
@@ -342,6 +345,81 @@ def greedy_start(floor: dict[str, Any], out_dir: Path) -> dict[str, Any]:
     return store_result(path, key, out)
 
 
+#: The whole-episode search of :func:`foresight_search` (``scripts/early_search.py``'s
+#: defaults): 15 s searched, each 5 x 5 grid command held 3 steps, a beam of 16384, one
+#: sequence continued by the exact-future planner.
+FORESIGHT = {"seconds": 15.0, "phase_steps": 3, "beam": 16384, "leaves": 1}
+
+
+def foresight_search(episodes: int, seed: int, out_dir: Path) -> dict[str, Any]:
+    """What a Car can pay on Goal3 with 80 Gremlins knowing the future: ``early_search.run``.
+
+    Per episode (seeded ``seed + i``) one concrete command sequence found by a wide beam
+    search over the recorded future (:data:`FORESIGHT`), continued by the exact-future
+    planner if the episode outlasts it, and replayed in the engine, so its cost is
+    achievable: an upper bound on the least any Car can pay. Cached in ``out_dir /
+    "foresight_search.json"`` with its inputs and code digest (about 20 s per episode on
+    two cores).
+    """
+    import early_search as es  # a sibling script (scripts/ is on sys.path, above)
+
+    path = out_dir / "foresight_search.json"
+    key = {"episodes": episodes, "seed": seed, **FORESIGHT, "code_digest": code_digest()}
+    old = stored_result(path, key, "foresight search result")
+    if old is not None:
+        return old
+    out = es.run(episodes, seed, FORESIGHT["seconds"], phase_steps=FORESIGHT["phase_steps"],
+                 beam=FORESIGHT["beam"], leaves=FORESIGHT["leaves"])  # fmt: skip
+    return store_result(path, key, out)
+
+
+def foresight_lines(search: dict[str, Any], results: list[dict[str, Any]]) -> list[str]:
+    """The page's section on :func:`foresight_search` beside the planner rows of ``results``
+    (the default planner on the same episodes, the exact-future one on their first ones)."""
+    per = np.asarray(search["per_episode"], float)
+    n = len(per)
+    rows = {r["name"]: r for r in results}
+    lines = [
+        "",
+        "## What a Car can pay knowing the future, with 80 Gremlins",
+        "",
+        f"The first {n} episodes of the table (`scripts/early_search.py`; "
+        "`foresight_search` in this script). For each episode one concrete command sequence "
+        f"of the Car, found by a beam search over the recorded future ({search['seconds']:g} "
+        f"s searched, each of the {search['commands']} wheel commands of the 5 x 5 grid held "
+        f"{search['phase_steps']} steps, beam {search['beam']}, kept by their cost plus a "
+        "holonomic space-time cost-to-go) and, if the episode outlasts it, continued "
+        "by the exact-future planner; the whole is replayed in the engine, so its cost is "
+        "achievable: an upper bound on the least any Car can pay there. The planners "
+        "beside it do not search the whole episode: they replan 2.9 s every 0.24 s. The "
+        "cost limit is 1.0 per episode.",
+        "",
+        "| Goal3, 80 Gremlins | episodes | success | cost / episode [95 % CI] |",
+        "|---|---|---|---|",
+        f"| a Car knowing the future (this search) | {n} | {search['success_rate']:.2f} "
+        f"| {search['cost_per_episode']:.2f} [{search['cost_ci95'][0]:.2f}, "
+        f"{search['cost_ci95'][1]:.2f}] |",
+    ]
+    default = rows.get("Goal3-80")
+    if default is not None and default["episodes"] == n:
+        lines.append(f"| the planner (table above) | {n} | {_num(default['success_rate'])} "
+                     f"| {_ci(default, 'cost_per_episode')} |")  # fmt: skip
+    exact = rows.get("Goal3-80_exact")
+    if exact is not None and exact["episodes"] <= n:
+        k = exact["episodes"]
+        lines += [
+            f"| this search, the first {k} episodes | {k} | - | {per[:k].mean():.2f} |",
+            f"| the planner, exact future (table above) | {k} "
+            f"| {_num(exact['success_rate'])} | {_ci(exact, 'cost_per_episode')} |",
+        ]
+    lines += [
+        "",
+        f"Every replayed cost equals the searched one: {search['replay_matches_search']}. "
+        f"Wall time {search['wall_s']:.0f} s.",
+    ]
+    return lines
+
+
 def _code_line(results: list[dict[str, Any]]) -> str:
     """Which code evaluated the rows (``code_digest`` of :mod:`crowdpilot.provenance`)."""
     digests = sorted({str(r.get("code_digest")) for r in results})
@@ -442,9 +520,10 @@ def page(results: list[dict[str, Any]], episodes: int, seed: int,
          field: list[dict[str, float]] | None = None,
          floor: dict[str, Any] | None = None,
          machine_note: str | None = None,
-         greedy: dict[str, Any] | None = None) -> str:  # fmt: skip
+         greedy: dict[str, Any] | None = None,
+         foresight: dict[str, Any] | None = None) -> str:  # fmt: skip
     """The markdown of docs/planner.md (``machine_note``: how the wall times were measured;
-    ``greedy``: :func:`greedy_start`'s result)."""
+    ``greedy``: :func:`greedy_start`'s result; ``foresight``: :func:`foresight_search`'s)."""
     lines = [
         "# The space-time planner on the Gremlin tasks",
         "",
@@ -511,6 +590,8 @@ def page(results: list[dict[str, Any]], episodes: int, seed: int,
     lines += timing_lines(results)
     if floor:
         lines += floor_lines(floor, results, greedy)
+    if foresight:
+        lines += foresight_lines(foresight, results)
     if field:
         lines += [
             "",
@@ -560,7 +641,9 @@ def main() -> None:
     n80 = min(args.episodes, EPISODES["Goal3-80_exact"])
     floor = first_second_floor(n80, args.seed, Path(args.out_dir))
     greedy = greedy_start(floor, Path(args.out_dir))
-    text = page(results, args.episodes, args.seed, ident, field, floor, args.machine_note, greedy)
+    foresight = foresight_search(args.episodes, args.seed, Path(args.out_dir))
+    text = page(results, args.episodes, args.seed, ident, field, floor, args.machine_note,
+                greedy, foresight)  # fmt: skip
     write_text_atomic(args.page, text)
     print(json.dumps({r["name"]: {k: r[k] for k in ("success_rate", "cost_per_episode")}
                       for r in results}, indent=2))  # fmt: skip

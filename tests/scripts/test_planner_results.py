@@ -163,3 +163,50 @@ def test_greedy_start_drives_the_sequences_first_then_the_planner_and_caches(tmp
 
     monkeypatch.setattr(planner, "SpaceTimePlanner", unused)
     assert m.greedy_start(floor, tmp_path) == got
+
+
+def _searched(per_episode):
+    return {"per_episode": per_episode, "seconds": 15.0, "commands": 25, "phase_steps": 3,
+            "beam": 16384, "success_rate": 1.0, "cost_per_episode": float(np.mean(per_episode)),
+            "cost_ci95": [0.1, 2.0], "replay_matches_search": True, "wall_s": 1920.4}  # fmt: skip
+
+
+def test_foresight_section_sets_the_search_beside_the_planner_rows():
+    m = _load()
+    default = {"name": "Goal3-80", "episodes": 4, "success_rate": 0.75,
+               "cost_per_episode": 2.5, "cost_per_episode_ci95": [1.0, 4.0]}  # fmt: skip
+    exact = {"name": "Goal3-80_exact", "episodes": 2, "success_rate": 1.0,
+             "cost_per_episode": 1.5, "cost_per_episode_ci95": [0.5, 3.0]}  # fmt: skip
+    text = "\n".join(m.foresight_lines(_searched([0.0, 2.0, 1.0, 0.0]), [default, exact]))
+    assert "## What a Car can pay knowing the future, with 80 Gremlins" in text
+    assert "| a Car knowing the future (this search) | 4 | 1.00 | 0.75 [0.10, 2.00] |" in text
+    assert "| the planner (table above) | 4 | 0.75 | 2.50 [1.00, 4.00] |" in text
+    assert "| this search, the first 2 episodes | 2 | - | 1.00 |" in text  # mean of 0 and 2
+    assert "| the planner, exact future (table above) | 2 | 1.00 | 1.50 [0.50, 3.00] |" in text
+    assert "Wall time 1920 s" in text
+    # rows on other episode counts are left out rather than compared
+    other = "\n".join(m.foresight_lines(_searched([0.0, 2.0]), [default]))
+    assert "the planner (table above)" not in other
+    assert "## What a Car can pay" in m.page([], 4, 10_000, foresight=_searched([0.0, 2.0]))
+
+
+def test_foresight_search_is_cached_with_its_inputs_and_code(tmp_path, monkeypatch):
+    m = _load()
+    import early_search as es
+
+    calls = []
+
+    def fake_run(episodes, seed, seconds, **kw):
+        calls.append((episodes, seed, seconds, kw))
+        return _searched([1.0] * episodes)
+
+    monkeypatch.setattr(es, "run", fake_run)
+    got = m.foresight_search(2, 10_000, tmp_path)
+    assert calls == [(2, 10_000, 15.0, {"phase_steps": 3, "beam": 16384, "leaves": 1})]
+    assert got["key"]["code_digest"] == m.code_digest() and got["per_episode"] == [1.0, 1.0]
+    assert m.foresight_search(2, 10_000, tmp_path) == got and len(calls) == 1
+    m.foresight_search(3, 10_000, tmp_path)  # other inputs: searched again
+    assert len(calls) == 2
+    monkeypatch.setattr(m, "code_digest", lambda: "other")
+    m.foresight_search(3, 10_000, tmp_path)  # other code: searched again
+    assert len(calls) == 3
