@@ -267,6 +267,15 @@ Design:
       layers=24``) 0.38 / 6.59, with the exact future 0.53 / 3.97: 63 % and 47 % of the
       episodes time out (longest stall 26 s and 22 s against 8 s), and the time limit is
       where most of their cost is paid (3.81 of 6.59 after 8 s).
+    * session 35 (the same 32 episodes): a Gremlin's plausible circles weighted as a
+      mixture instead of counted as independent Gremlins (each of its ``c`` hypotheses
+      weighted ``1 / c``, the Gremlin's chance of contact ``sum_h P_h / c`` in the search
+      and the weighted ``P_h`` in the cost-to-go; a scratch patch of both kernels): 1.00 /
+      1.44 against 0.97 / 1.44 (one timeout fewer, the same mean cost); on Goal3 (20
+      Gremlins, ``--seed 30000``, 32 episodes) 1.00 / 0.50 with and without it, the same
+      cost in every episode (time to goal 4.75 s against 4.80 s). The hypotheses last only
+      until the lattice gives the circles in closed form (0.24-0.72 s), and a contact
+      weight of 1000 makes half a contact nearly as unwanted as a whole one.
 
 Shapes: ``B`` worlds, ``N`` Gremlins, ``M`` hazards, ``H`` predicted steps, ``P`` primitives.
 """
