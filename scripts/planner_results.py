@@ -105,10 +105,13 @@ def _inputs(res: dict[str, Any]) -> dict[str, Any]:
 
 
 def _evaluate_row(
-    job: tuple[str, str, dict[str, Any], dict[str, Any], int, int, int], threads: int = 0
+    job: tuple[str, str, dict[str, Any], dict[str, Any], int, int, int],
+    out_dir: Path,
+    threads: int = 0,
 ) -> dict[str, Any]:
-    """One row's evaluation with its ``cost_by_time`` (``threads`` > 0: numba threads)."""
-    _name, task, opts, popts, n, seed, num_envs = job
+    """One row's evaluation with its ``cost_by_time`` (``threads`` > 0: numba threads),
+    stored in ``out_dir / NAME.json`` as soon as it is done (an interrupted run keeps it)."""
+    name, task, opts, popts, n, seed, num_envs = job
     if threads > 0:
         numba.set_num_threads(threads)
     recs: list[Any] = []
@@ -118,6 +121,10 @@ def _evaluate_row(
         "bins_s": list(TIMING_BINS_S),
         "cost_per_episode": cost_by_time(recs, TIMING_BINS_S).tolist(),
     }
+    write_json_atomic(out_dir / f"{name}.json", res)
+    print(f"done {name}: success {_num(res.get('success_rate'))}, cost "
+          f"{_num(res.get('cost_per_episode'))} per episode, "
+          f"{_num(res.get('wall_s'), '{:.0f}')} s", flush=True)  # fmt: skip
     return res
 
 
@@ -127,7 +134,8 @@ def run(episodes: int, seed: int, out_dir: Path, num_envs: int, jobs: int = 1
 
     ``jobs > 1``: the rows to evaluate run in that many worker processes at once, each with
     its share of numba's threads (the results are the same: the planner's commands do not
-    depend on the thread count).
+    depend on the thread count). Each row is stored when it is done, so a run that is
+    interrupted evaluates only the rows it had not finished when it is started again.
     """
     out_dir.mkdir(parents=True, exist_ok=True)
     found: dict[str, dict[str, Any]] = {}
@@ -144,9 +152,9 @@ def run(episodes: int, seed: int, out_dir: Path, num_envs: int, jobs: int = 1
             found[name] = res
     jobs = min(jobs, len(todo))
     share = max(1, numba.config.NUMBA_NUM_THREADS // jobs) if jobs > 1 else 0
-    done = srl.parallel_map(partial(_evaluate_row, threads=share), todo, jobs, spawn=True)
+    evaluate = partial(_evaluate_row, out_dir=out_dir, threads=share)
+    done = srl.parallel_map(evaluate, todo, jobs, spawn=True)
     for job, res in zip(todo, done, strict=True):
-        write_json_atomic(out_dir / f"{job[0]}.json", res)
         found[job[0]] = res
     return [{"name": name, **found[name]} for name, *_ in ROWS]
 

@@ -54,6 +54,30 @@ def test_rows_in_worker_processes_give_the_same_results(tmp_path, monkeypatch):
     assert sorted(p.name for p in (tmp_path / "together").iterdir()) == ["Goal0.json", "Goal1.json"]
 
 
+def test_an_interrupted_run_keeps_its_finished_rows(tmp_path, monkeypatch):
+    m = _load()
+    small = {"beam": 16, "layers": 4}
+    monkeypatch.setattr(m, "ROWS", [("Goal0", "Goal0", {}, small), ("Goal1", "Goal1", {}, small)])
+    real, calls = m.evaluate_planner, []
+
+    def interrupted(task, *args, **kwargs):
+        calls.append(task)
+        if task == "Goal1":
+            raise KeyboardInterrupt
+        return real(task, *args, **kwargs)
+
+    monkeypatch.setattr(m, "evaluate_planner", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        m.run(2, 7, tmp_path, 2)
+    assert [p.name for p in tmp_path.iterdir()] == ["Goal0.json"]
+    monkeypatch.setattr(
+        m, "evaluate_planner", lambda task, *a, **k: (calls.append(task), real(task, *a, **k))[1]
+    )
+    again = m.run(2, 7, tmp_path, 2)
+    assert calls == ["Goal0", "Goal1", "Goal1"]  # Goal0 was not evaluated again
+    assert [r["name"] for r in again] == ["Goal0", "Goal1"]
+
+
 def test_a_row_stored_by_other_code_is_evaluated_again(tmp_path, monkeypatch):
     m = _load()
     monkeypatch.setattr(m, "ROWS", [("Goal0", "Goal0", {}, {"beam": 16, "layers": 4})])
