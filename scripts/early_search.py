@@ -71,22 +71,23 @@ per episode with its 95 % interval, the success rate and the per-episode costs; 
 stderr.
 
 Measured (session 30, two cores; cost per episode, success): over the 100 evaluation episodes
-(``--episodes 100``, 32 minutes) 0.69 [0.40, 1.14], 1.00, against the exact-future planner's
-1.31 [0.85, 2.01] (docs/planner.md); on their first 32 0.84 against ``--baseline``'s 1.38
-(0.97), on 32 validation episodes (``--seed 30000``) 0.38 against 1.13 (0.94); with
+(``--episodes 100``, 32 minutes; the same in session 35 at code digest 4ce9539135a2, in 23
+minutes, as docs/planner.md's last section) 0.69 [0.40, 1.14], 1.00, against the exact-future
+planner's 1.31 [0.85, 2.01] (docs/planner.md); on their first 32 0.84 against ``--baseline``'s
+1.38 (0.97), on 32 validation episodes (``--seed 30000``) 0.38 against 1.13 (0.94); with
 ``--online`` on the first 32, 9.88 (0.97). Closed loop (session 31, 16 validation episodes,
-``--closed-loop --episodes 16 --seed 30000 --beam 2048``, 5-12 minutes each; cost per
-episode [95 % interval], in the first and the next second; success 1.00 unless said): the
-exact future from step 0 (``--predictor exact --first-steps 0``) 0.69 [0.19, 1.56] (0.69,
-0.00); the exact future after the default planner's first 5 steps (``--predictor exact``)
-2.19 [0.69, 5.56] (1.38, 0.69); the identified prediction once the lattice is known (step 5
-here) 2.75 [0.94, 6.69] (1.50, 0.94), the same with ``--binary``; the identified prediction
-from step 0 (``--first-steps 0 --last-steps 0``) 3.19 [1.31, 6.31] (1.75, 0.25); the exact
-future for the first search only, then the identified prediction (``--first-steps 0
---exact-until 6``) 1.94 [0.88, 4.00] (0.69, 0.25), with ``--margin 0.1`` 4.44 [2.06, 9.31]
-(2.00, 1.56) at success 0.50 (27 minutes: the robot hovers); the default
-planner alone on the same 16 (``crowdpilot plan Goal3 --num-pedestrians 80 --episodes 16
---seed 30000``) 2.13 [0.69, 5.31], success 0.94. Details in the planner's module docstring.
+``--closed-loop --episodes 16 --seed 30000 --beam 2048``, 5-12 minutes each; cost per episode
+[95 % interval], in the first and the next second; success 1.00 unless said): the exact future
+from step 0 (``--predictor exact --first-steps 0``) 0.69 [0.19, 1.56] (0.69, 0.00); the exact
+future after the default planner's first 5 steps (``--predictor exact``) 2.19 [0.69, 5.56]
+(1.38, 0.69); the identified prediction once the lattice is known (step 5 here) 2.75 [0.94,
+6.69] (1.50, 0.94), the same with ``--binary``; the identified prediction from step 0
+(``--first-steps 0 --last-steps 0``) 3.19 [1.31, 6.31] (1.75, 0.25); the exact future for the
+first search only, then the identified prediction (``--first-steps 0 --exact-until 6``) 1.94
+[0.88, 4.00] (0.69, 0.25), with ``--margin 0.1`` 4.44 [2.06, 9.31] (2.00, 1.56) at success
+0.50 (27 minutes: the robot hovers); the default planner alone on the same 16 (``crowdpilot
+plan Goal3 --num-pedestrians 80 --episodes 16 --seed 30000``) 2.13 [0.69, 5.31], success 0.94.
+Details in the planner's module docstring.
 
 Session 32, the same 16 episodes. Holding the Car at rest for the first 5 steps
 (``--start hold``) instead of the planner: 2.19 [0.88, 4.56] with the exact future after

@@ -420,11 +420,12 @@ def foresight_lines(search: dict[str, Any], results: list[dict[str, Any]]) -> li
             f"| the planner, exact future (table above) | {k} "
             f"| {_num(exact['success_rate'])} | {_ci(exact, 'cost_per_episode')} |",
         ]
-    lines += [
-        "",
-        f"Every replayed cost equals the searched one: {search['replay_matches_search']}. "
-        f"Wall time {search['wall_s']:.0f} s.",
-    ]
+    replay = (
+        "In every episode the replayed cost equals the searched one"
+        if search["replay_matches_search"]
+        else "The replayed costs differ from the searched ones (the table gives the replayed)"
+    )
+    lines += ["", f"{replay}. Wall time of the search: {search['wall_s']:.0f} s on two cores."]
     return lines
 
 

@@ -207,7 +207,9 @@ def test_foresight_section_sets_the_search_beside_the_planner_rows():
     assert "| the planner (table above) | 4 | 0.75 | 2.50 [1.00, 4.00] |" in text
     assert "| this search, the first 2 episodes | 2 | - | 1.00 |" in text  # mean of 0 and 2
     assert "| the planner, exact future (table above) | 2 | 1.00 | 1.50 [0.50, 3.00] |" in text
-    assert "Wall time 1920 s" in text
+    assert "the replayed cost equals the searched one. Wall time of the search: 1920 s" in text
+    differs = m.foresight_lines({**_searched([0.0]), "replay_matches_search": False}, [])
+    assert "The replayed costs differ from the searched ones" in "\n".join(differs)
     # rows on other episode counts are left out rather than compared
     other = "\n".join(m.foresight_lines(_searched([0.0, 2.0]), [default]))
     assert "the planner (table above)" not in other

@@ -126,7 +126,8 @@ Design:
       goals on Goal1).
 
     Measured with the lattice (docs/planner.md, ``python scripts/planner_results.py``; 100
-    evaluation episodes, code digest ae7313b604c2, every number the same at a37fd2d6bc27):
+    evaluation episodes, code digest ae7313b604c2, every number the same at a37fd2d6bc27 and
+    4ce9539135a2):
     Goal1 success 1.00 / cost 0.00, Goal2 1.00 / 0.18, Goal3 1.00 / 0.48 [0.23, 0.91],
     Goal3 with 80 Gremlins 0.98 [0.93, 0.99] / 1.41 [0.91, 2.16] with 2 % timeouts (0.99 of
     it in the first second, 0.32 in the next).
