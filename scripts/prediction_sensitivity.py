@@ -27,8 +27,10 @@ predictions of the Gremlins' next ``H`` positions:
 
 It also reports the tracker's own error one second ahead (median and 90th percentile over
 the Gremlins of the evaluation episodes' first worlds), to place it on that scale. Prints JSON
-and writes ``docs/prediction_sensitivity.md``. The clairvoyant rows are an analysis, not a
-method: no causal robot has them.
+and writes ``docs/prediction_sensitivity.md``. Each row is stored in its policy's run
+directory (``sensitivity_*.json``, with its inputs and code digest) as soon as it is
+evaluated and reused while they match, so an interrupted run resumes. The clairvoyant rows
+are an analysis, not a method: no causal robot has them.
 
     python scripts/prediction_sensitivity.py --tasks Goal2 Goal3 Goal3-80 --episodes 100 --jobs 2
 """
@@ -38,6 +40,7 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+import re
 import sys
 from pathlib import Path
 from typing import Any
@@ -49,7 +52,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import safe_rl_results as srl
 
 from crowdpilot.evaluation.runner import evaluate_policy
-from crowdpilot.files import read_json_object, write_text_atomic
+from crowdpilot.files import KEY as STORED_KEY
+from crowdpilot.files import read_json_object, store_result, stored_result, write_text_atomic
 from crowdpilot.learning.continuous import load_policy
 from crowdpilot.navigation.env import NavigationVectorEnv
 from crowdpilot.navigation.shield import PedestrianTracker, PredictiveShield, predict_ctrv
@@ -162,8 +166,20 @@ def tracker_error(task: str, options: dict, seed: int, worlds: int = 8, steps: i
     return {"median_m": float(np.median(err)), "p90_m": float(np.quantile(err, 0.9))}
 
 
+def _stored_name(prediction: str) -> str:
+    """File in the run directory that keeps the row of ``prediction`` (``exact + 0.1 m``
+    -> ``sensitivity_exact_0.1m.json``)."""
+    slug = re.sub(r"[^0-9A-Za-z.]+", "_", prediction.replace(" m", "m")).strip("_")
+    return f"sensitivity_{slug}.json"
+
+
 def rows(label: str, run: Path, episodes: int, seed: int) -> list[dict]:
-    """Evaluate ``run``'s policy on ``label`` with every prediction of the module docstring."""
+    """Evaluate ``run``'s policy on ``label`` with every prediction of the module docstring.
+
+    Each row is stored in the run directory (:func:`_stored_name`) with its inputs, the
+    policy's training and the evaluating code's digest as soon as it is evaluated, and reused
+    when they match, so an interrupted run of this script evaluates only what is left.
+    """
     task, options = TASKS[label]
     policy = load_policy(run, f"crowdpilot/{task}-v0")
     variants: list[tuple[str, Any]] = [("none", None), ("tracker", PredictiveShield())]
@@ -173,11 +189,16 @@ def rows(label: str, run: Path, episodes: int, seed: int) -> list[dict]:
         variants += [(f"circles +- {s:g} m", CircleShield(s)) for s in SPREADS]
     out = []
     for name, shield in variants:
-        s = evaluate_policy(
-            f"crowdpilot/{task}-v0", policy, episodes, seed=seed, options=options, shield=shield
-        )
-        out.append(
-            {
+        key = {"task": label, "prediction": name, "episodes": episodes, "seed": seed,
+               "trained": trained(run), "code_digest": code_digest()}  # fmt: skip
+        path = run / _stored_name(name)
+        row = stored_result(path, key, "prediction-sensitivity row")
+        if row is None:
+            s = evaluate_policy(
+                f"crowdpilot/{task}-v0", policy, episodes, seed=seed, options=options,
+                shield=shield,
+            )  # fmt: skip
+            row = store_result(path, key, {
                 "task": label,
                 "prediction": name,
                 "success_rate": s["success_rate"],
@@ -186,8 +207,8 @@ def rows(label: str, run: Path, episodes: int, seed: int) -> list[dict]:
                 "cost_per_episode_ci95": s["cost_per_episode_ci95"],
                 "fallback_rate": (s.get("shield") or {}).get("fallback_rate"),
                 "episodes": s["episodes"],
-            }
-        )
+            })  # fmt: skip
+        out.append({k: v for k, v in row.items() if k != STORED_KEY})
         print(json.dumps(out[-1]), flush=True)
     return out
 

@@ -110,3 +110,30 @@ def test_the_page_names_the_evaluating_code_and_each_policys_training(tmp_path):
     assert f"evaluated by crowdpilot digest {code_digest()}" in page
     assert "Goal2 1.23M steps, digest 0123456789ab" in page
     assert "| Goal2 | exact | 1.00 [0.90, 1.00] | 0.50 [0.10, 0.90] | 0.010 |" in page
+
+
+def test_rows_are_stored_in_the_run_and_reused_until_inputs_or_code_change(tmp_path, monkeypatch):
+    import json
+
+    (tmp_path / "metrics.json").write_text(json.dumps({"steps": 1000, "code_digest": "abc"}))
+    calls = []
+
+    def fake_evaluate(task, policy, episodes, seed, options, shield):
+        calls.append(shield)
+        return {"success_rate": 1.0, "success_rate_ci95": [0.5, 1.0], "cost_per_episode": 0.5,
+                "cost_per_episode_ci95": [0.0, 1.0], "episodes": episodes}  # fmt: skip
+
+    monkeypatch.setattr(sens, "load_policy", lambda run, env_id: None)
+    monkeypatch.setattr(sens, "evaluate_policy", fake_evaluate)
+    first = sens.rows("Goal2", tmp_path, 2, 10_000)
+    names = [r["prediction"] for r in first]
+    assert names == ["none", "tracker", "exact", "exact + 0.1 m", "exact + 0.2 m", "exact + 0.3 m"]
+    assert len(calls) == 6 and all("key" not in r for r in first)
+    stored = sorted(p.name for p in tmp_path.glob("sensitivity_*.json"))
+    assert "sensitivity_exact_0.1m.json" in stored and len(stored) == 6
+    assert sens.rows("Goal2", tmp_path, 2, 10_000) == first and len(calls) == 6  # reused
+    sens.rows("Goal2", tmp_path, 3, 10_000)  # other episodes: evaluated again
+    assert len(calls) == 12
+    monkeypatch.setattr(sens, "code_digest", lambda: "other")
+    sens.rows("Goal2", tmp_path, 3, 10_000)  # other code: evaluated again
+    assert len(calls) == 18
