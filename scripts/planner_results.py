@@ -273,12 +273,14 @@ def _cached_oracle(
     path: Path, episodes: int, seed: int
 ) -> tuple[Any, dict[str, Any], dict[str, Any] | None]:
     """``gremlin_oracle``, the cache key of its first-second results for ``episodes`` from
-    ``seed`` (inputs and code digest), and the result stored at ``path`` if its key matches."""
+    ``seed`` (inputs, code digest and the digest of this script and ``gremlin_oracle.py``,
+    whose own code computes them), and the result stored at ``path`` if its key matches."""
     import gremlin_oracle as go  # a sibling script (scripts/ is on sys.path, above)
 
     key = {"episodes": episodes, "seed": seed, "steps": FLOOR_STEPS,
            "plans": [[g, list(p)] for g, p in go.EARLY_PLANS],
-           "code_digest": code_digest()}  # fmt: skip
+           "code_digest": code_digest(),
+           "script_digest": srl.script_digest(go.__file__, __file__)}  # fmt: skip
     return go, key, stored_result(path, key, "oracle result")
 
 
@@ -367,12 +369,13 @@ def foresight_search(episodes: int, seed: int, out_dir: Path) -> dict[str, Any]:
     planner if the episode outlasts it, and replayed in the engine, so its cost is
     achievable: an upper bound on the least any Car can pay. Cached in ``out_dir /
     "foresight_search.json"`` with its inputs and code digest (about 20 s per episode on
-    two cores).
+    two cores); the key also has the digest of ``early_search.py``, whose own code it is.
     """
     import early_search as es  # a sibling script (scripts/ is on sys.path, above)
 
     path = out_dir / "foresight_search.json"
-    key = {"episodes": episodes, "seed": seed, **FORESIGHT, "code_digest": code_digest()}
+    key = {"episodes": episodes, "seed": seed, **FORESIGHT, "code_digest": code_digest(),
+           "script_digest": srl.script_digest(es.__file__)}  # fmt: skip
     old = stored_result(path, key, "foresight search result")
     if old is not None:
         return old

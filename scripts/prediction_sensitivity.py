@@ -176,9 +176,10 @@ def _stored_name(prediction: str) -> str:
 def rows(label: str, run: Path, episodes: int, seed: int) -> list[dict]:
     """Evaluate ``run``'s policy on ``label`` with every prediction of the module docstring.
 
-    Each row is stored in the run directory (:func:`_stored_name`) with its inputs, the
-    policy's training and the evaluating code's digest as soon as it is evaluated, and reused
-    when they match, so an interrupted run of this script evaluates only what is left.
+    Each row is stored in the run directory (:func:`_stored_name`) with its inputs, the policy's
+    training and the digests of the evaluating code and of this script (its shields are its own
+    code) as soon as it is evaluated, and reused when they match, so an interrupted run of this
+    script evaluates only what is left.
     """
     task, options = TASKS[label]
     policy = load_policy(run, f"crowdpilot/{task}-v0")
@@ -190,7 +191,8 @@ def rows(label: str, run: Path, episodes: int, seed: int) -> list[dict]:
     out = []
     for name, shield in variants:
         key = {"task": label, "prediction": name, "episodes": episodes, "seed": seed,
-               "trained": trained(run), "code_digest": code_digest()}  # fmt: skip
+               "trained": trained(run), "code_digest": code_digest(),
+               "script_digest": srl.script_digest(__file__)}  # fmt: skip
         path = run / _stored_name(name)
         row = stored_result(path, key, "prediction-sensitivity row")
         if row is None:

@@ -413,6 +413,10 @@ def test_plan_cli_writes_the_metrics(tmp_path):
     assert [r["seed"] for r in res["per_episode"]] == [10_000, 10_001]
     assert res["cost_per_episode"] == sum(r["cost_per_episode"] for r in res["per_episode"]) / 2
     assert sum(res["cost_by_second"]) == pytest.approx(res["cost_per_episode"])
+    # the planner drives: no safety layer's rates, in the summary or in any episode
+    assert res["intervention_rate"] is None and res["handover_rate"] is None
+    assert all(r["intervention_rate"] is None for r in res["per_episode"])
+    assert all(r["handover_rate"] is None for r in res["per_episode"])
 
 
 def test_plan_cli_names_bad_planner_options():

@@ -95,6 +95,10 @@ def test_episode_details_known_answers():
     assert d["cost_by_second"] == [pytest.approx((2.0 + 1.0) / 2), pytest.approx(2.0 / 2)]
     json.dumps(d, allow_nan=False)  # every value is plain JSON
     assert sum(d["cost_by_second"]) * 2 == sum(r["cost_per_episode"] for r in d["per_episode"])
+    # An episode of exactly 1 s (25 steps of 0.04 s) has one bin; a step more starts a second.
+    for steps, bins in ((24, 1), (25, 1), (26, 2), (1000, 40), (1001, 41)):
+        ep = _line_episode(steps=steps)
+        assert len(episode_details([ep], 0)["cost_by_second"]) == bins, steps
     with pytest.raises(ValueError, match="at least one episode"):
         episode_details([], 0)
 

@@ -1,5 +1,4 @@
 import json
-import math
 
 import numpy as np
 import pytest
@@ -163,8 +162,6 @@ def test_cli_train_evaluate_render(tmp_path, capsys):
     for key in ("cost_per_episode", "success_rate", "episode_length"):
         assert per[key] == pytest.approx(sum(r[key] for r in rows) / 3)
     assert sum(per["cost_by_second"]) == pytest.approx(per["cost_per_episode"])
-    longest = max(r["episode_length"] for r in rows) * 0.04  # Goal1: 0.04 s per env step
-    assert len(per["cost_by_second"]) == max(1, math.ceil(longest - 1e-9))
     gif = tmp_path / "p.gif"
     assert (
         main(

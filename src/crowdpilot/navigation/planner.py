@@ -1329,5 +1329,7 @@ def evaluate_planner(
     res["planner"] = res.pop("shield")
     for key in ("intervention_rate", "handover_rate"):  # the planner drives: no safety layer
         res[key], res[f"{key}_ci95"], res[f"{key}_n"] = None, None, 0
+        for row in res.get("per_episode", []):
+            row[key] = None
     res["wall_s"] = time.perf_counter() - start
     return {"task": env_id, "algo": "planner", "seed": seed, "options": options or {}, **res}
