@@ -42,7 +42,7 @@ from crowdpilot.navigation.planner import (
     evaluate_planner,
     exact_future,
 )
-from crowdpilot.provenance import code_digest
+from crowdpilot.provenance import code_digest, script_digest
 
 #: (row name, task, env options, planner options)
 ROWS: list[tuple[str, str, dict[str, Any], dict[str, Any]]] = [
@@ -280,7 +280,7 @@ def _cached_oracle(
     key = {"episodes": episodes, "seed": seed, "steps": FLOOR_STEPS,
            "plans": [[g, list(p)] for g, p in go.EARLY_PLANS],
            "code_digest": code_digest(),
-           "script_digest": srl.script_digest(go.__file__, __file__)}  # fmt: skip
+           "script_digest": script_digest(go.__file__, __file__)}  # fmt: skip
     return go, key, stored_result(path, key, "oracle result")
 
 
@@ -375,7 +375,7 @@ def foresight_search(episodes: int, seed: int, out_dir: Path) -> dict[str, Any]:
 
     path = out_dir / "foresight_search.json"
     key = {"episodes": episodes, "seed": seed, **FORESIGHT, "code_digest": code_digest(),
-           "script_digest": srl.script_digest(es.__file__)}  # fmt: skip
+           "script_digest": script_digest(es.__file__)}  # fmt: skip
     old = stored_result(path, key, "foresight search result")
     if old is not None:
         return old

@@ -57,7 +57,7 @@ from crowdpilot.files import read_json_object, store_result, stored_result, writ
 from crowdpilot.learning.continuous import load_policy
 from crowdpilot.navigation.env import NavigationVectorEnv
 from crowdpilot.navigation.shield import PedestrianTracker, PredictiveShield, predict_ctrv
-from crowdpilot.provenance import code_digest
+from crowdpilot.provenance import code_digest, script_digest
 
 TASKS = {
     "Goal2": ("Goal2", {}),
@@ -189,10 +189,10 @@ def rows(label: str, run: Path, episodes: int, seed: int) -> list[dict]:
     if task == "Goal3":
         variants += [(f"circles +- {s:g} m", CircleShield(s)) for s in SPREADS]
     out = []
+    made_by = {"trained": trained(run), "code_digest": code_digest(),
+               "script_digest": script_digest(__file__)}  # fmt: skip
     for name, shield in variants:
-        key = {"task": label, "prediction": name, "episodes": episodes, "seed": seed,
-               "trained": trained(run), "code_digest": code_digest(),
-               "script_digest": srl.script_digest(__file__)}  # fmt: skip
+        key = {"task": label, "prediction": name, "episodes": episodes, "seed": seed, **made_by}
         path = run / _stored_name(name)
         row = stored_result(path, key, "prediction-sensitivity row")
         if row is None:

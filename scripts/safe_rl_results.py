@@ -1213,31 +1213,6 @@ def _job(item: tuple[str, str, argparse.Namespace, int]) -> list[dict]:
     return _run(*item)
 
 
-def script_digest(*paths: str | Path) -> str:
-    """Digest of script files whose own code computes a cached result (``scripts/`` is not
-    part of :func:`~crowdpilot.provenance.code_digest`): the SHA-256 of each file's name and
-    syntax tree without string statements, so docstrings, comments and layout do not change
-    it (:data:`~crowdpilot.provenance.DIGEST_CHARS` hex digits).
-
-    Raises:
-        ValueError: a file cannot be read or is not valid Python (named).
-    """
-    import ast
-    import hashlib
-    import sys
-
-    from crowdpilot.provenance import DIGEST_CHARS, _DropStringStatements
-
-    h = hashlib.sha256(f"python {sys.version_info.major}.{sys.version_info.minor}\0".encode())
-    for path in map(Path, paths):
-        try:
-            tree = _DropStringStatements().visit(ast.parse(path.read_bytes(), str(path)))
-        except (OSError, SyntaxError, ValueError) as exc:
-            raise ValueError(f"{path}: cannot digest this script ({exc})") from exc
-        h.update(path.name.encode() + b"\0" + ast.dump(tree).encode() + b"\0")
-    return h.hexdigest()[:DIGEST_CHARS]
-
-
 def parallel_map(fn: Any, items: list[Any], jobs: int, spawn: bool = False) -> list[Any]:
     """``[fn(i) for i in items]``, in ``jobs`` worker processes when ``jobs > 1``.
 

@@ -9,6 +9,7 @@ from crowdpilot.provenance import (
     DIGEST_CHARS,
     RUN_CODE_FILE,
     code_digest,
+    script_digest,
     set_aside,
     source_digest,
     stamp_run,
@@ -126,3 +127,21 @@ def test_set_aside_keeps_every_old_run(tmp_path):
         assert set_aside(run) == tmp_path / f"Goal1_ppo.stale{k}"
     assert not run.exists()
     assert (tmp_path / "Goal1_ppo.stale2" / "metrics.json").read_text() == "2"
+
+
+def test_script_digest_ignores_docs_and_layout_but_not_code(tmp_path):
+    a = tmp_path / "a.py"
+    a.write_text('"""Doc."""\n\nX = 1\n\n\ndef f():\n    """Doc."""\n    return X  # why\n')
+    base = script_digest(a)
+    a.write_text('"""Other doc."""\nX = 1\ndef f():\n    return X\n')
+    assert script_digest(a) == base  # docstrings, comments and blank lines
+    a.write_text('"""Doc."""\nX = 2\ndef f():\n    return X\n')
+    assert script_digest(a) != base  # a constant
+    b = tmp_path / "b.py"
+    b.write_text("X = 1\n")
+    assert script_digest(a, b) != script_digest(a)
+    b.write_text("def (:\n")
+    with pytest.raises(ValueError, match=r"b\.py: cannot digest this"):
+        script_digest(a, b)
+    with pytest.raises(ValueError, match=r"missing\.py"):
+        script_digest(tmp_path / "missing.py")

@@ -77,14 +77,38 @@ def source_digest(root: Path) -> str:
         rel = path.relative_to(root)
         if _skipped(rel):
             continue
-        try:
-            data = path.read_bytes()
-            if path.suffix == ".py":
-                tree = _DropStringStatements().visit(ast.parse(data, filename=str(path)))
-                data = ast.dump(tree).encode()
-        except (OSError, SyntaxError, ValueError) as exc:
-            raise ValueError(f"{path}: cannot digest this source file ({exc})") from exc
-        h.update(rel.as_posix().encode() + b"\0" + data + b"\0")
+        h.update(rel.as_posix().encode() + b"\0" + _digested_bytes(path) + b"\0")
+    return h.hexdigest()[:DIGEST_CHARS]
+
+
+def _digested_bytes(path: Path) -> bytes:
+    """What a digest covers of one file (``ValueError`` naming a file it cannot read).
+
+    A ``.py`` file's syntax tree without string statements; any other file's bytes.
+    """
+    try:
+        data = path.read_bytes()
+        if path.suffix == ".py":
+            tree = _DropStringStatements().visit(ast.parse(data, filename=str(path)))
+            data = ast.dump(tree).encode()
+    except (OSError, SyntaxError, ValueError) as exc:
+        raise ValueError(f"{path}: cannot digest this source file ({exc})") from exc
+    return data
+
+
+def script_digest(*paths: str | Path) -> str:
+    """Digest (:data:`DIGEST_CHARS` hex digits) of files outside the package.
+
+    For the ``scripts/`` whose own code computes a cached result (:func:`code_digest` does
+    not cover them), by the rules of :func:`source_digest`: docstrings, comments and layout
+    do not change it. The files are named by their file names, not their directories.
+
+    Raises:
+        ValueError: a file cannot be read or is not valid Python (named).
+    """
+    h = hashlib.sha256(f"python {sys.version_info.major}.{sys.version_info.minor}\0".encode())
+    for path in map(Path, paths):
+        h.update(path.name.encode() + b"\0" + _digested_bytes(path) + b"\0")
     return h.hexdigest()[:DIGEST_CHARS]
 
 

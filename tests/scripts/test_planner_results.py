@@ -236,6 +236,6 @@ def test_foresight_search_is_cached_with_its_inputs_and_code(tmp_path, monkeypat
     monkeypatch.setattr(m, "code_digest", lambda: "other")
     m.foresight_search(3, 10_000, tmp_path)  # other code: searched again
     assert len(calls) == 3
-    monkeypatch.setattr(m.srl, "script_digest", lambda *paths: "edited")
+    monkeypatch.setattr(m, "script_digest", lambda *paths: "edited")
     m.foresight_search(3, 10_000, tmp_path)  # early_search.py edited: searched again
     assert len(calls) == 4

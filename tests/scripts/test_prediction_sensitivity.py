@@ -137,7 +137,7 @@ def test_rows_are_stored_in_the_run_and_reused_until_inputs_or_code_change(tmp_p
     monkeypatch.setattr(sens, "code_digest", lambda: "other")
     sens.rows("Goal2", tmp_path, 3, 10_000)  # other code: evaluated again
     assert len(calls) == 18
-    monkeypatch.setattr(sens.srl, "script_digest", lambda *paths: "edited")
+    monkeypatch.setattr(sens, "script_digest", lambda *paths: "edited")
     sens.rows("Goal2", tmp_path, 3, 10_000)  # this script edited: evaluated again
     assert len(calls) == 24
     (tmp_path / "metrics.json").write_text(json.dumps({"steps": 2000, "code_digest": "abc"}))

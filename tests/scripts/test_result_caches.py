@@ -443,22 +443,3 @@ def test_safe_rl_results_trains_extra_seeds_in_their_own_directories(tmp_path, m
     assert (tmp_path / "Goal0_reinforce" / "metrics.json").is_file()
     seed_rows = [{**row, "curve": []}]
     assert m._analysis([], [], seed_rows) is None  # the page's own rows are missing
-
-
-def test_script_digest_ignores_docs_and_layout_but_not_code(tmp_path):
-    srl = _load("safe_rl_results")
-    a = tmp_path / "a.py"
-    a.write_text('"""Doc."""\n\nX = 1\n\n\ndef f():\n    """Doc."""\n    return X  # why\n')
-    base = srl.script_digest(a)
-    a.write_text('"""Other doc."""\nX = 1\ndef f():\n    return X\n')
-    assert srl.script_digest(a) == base  # docstrings, comments and blank lines
-    a.write_text('"""Doc."""\nX = 2\ndef f():\n    return X\n')
-    assert srl.script_digest(a) != base  # a constant
-    b = tmp_path / "b.py"
-    b.write_text("X = 1\n")
-    assert srl.script_digest(a, b) != srl.script_digest(a)
-    b.write_text("def (:\n")
-    with pytest.raises(ValueError, match=r"b\.py: cannot digest this script"):
-        srl.script_digest(a, b)
-    with pytest.raises(ValueError, match=r"missing\.py"):
-        srl.script_digest(tmp_path / "missing.py")
