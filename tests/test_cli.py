@@ -148,7 +148,7 @@ def test_inconsistent_trajectory_rows_are_named(tmp_path, column, values, match)
         ["irl", "render", "{d}", "--scenario", "lanes", "--out", "{d}.png"],
     ],
 )
-@pytest.mark.parametrize("seed", ["-1", "x"])
+@pytest.mark.parametrize("seed", ["-1", "x", "99999999999"])
 def test_every_seed_flag_must_be_a_non_negative_integer(tmp_path, capsys, command, seed):
     from crowdpilot.cli import main
 
@@ -157,7 +157,8 @@ def test_every_seed_flag_must_be_a_non_negative_integer(tmp_path, capsys, comman
         main([*args, "--seed", seed])
     assert exc.value.code == 2
     err = capsys.readouterr().err
-    assert "argument --seed" in err and "integer >= 0" in err and "Traceback" not in err
+    bound = "integer >= 0" if seed != "99999999999" else "integer <= 2147483647"
+    assert "argument --seed" in err and bound in err and "Traceback" not in err
     assert not list(tmp_path.iterdir())
 
 

@@ -32,14 +32,21 @@ class CliError(Exception):
     """A user-facing error: printed without a traceback."""
 
 
-def non_negative_int(text: str) -> int:
-    """Argparse type of every ``--seed``: an integer >= 0 (argparse names the flag)."""
+#: Largest ``--seed``: episodes, worlds and stages are seeded ``seed + i``, and numpy's legacy
+#: and torch's seeds stop at ``2**32 - 1`` (the same bound as ``ContinuousTrainConfig.seed``).
+MAX_SEED = 2**31 - 1
+
+
+def seed_int(text: str) -> int:
+    """Argparse type of every ``--seed``: an integer in ``[0, MAX_SEED]`` (argparse names it)."""
     try:
         value = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text!r}") from None
     if value < 0:
         raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {value}")
+    if value > MAX_SEED:
+        raise argparse.ArgumentTypeError(f"must be an integer <= {MAX_SEED}, got {value}")
     return value
 
 
@@ -122,7 +129,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scenario", help="built-in scenario name or path to a scenario .toml file")
     p.add_argument("--model", choices=MODEL_NAMES, default="continuum", help="crowd model")
     p.add_argument("--steps", type=int, default=300, help="number of steps (default 300)")
-    p.add_argument("--seed", type=non_negative_int, default=0, help="random seed (default 0)")
+    p.add_argument("--seed", type=seed_int, default=0, help="random seed (default 0)")
     p.add_argument(
         "--dt",
         type=float,

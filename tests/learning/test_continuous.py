@@ -2,6 +2,7 @@ import json
 
 import numpy as np
 import pytest
+from run_interruptions import train_interrupted
 
 from crowdpilot.cli import main
 from crowdpilot.learning import continuous
@@ -55,24 +56,9 @@ def test_each_algorithm_trains_saves_and_evaluates(tmp_path, algo):
         assert m["lagrange_multiplier"] is not None
 
 
-def _train_interrupted(cfg, out, monkeypatch, after_steps=600):
-    """Train ``cfg`` into ``out`` until a KeyboardInterrupt after ``after_steps`` env steps."""
-    orig = continuous.Tracker.on_step
-
-    def interrupted(self, steps, dones, infos):
-        if steps > after_steps:
-            raise KeyboardInterrupt
-        return orig(self, steps, dones, infos)
-
-    monkeypatch.setattr(continuous.Tracker, "on_step", interrupted)
-    with pytest.raises(KeyboardInterrupt):
-        train_continuous(cfg, out, progress=False)
-    monkeypatch.setattr(continuous.Tracker, "on_step", orig)
-
-
 def test_resume_after_interruption_continues_step_count(tmp_path, monkeypatch):
     cfg = _cfg(algo="ppo-lag", steps=1280, checkpoint_every=256)
-    _train_interrupted(cfg, tmp_path, monkeypatch)
+    train_interrupted(cfg, tmp_path, monkeypatch)
     state = json.loads((tmp_path / "state.json").read_text())
     assert 600 - 256 <= state["num_timesteps"] <= 600  # at most one interval lost
     assert (tmp_path / "checkpoint.zip").is_file()
@@ -243,7 +229,7 @@ def test_an_interrupted_fine_tuned_run_resumes_without_its_source(tmp_path, monk
     train_continuous(_cfg(algo="ppo", steps=256), src, progress=False)
     cfg = _cfg(algo="ppo", steps=1024, checkpoint_every=256, init_from=str(src))
     out = tmp_path / "tuned"
-    _train_interrupted(cfg, out, monkeypatch)
+    train_interrupted(cfg, out, monkeypatch)
     record = json.loads((out / "init_from.json").read_text())
     assert record["run"] == str(src) and record["steps"] >= 256
     shutil.rmtree(src)  # its own checkpoint carries the weights on
@@ -450,7 +436,10 @@ def _broken_run(root, tmp_path, case):
         ("other_layout", "{run}/config.json: the run was trained with another observation layout"),
         ("other_arch", "{run}/model.zip: weights do not fit a policy for crowdpilot/Goal0-v0"),
         ("corrupt_zip", "{run}/model.zip: corrupt or unreadable model file (File is not a zip"),
-        ("corrupt_weights", "{run}/model.zip: corrupt or unreadable model file (not a torch"),
+        (
+            "corrupt_weights",
+            "{run}/model.zip: corrupt model file: its policy.pth does not load as torch weights",
+        ),
         ("corrupt_pt", "{run}/model.pt: not a readable REINFORCE model (not a torch weights"),
     ],
 )

@@ -53,14 +53,14 @@ evaluated. :func:`episode_details` (``crowdpilot evaluate/plan --per-episode``) 
 ``per_episode`` (one object per episode, in order: its ``seed`` and every metric's value,
 ``null`` where the episode does not qualify) and ``cost_by_second`` (element ``i``: the cost
 per episode paid in the ``i``-th second, ``[i, i + 1)`` s, up to the longest episode).
-Proportions use the Wilson score interval. The zero-inflated counts
-and times (:data:`BOOTSTRAP_KEYS`: the cost and the proximity times, zero in most episodes
-and large in a few; also the longest stall and the intervention rate, bounded below and
-skewed) use the BCa bootstrap interval (:func:`bootstrap_interval`, seeded), which
-stays inside the values' range; the Student-t interval, symmetric about the mean, goes below 0
-for them (a cost of 0.18 per episode over 100 episodes gave ``[-0.03, 0.39]``). The other means
-use the Student-t interval. ``None`` for fewer than 2 episodes. Pure numpy/scipy:
-deterministic.
+Proportions use the Wilson score interval. Every other mean
+(:data:`BOOTSTRAP_KEYS`) uses the BCa bootstrap interval (:func:`bootstrap_interval`,
+seeded), which stays inside the values' range: the zero-inflated costs and proximity times
+are zero in most episodes and large in a few, and times, lengths and jerks cannot be
+negative, where the Student-t interval (:func:`mean_interval`), symmetric about the mean,
+goes below 0 (a cost of 0.18 per episode over 100 episodes gave ``[-0.03, 0.39]``, a time to
+goal over 4 episodes ``[-9.12, 25.44]`` s). ``None`` for fewer than 2 episodes. Pure
+numpy/scipy: deterministic.
 """
 
 from __future__ import annotations
@@ -102,15 +102,9 @@ METRIC_KEYS = (
     "handover_rate",
 )
 _PROPORTIONS = ("success_rate", "collision_rate", "timeout_rate", "handover_rate")
-#: Metrics whose interval is the bootstrap's (bounded below, often zero in most episodes).
-BOOTSTRAP_KEYS = (
-    "cost_per_episode",
-    "cost_events_per_episode",
-    "time_within_0_45m",
-    "time_within_1_2m",
-    "longest_stall_s",
-    "intervention_rate",
-)
+#: Metrics whose interval is the bootstrap's: all but the proportions (bounded, skewed, or
+#: zero in most episodes).
+BOOTSTRAP_KEYS = tuple(k for k in METRIC_KEYS if k not in _PROPORTIONS)
 #: Progress towards the goal that restarts the stall clock of ``longest_stall_s``, metres.
 STALL_PROGRESS_M = 0.5
 #: Resamples and seed of :func:`bootstrap_interval` in :func:`summarize`.
@@ -207,7 +201,11 @@ def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tup
 
 
 def mean_interval(values: FloatArray, level: float = 0.95) -> tuple[float, float]:
-    """Student-t interval of the mean; ``(nan, nan)`` for fewer than 2 values."""
+    """Student-t interval of the mean; ``(nan, nan)`` for fewer than 2 values.
+
+    Not used by :func:`summarize` (it can leave the values' range; module docstring): a
+    reference for the bootstrap's on near-normal values.
+    """
     x = np.asarray(values, dtype=np.float64)
     n = x.size
     if n < 2:
@@ -461,10 +459,8 @@ def summarize(episodes: Sequence[EpisodeRecord]) -> dict[str, Any]:
         n = int(vals.size)
         if key in _PROPORTIONS:
             lo, hi = wilson_interval(round(float(vals.sum())), n)
-        elif key in BOOTSTRAP_KEYS:
-            lo, hi = bootstrap_interval(vals)
         else:
-            lo, hi = mean_interval(vals)
+            lo, hi = bootstrap_interval(vals)
         out[key] = _none(float(vals.mean())) if n else None
         out[f"{key}_ci95"] = None if not math.isfinite(lo) else [float(lo), float(hi)]
         out[f"{key}_n"] = n

@@ -147,7 +147,7 @@ def _render(args: argparse.Namespace) -> int:
 
 def add_irl_parser(subparsers: Any) -> None:
     """Add the ``irl`` command with its sub-commands to an argparse sub-parser set."""
-    from crowdpilot.cli import non_negative_int
+    from crowdpilot.cli import seed_int
     from crowdpilot.crowd.registry import MODEL_NAMES
 
     irl = subparsers.add_parser("irl", help="learn to navigate like pedestrians (IRL)")
@@ -157,9 +157,7 @@ def add_irl_parser(subparsers: Any) -> None:
     p.add_argument("scenario", help="built-in scenario name or .toml path")
     p.add_argument("--model", choices=MODEL_NAMES, default="continuum", help="crowd model")
     p.add_argument("--episodes", type=int, default=2, help="episodes (default 2)")
-    p.add_argument(
-        "--seed", type=non_negative_int, default=0, help="first seed (episode e: seed + e)"
-    )
+    p.add_argument("--seed", type=seed_int, default=0, help="first seed (episode e: seed + e)")
     p.add_argument("--steps", type=int, default=600, help="steps per episode (default 600)")
     p.add_argument("--cell-size", type=float, default=0.5, help="lattice cell, m (default 0.5)")
     p.add_argument("--min-cells", type=int, default=4, help="shortest trace kept (cells)")
@@ -194,9 +192,7 @@ def add_irl_parser(subparsers: Any) -> None:
     p.add_argument(
         "--max-iter", type=int, default=None, help="L-BFGS iterations, >= 1 (maxent; default 30)"
     )
-    p.add_argument(
-        "--seed", type=non_negative_int, default=None, help="shuffling seed (local; default 0)"
-    )
+    p.add_argument("--seed", type=seed_int, default=None, help="shuffling seed (local; default 0)")
     p.add_argument(
         "--prior",
         choices=("empty", "mean"),  # crowdpilot.irl.pipeline.PRIORS (imported lazily)
@@ -221,7 +217,7 @@ def add_irl_parser(subparsers: Any) -> None:
     p = sub.add_parser("evaluate", help="learned vs shortest path on held-out pedestrians")
     p.add_argument("run", help="run directory written by `irl learn`")
     p.add_argument("--scenario", required=True, help="scenario name or .toml path")
-    p.add_argument("--seed", type=non_negative_int, required=True, help="first held-out seed")
+    p.add_argument("--seed", type=seed_int, required=True, help="first held-out seed")
     p.add_argument("--episodes", type=int, default=5, help="held-out episodes (default 5)")
     p.add_argument("--pedestrians", type=int, default=4, help="pedestrians per episode")
     p.add_argument("--steps", type=int, default=600, help="steps per episode (default 600)")
@@ -234,7 +230,7 @@ def add_irl_parser(subparsers: Any) -> None:
     p = sub.add_parser("render", help="draw human / learned / shortest paths (PNG or animated GIF)")
     p.add_argument("run", help="run directory")
     p.add_argument("--scenario", required=True, help="scenario of the evaluation")
-    p.add_argument("--seed", type=non_negative_int, required=True, help="seed of the evaluation")
+    p.add_argument("--seed", type=seed_int, required=True, help="seed of the evaluation")
     p.add_argument("--index", type=int, default=0, help="run index (default 0)")
     p.add_argument("--out", required=True, help="output .png, or .gif for an animation")
     p.set_defaults(func=_render)

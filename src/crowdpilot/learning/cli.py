@@ -14,7 +14,10 @@ Continuous tasks (``Goal0``-``Goal3``, ``Crowd``; :mod:`crowdpilot.learning.cont
 * ``crowdpilot train TASK --algo reinforce|ppo|sac|ppo-lag --steps N --num-envs B
   --cost-limit C --seed S --out DIR [--resume] [--curriculum] [--config FILE]``: flags override
   the TOML/YAML config file, which overrides the defaults; unknown config keys are errors.
-  ``--resume`` of a finished run continues from its final model up to the new ``--steps``.
+  ``--resume`` of a finished run continues from its final model up to the new ``--steps``;
+  ``--resume`` starts from the run's recorded config (flags and ``--config`` override it, and
+  a change other than ``steps`` is refused), so ``train TASK --resume --out DIR`` continues a
+  killed run as it was started. A ``task`` key in the config file must name TASK.
 
 Flags of the other task family (``--lr`` for ``Goal1``, ``--steps`` for ``GridGoal1``, ...)
 are errors naming them; an existing run in ``--out`` is never overwritten without ``--resume``.
@@ -89,6 +92,7 @@ def _reject_flags(args: argparse.Namespace, flags: dict[str, str], family: str) 
 
 
 def _train_continuous(args: argparse.Namespace) -> int:
+    from crowdpilot.envs import resolve_env_id
     from crowdpilot.learning.continuous import (
         ALGOS,
         ContinuousTrainConfig,
@@ -99,9 +103,15 @@ def _train_continuous(args: argparse.Namespace) -> int:
     _reject_flags(args, _GRID_ONLY, "continuous")
     if args.algo is not None and args.algo not in ALGOS:
         raise ValueError(f"--algo must be one of {ALGOS} for continuous tasks, got {args.algo!r}")
-    values: dict[str, Any] = {}
+    values: dict[str, Any] = _recorded_config(Path(args.out)) if args.resume else {}
     if args.config:
-        values.update(load_config_file(args.config))
+        given = load_config_file(args.config)
+        if "task" in given and resolve_env_id(str(given["task"])) != resolve_env_id(args.task):
+            raise ValueError(
+                f"{args.config}: task {given['task']!r} differs from the command's task "
+                f"{args.task!r}; give one of them"
+            )
+        values.update(given)
     for flag, key in _CONT_FLAGS.items():
         v = getattr(args, flag)
         if v is not None and v is not False:
@@ -123,9 +133,33 @@ def _train_continuous(args: argparse.Namespace) -> int:
     return 0
 
 
+def _recorded_config(out: Path) -> dict[str, Any]:
+    """The config fields of the continuous run in ``out`` (``{}`` if there is none).
+
+    ``train --resume`` starts from them, so only what changes (``--steps``) need be given.
+
+    Raises:
+        ValueError: a corrupt ``config.json`` (named).
+    """
+    from crowdpilot.files import read_json_object
+    from crowdpilot.learning.continuous import config_keys
+
+    path = out / "config.json"
+    if not path.is_file():
+        return {}
+    recorded = read_json_object(path, "run config")
+    if recorded.get("kind") != "continuous":
+        return {}  # another kind of run: training names what does not fit
+    return {k: recorded[k] for k in config_keys() if k in recorded and k != "task"}
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
+    from crowdpilot.envs import resolve_env_id
     from crowdpilot.learning.continuous import is_continuous_task
 
+    resolve_env_id(args.task)  # an unknown task is named before any flag is judged
+    if Path(args.out).exists() and not Path(args.out).is_dir():
+        raise ValueError(f"--out {args.out}: is a file, not a run directory")
     if is_continuous_task(args.task):
         return _train_continuous(args)
     from crowdpilot.learning.grid import ALGOS, GridTrainConfig, train_grid
@@ -239,7 +273,7 @@ def _print_result(result: dict[str, Any], as_json: bool) -> None:
 
 def add_learning_parsers(sub: Any) -> None:
     """Add the ``train``, ``evaluate`` and ``plan`` sub-parsers to the ``crowdpilot`` program."""
-    from crowdpilot.cli import non_negative_int
+    from crowdpilot.cli import seed_int
     from crowdpilot.learning.continuous import ALGOS as CONT_ALGOS
     from crowdpilot.learning.grid import ALGOS, REWARDS, STATES
 
@@ -303,7 +337,11 @@ def add_learning_parsers(sub: Any) -> None:
         help="limit on the mean episode cost (ppo-lag; continuous, default 1.0)",
     )
     p.add_argument(
-        "--curriculum", action="store_true", help="train Goal0 -> ... -> TASK (continuous)"
+        "--curriculum",
+        action="store_true",
+        help="train Goal0 -> ... -> TASK (continuous); stage k of n ends when its last 100 "
+        "episodes have success >= 0.9 and mean cost <= --cost-limit, or at steps * (k + 1) / n "
+        "steps in all (promote_window, promote_success in --config)",
     )
     p.add_argument(
         "--max-wall-s",
@@ -332,7 +370,7 @@ def add_learning_parsers(sub: Any) -> None:
         "fine-tuning, e.g. behind a shield: the run counts its own steps and wall time)",
     )
     p.add_argument("--config", default=None, help="TOML/YAML config file (continuous)")
-    p.add_argument("--seed", type=non_negative_int, default=None, help="random seed (default 0)")
+    p.add_argument("--seed", type=seed_int, default=None, help="random seed (default 0)")
     p.add_argument("--out", required=True, help="run directory (created if missing)")
     p.add_argument(
         "--resume",
@@ -355,9 +393,7 @@ def add_learning_parsers(sub: Any) -> None:
         default=None,
         help="evaluation episodes (default 200 grid, 100 continuous)",
     )
-    p.add_argument(
-        "--seed", type=non_negative_int, default=10_000, help="seed of the first episode"
-    )
+    p.add_argument("--seed", type=seed_int, default=10_000, help="seed of the first episode")
     p.add_argument(
         "--shield",
         action="store_true",
@@ -430,9 +466,7 @@ def add_learning_parsers(sub: Any) -> None:
     )
     p.add_argument("task", help="continuous task, e.g. Goal3")
     p.add_argument("--episodes", type=int, default=100, help="evaluation episodes")
-    p.add_argument(
-        "--seed", type=non_negative_int, default=10_000, help="seed of the first episode"
-    )
+    p.add_argument("--seed", type=seed_int, default=10_000, help="seed of the first episode")
     p.add_argument("--num-envs", type=int, default=16, help="worlds planned together")
     p.add_argument(
         "--num-pedestrians", type=int, default=None, help="Gremlins per world (task default)"
@@ -532,6 +566,12 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     if args.naive_start:
         given.update(start_from_velocity=False, early_replan_steps=0, smooth_weight=0.0)
     options = {} if args.num_pedestrians is None else {"num_pedestrians": args.num_pedestrians}
+    if args.out:
+        # checked before the (long) evaluation, so its result cannot be lost to a bad path
+        out = Path(args.out)
+        if out.is_dir():
+            raise ValueError(f"--out {out}: is a directory; give a file name for the JSON")
+        out.parent.mkdir(parents=True, exist_ok=True)
     result = evaluate_planner(
         args.task,
         episodes=args.episodes,

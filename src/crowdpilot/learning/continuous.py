@@ -20,15 +20,31 @@ file                  content
 ``code.json``         digests of the code that trained the run (one more per resume by other
                       code; :func:`crowdpilot.provenance.stamp_run`)
 ``init_from.json``    the source of a fine-tuned run (``--init-from``; also in ``metrics.json``)
-``tb/``               TensorBoard logs (SB3 algorithms)
+``tb/``               TensorBoard logs: ``tb/curve`` the learning curve's reward, cost,
+                      success, lambda and steps/s under ``crowdpilot/`` (every algorithm);
+                      ``tb/<algo>_<k>`` SB3's own scalars (PPO, PPO-Lagrangian, SAC)
 ====================  ===========================================================================
+
+Validation comes first: a bad config, task, curriculum, ``env_options`` key or ``--out`` (a
+file) is refused before anything is written. Budget: PPO and PPO-Lagrangian update on whole
+rollouts of ``n_steps x num_envs`` env steps, SAC and REINFORCE step all ``num_envs`` worlds
+together, so a run ends at the first whole rollout (vector step) at or past ``steps``: a
+``steps`` that is not a multiple of it trains a little longer, and training says so on stderr
+before it starts (``metrics.json``'s ``steps`` is what was trained).
 
 ``--resume`` loads ``checkpoint.*`` and continues the global step count (at most one checkpoint
 interval is lost; the env's episodes restart; SAC's replay buffer is not checkpointed, so it
-refills). On a finished run (no checkpoint) it loads the final ``model.*`` instead and trains
-on up to the new ``steps`` (an error if the run already has that many). The config must be
-unchanged except ``steps``. Without ``--resume`` a directory holding a checkpoint or a finished
-run is refused, never overwritten.
+refills). On a finished run (``metrics.json`` beside the final ``model.*``) it loads the final
+model instead and trains on up to the new ``steps`` (an error if the run already has that
+many). The config must be unchanged except ``steps``; ``crowdpilot train --resume`` starts
+from the run's recorded config, so only what changes needs to be given. A ``steps`` below
+what the checkpoint already holds is refused. ``--resume`` of a directory without a run is an
+error; one whose run was stopped before its first checkpoint starts it again. A run is
+finished when ``metrics.json`` is written: the final model, curve and state are written
+before it and the checkpoint removed only after it, so a run killed while finishing resumes
+from its checkpoint, or, if it never wrote one, completes its files from the final model.
+Without ``--resume`` a directory holding a checkpoint or a finished run is refused, never
+overwritten.
 
 Fine-tuning (``--init-from RUN``, config key ``init_from``): the new run's policy starts with
 the weights of RUN's final model (read as for evaluation, without unpickling) and trains on
@@ -39,12 +55,14 @@ their own kind. The run counts its own steps and wall time from zero; ``metrics.
 ``init_from`` records RUN and the steps, wall time and code digest that trained it, so the
 total is theirs plus the run's.
 
-Curriculum (``--curriculum``, TASK one of Goal1-Goal3): stages Goal0, Goal1, ... up to TASK.
-**Promotion rule**: leave a stage when the last ``promote_window`` (100) training episodes
-have success rate >= ``promote_success`` (0.9) and mean cost <= ``cost_limit``, or when the
-stage has used ``steps / number_of_stages`` env steps; the last stage gets all remaining
-steps. The next stage starts by loading the previous stage's checkpoint (``stage_<k>.zip``)
-with the new task's env: every task has the same 108-dim observation layout.
+Curriculum (``--curriculum``, TASK one of Goal1-Goal3): ``n`` stages Goal0, Goal1, ... up
+to TASK. **Promotion rule**: leave stage ``k`` (0-based) when the last ``promote_window``
+(100) training episodes of the stage have success rate >= ``promote_success`` (0.9) and mean
+cost <= ``cost_limit``, or when the run's step count reaches ``steps * (k + 1) / n``
+(cumulative: steps a stage leaves unused by an early promotion go to the stages after it);
+the last stage trains until ``steps``. The next stage starts by loading the previous
+stage's final weights (``stage_<k>.zip``) with the new task's env: every task has the same
+108-dim observation layout.
 
 Loading and trust: **evaluation and rendering never unpickle**: they read ``config.json``
 (JSON) and the policy weights from the zip's ``policy.pth`` with
@@ -58,6 +76,7 @@ from __future__ import annotations
 
 import io
 import pickle
+import sys
 import time
 import tomllib
 import zipfile
@@ -68,6 +87,7 @@ from typing import Any
 
 import numpy as np
 
+from crowdpilot.cli import MAX_SEED
 from crowdpilot.files import read_json_object
 from crowdpilot.learning.common import (
     check_resume_config,
@@ -250,6 +270,8 @@ def _check_numbers(cfg: ContinuousTrainConfig) -> None:
             raise ValueError(f"{name} must be an integer, got {n!r}")
         if n < least and not (name == "sac_gradient_steps" and n == -1):
             raise ValueError(f"{name} must be >= {least}, got {n}")
+    if cfg.seed > MAX_SEED:
+        raise ValueError(f"seed must be <= {MAX_SEED}, got {cfg.seed}")
     for name, (low, high, low_open) in _FLOAT_FIELDS.items():
         v = getattr(cfg, name)
         if v is None and name in ("target_kl", "max_wall_s"):
@@ -291,15 +313,13 @@ def load_config_file(path: str | Path) -> dict[str, Any]:
         if suffix == ".toml":
             data: Any = tomllib.loads(text)
         elif suffix in (".yaml", ".yml"):
-            import yaml
-
-            data = yaml.safe_load(text) or {}
+            data = _load_yaml(text)
         else:
             raise ValueError(f"{p}: config must be .toml, .yaml or .yml")
     except (tomllib.TOMLDecodeError, ImportError) as exc:
         raise ValueError(f"{p}: cannot parse config ({exc})") from exc
     except Exception as exc:
-        if isinstance(exc, ValueError):
+        if isinstance(exc, ValueError) and str(exc).startswith(f"{p}:"):
             raise
         raise ValueError(f"{p}: cannot parse config ({exc})") from exc
     if not isinstance(data, dict):
@@ -308,6 +328,31 @@ def load_config_file(path: str | Path) -> dict[str, Any]:
     if unknown:
         raise ValueError(f"{p}: unknown config keys {unknown}; known: {', '.join(config_keys())}")
     return data
+
+
+def _load_yaml(text: str) -> Any:
+    """``yaml.safe_load`` that refuses a key given twice in one mapping (as TOML does).
+
+    Raises:
+        ValueError: a duplicate key, named with its line.
+    """
+    import yaml
+
+    class _UniqueKeyLoader(yaml.SafeLoader):
+        pass
+
+    def mapping(loader: yaml.SafeLoader, node: yaml.MappingNode) -> Any:
+        seen: set[Any] = set()
+        for key_node, _ in node.value:
+            key = loader.construct_object(key_node)
+            if key in seen:
+                line = key_node.start_mark.line + 1
+                raise ValueError(f"key {key!r} given twice (line {line})")
+            seen.add(key)
+        return loader.construct_mapping(node)
+
+    _UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, mapping)
+    return yaml.load(text, Loader=_UniqueKeyLoader) or {}  # a SafeLoader: no objects
 
 
 def _task_name(task: str) -> tuple[str, str]:
@@ -395,6 +440,11 @@ class Tracker:
             unit_scale=True,
         )
         self._last_post = 0.0
+        self.writer: Any = None
+        if cfg.tensorboard and _have_tensorboard():
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.writer = SummaryWriter(log_dir=str(out / "tb" / "curve"))
 
     def wall(self) -> float:
         """Wall time of the run so far (including previous sessions), seconds."""
@@ -420,25 +470,17 @@ class Tracker:
         self.last_step = steps
         now = time.perf_counter()
         if now - self._last_post > 1.0:
-            s = self.stats()
-            sps = (steps - self.start) / max(now - self.t0, 1e-9)
-            self.bar.set_postfix(
-                reward=_fmt(s["reward"]),
-                cost=_fmt(s["cost"]),
-                success=_fmt(s["success"]),
-                sps=f"{sps:.0f}",
-            )
-            self._last_post = now
+            self._post(steps, now)
         if steps >= self.next_curve:
-            self.curve.append(
-                {
-                    "steps": steps,
-                    "wall_time_s": self.wall(),
-                    **self.stats(),
-                    "lambda": self.lam(),
-                    "task": self.stage_task,
-                }
-            )
+            row = {
+                "steps": steps,
+                "wall_time_s": self.wall(),
+                **self.stats(),
+                "lambda": self.lam(),
+                "task": self.stage_task,
+            }
+            self.curve.append(row)
+            self._log_row(row, now)
             self.next_curve = (steps // self.curve_every + 1) * self.curve_every
         if steps >= self.next_ckpt:
             self.save(steps)
@@ -458,6 +500,42 @@ class Tracker:
                 self.promoted = True
                 return False
         return True
+
+    def steps_per_s(self, steps: int, now: float) -> float:
+        """Env steps per second of wall time in this session."""
+        return (steps - self.start) / max(now - self.t0, 1e-9)
+
+    def _post(self, steps: int, now: float) -> None:
+        """Show the window's reward, cost and success and the steps/s on the progress bar."""
+        s = self.stats()
+        self.bar.set_postfix(
+            reward=_fmt(s["reward"]),
+            cost=_fmt(s["cost"]),
+            success=_fmt(s["success"]),
+            sps=f"{self.steps_per_s(steps, now):.0f}",
+        )
+        self._last_post = now
+
+    def _log_row(self, row: dict[str, Any], now: float) -> None:
+        """Write a learning-curve row to TensorBoard (``tb/curve``, tags ``crowdpilot/*``)."""
+        if self.writer is None:
+            return
+        steps = int(row["steps"])
+        for key in ("reward", "cost", "success", "lambda"):
+            if row[key] is not None:
+                self.writer.add_scalar(f"crowdpilot/{key}", float(row[key]), steps)
+        self.writer.add_scalar("crowdpilot/steps_per_s", self.steps_per_s(steps, now), steps)
+        self.writer.add_scalar("crowdpilot/wall_time_s", float(row["wall_time_s"]), steps)
+
+    def close(self, steps: int) -> None:
+        """Show the final statistics on the progress bar, then close it and the log."""
+        self.bar.update(steps - self.last_step)
+        self.last_step = steps
+        self._post(steps, time.perf_counter())
+        self.bar.refresh()
+        self.bar.close()
+        if self.writer is not None:
+            self.writer.close()
 
 
 def _fmt(x: float | None) -> str:
@@ -633,10 +711,10 @@ def _previous_state(
     """The ``state.json`` a resumed run continues from (a fresh state otherwise).
 
     Raises:
-        ValueError: ``resume`` with another config; a damaged run (``config.json`` or
-            ``state.json`` corrupt, or missing beside a checkpoint or final model, a stage
-            beyond the run's ``n_stages``); an interrupted or finished run in ``out``
-            without ``resume``.
+        ValueError: ``resume`` with another config or of a directory without a run; a
+            damaged run (``config.json`` or ``state.json`` corrupt, or missing beside a
+            checkpoint or final model, a stage beyond the run's ``n_stages``); an
+            interrupted or finished run in ``out`` without ``resume``.
     """
     state: dict[str, Any] = {"num_timesteps": 0, "wall_time_s": 0.0, "stage": 0, "curve": []}
     held = ckpt.is_file() or final.is_file()
@@ -659,12 +737,18 @@ def _previous_state(
             f"{out / 'config.json'}: missing, so the run's config cannot be checked for "
             "--resume; train into another --out"
         )
-    elif not resume and ckpt.exists():
-        raise ValueError(f"{out} already holds a run; use --resume or another --out")
-    elif not resume and (final.is_file() or (out / "metrics.json").is_file()):
+    elif resume:
+        raise ValueError(
+            f"{out}: no run to resume (no config.json there); train without --resume to start one"
+        )
+    elif (out / "metrics.json").is_file():
         raise ValueError(
             f"{out} already holds a finished run; use --resume (with a larger --steps) to "
             "continue it, or another --out"
+        )
+    elif held:
+        raise ValueError(
+            f"{out} already holds a run that did not finish; use --resume or another --out"
         )
     return state
 
@@ -706,37 +790,27 @@ def train_continuous(
     """
     import torch as th
 
-    th.set_num_threads(max(1, int(cfg.torch_threads)))
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    cfg_json = config_json(cfg)
+    cfg_json, stages = _validated(cfg, out, resume)
+    th.set_num_threads(max(1, int(cfg.torch_threads)))
     ext = _ext(cfg.algo)
     ckpt = out / f"checkpoint{ext}"
     final = out / f"model{ext}"
-    stages = _stages(cfg)
+    finished = final.is_file() and (out / "metrics.json").is_file()
     state = _previous_state(cfg_json, out, resume, ckpt, final, len(stages))
     stage = int(state["stage"])
     model: Any = None
     env: Any = None
-    source = ckpt if ckpt.is_file() else final if final.is_file() else None
-    init: dict[str, Any] | None = None
-    init_load: Any = None
-    if cfg.init_from is not None and resume and source is not None:
-        # continues its own weights: the source is not read again (it may be gone)
-        init = read_json_object(out / "init_from.json", "fine-tuning source record")
-    elif cfg.init_from is not None:
-        init, init_load = _init_source(cfg)
+    source = final if finished else ckpt if ckpt.is_file() else final if final.is_file() else None
+    init, init_load = _fine_tuning(cfg, out, resume and source is not None)
     if resume and source is not None:
         # An interrupted run continues from its checkpoint, a finished one from its final
         # model (the same file format), up to the new ``steps``.
         env = _make_env(cfg, stages[stage], cfg.seed + 1000 * stage)
         model = _load_model(cfg, source, env, out)
         state["num_timesteps"] = int(model.num_timesteps)
-        if source == final and model.num_timesteps >= cfg.steps:
-            raise ValueError(
-                f"{out}: the run is already complete ({model.num_timesteps} steps >= steps "
-                f"{cfg.steps}); give a larger --steps to continue it"
-            )
+        _check_resumed_steps(cfg, out, int(model.num_timesteps), finished, source == ckpt)
+    out.mkdir(parents=True, exist_ok=True)
     code = stamp_run(out, continues=resume and source is not None)
     _write_json(out / "config.json", cfg_json)
     if init_load is not None:
@@ -793,20 +867,108 @@ def train_continuous(
             env = _make_env(cfg, stages[k + 1], cfg.seed + 1000 * (k + 1))
             model = _load_model(cfg, path, env, out)
             holder["model"] = model
-    tracker.bar.close()
+    return _finish(cfg, out, model, tracker, stages, init, code)
+
+
+def _validated(
+    cfg: ContinuousTrainConfig, out: Path, resume: bool
+) -> tuple[dict[str, Any], list[str]]:
+    """The run's ``config.json`` and stages, checked before anything is written.
+
+    A new run whose ``steps`` is not a whole number of rollouts gets a note on stderr.
+
+    Raises:
+        ValueError: ``out`` is a file; an unknown task, a curriculum it cannot have, or
+            ``env_options`` some stage does not take.
+    """
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"{out}: is a file, not a run directory (--out)")
+    cfg_json = config_json(cfg)
+    stages = _stages(cfg)
+    _check_env_options(cfg, stages)
+    note = None if resume else _budget_note(cfg, len(stages))
+    if note:
+        print(f"note: {note}", file=sys.stderr)
+    return cfg_json, stages
+
+
+def _fine_tuning(
+    cfg: ContinuousTrainConfig, out: Path, continues: bool
+) -> tuple[dict[str, Any] | None, Any]:
+    """``--init-from``'s record for ``metrics.json`` and its weight loader.
+
+    The loader is ``None`` if the run ``continues`` its own weights (the source is not read
+    again: it may be gone).
+    """
+    if cfg.init_from is None:
+        return None, None
+    if continues:
+        return read_json_object(out / "init_from.json", "fine-tuning source record"), None
+    return _init_source(cfg)
+
+
+def _check_resumed_steps(
+    cfg: ContinuousTrainConfig, out: Path, done: int, finished: bool, from_checkpoint: bool
+) -> None:
+    """Refuse a resume of a finished run with ``done >= steps``, or to a lowered ``steps``.
+
+    ``done``: the steps of the loaded checkpoint (``from_checkpoint``) or final model.
+
+    Raises:
+        ValueError: naming the run and the step counts.
+    """
+    if finished and done >= cfg.steps:
+        raise ValueError(
+            f"{out}: the run is already complete ({done} steps >= steps {cfg.steps}); give a "
+            "larger --steps to continue it"
+        )
+    recorded: Any = read_json_object(out / "config.json", "run config").get("steps")
+    if from_checkpoint and done > cfg.steps and _is_int(recorded) and cfg.steps < recorded:
+        raise ValueError(
+            f"{out}: its checkpoint already holds {done} steps, more than steps {cfg.steps}; "
+            f"resume with steps >= {done}, or train into another --out"
+        )
+
+
+def _finish(
+    cfg: ContinuousTrainConfig,
+    out: Path,
+    model: Any,
+    tracker: Tracker,
+    stages: list[str],
+    init: dict[str, Any] | None,
+    code: str,
+) -> dict[str, Any]:
+    """Write the final model, curve, state and ``metrics.json``, then drop the checkpoint."""
+    ext = _ext(cfg.algo)
+    steps = int(model.num_timesteps)
+    tracker.close(steps)
+    # Finishing order: a run is finished once metrics.json is written; the checkpoint goes
+    # only after it, so a kill in between leaves a run that resumes (module docstring).
     save_model_atomic(model, out / f"model{ext}")
-    ckpt.unlink(missing_ok=True)
     wall = tracker.wall()
     _write_json(out / "curve.json", tracker.curve)
+    _write_json(
+        out / "state.json",
+        {
+            "num_timesteps": steps,
+            "wall_time_s": wall,
+            "stage": len(stages) - 1,
+            "curve": tracker.curve,
+        },
+    )
     s = tracker.stats()
+    if all(v is None for v in s.values()) and tracker.curve:
+        # no episode ended in this session (a run completed from its final model): the
+        # curve's last row holds the last window's means
+        s = {k: tracker.curve[-1].get(k) for k in s}
     metrics = {
-        "task": cfg_json["task"],
+        "task": _task_name(cfg.task)[0],
         "algo": cfg.algo,
-        "steps": int(model.num_timesteps),
+        "steps": steps,
         "wall_time_s": wall,
         "stopped_by": "wall_time" if tracker.time_up else "steps",
-        "steps_per_s": (int(model.num_timesteps) - start)
-        / max(time.perf_counter() - tracker.t0, 1e-9),
+        "steps_per_s": tracker.steps_per_s(steps, time.perf_counter()),
         "train_reward_last_100": s["reward"],
         "train_cost_last_100": s["cost"],
         "train_success_last_100": s["success"],
@@ -816,17 +978,45 @@ def train_continuous(
         "init_from": init,
         "code_digest": code,
     }
-    _write_json(
-        out / "state.json",
-        {
-            "num_timesteps": int(model.num_timesteps),
-            "wall_time_s": wall,
-            "stage": len(stages) - 1,
-            "curve": tracker.curve,
-        },
-    )
     _write_json(out / "metrics.json", metrics)
+    (out / f"checkpoint{ext}").unlink(missing_ok=True)
     return metrics
+
+
+def _check_env_options(cfg: ContinuousTrainConfig, stages: list[str]) -> None:
+    """Refuse ``env_options`` that some stage's task does not take (ValueError naming them)."""
+    from crowdpilot.navigation.config import task_config
+
+    for name in stages:
+        try:
+            task_config(name, **cfg.env_options)
+        except TypeError as exc:
+            raise ValueError(f"invalid env_options for {name}: {exc}") from exc
+
+
+def _budget_note(cfg: ContinuousTrainConfig, n_stages: int) -> str | None:
+    """What a run trains when ``steps`` is not a whole number of rollouts (``None`` if it is).
+
+    PPO and PPO-Lagrangian update on rollouts of ``n_steps x num_envs`` env steps, SAC and
+    REINFORCE step all worlds together; training ends at the first whole one at or past
+    ``steps`` (a curriculum's stage ends can add up to one more per stage).
+    """
+    ppo = cfg.algo in ("ppo", "ppo-lag")
+    unit = cfg.n_steps * cfg.num_envs if ppo else cfg.num_envs
+    if cfg.steps % unit == 0:
+        return None
+    what = (
+        f"rollouts of n_steps x num_envs = {cfg.n_steps} x {cfg.num_envs} = {unit} env steps"
+        if ppo
+        else f"vector steps of num_envs = {unit} env steps"
+    )
+    total = -(-cfg.steps // unit) * unit
+    if n_stages > 1:
+        return (
+            f"steps {cfg.steps} is not a whole number of {what}: the curriculum trains up to "
+            f"one more per stage"
+        )
+    return f"steps {cfg.steps} is not a whole number of {what}: this run trains {total} steps"
 
 
 # -- loading policies without unpickling ---------------------------------------------------
@@ -850,6 +1040,12 @@ def read_run_config(run: str | Path) -> dict[str, Any]:
     missing = [k for k in ("algo", "task") if not isinstance(cfg.get(k), str)]
     if missing:
         raise ValueError(f"{path}: corrupt run config: {', '.join(missing)} must be a string")
+    try:
+        # every field as training checks it (types, ranges, the task's env_options)
+        recorded = ContinuousTrainConfig(**{k: cfg[k] for k in config_keys() if k in cfg})
+        _check_env_options(recorded, [_task_name(recorded.task)[1]])
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"{path}: corrupt run config: {exc}") from exc
     return cfg
 
 
@@ -898,12 +1094,7 @@ def load_policy(run: str | Path, task: str | None = None) -> Any:
     env_id, _ = _task_name(task or cfg["task"])
     _check_layout(cfg, env_id, run / "config.json")
     algo = cfg["algo"]
-    path = run / f"model{_ext(algo)}"
-    if not path.is_file():
-        ck = run / f"checkpoint{_ext(algo)}"
-        if not ck.is_file():
-            raise ValueError(f"{path}: model file not found (training not finished?)")
-        path = ck
+    path = model_file(run, algo)
     if algo == "reinforce":
         from crowdpilot.learning.reinforce import Reinforce
 
@@ -943,6 +1134,21 @@ def load_policy(run: str | Path, task: str | None = None) -> Any:
     return act
 
 
+def model_file(run: str | Path, algo: str) -> Path:
+    """The model file of a run: ``model.*``, else (training or killed) ``checkpoint.*``.
+
+    Raises:
+        ValueError: neither is there.
+    """
+    path = Path(run) / f"model{_ext(algo)}"
+    if path.is_file():
+        return path
+    ck = Path(run) / f"checkpoint{_ext(algo)}"
+    if not ck.is_file():
+        raise ValueError(f"{path}: model file not found (training not finished?)")
+    return ck
+
+
 def _policy_weights(path: Path) -> dict[str, Any]:
     """The policy's state dict in an SB3 model zip (its ``policy.pth``), never unpickled.
 
@@ -954,17 +1160,16 @@ def _policy_weights(path: Path) -> dict[str, Any]:
     try:
         with zipfile.ZipFile(path) as z:
             raw = z.read("policy.pth")
-        state = th.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
-    except (
-        zipfile.BadZipFile,
-        KeyError,
-        RuntimeError,
-        EOFError,
-        OSError,
-        pickle.UnpicklingError,
-    ) as exc:
+    except (zipfile.BadZipFile, KeyError, RuntimeError, EOFError, OSError) as exc:
         raise ValueError(
             f"{path}: corrupt or unreadable model file ({load_error_reason(exc)})"
+        ) from exc
+    try:
+        state = th.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
+    except (KeyError, RuntimeError, EOFError, OSError, pickle.UnpicklingError) as exc:
+        raise ValueError(
+            f"{path}: corrupt model file: its policy.pth does not load as torch weights "
+            f"({type(exc).__name__}: {load_error_reason(exc)})"
         ) from exc
     if not isinstance(state, dict):
         raise ValueError(f"{path}: corrupt model file (policy.pth is not a state dict)")
@@ -1058,13 +1263,20 @@ def evaluate_continuous_run(
     ``shield``: a :class:`~crowdpilot.navigation.shield.PredictiveShield` filtering the
     policy's commands; a run trained with ``shield = true`` gets its own shield by default.
     ``per_episode`` adds each episode's values and the cost by second
-    (:func:`~crowdpilot.evaluation.metrics.episode_details`).
+    (:func:`~crowdpilot.evaluation.metrics.episode_details`). Besides the metrics the result
+    names the ``task``, ``algo``, ``run``, ``seed`` and ``model_file`` (``model.zip``, or for a
+    run that has not finished its latest ``checkpoint.zip``, which a note on stderr points out).
     """
     from crowdpilot.evaluation.runner import evaluate_policy
 
     cfg = read_run_config(run)
     env_id, _ = _task_name(task or cfg["task"])
     policy = load_policy(run, env_id)
+    if model_file(run, cfg["algo"]).name.startswith("checkpoint"):
+        print(
+            f"note: {run} has no final model; evaluating its latest checkpoint",
+            file=sys.stderr,
+        )
     options = {**cfg.get("env_options", {}), **(env_options or {})}
     if shield is None and cfg.get("shield"):
         shield = make_shield(cfg.get("shield_options", {}))
@@ -1079,7 +1291,15 @@ def evaluate_continuous_run(
         progress=progress,
         per_episode=per_episode,
     )
-    return {"task": env_id, "algo": cfg["algo"], "run": str(run), "seed": seed, **res}
+    model = model_file(run, cfg["algo"])
+    return {
+        "task": env_id,
+        "algo": cfg["algo"],
+        "run": str(run),
+        "model_file": model.name,
+        "seed": seed,
+        **res,
+    }
 
 
 def single_obs_policy(run: str, env: Any, seed: int) -> Any:

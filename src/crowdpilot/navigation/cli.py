@@ -86,9 +86,9 @@ def add_render_parser(sub: Any) -> None:
         help="'random' (default), 'seek' (scripted goal seeker) or a run directory",
     )
     p.add_argument("--gif", required=True, help="output .gif path")
-    from crowdpilot.cli import non_negative_int
+    from crowdpilot.cli import seed_int
 
-    p.add_argument("--seed", type=non_negative_int, default=0, help="random seed (default 0)")
+    p.add_argument("--seed", type=seed_int, default=0, help="random seed (default 0)")
     p.add_argument("--steps", type=int, default=250, help="max env steps (default 250)")
     p.add_argument("--every", type=int, default=2, help="keep every n-th frame (default 2)")
     p.add_argument("--fps", type=int, default=12, help="GIF frames per second (default 12)")
