@@ -1138,7 +1138,8 @@ def _markdown(
         f"PPO-Lagrangian: {', '.join(f'{k} {v}' for k, v in PPO_LAG.items())}.",
         *([f"Machine: {args.machine_note}"] if args.machine_note else []),
         "Evaluation: deterministic policy, episodes seeded 10000 + i, 95% CIs "
-        "(Wilson for rates, BCa bootstrap for the other means).",
+        "(Wilson for rates, BCa bootstrap for costs, Student t for the other means, cut at 0 "
+        "for those that cannot be negative).",
         "`steps/wall s to target`: first point of the training curve (last-100-episode means) "
         f"with success >= {SUCCESS_TARGET} "
         f"({', '.join(f'{k}: {v}' for k, v in SUCCESS_TARGETS.items())}, the issue's targets) "

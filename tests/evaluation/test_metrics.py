@@ -7,11 +7,15 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from crowdpilot.evaluation.metrics import (
+    BOOTSTRAP_KEYS,
+    LOWER_BOUNDS,
+    METRIC_KEYS,
     EpisodeRecord,
     bootstrap_interval,
     cost_by_time,
     cost_events,
     episode_details,
+    episode_values,
     longest_stall,
     mean_interval,
     progress_needed,
@@ -256,3 +260,38 @@ def test_runner_scripted_policies_known_outcomes():
     assert summarize(kept)["success_rate"] == a["success_rate"]
     recs = record_episodes("Goal2", _still, 2, seed=1, options={"max_episode_steps": 50})
     assert all(np.isfinite(r.pedestrian_gaps).all() for r in recs)
+
+
+def test_intervals_of_quantities_that_cannot_be_negative_start_at_zero():
+    # four very different episode lengths: the Student-t interval of the time to goal goes
+    # below 0; intersected with [0, inf) it still holds the mean
+    eps = [_line_episode(steps=n, speed=0.02) for n in (10, 500, 25, 300)]
+    times = np.array([n * 0.04 for n in (10, 500, 25, 300)])
+    assert mean_interval(times)[0] < 0.0
+    s = summarize(eps)
+    assert s["time_to_goal_ci95"] == [0.0, pytest.approx(mean_interval(times)[1])]
+    rows = [episode_values(e) for e in eps]
+    for key in METRIC_KEYS:
+        ci = s[f"{key}_ci95"]
+        vals = [r[key] for r in rows if np.isfinite(r[key])]
+        if ci is None:
+            assert len(vals) < 2, key
+            continue
+        assert ci[0] <= s[key] <= ci[1], key
+        if key in BOOTSTRAP_KEYS:
+            assert min(vals) - 1e-12 <= ci[0] and ci[1] <= max(vals) + 1e-12, key
+        if key in LOWER_BOUNDS:
+            assert ci[0] >= LOWER_BOUNDS[key], key
+
+
+def test_student_t_keeps_its_coverage_with_few_values_where_the_bootstrap_does_not():
+    # why the means other than the zero-inflated ones keep the t-interval (module docstring)
+    rng = np.random.default_rng(0)
+    trials, t_hits, b_hits = 200, 0, 0
+    for r in range(trials):
+        x = rng.normal(10.0, 3.0, 3)
+        lo, hi = mean_interval(x)
+        t_hits += lo <= 10.0 <= hi
+        lo, hi = bootstrap_interval(x, resamples=999, seed=r)
+        b_hits += lo <= 10.0 <= hi
+    assert t_hits / trials >= 0.92 and b_hits / trials <= 0.8

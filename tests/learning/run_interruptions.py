@@ -29,16 +29,24 @@ def train_interrupted(cfg, out, monkeypatch, after_steps: int = 600) -> None:
     undo()
 
 
-def train_killed_at_metrics(cfg, out, monkeypatch) -> None:
-    """Train ``cfg`` into ``out`` and interrupt it as it writes ``metrics.json``."""
-    orig = continuous._write_json
+def train_killed_at(cfg, out, monkeypatch, name: str = "metrics.json") -> None:
+    """Train ``cfg`` into ``out`` and interrupt it as it writes the file ``name`` (a JSON
+    file or a model)."""
+    write_json, save_model = continuous._write_json, continuous.save_model_atomic
 
-    def killed(path, data):
-        if path.name == "metrics.json":
+    def killed_json(path, data):
+        if path.name == name:
             raise KeyboardInterrupt
-        orig(path, data)
+        write_json(path, data)
 
-    monkeypatch.setattr(continuous, "_write_json", killed)
+    def killed_model(model, path):
+        if path.name == name:
+            raise KeyboardInterrupt
+        save_model(model, path)
+
+    monkeypatch.setattr(continuous, "_write_json", killed_json)
+    monkeypatch.setattr(continuous, "save_model_atomic", killed_model)
     with pytest.raises(KeyboardInterrupt):
         train_continuous(cfg, out, progress=False)
-    monkeypatch.setattr(continuous, "_write_json", orig)
+    monkeypatch.setattr(continuous, "_write_json", write_json)
+    monkeypatch.setattr(continuous, "save_model_atomic", save_model)

@@ -3,17 +3,10 @@ what a resume takes from the run, how a run finishes, and what evaluation report
 
 import json
 
-import numpy as np
 import pytest
-from run_interruptions import interrupt_after, train_interrupted, train_killed_at_metrics
+from run_interruptions import interrupt_after, train_interrupted, train_killed_at
 
 from crowdpilot.cli import main
-from crowdpilot.evaluation.metrics import (
-    BOOTSTRAP_KEYS,
-    EpisodeRecord,
-    episode_values,
-    summarize,
-)
 from crowdpilot.learning import continuous
 from crowdpilot.learning.continuous import ContinuousTrainConfig, train_continuous
 
@@ -127,7 +120,7 @@ def test_resume_to_fewer_steps_than_the_checkpoint_holds_is_refused(tmp_path, mo
 
 def test_a_run_killed_while_finishing_resumes(tmp_path, monkeypatch):
     cfg = _cfg(steps=768, checkpoint_every=256)
-    train_killed_at_metrics(cfg, tmp_path, monkeypatch)
+    train_killed_at(cfg, tmp_path, monkeypatch)
     # the final model is written, the checkpoint is kept until metrics.json is
     assert (tmp_path / "model.zip").is_file() and (tmp_path / "checkpoint.zip").is_file()
     with pytest.raises(ValueError, match="did not finish; use --resume"):
@@ -136,18 +129,64 @@ def test_a_run_killed_while_finishing_resumes(tmp_path, monkeypatch):
     assert m["steps"] == 768 and not (tmp_path / "checkpoint.zip").exists()
 
 
-def test_a_run_killed_while_finishing_before_any_checkpoint_completes_its_files(
-    tmp_path, monkeypatch
-):
+@pytest.mark.parametrize(
+    "name", ["state.next.json", "checkpoint.zip", "model.zip", "curve.json", "state.json"]
+)
+def test_a_run_killed_while_finishing_before_any_checkpoint_can_finish(tmp_path, monkeypatch, name):
     cfg = _cfg(steps=512, checkpoint_every=100_000)
-    train_killed_at_metrics(cfg, tmp_path, monkeypatch)
-    assert not (tmp_path / "checkpoint.zip").exists()
-    curve = json.loads((tmp_path / "curve.json").read_text())
+    train_killed_at(cfg, tmp_path, monkeypatch, name)
+    assert not (tmp_path / "metrics.json").exists()
+    loaded = []
+    load = continuous._load_model
+    monkeypatch.setattr(
+        continuous, "_load_model", lambda c, p, e, o: loaded.append(p.name) or load(c, p, e, o)
+    )
     m = train_continuous(cfg, tmp_path, resume=True, progress=False)
+    # killed before its finishing checkpoint it trains again (less than one interval),
+    # after it it resumes at its last step and only writes the files
+    before = name in ("state.next.json", "checkpoint.zip")
+    assert loaded == ([] if before else ["checkpoint.zip"])
     assert m["steps"] == 512 and m["stopped_by"] == "steps"
-    assert m["train_success_last_100"] == curve[-1]["success"]
+    assert m["train_success_last_100"] is not None
+    assert not (tmp_path / "checkpoint.zip").exists()
     with pytest.raises(ValueError, match="already complete"):
         train_continuous(cfg, tmp_path, resume=True, progress=False)
+
+
+def test_a_continued_run_that_is_killed_resumes_from_its_new_checkpoint(tmp_path, monkeypatch):
+    train_continuous(_cfg(steps=256, checkpoint_every=256), tmp_path, progress=False)
+    more = _cfg(steps=2048, checkpoint_every=256)
+    train_interrupted_resume = interrupt_after(monkeypatch, 1100)
+    with pytest.raises(KeyboardInterrupt):
+        train_continuous(more, tmp_path, resume=True, progress=False)
+    train_interrupted_resume()
+    assert not (tmp_path / "metrics.json").exists()  # no longer finished while it trains on
+    held = json.loads((tmp_path / "state.json").read_text())["num_timesteps"]
+    assert held >= 768
+    loaded = []
+    load = continuous._load_model
+    monkeypatch.setattr(
+        continuous,
+        "_load_model",
+        lambda c, p, e, o: loaded.append((p.name, (m := load(c, p, e, o)).num_timesteps)) or m,
+    )
+    m = train_continuous(more, tmp_path, resume=True, progress=False)
+    assert loaded == [("checkpoint.zip", held)] and m["steps"] == 2048
+
+
+def test_a_run_that_used_its_wall_time_is_refused_unless_the_budget_grows(tmp_path, capsys):
+    cfg = _cfg(steps=10_000_000, max_wall_s=1.0, checkpoint_every=256)
+    m = train_continuous(cfg, tmp_path, progress=False)
+    assert m["stopped_by"] == "wall_time" and m["steps"] < 10_000_000
+    with pytest.raises(ValueError, match="used its wall-time budget"):
+        train_continuous(cfg, tmp_path, resume=True, progress=False)
+    longer = train_continuous(
+        _cfg(steps=10_000_000, max_wall_s=m["wall_time_s"] + 1.0, checkpoint_every=256),
+        tmp_path,
+        resume=True,
+        progress=False,
+    )
+    assert longer["steps"] > m["steps"] and longer["stopped_by"] == "wall_time"
 
 
 @pytest.mark.parametrize(
@@ -190,6 +229,24 @@ def test_config_file_task_and_yaml_duplicates(tmp_path, capsys):
     same.write_text('task = "crowdpilot/Goal0-v0"\n' + CONF)
     argv = ["train", "Goal0", "--steps", "256", "--config", str(same)]
     assert main([*argv, "--out", str(out), "--quiet"]) == 0
+    for bad in ("task = 1\n", 'task = ["Goal0"]\n'):
+        other.write_text(bad)
+        assert main(["train", "Goal0", "--config", str(other), "--out", str(out)]) == 2
+        assert "task must be a string" in capsys.readouterr().err
+    merged = tmp_path / "m.yaml"
+    merged.write_text(
+        "n_steps: 64\nbase: &b {max_episode_steps: 40}\n".replace("base: &b ", "env_options: &b ")
+        + "shield_options: {}\n"
+    )
+    assert continuous.load_config_file(merged)["env_options"] == {"max_episode_steps": 40}
+    anchors = tmp_path / "a.yaml"
+    anchors.write_text(
+        "env_options:\n  <<: {max_episode_steps: 40, num_pedestrians: 2}\n  num_pedestrians: 3\n"
+    )
+    assert continuous.load_config_file(anchors)["env_options"] == {
+        "max_episode_steps": 40,
+        "num_pedestrians": 3,
+    }
     dup = tmp_path / "d.yaml"
     dup.write_text("steps: 1024\nseed: 1\nsteps: 2048\n")
     assert main(["train", "Goal0", "--config", str(dup), "--out", str(tmp_path / "x")]) == 2
@@ -214,40 +271,10 @@ def test_plan_out_is_checked_before_the_evaluation(tmp_path, capsys):
     argv = ["plan", "Goal0", "--episodes", "1", "--num-envs", "1"]
     assert main([*argv, "--out", str(tmp_path)]) == 2
     assert "is a directory" in capsys.readouterr().err
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    assert main([*argv, "--out", str(afile / "p.json")]) == 2
+    assert "is a file, not a directory" in capsys.readouterr().err
     out = tmp_path / "new" / "p.json"
     assert main(["plan", "Goal0", "--episodes", "1", "--num-envs", "1", "--out", str(out)]) == 0
     assert json.loads(out.read_text())["episodes"] == 1
-
-
-def _episode(steps, reached):
-    t = np.arange(steps + 1, dtype=np.float64)
-    pos = np.stack([0.02 * t, 0.01 * t**1.5], axis=1)
-    return EpisodeRecord(
-        dt=0.04,
-        positions=pos,
-        goal=pos[-1] if reached else np.array([9.0, 9.0]),
-        rewards=np.zeros(steps),
-        costs=np.zeros(steps),
-        collisions=np.zeros(steps, dtype=bool),
-        pedestrian_gaps=np.linspace(3.0, 0.5 + steps / 1000, steps),
-        time_to_collision=np.full(steps, np.inf),
-        success=reached,
-        truncated=not reached,
-    )
-
-
-def test_every_mean_s_interval_stays_within_its_values():
-    # four very different episodes: a Student-t interval of the time to goal went below 0
-    eps = [_episode(n, r) for n, r in ((10, True), (500, True), (25, True), (300, False))]
-    s = summarize(eps)
-    rows = [episode_values(e) for e in eps]
-    checked = 0
-    for key in BOOTSTRAP_KEYS:
-        ci = s[f"{key}_ci95"]
-        vals = [r[key] for r in rows if np.isfinite(r[key])]
-        if ci is None:
-            assert len(vals) < 2, key
-            continue
-        assert min(vals) - 1e-12 <= ci[0] <= s[key] <= ci[1] <= max(vals) + 1e-12, key
-        checked += 1
-    assert checked >= 8 and s["time_to_goal_ci95"][0] > 0.0

@@ -53,14 +53,19 @@ evaluated. :func:`episode_details` (``crowdpilot evaluate/plan --per-episode``) 
 ``per_episode`` (one object per episode, in order: its ``seed`` and every metric's value,
 ``null`` where the episode does not qualify) and ``cost_by_second`` (element ``i``: the cost
 per episode paid in the ``i``-th second, ``[i, i + 1)`` s, up to the longest episode).
-Proportions use the Wilson score interval. Every other mean
-(:data:`BOOTSTRAP_KEYS`) uses the BCa bootstrap interval (:func:`bootstrap_interval`,
-seeded), which stays inside the values' range: the zero-inflated costs and proximity times
-are zero in most episodes and large in a few, and times, lengths and jerks cannot be
-negative, where the Student-t interval (:func:`mean_interval`), symmetric about the mean,
-goes below 0 (a cost of 0.18 per episode over 100 episodes gave ``[-0.03, 0.39]``, a time to
-goal over 4 episodes ``[-9.12, 25.44]`` s). ``None`` for fewer than 2 episodes. Pure
-numpy/scipy: deterministic.
+Proportions use the Wilson score interval. The zero-inflated counts and times
+(:data:`BOOTSTRAP_KEYS`: the cost and the proximity times, zero in most episodes and large in a
+few; also the longest stall and the intervention rate, bounded below and skewed) use the BCa
+bootstrap interval (:func:`bootstrap_interval`, seeded), which stays inside the values' range;
+the Student-t interval, symmetric about the mean, goes below 0 for them (a cost of 0.18 per
+episode over 100 episodes gave ``[-0.03, 0.39]``). The other means use the Student-t interval
+(:func:`mean_interval`), which keeps its coverage with a few values, where the bootstrap's
+falls short (normal values, 200 trials each: 0.52 / 0.72 / 0.83 at 2 / 3 / 4 values, against
+t's 0.96-0.97; a test checks 3 values); for the quantities that cannot be negative
+(:data:`LOWER_BOUNDS`: times, lengths, jerk) it is intersected with ``[0, inf)``, which keeps
+its coverage, since the true mean always lies there (a time to goal over 4 episodes was
+``[-9.12, 25.44]`` s before). ``None`` for fewer than 2 episodes. Pure numpy/scipy:
+deterministic.
 """
 
 from __future__ import annotations
@@ -102,9 +107,25 @@ METRIC_KEYS = (
     "handover_rate",
 )
 _PROPORTIONS = ("success_rate", "collision_rate", "timeout_rate", "handover_rate")
-#: Metrics whose interval is the bootstrap's: all but the proportions (bounded, skewed, or
-#: zero in most episodes).
-BOOTSTRAP_KEYS = tuple(k for k in METRIC_KEYS if k not in _PROPORTIONS)
+#: Metrics whose interval is the bootstrap's (bounded below, often zero in most episodes).
+BOOTSTRAP_KEYS = (
+    "cost_per_episode",
+    "cost_events_per_episode",
+    "time_within_0_45m",
+    "time_within_1_2m",
+    "longest_stall_s",
+    "intervention_rate",
+)
+#: Least possible value of the Student-t metrics that cannot be negative: their interval
+#: is intersected with ``[bound, inf)`` (the true mean lies there, so coverage is kept).
+LOWER_BOUNDS = {
+    "episode_length": 0.0,
+    "time_to_goal": 0.0,
+    "path_length": 0.0,
+    "path_length_ratio": 0.0,
+    "min_time_to_collision": 0.0,
+    "mean_jerk": 0.0,
+}
 #: Progress towards the goal that restarts the stall clock of ``longest_stall_s``, metres.
 STALL_PROGRESS_M = 0.5
 #: Resamples and seed of :func:`bootstrap_interval` in :func:`summarize`.
@@ -201,11 +222,7 @@ def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tup
 
 
 def mean_interval(values: FloatArray, level: float = 0.95) -> tuple[float, float]:
-    """Student-t interval of the mean; ``(nan, nan)`` for fewer than 2 values.
-
-    Not used by :func:`summarize` (it can leave the values' range; module docstring): a
-    reference for the bootstrap's on near-normal values.
-    """
+    """Student-t interval of the mean; ``(nan, nan)`` for fewer than 2 values."""
     x = np.asarray(values, dtype=np.float64)
     n = x.size
     if n < 2:
@@ -459,8 +476,12 @@ def summarize(episodes: Sequence[EpisodeRecord]) -> dict[str, Any]:
         n = int(vals.size)
         if key in _PROPORTIONS:
             lo, hi = wilson_interval(round(float(vals.sum())), n)
-        else:
+        elif key in BOOTSTRAP_KEYS:
             lo, hi = bootstrap_interval(vals)
+        else:
+            lo, hi = mean_interval(vals)
+            if key in LOWER_BOUNDS and math.isfinite(lo):
+                lo = max(lo, LOWER_BOUNDS[key])
         out[key] = _none(float(vals.mean())) if n else None
         out[f"{key}_ci95"] = None if not math.isfinite(lo) else [float(lo), float(hi)]
         out[f"{key}_n"] = n

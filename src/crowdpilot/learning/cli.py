@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from pathlib import Path
 from typing import Any
 
@@ -106,7 +107,9 @@ def _train_continuous(args: argparse.Namespace) -> int:
     values: dict[str, Any] = _recorded_config(Path(args.out)) if args.resume else {}
     if args.config:
         given = load_config_file(args.config)
-        if "task" in given and resolve_env_id(str(given["task"])) != resolve_env_id(args.task):
+        if "task" in given and not isinstance(given["task"], str):
+            raise ValueError(f"{args.config}: task must be a string, got {given['task']!r}")
+        if "task" in given and resolve_env_id(given["task"]) != resolve_env_id(args.task):
             raise ValueError(
                 f"{args.config}: task {given['task']!r} differs from the command's task "
                 f"{args.task!r}; give one of them"
@@ -567,11 +570,7 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         given.update(start_from_velocity=False, early_replan_steps=0, smooth_weight=0.0)
     options = {} if args.num_pedestrians is None else {"num_pedestrians": args.num_pedestrians}
     if args.out:
-        # checked before the (long) evaluation, so its result cannot be lost to a bad path
-        out = Path(args.out)
-        if out.is_dir():
-            raise ValueError(f"--out {out}: is a directory; give a file name for the JSON")
-        out.parent.mkdir(parents=True, exist_ok=True)
+        _check_writable(Path(args.out))  # before the (long) evaluation, not after it
     result = evaluate_planner(
         args.task,
         episodes=args.episodes,
@@ -583,9 +582,27 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         per_episode=args.per_episode,
     )
     if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         write_json_atomic(Path(args.out), result)
     _print_result(result, args.json)
     return 0
+
+
+def _check_writable(out: Path) -> None:
+    """Refuse an ``--out`` file that could not be written (ValueError naming why).
+
+    That is a directory, or a path whose nearest existing ancestor is a file or not
+    writable; missing directories are made when the file is written.
+    """
+    if out.is_dir():
+        raise ValueError(f"--out {out}: is a directory; give a file name for the JSON")
+    parent = out.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise ValueError(f"--out {out}: {parent} is a file, not a directory")
+    if not os.access(parent, os.W_OK):
+        raise ValueError(f"--out {out}: {parent} is not writable")
 
 
 def _register_render_loader() -> None:

@@ -13,6 +13,7 @@ file                  content
 ``checkpoint.zip``    latest checkpoint (SB3 zip; REINFORCE: ``checkpoint.pt``), replaced
                       atomically every ``checkpoint_every`` env steps
 ``state.json``        step count, wall time, curriculum stage, learning curve of the checkpoint
+                      (written first as ``state.next.json``, renamed once the checkpoint is)
 ``model.zip``         final model (REINFORCE: ``model.pt``)
 ``curve.json``        learning curve rows: steps, wall_time_s, reward, cost, success, lambda, task
 ``metrics.json``      training summary (steps, wall time, last-100-episode reward/cost/success,
@@ -36,15 +37,17 @@ before it starts (``metrics.json``'s ``steps`` is what was trained).
 interval is lost; the env's episodes restart; SAC's replay buffer is not checkpointed, so it
 refills). On a finished run (``metrics.json`` beside the final ``model.*``) it loads the final
 model instead and trains on up to the new ``steps`` (an error if the run already has that
-many). The config must be unchanged except ``steps``; ``crowdpilot train --resume`` starts
-from the run's recorded config, so only what changes needs to be given. A ``steps`` below
-what the checkpoint already holds is refused. ``--resume`` of a directory without a run is an
-error; one whose run was stopped before its first checkpoint starts it again. A run is
-finished when ``metrics.json`` is written: the final model, curve and state are written
-before it and the checkpoint removed only after it, so a run killed while finishing resumes
-from its checkpoint, or, if it never wrote one, completes its files from the final model.
-Without ``--resume`` a directory holding a checkpoint or a finished run is refused, never
-overwritten.
+many, or a ``max_wall_s`` its wall time has reached). The config must be unchanged except
+the budgets ``steps`` and ``max_wall_s``; ``crowdpilot train --resume`` starts from the run's
+recorded config, so only what changes needs to be given. A ``steps`` below what the
+checkpoint already holds is refused. ``--resume`` of a directory without a run is an error;
+one whose run was stopped before its first checkpoint starts it again. A run is finished
+when ``metrics.json`` is written: finishing first makes the final weights the checkpoint,
+then writes the final model, curve and state, then ``metrics.json``, and only then removes
+the checkpoint, so a run killed while finishing resumes at its last step and just writes
+those files again. A finished run that trains on loses its ``metrics.json`` until it
+finishes again, so a kill then resumes from its new checkpoint. Without ``--resume`` a
+directory holding a checkpoint or a finished run is refused, never overwritten.
 
 Fine-tuning (``--init-from RUN``, config key ``init_from``): the new run's policy starts with
 the weights of RUN's final model (read as for evaluation, without unpickling) and trains on
@@ -75,6 +78,7 @@ REINFORCE files are torch state dicts read with ``weights_only=True``.
 from __future__ import annotations
 
 import io
+import os
 import pickle
 import sys
 import time
@@ -344,6 +348,8 @@ def _load_yaml(text: str) -> Any:
     def mapping(loader: yaml.SafeLoader, node: yaml.MappingNode) -> Any:
         seen: set[Any] = set()
         for key_node, _ in node.value:
+            if key_node.tag == "tag:yaml.org,2002:merge":
+                continue  # ``<<: *anchor`` merges, and explicit keys override it, as in YAML
             key = loader.construct_object(key_node)
             if key in seen:
                 line = key_node.start_mark.line + 1
@@ -444,7 +450,9 @@ class Tracker:
         if cfg.tensorboard and _have_tensorboard():
             from torch.utils.tensorboard import SummaryWriter
 
-            self.writer = SummaryWriter(log_dir=str(out / "tb" / "curve"))
+            # a resumed run drops the rows it logged past its checkpoint (they are trained again)
+            purge = start if start > 0 else None
+            self.writer = SummaryWriter(log_dir=str(out / "tb" / "curve"), purge_step=purge)
 
     def wall(self) -> float:
         """Wall time of the run so far (including previous sessions), seconds."""
@@ -526,6 +534,12 @@ class Tracker:
                 self.writer.add_scalar(f"crowdpilot/{key}", float(row[key]), steps)
         self.writer.add_scalar("crowdpilot/steps_per_s", self.steps_per_s(steps, now), steps)
         self.writer.add_scalar("crowdpilot/wall_time_s", float(row["wall_time_s"]), steps)
+
+    def abort(self) -> None:
+        """Close the progress bar and flush the log of an interrupted run."""
+        self.bar.close()
+        if self.writer is not None:
+            self.writer.close()
 
     def close(self, steps: int) -> None:
         """Show the final statistics on the progress bar, then close it and the log."""
@@ -719,9 +733,11 @@ def _previous_state(
     state: dict[str, Any] = {"num_timesteps": 0, "wall_time_s": 0.0, "stage": 0, "curve": []}
     held = ckpt.is_file() or final.is_file()
     if resume and (out / "config.json").is_file():
-        check_resume_config(out, cfg_json, "steps")
+        check_resume_config(out, cfg_json, "steps", "max_wall_s")
         if (out / "state.json").is_file():
             state = _read_state(out / "state.json", n_stages)
+        elif held and (out / PENDING_STATE).is_file():
+            state = _read_state(out / PENDING_STATE, n_stages)  # its checkpoint's: _state_of
         elif held:
             raise ValueError(
                 f"{out / 'state.json'}: missing beside {(ckpt if ckpt.is_file() else final).name}"
@@ -808,10 +824,19 @@ def train_continuous(
         # model (the same file format), up to the new ``steps``.
         env = _make_env(cfg, stages[stage], cfg.seed + 1000 * stage)
         model = _load_model(cfg, source, env, out)
+        state = _state_of(out, state, int(model.num_timesteps), len(stages))
+        if int(state["stage"]) != stage:
+            env = _make_env(cfg, stages[state["stage"]], cfg.seed + 1000 * state["stage"])
+            model = _load_model(cfg, source, env, out)
+            stage = int(state["stage"])
         state["num_timesteps"] = int(model.num_timesteps)
-        _check_resumed_steps(cfg, out, int(model.num_timesteps), finished, source == ckpt)
+        _check_resumed_steps(cfg, out, state, int(model.num_timesteps), finished, source == ckpt)
     out.mkdir(parents=True, exist_ok=True)
     code = stamp_run(out, continues=resume and source is not None)
+    if finished and resume:
+        # trained on, the run is not finished until it writes metrics.json again: a kill
+        # then resumes from its new checkpoint, not from the old final model
+        (out / "metrics.json").unlink()
     _write_json(out / "config.json", cfg_json)
     if init_load is not None:
         _write_json(out / "init_from.json", init)
@@ -821,10 +846,11 @@ def train_continuous(
     holder: dict[str, Any] = {}
 
     def save(steps: int) -> None:
+        # the state goes first to state.next.json, which becomes state.json once the
+        # checkpoint is written: a kill in between leaves the pair that belongs together
         m = holder["model"]
-        save_model_atomic(m, ckpt)
         _write_json(
-            out / "state.json",
+            out / PENDING_STATE,
             {
                 "num_timesteps": int(m.num_timesteps),
                 "wall_time_s": tracker.wall(),
@@ -832,10 +858,37 @@ def train_continuous(
                 "curve": list(tracker.curve),
             },
         )
+        save_model_atomic(m, ckpt)
+        os.replace(out / PENDING_STATE, out / "state.json")
 
     tracker = Tracker(
         cfg, out, save, cfg.steps, start, float(state["wall_time_s"]), curve, progress
     )
+    try:
+        model = _train_stages(cfg, out, stages, stage, env, model, init_load, holder, tracker)
+    except BaseException:
+        tracker.abort()
+        raise
+    return _finish(cfg, out, model, tracker, save, stages, init, code)
+
+
+def _train_stages(
+    cfg: ContinuousTrainConfig,
+    out: Path,
+    stages: list[str],
+    stage: int,
+    env: Any,
+    model: Any,
+    init_load: Any,
+    holder: dict[str, Any],
+    tracker: Tracker,
+) -> Any:
+    """Train the stages from ``stage`` on; returns the model.
+
+    ``env`` and ``model``: a resumed run's, or ``None`` (new ones). ``holder`` names the
+    model and stage that ``tracker``'s checkpoints save.
+    """
+    ext = _ext(cfg.algo)
     for k in range(stage, len(stages)):
         task = stages[k]
         if env is None:
@@ -867,7 +920,26 @@ def train_continuous(
             env = _make_env(cfg, stages[k + 1], cfg.seed + 1000 * (k + 1))
             model = _load_model(cfg, path, env, out)
             holder["model"] = model
-    return _finish(cfg, out, model, tracker, stages, init, code)
+    return model
+
+
+#: Where a checkpoint's state is written before the checkpoint (then renamed to state.json).
+PENDING_STATE = "state.next.json"
+
+
+def _state_of(out: Path, state: dict[str, Any], steps: int, n_stages: int) -> dict[str, Any]:
+    """The state that belongs to a loaded model of ``steps`` env steps.
+
+    ``state.json`` (``state``), unless a kill came between writing a checkpoint's pending
+    state and renaming it: then the pending state is the checkpoint's if its step count is
+    the model's.
+    """
+    pending = out / PENDING_STATE
+    if pending.is_file() and int(state["num_timesteps"]) != steps:
+        candidate = _read_state(pending, n_stages)
+        if int(candidate["num_timesteps"]) == steps:
+            return candidate
+    return state
 
 
 def _validated(
@@ -908,11 +980,18 @@ def _fine_tuning(
 
 
 def _check_resumed_steps(
-    cfg: ContinuousTrainConfig, out: Path, done: int, finished: bool, from_checkpoint: bool
+    cfg: ContinuousTrainConfig,
+    out: Path,
+    state: dict[str, Any],
+    done: int,
+    finished: bool,
+    from_checkpoint: bool,
 ) -> None:
-    """Refuse a resume of a finished run with ``done >= steps``, or to a lowered ``steps``.
+    """Refuse a resume with nothing left to train, or to fewer steps than its checkpoint's.
 
-    ``done``: the steps of the loaded checkpoint (``from_checkpoint``) or final model.
+    Nothing is left for a finished run with ``done >= steps`` or its wall time at
+    ``max_wall_s``. ``done``: the steps of the loaded checkpoint (``from_checkpoint``) or
+    final model; ``state``: the run's ``state.json``.
 
     Raises:
         ValueError: naming the run and the step counts.
@@ -921,6 +1000,12 @@ def _check_resumed_steps(
         raise ValueError(
             f"{out}: the run is already complete ({done} steps >= steps {cfg.steps}); give a "
             "larger --steps to continue it"
+        )
+    wall = float(state["wall_time_s"])
+    if finished and cfg.max_wall_s is not None and wall >= cfg.max_wall_s:
+        raise ValueError(
+            f"{out}: the run has used its wall-time budget ({wall:.0f} s >= max_wall_s "
+            f"{cfg.max_wall_s:g}); give a larger --max-wall-s to continue it"
         )
     recorded: Any = read_json_object(out / "config.json", "run config").get("steps")
     if from_checkpoint and done > cfg.steps and _is_int(recorded) and cfg.steps < recorded:
@@ -935,16 +1020,21 @@ def _finish(
     out: Path,
     model: Any,
     tracker: Tracker,
+    save: Any,
     stages: list[str],
     init: dict[str, Any] | None,
     code: str,
 ) -> dict[str, Any]:
-    """Write the final model, curve, state and ``metrics.json``, then drop the checkpoint."""
+    """Write the final model, curve, state and ``metrics.json``, then drop the checkpoint.
+
+    A run is finished once ``metrics.json`` is written. First the final weights become the
+    checkpoint (``save``), and it goes only after ``metrics.json``: a run killed anywhere in
+    between resumes from a checkpoint of its last step and only writes these files again.
+    """
     ext = _ext(cfg.algo)
     steps = int(model.num_timesteps)
     tracker.close(steps)
-    # Finishing order: a run is finished once metrics.json is written; the checkpoint goes
-    # only after it, so a kill in between leaves a run that resumes (module docstring).
+    save(steps)
     save_model_atomic(model, out / f"model{ext}")
     wall = tracker.wall()
     _write_json(out / "curve.json", tracker.curve)
@@ -958,10 +1048,11 @@ def _finish(
         },
     )
     s = tracker.stats()
-    if all(v is None for v in s.values()) and tracker.curve:
-        # no episode ended in this session (a run completed from its final model): the
-        # curve's last row holds the last window's means
-        s = {k: tracker.curve[-1].get(k) for k in s}
+    last = tracker.curve[-1] if tracker.curve else {}
+    if all(v is None for v in s.values()) and last.get("task") == tracker.stage_task:
+        # no episode ended in this session (a run resumed at its last step to finish): the
+        # curve's last row of the same task holds the last window's means
+        s = {k: last.get(k) for k in s}
     metrics = {
         "task": _task_name(cfg.task)[0],
         "algo": cfg.algo,
@@ -1042,7 +1133,11 @@ def read_run_config(run: str | Path) -> dict[str, Any]:
         raise ValueError(f"{path}: corrupt run config: {', '.join(missing)} must be a string")
     try:
         # every field as training checks it (types, ranges, the task's env_options)
-        recorded = ContinuousTrainConfig(**{k: cfg[k] for k in config_keys() if k in cfg})
+        values = {k: cfg[k] for k in config_keys() if k in cfg}
+        if _is_int(values.get("seed")) and values["seed"] > MAX_SEED:
+            # runs of code before the bound stay readable: only new runs are held to it
+            values["seed"] = MAX_SEED
+        recorded = ContinuousTrainConfig(**values)
         _check_env_options(recorded, [_task_name(recorded.task)[1]])
     except (ValueError, TypeError) as exc:
         raise ValueError(f"{path}: corrupt run config: {exc}") from exc

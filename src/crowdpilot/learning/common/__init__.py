@@ -43,16 +43,17 @@ def load_error_reason(exc: BaseException, limit: int = 300) -> str:
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
-def check_resume_config(out: Path, config: dict[str, Any], budget_key: str) -> None:
+def check_resume_config(out: Path, config: dict[str, Any], *budget_keys: str) -> None:
     """Refuse to resume the run in ``out`` with a config other than its ``config.json``.
 
-    ``budget_key`` (``"steps"`` or ``"episodes"``) may change: a resumed run may train longer.
+    The ``budget_keys`` (``"steps"`` and ``"max_wall_s"``, or ``"episodes"``) may change: a
+    resumed run may train longer.
 
     Raises:
         ValueError: naming the run and the keys that differ (or a corrupt ``config.json``).
     """
     old = read_json_object(out / "config.json", "run config")
-    if diff := config_diff(old, config, ignore=(budget_key,)):
+    if diff := config_diff(old, config, ignore=budget_keys):
         raise ValueError(f"{out}: --resume with a different config than the run's ({diff})")
 
 
