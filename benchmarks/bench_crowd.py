@@ -19,6 +19,7 @@ import json
 import time
 
 import numpy as np
+from bench_args import positive_int
 
 from crowdpilot.crowd.registry import MODEL_NAMES, make_model
 from crowdpilot.world import Region, Scenario, load_scenario
@@ -75,10 +76,12 @@ def bench(model_name: str, agents: int, steps: int, batch: int | None, warmup: i
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--steps", type=int, default=200)
-    ap.add_argument("--agents", type=int, nargs="+", default=[20, 80, 500])
-    ap.add_argument("--batch", type=int, default=1024, help="batch size for batched models")
-    ap.add_argument("--models", nargs="+", default=list(MODEL_NAMES))
+    ap.add_argument("--steps", type=positive_int, default=200)
+    ap.add_argument("--agents", type=positive_int, nargs="+", default=[20, 80, 500])
+    ap.add_argument(
+        "--batch", type=positive_int, default=1024, help="batch size for batched models (1: none)"
+    )
+    ap.add_argument("--models", nargs="+", choices=MODEL_NAMES, default=list(MODEL_NAMES))
     args = ap.parse_args()
     records = []
     for name in args.models:

@@ -18,6 +18,7 @@ import time
 
 import gymnasium as gym
 import numpy as np
+from bench_args import positive_float, positive_int
 
 import crowdpilot  # noqa: F401
 
@@ -74,12 +75,14 @@ def bench(task: str, num_envs: int, seconds: float, **kw: object) -> dict[str, o
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seconds", type=float, default=2.0, help="time per record")
+    parser.add_argument("--seconds", type=positive_float, default=2.0, help="time per record")
     parser.add_argument("--full", action="store_true", help="also Crowd at B = 1024")
     parser.add_argument(
         "--only", default=None, help="one record set: a task name, or Goal3-80 (80 pedestrians)"
     )
-    parser.add_argument("--repeat", type=int, default=1, help="measure each record this often")
+    parser.add_argument(
+        "--repeat", type=positive_int, default=1, help="measure each record this often"
+    )
     args = parser.parse_args()
     out = []
     for _ in range(args.repeat):

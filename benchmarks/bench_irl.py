@@ -23,6 +23,7 @@ import json
 import time
 
 import numpy as np
+from bench_args import positive_int
 
 from crowdpilot.irl import (
     DemoGroup,
@@ -183,8 +184,8 @@ def bench_learning(epochs: int) -> list[dict]:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--epochs", type=int, default=1)
+    ap.add_argument("--repeats", type=positive_int, default=5)
+    ap.add_argument("--epochs", type=positive_int, default=1)
     args = ap.parse_args()
     out = [bench_pass(args.repeats), bench_local(args.repeats)]
     out += bench_learning(args.epochs)

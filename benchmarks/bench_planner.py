@@ -17,6 +17,7 @@ import json
 import time
 
 import numpy as np
+from bench_args import positive_float, positive_int
 
 from crowdpilot.navigation.env import NavigationVectorEnv
 from crowdpilot.navigation.planner import PlannerConfig, SpaceTimePlanner
@@ -37,8 +38,8 @@ def _rate(venv: NavigationVectorEnv, planner: SpaceTimePlanner | None, seconds: 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--seconds", type=float, default=5.0, help="time per measurement")
-    p.add_argument("--num-envs", type=int, default=16, help="worlds")
+    p.add_argument("--seconds", type=positive_float, default=5.0, help="time per measurement")
+    p.add_argument("--num-envs", type=positive_int, default=16, help="worlds")
     args = p.parse_args()
     out = []
     for task, opts in CASES:

@@ -24,6 +24,7 @@ import time
 from collections.abc import Callable
 
 import numpy as np
+from bench_args import positive_float, positive_int
 
 from crowdpilot.learning.continuous import load_policy
 from crowdpilot.navigation.env import NavigationVectorEnv
@@ -54,9 +55,9 @@ def _rate(
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--seconds", type=float, default=2.0, help="time per measurement")
-    p.add_argument("--num-envs", type=int, default=64)
-    p.add_argument("--horizon", type=float, default=2.0, help="shield horizon, seconds")
+    p.add_argument("--seconds", type=positive_float, default=2.0, help="time per measurement")
+    p.add_argument("--num-envs", type=positive_int, default=64)
+    p.add_argument("--horizon", type=positive_float, default=2.0, help="shield horizon, seconds")
     p.add_argument("--predictor", choices=PREDICTORS, default="track", help="pedestrian prediction")
     p.add_argument("--policy", default=None, help="run directory whose policy drives the robots")
     p.add_argument("--switch", type=float, default=0.0, help="ShieldConfig.switch_s, seconds")

@@ -100,10 +100,18 @@ def test_bad_inputs_give_clear_errors(tmp_path):
 def test_corrupt_trajectory_file_is_named(tmp_path):
     p = tmp_path / "t.npz"
     p.write_bytes(b"not a zip file")
-    with pytest.raises(TrajectoryFileError, match=r"t\.npz: not a readable"):
+    with pytest.raises(TrajectoryFileError, match=r"t\.npz: not a \.npz .*not a zip archive"):
         load_trajectories(p)
+    truncated = tmp_path / "cut.npz"
+    np.savez(truncated, frame=np.zeros(300, np.int64))
+    truncated.write_bytes(truncated.read_bytes()[:-40])
+    with pytest.raises(TrajectoryFileError, match=r"cut\.npz: not a"):
+        load_trajectories(truncated)
     np.savez(p, frame=np.zeros(3, np.int64))
     with pytest.raises(TrajectoryFileError, match="meta"):
+        load_trajectories(p)
+    np.savez(p, meta=np.asarray('{"schema_version": 1, "dt": -1}'))
+    with pytest.raises(TrajectoryFileError, match=r"meta\.dt must be a number > 0 .* got -1"):
         load_trajectories(p)
 
 
@@ -116,6 +124,10 @@ def test_corrupt_trajectory_file_is_named(tmp_path):
         ("group", [0, -1, 1, 0], r"column group must index group_names .* row 1 has -1"),
         ("radius", [0.25, -0.25, 0.25, 0.25], r"column radius must be > 0 m, row 1 has -0\.25"),
         ("radius", [0.25, 0.25, 0.0, 0.25], r"column radius must be > 0 m, row 2"),
+        ("t", [-0.1, -0.1, 0.0, 0.0], r"column t must be >= 0 s, row 0 has -0\.1"),
+        ("t", [0.0, 0.1, 0.1, 0.1], r"one time per frame.* row 1 has t 0\.1 at frame 0"),
+        ("t", [0.1, 0.1, 0.1, 0.1], r"one time per frame.* row 2 has t 0\.1 at frame 1"),
+        ("agent_id", [3, 3, 3, 4], r"agent_id 3 appears twice in frame 0 \(row 1\)"),
     ],
 )
 def test_inconsistent_trajectory_rows_are_named(tmp_path, column, values, match):
@@ -123,6 +135,7 @@ def test_inconsistent_trajectory_rows_are_named(tmp_path, column, values, match)
 
     cols = {k: np.zeros(4, dtype) for k, dtype in _COLUMNS.items()}
     cols.update(frame=np.array([0, 0, 1, 1]), group=np.array([0, 1, 0, 1]), radius=np.full(4, 0.25))
+    cols.update(t=np.array([0.0, 0.0, 0.1, 0.1]), agent_id=np.array([3, 4, 3, 4]))
     good = Trajectories(cols, ["east", "west"], {"model": "m"})
     p = save_trajectories(good, tmp_path / "t.npz")
     assert load_trajectories(p).num_frames == 2
@@ -312,3 +325,18 @@ def test_keyboard_interrupt_is_reported_without_traceback(monkeypatch, capsys):
     monkeypatch.setattr(crowdpilot.cli, "_cmd_scenarios", interrupted)
     assert crowdpilot.cli.main(["scenarios"]) == 130
     assert capsys.readouterr().err.strip() == "crowdpilot: interrupted"
+
+
+def test_running_out_of_memory_is_a_one_line_error(monkeypatch, capsys):
+    import crowdpilot.cli as cli_module
+
+    def too_big(_args):
+        raise MemoryError("Unable to allocate 1.31 TiB for an array with shape (1200000, 1200000)")
+
+    parser = cli_module.build_parser()
+    monkeypatch.setattr(cli_module, "build_parser", lambda: parser)
+    parser._subparsers._group_actions[0].choices["scenarios"].set_defaults(func=too_big)
+    assert cli_module.main(["scenarios"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("crowdpilot: error: out of memory (Unable to allocate 1.31 TiB")
+    assert "Traceback" not in err

@@ -1,6 +1,8 @@
 """crowdpilot.files: atomic writes, JSON objects read with named errors, stored results."""
 
 import json
+import os
+import stat
 
 import numpy as np
 import pytest
@@ -115,3 +117,15 @@ def test_a_damaged_store_is_an_error_not_a_silent_recomputation(tmp_path):
     with pytest.raises(ValueError, match=r"oracle result.*delete the file") as err:
         stored_result(path, {"episodes": 3}, "oracle result")
     assert str(path) in str(err.value)
+
+
+@pytest.mark.parametrize(("umask", "mode"), [(0o022, 0o644), (0o077, 0o600), (0o002, 0o664)])
+def test_an_atomic_write_gets_the_mode_a_plain_open_would(tmp_path, umask, mode):
+    old = os.umask(umask)
+    try:
+        write_json_atomic(tmp_path / "r.json", {"a": 1})
+        (tmp_path / "plain").write_text("x")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE((tmp_path / "r.json").stat().st_mode) == mode
+    assert stat.S_IMODE((tmp_path / "plain").stat().st_mode) == mode

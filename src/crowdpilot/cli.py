@@ -172,6 +172,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as exc:
         print(f"crowdpilot: error: {exc}", file=sys.stderr)
         return 1
+    except MemoryError as exc:
+        # e.g. a scenario map or crowd capacity far beyond this machine (numpy names the size)
+        print(
+            f"crowdpilot: error: out of memory ({exc or 'allocation failed'}): the input asks "
+            "for more than this machine has (a larger cell size, map or fewer agents?)",
+            file=sys.stderr,
+        )
+        return 1
     except KeyboardInterrupt:
         print("crowdpilot: interrupted", file=sys.stderr)
         return 130

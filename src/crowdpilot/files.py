@@ -36,13 +36,16 @@ def write_atomic(path: str | Path, write: Callable[[IO[Any]], object], mode: str
     """Call ``write(f)`` on a temporary sibling of ``path`` opened with ``mode``, then rename.
 
     ``mode`` is ``"w"`` (UTF-8 text) or ``"wb"``. On any exception the temporary file is
-    removed and ``path`` is left as it was.
+    removed and ``path`` is left as it was. The file gets the permissions a plain ``open``
+    would give it (``0666`` less the umask), not the temporary file's private ``0600``.
     """
     if mode not in ("w", "wb"):
         raise ValueError(f"mode must be 'w' or 'wb', got {mode!r}")
     path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
     try:
+        # mkstemp makes the file private (0600); a result gets the mode open() would give it
+        os.fchmod(fd, 0o666 & ~_umask())
         if mode == "w":
             with os.fdopen(fd, mode, encoding="utf-8") as f:
                 write(f)
@@ -53,6 +56,13 @@ def write_atomic(path: str | Path, write: Callable[[IO[Any]], object], mode: str
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def _umask() -> int:
+    """The process's file-creation mask (read by setting it and restoring it)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
 
 def write_text_atomic(path: str | Path, text: str) -> None:

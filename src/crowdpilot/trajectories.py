@@ -24,6 +24,7 @@ Rows are sorted by ``frame`` then slot; ``frame`` >= 0, ``group`` indexes ``grou
 from __future__ import annotations
 
 import json
+import math
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -146,12 +147,17 @@ def load_trajectories(path: str | Path) -> Trajectories:
 
     Raises:
         TrajectoryFileError: the file is missing, not an npz archive, lacks a column, has
-            columns of different lengths or wrong dtypes, unsorted or negative frames, group
-            indices outside ``group_names``, radii <= 0, or a different schema version.
+            columns of different lengths or wrong dtypes, unsorted or negative frames, times
+            that are negative or not one per frame increasing with it, an agent twice in a
+            frame, group indices outside ``group_names``, radii <= 0, a ``meta.dt`` that is
+            not > 0, or a different schema version.
     """
     path = Path(path)
     if not path.is_file():
         raise TrajectoryFileError(f"{path}: trajectory file not found")
+    if not zipfile.is_zipfile(path):
+        # np.load would call any other file "pickled (object) data"
+        raise TrajectoryFileError(f"{path}: not a .npz trajectory file (not a zip archive)")
     try:
         with np.load(path, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}
@@ -163,6 +169,11 @@ def load_trajectories(path: str | Path) -> Trajectories:
         raise TrajectoryFileError(f"{path}: missing or corrupt 'meta' entry") from exc
     if not isinstance(meta, dict):
         raise TrajectoryFileError(f"{path}: 'meta' must be a JSON object")
+    dt = meta.get("dt")
+    if dt is not None and (
+        isinstance(dt, bool) or not isinstance(dt, (int, float)) or not 0 < dt < math.inf
+    ):
+        raise TrajectoryFileError(f"{path}: meta.dt must be a number > 0 (seconds), got {dt!r}")
     if meta.get("schema_version") != SCHEMA_VERSION:
         raise TrajectoryFileError(
             f"{path}: schema_version {meta.get('schema_version')!r}, expected {SCHEMA_VERSION}"
@@ -218,3 +229,21 @@ def _check_rows(path: Path, cols: dict[str, NDArray[Any]], num_groups: int) -> N
     if np.any(radius <= 0):
         i = first(radius <= 0)
         raise TrajectoryFileError(f"{path}: column radius must be > 0 m, row {i} has {radius[i]}")
+    t, ids = cols["t"], cols["agent_id"]
+    if np.any(t < 0):
+        i = first(t < 0)
+        raise TrajectoryFileError(f"{path}: column t must be >= 0 s, row {i} has {t[i]}")
+    later = np.diff(frame) > 0
+    if np.any(later & (np.diff(t) <= 0)) or np.any(~later & (np.diff(t) != 0)):
+        i = first((later & (np.diff(t) <= 0)) | (~later & (np.diff(t) != 0))) + 1
+        raise TrajectoryFileError(
+            f"{path}: column t must be one time per frame, increasing with it; row {i} has "
+            f"t {t[i]} at frame {frame[i]} after t {t[i - 1]} at frame {frame[i - 1]}"
+        )
+    order = np.lexsort((ids, frame))
+    twice = (np.diff(frame[order]) == 0) & (np.diff(ids[order]) == 0)
+    if np.any(twice):
+        i = int(order[first(twice) + 1])
+        raise TrajectoryFileError(
+            f"{path}: agent_id {ids[i]} appears twice in frame {frame[i]} (row {i})"
+        )

@@ -111,6 +111,28 @@ def _replace(old: str, new: str) -> str:
             ),
             r"groups\[0\]\.radius: 0\.25 m does not fit .* more than 0\.2 m clear",
         ),
+        (_replace('name = "t"', 'name = "mall/v2"'), r"name: 'mall/v2' cannot name files"),
+        (_replace('name = "t"', 'name = ".."'), r"name: '\.\.' cannot name files"),
+        (
+            _replace(
+                "spawn = { min = [0.5, 0.5], max = [2.0, 5.5] }",
+                "spawn = { min = [8.2, 0.7], max = [9.3, 5.3] }",
+            ),
+            r"groups\[0\]\.goal: region .* holds the whole spawn region .* exit as it spawns",
+        ),
+        (
+            _replace(
+                "min = [4.0, 0.0]\nmax = [5.0, 2.0]", "min = [20.0, 20.0]\nmax = [25.0, 25.0]"
+            ),
+            r"obstacles\[0\]: lies entirely outside the map",
+        ),
+        (
+            _replace(
+                'type = "rect"\nmin = [4.0, 0.0]\nmax = [5.0, 2.0]',
+                'type = "polygon"\npoints = [[4.0, 1.0], [6.0, 4.0], [6.0, 1.0], [4.0, 2.0]]',
+            ),
+            r"obstacles\[0\]: polygon is not simple: edge 0 .* crosses edge 2",
+        ),
     ],
 )
 def test_malformed_scenarios_name_file_field_problem(text, match):

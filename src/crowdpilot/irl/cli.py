@@ -5,8 +5,14 @@
 * ``crowdpilot irl learn --traces DIR --out RUN`` learns weights (:func:`~crowdpilot.irl.
   pipeline.learn`) into ``RUN/weights.json`` and ``RUN/config.json`` and prints them.
   Flags of one method only (local: ``--horizon --terminal --epochs --stride --lr --average
-  --seed``; maxent: ``--max-iter``) are errors with the other ``--method``; ``--epochs`` and
-  ``--max-iter`` must be >= 1.
+  --seed``; maxent: ``--max-iter``) are errors with the other ``--method``; ``--epochs``,
+  ``--max-iter``, ``--horizon``, ``--stride`` and ``--max-traces`` must be >= 1, ``--lr``
+  finite > 0, ``--radius`` in ``[0, 1e6]`` cells, ``--average`` in ``[0, 1)``.
+
+Every flag is checked before anything is run or written; a bad value is an error that names
+the flag and the value (``crowdpilot: error: --lr must be a finite number > 0, got inf``).
+``irl traces --cell-size`` (metres) must make a grid of at most
+:data:`crowdpilot.irl.checks.MAX_GRID_CELLS` cells on the scenario's map.
 * ``crowdpilot irl evaluate RUN --scenario S --seed S [--json]`` runs the held-out
   comparison against the shortest path and prints/saves the table
   (``RUN/eval_<scenario>_seed<seed>.json``; keys in :mod:`crowdpilot.irl.pipeline`).
@@ -23,11 +29,25 @@ from pathlib import Path
 from typing import Any
 
 
+def _out_dir(flag: str, value: str) -> Path:
+    """``value`` as an output directory: refused (before any work) if it is an existing file."""
+    out = Path(value)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"{flag} {value}: exists and is not a directory")
+    return out
+
+
 def _traces(args: argparse.Namespace) -> int:
+    from crowdpilot.irl.checks import check_grid, check_int
     from crowdpilot.irl.traces import record_traces, save_traces
     from crowdpilot.world.scenario import load_scenario
 
     scenario = load_scenario(args.scenario)
+    check_int(args.episodes, "--episodes", lo=1)
+    check_int(args.steps, "--steps", lo=1)
+    check_int(args.min_cells, "--min-cells", lo=2)
+    check_grid(scenario.map.width, scenario.map.height, args.cell_size, "--cell-size")
+    _out_dir("--out", args.out)
     ts = record_traces(
         scenario,
         args.episodes,
@@ -63,8 +83,12 @@ def _method_options(args: argparse.Namespace) -> dict[str, Any]:
     """The method-specific ``learn`` arguments, defaults filled in.
 
     Raises:
-        ValueError: a flag of the other method given, or ``--epochs`` / ``--max-iter`` < 1.
+        ValueError: a flag of the other method given, or a value out of range (named as
+            the flag: ``--epochs must be >= 1, got 0``; ranges in
+            :func:`crowdpilot.irl.pipeline.learn`).
     """
+    from crowdpilot.irl.pipeline import check_learn_options
+
     for method, flags in _METHOD_FLAGS.items():
         given = [flag for dest, (flag, _) in flags.items() if getattr(args, dest) is not None]
         if given and method != args.method:
@@ -76,22 +100,33 @@ def _method_options(args: argparse.Namespace) -> dict[str, Any]:
         for flags in _METHOD_FLAGS.values()
         for dest, (_, default) in flags.items()
     }
-    for dest, flag in (("epochs", "--epochs"), ("max_iter", "--max-iter")):
-        if values[dest] < 1:
-            raise ValueError(f"{flag} must be >= 1, got {values[dest]}")
+    check_learn_options(
+        flags=True,
+        method=args.method,
+        radius=args.radius,
+        max_traces=args.max_traces,
+        features=_features(args),
+        prior=args.prior,
+        **values,
+    )
     return values
 
 
-def _learn(args: argparse.Namespace) -> int:
+def _features(args: argparse.Namespace) -> tuple[str, ...]:
+    """The ``--features`` groups (default :data:`~crowdpilot.irl.features.DEFAULT_FEATURES`)."""
     from crowdpilot.irl.features import DEFAULT_FEATURES
+
+    if args.features is None:
+        return DEFAULT_FEATURES
+    return tuple(f.strip() for f in args.features.split(",") if f.strip())
+
+
+def _learn(args: argparse.Namespace) -> int:
     from crowdpilot.irl.pipeline import learn
 
     options = _method_options(args)
-    feats = (
-        DEFAULT_FEATURES
-        if args.features is None
-        else tuple(f.strip() for f in args.features.split(",") if f.strip())
-    )
+    feats = _features(args)
+    _out_dir("--out", args.out)
     result = learn(
         args.traces,
         args.out,
@@ -108,10 +143,18 @@ def _learn(args: argparse.Namespace) -> int:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
+    from crowdpilot.irl.checks import check_int
     from crowdpilot.irl.pipeline import evaluate, format_table
     from crowdpilot.world.scenario import load_scenario
 
     scenario = load_scenario(args.scenario)
+    for flag, value, lo in (
+        ("--episodes", args.episodes, 1),
+        ("--pedestrians", args.pedestrians, 1),
+        ("--steps", args.steps, 1),
+        ("--min-cells", args.min_cells, 2),
+    ):
+        check_int(value, flag, lo=lo)
 
     def progress(msg: str) -> None:
         print(msg, file=sys.stderr)

@@ -9,7 +9,13 @@ group per trace with the crowd fields at the trace's first cell) on a
   for ``constant``);
 * ``config.json``: ``method``, ``features``, ``radius``, ``horizon``, ``epochs``, ``stride``,
   ``lr``, ``average``, ``prior``, ``cell_size``, ``turns``, ``scenario``, ``train_seeds``,
-  ``traces``, ``n_traces``, ``n_updates``, ``learn_s``.
+  ``traces``, ``n_traces``, ``n_updates``, ``learn_s`` (checked on reading by
+  :func:`check_run_config`).
+
+Every argument is checked and the whole fit done before the first file is written;
+``weights.json`` is removed first and written last, so a run directory never holds the
+weights of one learn beside the config of another (a learn that fails while writing leaves no
+``weights.json``, which :func:`load_run` reports as "not a learned run").
 
 **Evaluate** (:func:`evaluate`): for ``episodes`` held-out runs (seeds ``seed ..
 seed + episodes - 1``; for the training scenario they must be disjoint from the training
@@ -40,7 +46,6 @@ at the robot's start) in ``RUN/eval_<scenario>_seed<seed>.npz`` for
 
 from __future__ import annotations
 
-import json
 import math
 import time
 import zipfile
@@ -51,16 +56,29 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
-from crowdpilot.files import write_atomic, write_json_atomic
+from crowdpilot.files import read_json_object, write_atomic, write_json_atomic
+from crowdpilot.irl.checks import (
+    MAX_RADIUS,
+    check_grid,
+    check_int,
+    check_int_list,
+    check_names,
+    check_real,
+    check_turns,
+)
 from crowdpilot.irl.crowd_planner import LearnedCost, ShortestCost, crowd_fields, run_robot
 from crowdpilot.irl.features import DEFAULT_FEATURES, FeatureSet
-from crowdpilot.irl.lattice import DEFAULT_TURNS, FloatArray, Lattice
+from crowdpilot.irl.lattice import FloatArray, Lattice
 from crowdpilot.irl.local import LocalConfig, LocalIRL
 from crowdpilot.irl.traces import TraceSet, cells_to_path, load_traces, walker_paths
 from crowdpilot.world.scenario import Scenario
 
 #: Crowd fields assumed beyond the sensing radius (see :func:`learn`).
 PRIORS = ("empty", "mean")
+#: Learners of :func:`learn`.
+METHODS = ("local", "maxent")
+#: Terminal priors of the local learner (see :func:`learn`).
+TERMINALS = ("octile", "geodesic")
 
 
 def path_difference(robot_cells: object, human_cells: object) -> tuple[float, float]:
@@ -120,6 +138,121 @@ def same_side(robot_cells: object, human_cells: object, obstacles: FloatArray) -
 # --------------------------------------------------------------------------------------------
 
 
+def _choice(value: Any, name: str, choices: tuple[str, ...]) -> str:
+    if not isinstance(value, str) or value not in choices:
+        raise ValueError(f"{name} must be one of {', '.join(choices)}, got {value!r}")
+    return value
+
+
+def check_learn_options(flags: bool = False, **options: Any) -> dict[str, Any]:
+    """The :func:`learn` options checked, as plain Python values.
+
+    Every option of :func:`learn` but ``traces`` and ``out_dir`` is passed by keyword;
+    ``flags=True`` names them as the ``crowdpilot irl learn`` flags (``max_iter`` ->
+    ``--max-iter``) instead of as arguments.
+
+    Raises:
+        ValueError: naming the option and the value (ranges in :func:`learn`).
+    """
+
+    def name(key: str) -> str:
+        return "--" + key.replace("_", "-") if flags else key
+
+    out: dict[str, Any] = {
+        "method": _choice(options["method"], name("method"), METHODS),
+        "radius": check_real(options["radius"], name("radius"), 0.0, MAX_RADIUS, unit="cells"),
+        "horizon": check_int(options["horizon"], name("horizon"), lo=1),
+        "epochs": check_int(options["epochs"], name("epochs"), lo=1),
+        "stride": check_int(options["stride"], name("stride"), lo=1),
+        "lr": check_real(options["lr"], name("lr"), lo=0.0, lo_open=True),
+        "max_traces": (
+            None
+            if options["max_traces"] is None
+            else check_int(options["max_traces"], name("max_traces"), lo=1)
+        ),
+        "max_iter": check_int(options["max_iter"], name("max_iter"), lo=1),
+        "seed": check_int(options["seed"], name("seed"), lo=0),
+        "features": check_features(options["features"], name("features")),
+        "terminal": _choice(options["terminal"], name("terminal"), TERMINALS),
+        "average": check_real(options["average"], name("average"), 0.0, 1.0, hi_open=True),
+        "prior": _choice(options["prior"], name("prior"), PRIORS),
+    }
+    if out["prior"] != "empty" and out["method"] != "local":
+        raise ValueError(
+            f"{name('prior')} {out['prior']!r} is for the local learner (maxent sees each "
+            "trace's whole field)"
+        )
+    return out
+
+
+def check_features(value: Any, name: str) -> tuple[str, ...]:
+    """Feature group names (a non-empty list of registered, distinct names)."""
+    names = check_names(value, name)
+    try:
+        FeatureSet(names)
+    except ValueError as exc:
+        raise ValueError(f"{name}: {exc}") from None
+    return names
+
+
+#: ``config.json`` keys every run has (written by every version of :func:`learn`).
+RUN_CONFIG_KEYS = ("method", "features", "radius", "cell_size", "turns", "scenario", "train_seeds")
+
+
+def check_run_config(config: dict[str, Any], where: str) -> None:
+    """Check a run's ``config.json`` object (``where`` names the file in messages).
+
+    Required: :data:`RUN_CONFIG_KEYS`. Each key present is checked for its type and range:
+    ``method`` / ``terminal`` / ``prior`` one of :data:`METHODS` / :data:`TERMINALS` /
+    :data:`PRIORS`; ``features`` a list of registered names; ``radius`` in ``[0,
+    MAX_RADIUS]`` cells; ``cell_size`` > 0 m; ``turns`` lattice turns; ``scenario`` a name or
+    null; ``train_seeds`` integers >= 0; ``horizon``, ``epochs``, ``stride``, ``max_iter``,
+    ``n_traces`` integers >= 1; ``seed``, ``n_updates`` integers >= 0; ``lr`` > 0;
+    ``average`` in ``[0, 1)``; ``learn_s`` >= 0 s; ``traces`` a string.
+
+    Raises:
+        ValueError: ``"<where>: <key> must be ..., got <value>"``, or the missing keys.
+    """
+    missing = [k for k in RUN_CONFIG_KEYS if k not in config]
+    if missing:
+        raise ValueError(f"{where}: missing key(s) {', '.join(missing)} (not a learned run?)")
+
+    def name(key: str) -> str:
+        return f"{where}: {key}"
+
+    _choice(config["method"], name("method"), METHODS)
+    check_features(config["features"], name("features"))
+    check_real(config["radius"], name("radius"), 0.0, MAX_RADIUS, unit="cells")
+    check_real(config["cell_size"], name("cell_size"), lo=0.0, lo_open=True, unit="m")
+    check_turns(config["turns"], name("turns"))
+    if config["scenario"] is not None and not isinstance(config["scenario"], str):
+        raise ValueError(f"{name('scenario')} must be a name or null, got {config['scenario']!r}")
+    check_int_list(config["train_seeds"], name("train_seeds"), lo=0)
+    for key, lo in (
+        ("horizon", 1),
+        ("epochs", 1),
+        ("stride", 1),
+        ("max_iter", 1),
+        ("n_traces", 1),
+        ("seed", 0),
+        ("n_updates", 0),
+    ):
+        if key in config:
+            check_int(config[key], name(key), lo=lo)
+    if "lr" in config:
+        check_real(config["lr"], name("lr"), lo=0.0, lo_open=True)
+    if "average" in config:
+        check_real(config["average"], name("average"), 0.0, 1.0, hi_open=True)
+    if "learn_s" in config:
+        check_real(config["learn_s"], name("learn_s"), lo=0.0, unit="s")
+    if "terminal" in config:
+        _choice(config["terminal"], name("terminal"), TERMINALS)
+    if "prior" in config:
+        _choice(config["prior"], name("prior"), PRIORS)
+    if "traces" in config and not isinstance(config["traces"], str):
+        raise ValueError(f"{name('traces')} must be a path string, got {config['traces']!r}")
+
+
 def learn(
     traces: TraceSet | str | Path,
     out_dir: str | Path,
@@ -163,18 +296,37 @@ def learn(
     Returns:
         The config dict (also written), with ``weights``.
 
+    Ranges: ``radius`` in ``[0, MAX_RADIUS]`` cells; ``horizon``, ``epochs``, ``stride``,
+    ``max_iter``, ``max_traces`` >= 1; ``lr`` > 0; ``seed`` >= 0; ``average`` in ``[0, 1)``;
+    all finite (see :func:`check_learn_options`).
+
+    Files: everything (the fit and the config) is computed before anything is written; then
+    ``weights.json`` is removed, ``prior.npz`` written (or an earlier one removed),
+    ``config.json`` written and ``weights.json`` written last, each atomically. A learn that
+    fails leaves the run as it was, or (failing while writing) without ``weights.json``:
+    never the weights of one learn with the config of another.
+
     Raises:
-        ValueError: no usable trace, unknown method, bad parameters.
+        ValueError: no usable trace, a bad trace file (:func:`~crowdpilot.irl.traces.
+            load_traces`), or a bad parameter (named, with its value).
     """
+    opts = check_learn_options(
+        method=method,
+        radius=radius,
+        horizon=horizon,
+        epochs=epochs,
+        stride=stride,
+        lr=lr,
+        max_traces=max_traces,
+        max_iter=max_iter,
+        seed=seed,
+        features=features,
+        terminal=terminal,
+        average=average,
+        prior=prior,
+    )
+    fs = FeatureSet(opts["features"])
     src = traces if isinstance(traces, TraceSet) else load_traces(traces)
-    if method not in ("local", "maxent"):
-        raise ValueError(f"method must be 'local' or 'maxent', got {method!r}")
-    if max_traces is not None and max_traces < 1:
-        raise ValueError(f"max_traces must be >= 1, got {max_traces}")
-    if epochs < 1:
-        raise ValueError(f"epochs must be >= 1, got {epochs}")
-    if max_iter < 1:
-        raise ValueError(f"max_iter must be >= 1, got {max_iter}")
     demos = src.demonstrations()
     if max_traces is not None:
         demos = demos[:max_traces]
@@ -183,22 +335,21 @@ def learn(
             f"no traces to learn from in {src.meta.get('path', 'the trace set')} "
             "(0 complete pedestrian paths; run more or longer episodes)"
         )
-    fs = FeatureSet(features)
-    if terminal not in ("octile", "geodesic"):
-        raise ValueError(f"terminal must be 'octile' or 'geodesic', got {terminal!r}")
-    if prior not in PRIORS:
-        raise ValueError(f"prior must be one of {PRIORS}, got {prior!r}")
-    if prior != "empty" and method != "local":
-        raise ValueError(
-            f"prior={prior!r} is for the local learner (maxent sees each trace's whole field)"
-        )
-    cfg = LocalConfig(radius=radius, horizon=horizon, stride=stride, lr=lr, terminal=terminal)  # type: ignore[arg-type]
+    cfg = LocalConfig(
+        radius=opts["radius"],
+        horizon=opts["horizon"],
+        stride=opts["stride"],
+        lr=opts["lr"],
+        terminal=opts["terminal"],
+    )
     prior_d, prior_v = src.mean_fields() if prior == "mean" else (None, None)
     t0 = time.perf_counter()
     n_updates = 0
     if method == "local":
         learner = LocalIRL(src.lattice, fs, cfg, prior_density=prior_d, prior_velocity=prior_v)
-        theta = learner.fit(demos, epochs=epochs, rng=np.random.default_rng(seed), average=average)
+        theta = learner.fit(
+            demos, epochs=epochs, rng=np.random.default_rng(seed), average=opts["average"]
+        )
         n_updates = epochs * sum(len(range(0, d.num_steps, stride)) for d in demos)
     else:
         from crowdpilot.irl.maxent import DemoGroup, MaxEntIRL
@@ -209,38 +360,50 @@ def learn(
             groups.append(DemoGroup(fs.compute(src.lattice, dens, vel), d.goal, [d.states]))  # type: ignore[arg-type]
         theta = MaxEntIRL(groups).fit(max_iter=max_iter).theta
     learn_s = time.perf_counter() - t0
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     weights = {lab: float(w) for lab, w in zip(fs.labels, theta, strict=True)}
-    write_json_atomic(out / "weights.json", {"labels": list(fs.labels), "weights": weights})
-    if prior_d is not None and prior_v is not None:
-        pd, pv = prior_d, prior_v
-        write_atomic(
-            out / "prior.npz", lambda f: np.savez_compressed(f, density=pd, velocity=pv), "wb"
+    bad = [lab for lab, w in weights.items() if not (math.isfinite(w) and w >= 0)]
+    if bad:
+        raise ValueError(
+            f"learning gave non-finite or negative weights for {', '.join(bad)}; nothing written"
         )
     config = {
         "method": method,
-        "features": list(features),
-        "radius": float(radius),
-        "horizon": int(horizon),
-        "epochs": int(epochs),
-        "stride": int(stride),
-        "lr": float(lr),
-        "max_iter": int(max_iter),
+        "features": list(opts["features"]),
+        "radius": opts["radius"],
+        "horizon": opts["horizon"],
+        "epochs": opts["epochs"],
+        "stride": opts["stride"],
+        "lr": opts["lr"],
+        "max_iter": opts["max_iter"],
         "terminal": terminal,
-        "average": float(average),
+        "average": opts["average"],
         "prior": prior,
         "cell_size": float(src.meta["cell_size"]),
-        "turns": list(src.meta.get("turns", DEFAULT_TURNS)),
+        "turns": [int(t) for t in src.lattice.turns],
         "scenario": src.meta.get("scenario"),
         "train_seeds": src.seeds,
         "traces": str(src.meta.get("path", "")),
         "n_traces": len(demos),
         "n_updates": int(n_updates),
         "learn_s": learn_s,
-        "seed": int(seed),
+        "seed": opts["seed"],
     }
+    check_run_config(config, "the new config.json")  # what evaluate will read back
+    # Everything is computed; now write. weights.json is the run's last file: it is removed
+    # first and written last, so a failure while writing leaves no weights.json (`evaluate`
+    # says "not a learned run"), never the weights of one learn beside the config of another.
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "weights.json").unlink(missing_ok=True)
+    if prior_d is not None and prior_v is not None:
+        pd, pv = prior_d, prior_v
+        write_atomic(
+            out / "prior.npz", lambda f: np.savez_compressed(f, density=pd, velocity=pv), "wb"
+        )
+    else:
+        (out / "prior.npz").unlink(missing_ok=True)  # a prior of an earlier learn
     write_json_atomic(out / "config.json", config)
+    write_json_atomic(out / "weights.json", {"labels": list(fs.labels), "weights": weights})
     return {**config, "weights": weights}
 
 
@@ -266,20 +429,55 @@ def load_prior(run_dir: str | Path, shape: tuple[int, int]) -> tuple[FloatArray,
     return dens, vel
 
 
+def _label_diff(got: Any, want: tuple[str, ...]) -> str:
+    """``" (missing ...; unexpected ...)"``: how the labels ``got`` differ from ``want``."""
+    if not isinstance(got, list) or not all(isinstance(g, str) for g in got):
+        return f", got {got!r}"
+    missing = [lab for lab in want if lab not in got]
+    extra = [lab for lab in got if lab not in want]
+    parts = [f"missing {', '.join(missing)}"] if missing else []
+    parts += [f"unexpected {', '.join(extra)}"] if extra else []
+    return f" ({'; '.join(parts) or 'another order'})"
+
+
 def load_run(run_dir: str | Path) -> tuple[dict[str, Any], FeatureSet, FloatArray]:
-    """Read ``config.json`` and ``weights.json`` of a run; returns (config, features, theta)."""
+    """Read and check ``config.json`` and ``weights.json`` of a run.
+
+    Returns:
+        ``(config, features, theta)``: the config object (:func:`check_run_config`), its
+        feature set and the ``(K,)`` weights in the order of the feature labels.
+
+    Raises:
+        ValueError: naming the file (and the field): a file missing, unreadable, not UTF-8
+            JSON objects, a bad config field, labels that are not the config's features', or a
+            weight that is not a finite number >= 0.
+    """
     run = Path(run_dir)
+    cpath, wpath = run / "config.json", run / "weights.json"
+    for f in (cpath, wpath):
+        if not f.is_file():
+            raise ValueError(f"{run}: not a learned run ({f} missing; run `crowdpilot irl learn`)")
     try:
-        config = json.loads((run / "config.json").read_text())
-        w = json.loads((run / "weights.json").read_text())
-        fs = FeatureSet(tuple(config["features"]))
-        theta = np.array([float(w["weights"][lab]) for lab in fs.labels])
-    except FileNotFoundError as exc:
-        raise ValueError(f"{run}: not a learned run ({exc.filename} missing)") from exc
-    except (json.JSONDecodeError, KeyError, TypeError) as exc:
-        raise ValueError(f"{run}: corrupt config.json/weights.json ({exc})") from exc
-    if not np.all(np.isfinite(theta)) or np.any(theta < 0):
-        raise ValueError(f"{run}: weights must be finite and >= 0")
+        config = read_json_object(cpath, "run config")
+        w = read_json_object(wpath, "run weights", required=("labels", "weights"))
+    except OSError as exc:
+        raise ValueError(f"{exc.filename or run}: cannot be read ({exc.strerror})") from exc
+    check_run_config(config, str(cpath))
+    fs = FeatureSet(tuple(config["features"]))
+    labels, weights = w["labels"], w["weights"]
+    if labels != list(fs.labels):
+        raise ValueError(
+            f"{wpath}: labels must be those of the features in {cpath.name}, in order"
+            + _label_diff(labels, fs.labels)
+        )
+    if not isinstance(weights, dict) or set(weights) != set(fs.labels):
+        raise ValueError(
+            f"{wpath}: weights must map each label to a number"
+            + _label_diff(list(weights) if isinstance(weights, dict) else weights, fs.labels)
+        )
+    theta = np.array(
+        [check_real(weights[lab], f"{wpath}: weights[{lab!r}]", lo=0.0) for lab in fs.labels]
+    )
     return config, fs, theta
 
 
@@ -314,18 +512,44 @@ def evaluate(  # noqa: C901
 ) -> dict[str, Any]:
     """Evaluate a learned run against the shortest path in the crowd (module docstring).
 
+    Args:
+        run_dir: Run directory of :func:`learn`.
+        scenario: Held-out scenario; its ``time_step`` (seconds) must pass
+            :func:`crowdpilot.simulation.check_time_step`.
+        seed: First held-out seed (>= 0); episode ``e`` uses ``seed + e``.
+        episodes: Held-out episodes (>= 1).
+        pedestrians: Pedestrians drawn per episode (>= 1).
+        steps: Steps per episode (>= 1).
+        min_cells: Shortest eligible human path, cells (>= 2).
+        model_name: Crowd model.
+        progress: Called with a line per run.
+        save: Write the JSON table and the ``.npz`` of paths into ``run_dir``.
+
     Raises:
-        ValueError: seeds overlapping the training seeds on the training scenario, bad
-            parameters, or no eligible held-out pedestrian.
+        ValueError: seeds overlapping the training seeds on the training scenario, a bad
+            parameter (named, with its value), a bad run (:func:`load_run`), the run's
+            ``cell_size`` making too large a grid on the scenario's map, or no eligible
+            held-out pedestrian.
     """
     from crowdpilot.crowd.registry import make_model
+    from crowdpilot.simulation import check_time_step
 
+    seed = check_int(seed, "seed", lo=0)
+    episodes = check_int(episodes, "episodes", lo=1)
+    pedestrians = check_int(pedestrians, "pedestrians", lo=1)
+    steps = check_int(steps, "steps", lo=1)
+    min_cells = check_int(min_cells, "min_cells", lo=2)
+    dt = check_time_step(scenario, scenario.time_step, f"{scenario.source}: time_step")
     config, fs, theta = load_run(run_dir)
-    if episodes < 1 or pedestrians < 1 or steps < 1 or min_cells < 2:
-        raise ValueError("episodes, pedestrians, steps must be >= 1 and min_cells >= 2")
+    check_grid(
+        scenario.map.width,
+        scenario.map.height,
+        config["cell_size"],
+        f"{Path(run_dir) / 'config.json'}: cell_size",
+    )
     seeds = [seed + e for e in range(episodes)]
     if scenario.name == config.get("scenario"):
-        clash = sorted(set(seeds) & {int(s) for s in config.get("train_seeds", [])})
+        clash = sorted(set(seeds) & {int(s) for s in config["train_seeds"]})
         if clash:
             raise ValueError(
                 f"evaluation seeds {clash} were used for training on {scenario.name!r}; "
@@ -334,8 +558,7 @@ def evaluate(  # noqa: C901
     h = float(config["cell_size"])
     grid = scenario.map.rasterize(h)
     origin = (float(grid.origin[0]), float(grid.origin[1]))
-    lattice = Lattice(grid.blocked, h, tuple(config.get("turns", DEFAULT_TURNS)))
-    dt = float(scenario.time_step)
+    lattice = Lattice(grid.blocked, h, tuple(config["turns"]))
     sides = obstacle_points(grid.blocked)
     # The mean-crowd prior is a map of the training scene: used on that scene only; on
     # another scene the same weights plan with the empty prior (reported as "prior").

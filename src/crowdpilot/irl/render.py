@@ -14,9 +14,22 @@ import numpy as np
 
 from crowdpilot.files import write_atomic, write_gif_atomic
 
+#: The paths of an evaluation file, each as ``<key>_offsets`` ``(N+1,)`` and ``<key>_cells``.
+PATH_KEYS = ("human", "learned", "shortest")
+
 
 def load_eval_paths(path: str | Path) -> dict[str, Any]:
-    """Load an evaluation ``.npz``; raises ValueError naming the file if missing/corrupt."""
+    """Load and check an evaluation ``.npz`` (written by :func:`~crowdpilot.irl.pipeline.evaluate`).
+
+    Contents (``N`` runs, an ``(ny, nx)`` grid): ``blocked`` ``(ny, nx)`` bool; ``origin``
+    ``(2,)`` finite float, metres; ``cell_size`` a finite float > 0, metres; ``density``
+    ``(N, ny, nx)`` finite float >= 0, people per cell; for each of :data:`PATH_KEYS`,
+    ``<key>_offsets`` ``(N+1,)`` int64 from 0, growing by >= 1 per run, ending at the rows
+    of ``<key>_cells`` ``(C, 2)`` int64 cells ``(iy, ix)`` inside the grid.
+
+    Raises:
+        ValueError: naming the file and the array: missing, unreadable, or any check above.
+    """
     p = Path(path)
     if not p.is_file():
         raise ValueError(f"{p}: evaluation file not found (run `crowdpilot irl evaluate` first)")
@@ -26,13 +39,70 @@ def load_eval_paths(path: str | Path) -> dict[str, Any]:
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
         raise ValueError(f"{p}: not a readable evaluation file ({exc})") from exc
     need: tuple[str, ...] = ("blocked", "origin", "cell_size", "density")
-    need += tuple(
-        f"{k}_{s}" for k in ("human", "learned", "shortest") for s in ("offsets", "cells")
-    )
+    need += tuple(f"{k}_{s}" for k in PATH_KEYS for s in ("offsets", "cells"))
     missing = [k for k in need if k not in data]
     if missing:
         raise ValueError(f"{p}: missing array(s) {', '.join(missing)}")
+    _check_eval(p, data)
     return data
+
+
+def _check_eval(p: Path, data: dict[str, Any]) -> None:
+    """The checks of :func:`load_eval_paths` on the loaded arrays."""
+    blocked = data["blocked"]
+    if blocked.dtype != bool or blocked.ndim != 2 or blocked.size == 0:
+        raise ValueError(
+            f"{p}: blocked must be a non-empty (ny, nx) bool mask, got {blocked.dtype} "
+            f"{blocked.shape}"
+        )
+    ny, nx = blocked.shape
+    origin = data["origin"]
+    if origin.shape != (2,) or origin.dtype.kind not in "fi" or not np.all(np.isfinite(origin)):
+        raise ValueError(f"{p}: origin must be (2,) finite metres, got {origin.dtype} {origin}")
+    h = data["cell_size"]
+    if h.shape != () or h.dtype.kind not in "fi" or not (np.isfinite(h) and h > 0):
+        raise ValueError(f"{p}: cell_size must be one finite number > 0 (m), got {h}")
+    dens = data["density"]
+    if dens.dtype.kind != "f" or dens.ndim != 3:
+        raise ValueError(
+            f"{p}: density must be float of shape (runs, ny, nx), got {dens.dtype} {dens.shape}"
+        )
+    if dens.shape[1:] != blocked.shape:
+        raise ValueError(
+            f"{p}: blocked {blocked.shape} and density {dens.shape} (runs, ny, nx) disagree on "
+            "the grid"
+        )
+    n = None
+    for key in PATH_KEYS:
+        off, cells = data[f"{key}_offsets"], data[f"{key}_cells"]
+        if off.dtype.kind not in "iu" or off.ndim != 1 or off.shape[0] < 2:
+            raise ValueError(
+                f"{p}: {key}_offsets must be (N+1,) integers, N >= 1 runs, got {off.dtype} "
+                f"{off.shape}"
+            )
+        if n is not None and off.shape[0] - 1 != n:
+            raise ValueError(f"{p}: {key}_offsets holds {off.shape[0] - 1} runs, human_offsets {n}")
+        n = off.shape[0] - 1
+        if cells.dtype.kind not in "iu" or cells.ndim != 2 or cells.shape[1] != 2:
+            raise ValueError(
+                f"{p}: {key}_cells must be (C, 2) integer cells (iy, ix), got {cells.dtype} "
+                f"{cells.shape}"
+            )
+        if off[0] != 0 or off[-1] != cells.shape[0] or np.any(np.diff(off) < 1):
+            raise ValueError(
+                f"{p}: {key}_offsets must start at 0, grow by >= 1 per run and end at the "
+                f"{cells.shape[0]} rows of {key}_cells, got {off.tolist()}"
+            )
+        out = (cells < 0) | (cells >= np.array([ny, nx]))
+        if np.any(out):
+            k = int(np.flatnonzero(out.any(axis=1))[0])
+            raise ValueError(
+                f"{p}: {key}_cells[{k}] = {cells[k].tolist()} is outside the {ny}x{nx} grid"
+            )
+    if dens.shape[0] != n:
+        raise ValueError(f"{p}: density holds {dens.shape[0]} frame(s) for the {n} runs")
+    if not (np.all(np.isfinite(dens)) and np.all(dens >= 0)):
+        raise ValueError(f"{p}: density must be finite and >= 0 (people per cell)")
 
 
 def _cells(data: dict[str, Any], key: str, i: int) -> np.ndarray:
@@ -55,6 +125,10 @@ def render_run(
         out: Output path ending in ``.png`` or ``.gif``.
         pixels: Figure width in pixels.
         frames: GIF frames (>= 2).
+
+    Raises:
+        ValueError: a bad picture name, ``frames`` < 2, a bad evaluation file
+            (:func:`load_eval_paths`), or ``index`` out of range.
     """
     import matplotlib
 

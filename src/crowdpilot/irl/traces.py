@@ -48,11 +48,17 @@ crowd_agent_id        (R,)        -     agent id
 crowd_xy              (R, 2)      m     position
 crowd_v               (R, 2)      m/s   velocity over the step that ended at the frame
 blocked               (ny, nx)    -     lattice mask (``True`` = obstacle)
-meta                  ()          -     JSON: schema_version, scenario, model, seeds, steps,
-                                        dt, cell_size, origin, shape, rho_bar, turns
+meta                  ()          -     JSON: schema_version, scenario, scenario_source,
+                                        model, seeds (E), steps (F = steps + 1), dt (s),
+                                        cell_size (m), origin (m), shape, rho_bar, turns,
+                                        groups (scenario group names), min_cells, walkers
+                                        (W), cells (C)
 ====================  ==========  ====  ===================================================
 
-:func:`load_traces` validates all of it and raises :class:`TraceFileError` naming the file.
+:func:`load_traces` validates all of it (the checks are listed there) and raises
+:class:`TraceFileError` naming the file and the field. ``meta.groups`` is not in files
+written before it was recorded; their ``walker_group`` is checked against the built-in
+scenario of ``meta.scenario_source`` when there is one.
 """
 
 from __future__ import annotations
@@ -71,6 +77,14 @@ from crowdpilot.crowd.continuum import splat_density_velocity
 from crowdpilot.crowd.state import CrowdState
 from crowdpilot.files import write_atomic, write_json_atomic
 from crowdpilot.irl.astar import UnreachableGoalError, astar
+from crowdpilot.irl.checks import (
+    MAX_GRID_CELLS,
+    check_grid,
+    check_int,
+    check_int_list,
+    check_real,
+    check_turns,
+)
 from crowdpilot.irl.lattice import DEFAULT_TURNS, FloatArray, IntArray, Lattice
 from crowdpilot.irl.local import Demonstration
 from crowdpilot.world.scenario import Scenario
@@ -481,24 +495,35 @@ def record_traces(
         episodes: Number of episodes (>= 1), seeds ``seed .. seed + episodes - 1``.
         seed: First seed.
         steps: Steps per episode (>= 1).
-        cell_size: Lattice cell size, metres.
+        cell_size: Lattice cell size, metres (the grid at most
+            :data:`~crowdpilot.irl.checks.MAX_GRID_CELLS` cells).
         model_name: Crowd model name (see :mod:`crowdpilot.crowd.registry`).
-        dt: Time step in seconds (default: the scenario's).
+        dt: Time step in seconds (default: the scenario's ``time_step``), in
+            ``(0, crowdpilot.simulation.max_time_step(scenario)]`` as for ``simulate``.
         min_cells: Walkers with fewer lattice cells are skipped (>= 2).
         turns: Lattice turns.
+
+    Raises:
+        ValueError: naming the argument: ``episodes`` or ``steps`` < 1, ``min_cells`` < 2,
+            ``cell_size`` not finite > 0 or making a grid above
+            :data:`~crowdpilot.irl.checks.MAX_GRID_CELLS` cells, bad ``turns``, or the time
+            step out of range (:func:`crowdpilot.simulation.check_time_step`).
     """
     from crowdpilot.crowd.registry import make_model
+    from crowdpilot.simulation import check_time_step
 
-    if episodes < 1:
-        raise ValueError(f"episodes must be >= 1, got {episodes}")
-    if steps < 1:
-        raise ValueError(f"steps must be >= 1, got {steps}")
-    if min_cells < 2:
-        raise ValueError(f"min_cells must be >= 2, got {min_cells}")
-    dt = float(scenario.time_step if dt is None else dt)
-    if not dt > 0:
-        raise ValueError(f"dt must be > 0, got {dt}")
-    grid = scenario.map.rasterize(cell_size)
+    episodes = check_int(episodes, "episodes", lo=1)
+    seed = check_int(seed, "seed", lo=0)
+    steps = check_int(steps, "steps", lo=1)
+    min_cells = check_int(min_cells, "min_cells", lo=2)
+    check_grid(scenario.map.width, scenario.map.height, cell_size, "cell_size")
+    turns = check_turns(list(turns), "turns")
+    # The same bound as `crowdpilot simulate`: no agent moves more than its radius per step.
+    if dt is None:
+        dt = check_time_step(scenario, scenario.time_step, f"{scenario.source}: time_step")
+    else:
+        dt = check_time_step(scenario, dt, "dt")
+    grid = scenario.map.rasterize(float(cell_size))
     lattice = Lattice(grid.blocked, float(cell_size), tuple(turns))
     model = make_model(model_name)
     rho_bar = float(getattr(getattr(model, "config", None), "rho_bar", 0.5))
@@ -599,6 +624,7 @@ def record_traces(
         "shape": [int(grid.shape[0]), int(grid.shape[1])],
         "rho_bar": rho_bar,
         "turns": [int(t) for t in turns],
+        "groups": [g.name for g in scenario.groups],
         "min_cells": int(min_cells),
         "walkers": n_w,
         "cells": int(offsets[-1]),
@@ -623,12 +649,223 @@ def save_traces(traces: TraceSet, out_dir: str | Path) -> Path:
     return path
 
 
-def load_traces(path: str | Path) -> TraceSet:  # noqa: C901
+def _meta_checks(p: Path, meta: dict[str, Any]) -> None:
+    """Check the types and ranges of the ``meta`` fields (those the arrays do not decide)."""
+
+    def name(key: str) -> str:
+        return f"{p}: meta.{key}"
+
+    missing = [k for k in ("cell_size", "origin", "shape", "seeds") if k not in meta]
+    if missing:
+        raise TraceFileError(f"{p}: meta lacks {', '.join(repr(k) for k in missing)}")
+    check_real(meta["cell_size"], name("cell_size"), lo=0.0, lo_open=True, unit="m")
+    origin = meta["origin"]
+    if not (
+        isinstance(origin, list)
+        and len(origin) == 2
+        and all(isinstance(v, int | float) and not isinstance(v, bool) for v in origin)
+        and all(np.isfinite(origin))
+    ):
+        raise TraceFileError(
+            f"{name('origin')} must be [x, y], 2 finite numbers (m), got {origin!r}"
+        )
+    ny, nx = check_int_list(meta["shape"], name("shape"), lo=1, length=2)
+    if ny * nx > MAX_GRID_CELLS:
+        raise TraceFileError(
+            f"{name('shape')} {ny}x{nx} is above the {MAX_GRID_CELLS} cells supported"
+        )
+    check_int_list(meta["seeds"], name("seeds"), lo=0)
+    if "turns" in meta:
+        check_turns(meta["turns"], name("turns"))
+    for key, lo in (("steps", 1), ("min_cells", 2), ("walkers", 0), ("cells", 0)):
+        if key in meta:
+            check_int(meta[key], name(key), lo=lo)
+    for key, unit in (("rho_bar", "people per cell"), ("dt", "s")):
+        if key in meta:
+            check_real(meta[key], name(key), lo=0.0, lo_open=True, unit=unit)
+    for key in ("scenario", "scenario_source", "model"):
+        if key in meta and not isinstance(meta[key], str):
+            raise TraceFileError(f"{name(key)} must be a string, got {meta[key]!r}")
+    groups = meta.get("groups", [])
+    if not isinstance(groups, list) or not all(isinstance(g, str) for g in groups):
+        raise TraceFileError(f"{name('groups')} must be a list of group names, got {groups!r}")
+
+
+def _dtype_checks(p: Path, data: dict[str, NDArray[Any]]) -> None:
+    """Every array present, with its dtype; float arrays finite."""
+    missing = [k for k in (*_INT_KEYS, *_FLOAT_KEYS, "blocked") if k not in data]
+    if missing:
+        raise TraceFileError(f"{p}: missing array(s) {', '.join(missing)}")
+    for k in _INT_KEYS:
+        if data[k].dtype != np.int64:
+            raise TraceFileError(f"{p}: {k} has dtype {data[k].dtype}, expected int64")
+    for k in _FLOAT_KEYS:
+        if data[k].dtype != np.float64 or not np.all(np.isfinite(data[k])):
+            raise TraceFileError(f"{p}: {k} must be finite float64")
+
+
+def _shape_checks(p: Path, data: dict[str, NDArray[Any]], meta: dict[str, Any]) -> None:
+    """The shape of every array (``W``, ``C``, ``R``, ``E`` agree, the mask is ``meta.shape``)."""
+    shape = tuple(meta["shape"])
+    if data["blocked"].dtype != bool or data["blocked"].shape != shape:
+        raise TraceFileError(
+            f"{p}: blocked must be a bool mask of shape {shape} (meta.shape), got "
+            f"{data['blocked'].dtype} {data['blocked'].shape}"
+        )
+    off, coff = data["walker_offsets"], data["crowd_offsets"]
+    if off.ndim != 1 or off.shape[0] < 1:
+        raise TraceFileError(f"{p}: walker_offsets must have shape (W+1,), got {off.shape}")
+    if coff.ndim != 2 or coff.shape[0] < 1 or coff.shape[1] < 2:
+        raise TraceFileError(f"{p}: crowd_offsets must have shape (E, F+1), got {coff.shape}")
+    for k in ("cells", "crowd_xy", "crowd_v"):
+        if data[k].ndim != 2 or data[k].shape[1] != 2:
+            raise TraceFileError(f"{p}: {k} must have shape (n, 2), got {data[k].shape}")
+    n_w, n_c, n_r = off.shape[0] - 1, data["cells"].shape[0], data["crowd_xy"].shape[0]
+    per_walker = f"one per walker of walker_offsets, W = {n_w}"
+    per_cell = f"one per path cell, C = {n_c}"
+    per_row = f"one per crowd row, R = {n_r}"
+    want: dict[str, tuple[tuple[int, ...], str]] = {
+        "walker_episode": ((n_w,), per_walker),
+        "walker_agent_id": ((n_w,), per_walker),
+        "walker_group": ((n_w,), per_walker),
+        "walker_speed": ((n_w,), per_walker),
+        "walker_radius": ((n_w,), per_walker),
+        "walker_goal": ((n_w, 2), per_walker),
+        "walker_start_xy": ((n_w, 2), per_walker),
+        "headings": ((n_c,), per_cell),
+        "frames": ((n_c,), per_cell),
+        "crowd_agent_id": ((n_r,), per_row),
+        "crowd_v": ((n_r, 2), per_row),
+    }
+    for k, (shp, why) in want.items():
+        if data[k].shape != shp:
+            raise TraceFileError(f"{p}: {k} must have shape {shp} ({why}), got {data[k].shape}")
+    n_e = coff.shape[0]
+    if len(meta["seeds"]) != n_e:
+        raise TraceFileError(
+            f"{p}: meta.seeds has {len(meta['seeds'])} seed(s) for the {n_e} episode(s) of "
+            f"crowd_offsets, got {meta['seeds']!r}"
+        )
+    if "steps" in meta and coff.shape[1] != meta["steps"] + 2:
+        raise TraceFileError(
+            f"{p}: crowd_offsets has shape {coff.shape}, expected ({n_e}, {meta['steps'] + 2}) "
+            f"for meta.steps {meta['steps']} (frames 0..steps)"
+        )
+    for key, n in (("walkers", n_w), ("cells", n_c)):
+        if key in meta and meta[key] != n:
+            raise TraceFileError(f"{p}: meta.{key} is {meta[key]}, the arrays hold {n}")
+
+
+def _group_count(meta: dict[str, Any]) -> tuple[int | None, str]:
+    """Number of scenario groups and where it comes from.
+
+    From ``meta.groups`` or, in files written before it was recorded, the built-in scenario
+    named by ``meta.scenario_source``; ``(None, "")`` when neither is there.
+    """
+    if "groups" in meta:
+        return len(meta["groups"]), "meta.groups"
+    source = meta.get("scenario_source")
+    if isinstance(source, str) and source.startswith("builtin:"):
+        from crowdpilot.world.scenario import ScenarioError, load_scenario
+
+        try:
+            return len(load_scenario(source.removeprefix("builtin:")).groups), source
+        except (ScenarioError, ValueError, OSError):
+            return None, ""
+    return None, ""
+
+
+def _value_checks(p: Path, data: dict[str, NDArray[Any]], meta: dict[str, Any]) -> None:
+    """Offsets, index ranges, positive speeds and radii, goals, and the walkers' crowd rows."""
+    off, coff = data["walker_offsets"], data["crowd_offsets"]
+    n_w, n_c, n_r = off.shape[0] - 1, data["cells"].shape[0], data["crowd_agent_id"].shape[0]
+    n_e, n_f = coff.shape[0], coff.shape[1] - 1
+    if off[0] != 0 or off[-1] != n_c or np.any(np.diff(off) < 1):
+        raise TraceFileError(
+            f"{p}: walker_offsets must start at 0, grow by >= 1 per walker and end at the "
+            f"{n_c} path cells, got {off[:3].tolist()}...{off[-2:].tolist()}"
+        )
+    rows = coff.reshape(-1)
+    if (
+        coff[0, 0] != 0
+        or coff[-1, -1] != n_r
+        or np.any(np.diff(coff, axis=1) < 0)
+        or np.any(coff[1:, 0] != coff[:-1, -1])
+    ):
+        raise TraceFileError(
+            f"{p}: crowd_offsets must run from 0 to the {n_r} crowd rows without decreasing "
+            f"(episode after episode), got {rows[:3].tolist()}...{rows[-2:].tolist()}"
+        )
+
+    def bad(key: str, mask: NDArray[np.bool_], what: str) -> None:
+        if np.any(mask):
+            j = int(np.flatnonzero(mask.reshape(mask.shape[0], -1).any(axis=1))[0])
+            raise TraceFileError(f"{p}: {key} must be {what}, got {data[key][j].tolist()} at [{j}]")
+
+    ny, nx = meta["shape"]
+    c = data["cells"]
+    bad("cells", (c < 0) | (c >= np.array([ny, nx])), f"inside the {ny}x{nx} grid (iy, ix)")
+    bad("cells", data["blocked"][np.clip(c[:, 0], 0, ny - 1), np.clip(c[:, 1], 0, nx - 1)],
+        "free cells (not blocked)")  # fmt: skip
+    bad("headings", (data["headings"] < 0) | (data["headings"] > 7), "in 0..7")
+    bad("frames", (data["frames"] < 0) | (data["frames"] >= n_f),
+        f"in [0, {n_f}) (the frames of crowd_offsets)")  # fmt: skip
+    owner = np.repeat(np.arange(n_w), np.diff(off))
+    back = np.flatnonzero((np.diff(data["frames"]) < 0) & (owner[1:] == owner[:-1]))
+    if back.size:
+        k = int(back[0]) + 1
+        raise TraceFileError(
+            f"{p}: frames must not decrease along a walker's path, got {data['frames'][k - 1]} "
+            f"then {data['frames'][k]} at [{k}] (walker {owner[k]})"
+        )
+    bad("walker_episode", (data["walker_episode"] < 0) | (data["walker_episode"] >= n_e),
+        f"in [0, {n_e}) (the episodes of crowd_offsets)")  # fmt: skip
+    bad("walker_speed", ~(data["walker_speed"] > 0), "> 0 m/s")
+    bad("walker_radius", ~(data["walker_radius"] > 0), "> 0 m")
+    n_g, of = _group_count(meta)
+    if n_g is not None:
+        bad("walker_group", (data["walker_group"] < 0) | (data["walker_group"] >= n_g),
+            f"in [0, {n_g}) (the groups of {of})")  # fmt: skip
+    else:
+        bad("walker_group", data["walker_group"] < 0, ">= 0")
+    if n_w:
+        last = c[off[1:] - 1]
+        bad("walker_goal", np.any(data["walker_goal"] != last, axis=1),
+            "the walker's last path cell (iy, ix)")  # fmt: skip
+    id_limit = 2**31
+    for key in ("walker_agent_id", "crowd_agent_id"):
+        bad(key, (data[key] < 0) | (data[key] >= id_limit), f"in [0, {id_limit})")
+    if n_w:
+        # Every cell of a walker's path was entered at a frame where the walker is a crowd row.
+        frame_of_row = np.repeat(np.arange(n_e * n_f), np.diff(coff, axis=1).reshape(-1))
+        row_keys = frame_of_row * id_limit + data["crowd_agent_id"]
+        ep = data["walker_episode"][owner]
+        aid = data["walker_agent_id"][owner]
+        keys = (ep * n_f + data["frames"]) * id_limit + aid
+        missing = np.flatnonzero(~np.isin(keys, row_keys))
+        if missing.size:
+            k = int(missing[0])
+            raise TraceFileError(
+                f"{p}: walker_agent_id {int(aid[k])} of walker {int(owner[k])} has no crowd row "
+                f"at episode {int(ep[k])} frame {int(data['frames'][k])} (the frame of its "
+                f"path cell {k})"
+            )
+
+
+def load_traces(path: str | Path) -> TraceSet:
     """Read and validate a trace file (a directory holding ``traces.npz``, or the file).
 
+    Checked: the ``meta`` fields (types, ranges; ``seeds`` one integer per episode), every
+    array's dtype and shape (the table in the module docstring), finite floats, offsets that
+    partition the path cells and the crowd rows, cells free and inside the grid, headings in
+    ``0..7``, frames inside the episode and not decreasing along a path, episode and group
+    indices in range (groups: when ``meta.groups`` is there), speeds and radii > 0, each goal
+    equal to its path's last cell, each walker a crowd row at every frame of its path, and
+    every path a chain of valid lattice moves.
+
     Raises:
-        TraceFileError: missing, unreadable, wrong schema, missing keys, wrong dtypes or
-            shapes, inconsistent offsets, or non-finite values; the message names the file.
+        TraceFileError: naming the file and the field: missing, unreadable, wrong schema, or
+            any check above failed.
     """
     p = Path(path)
     if p.is_dir():
@@ -647,56 +884,22 @@ def load_traces(path: str | Path) -> TraceSet:  # noqa: C901
     if not isinstance(meta, dict) or meta.get("schema_version") != SCHEMA_VERSION:
         got = meta.get("schema_version") if isinstance(meta, dict) else None
         raise TraceFileError(f"{p}: schema_version {got!r}, expected {SCHEMA_VERSION}")
-    for k in ("cell_size", "origin", "shape", "seeds"):
-        if k not in meta:
-            raise TraceFileError(f"{p}: meta lacks {k!r}")
-    missing = [k for k in (*_INT_KEYS, *_FLOAT_KEYS, "blocked") if k not in data]
-    if missing:
-        raise TraceFileError(f"{p}: missing array(s) {', '.join(missing)}")
-    for k in _INT_KEYS:
-        if data[k].dtype != np.int64:
-            raise TraceFileError(f"{p}: {k} has dtype {data[k].dtype}, expected int64")
-    for k in _FLOAT_KEYS:
-        if data[k].dtype != np.float64 or not np.all(np.isfinite(data[k])):
-            raise TraceFileError(f"{p}: {k} must be finite float64")
-    if data["blocked"].dtype != bool or data["blocked"].shape != tuple(meta["shape"]):
-        raise TraceFileError(f"{p}: blocked must be a bool mask of shape {meta['shape']}")
-    off = data["walker_offsets"]
-    n_w = off.shape[0] - 1
-    n_c = data["cells"].shape[0]
-    if (
-        off.ndim != 1
-        or n_w < 0
-        or off[0] != 0
-        or off[-1] != n_c
-        or np.any(np.diff(off) < 1)
-        or data["cells"].shape != (n_c, 2)
-        or data["headings"].shape != (n_c,)
-        or data["frames"].shape != (n_c,)
-    ):
-        raise TraceFileError(f"{p}: walker offsets and path arrays are inconsistent")
-    for k in ("walker_episode", "walker_agent_id", "walker_group", "walker_speed"):
-        if data[k].shape != (n_w,):
-            raise TraceFileError(f"{p}: {k} must have shape ({n_w},)")
-    coff = data["crowd_offsets"]
-    n_r = data["crowd_agent_id"].shape[0]
-    if coff.ndim != 2 or np.any(np.diff(coff, axis=1) < 0) or (coff.size and coff.max() > n_r):
-        raise TraceFileError(f"{p}: crowd offsets are inconsistent")
-    if data["crowd_xy"].shape != (n_r, 2) or data["crowd_v"].shape != (n_r, 2):
-        raise TraceFileError(f"{p}: crowd rows must be (R, 2)")
-    ny, nx = meta["shape"]
-    c = data["cells"]
-    if n_c and (c.min() < 0 or c[:, 0].max() >= ny or c[:, 1].max() >= nx):
-        raise TraceFileError(f"{p}: path cell outside the {ny}x{nx} grid")
-    if n_w and (data["walker_episode"].min() < 0 or data["walker_episode"].max() >= coff.shape[0]):
-        raise TraceFileError(f"{p}: walker episode index out of range")
-    meta["path"] = str(p)
     try:
-        ts = TraceSet(data, meta)
-        for i in range(n_w):
-            st = ts.trace(i).states
-            if st.size > 1:
+        _meta_checks(p, meta)
+        _dtype_checks(p, data)
+        _shape_checks(p, data, meta)
+        _value_checks(p, data, meta)
+    except TraceFileError:
+        raise
+    except ValueError as exc:  # the crowdpilot.irl.checks messages already name p and the key
+        raise TraceFileError(str(exc)) from exc
+    meta["path"] = str(p)
+    ts = TraceSet(data, meta)
+    for i in range(len(ts)):
+        st = ts.trace(i).states
+        if st.size > 1:
+            try:
                 ts.lattice.actions_of(st)
-    except ValueError as exc:
-        raise TraceFileError(f"{p}: invalid path ({exc})") from exc
+            except ValueError as exc:
+                raise TraceFileError(f"{p}: cells/headings of walker {i}: {exc}") from exc
     return ts

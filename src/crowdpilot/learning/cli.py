@@ -156,6 +156,37 @@ def _recorded_config(out: Path) -> dict[str, Any]:
     return {k: recorded[k] for k in config_keys() if k in recorded and k != "task"}
 
 
+#: ``train`` flags of a grid run that ``--resume`` takes from its ``config.json`` when not
+#: given (argparse dest = config key); the tabular ones only from a Q-learning run.
+_GRID_RECORDED = ("algo", "state", "reward", "action_mode", "max_episode_steps", "episodes")
+_GRID_TABULAR = ("lr", "final_lr", "gamma")
+
+
+def _fill_from_recorded_grid_run(args: argparse.Namespace) -> None:
+    """Give the flags not on the command line the values of the grid run in ``--out``.
+
+    So ``train GridGoal1 --resume --out DIR`` continues a killed run as it was started (a
+    change is still refused by the run's config check). Nothing happens without a run.
+
+    Raises:
+        ValueError: a corrupt ``config.json`` (named).
+    """
+    from crowdpilot.files import read_json_object
+
+    path = Path(args.out) / "config.json"
+    if not path.is_file():
+        return
+    recorded = read_json_object(path, "run config")
+    if recorded.get("kind") == "continuous":
+        return  # another kind of run: training names what does not fit
+    keys: tuple[str, ...] = (*_GRID_RECORDED, "seed")
+    if recorded.get("algo") == "qlearning":
+        keys += _GRID_TABULAR
+    for key in keys:
+        if getattr(args, key) is None and recorded.get(key) is not None:
+            setattr(args, key, recorded[key])
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from crowdpilot.envs import resolve_env_id
     from crowdpilot.learning.continuous import is_continuous_task
@@ -168,6 +199,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from crowdpilot.learning.grid import ALGOS, GridTrainConfig, train_grid
 
     _reject_flags(args, _CONT_ONLY, "grid")
+    if args.resume:
+        _fill_from_recorded_grid_run(args)
     if args.algo is None:
         args.algo = "qlearning"
     if args.algo not in ALGOS:

@@ -21,8 +21,9 @@ file               content
 
 ``evaluate_run`` plays the greedy policy for N seeded episodes and returns
 ``success_rate``, ``collision_rate`` (episodes with at least one collision),
-``timeout_rate``, ``mean_steps_to_goal`` (successful episodes), ``mean_return``, ``episodes``
-and ``code_digest`` (the code that evaluated, :func:`crowdpilot.provenance.code_digest`).
+``timeout_rate``, ``mean_steps_to_goal`` (successful episodes), ``mean_return``, ``episodes``,
+``seed`` (of the first episode) and ``code_digest`` (the code that evaluated,
+:func:`crowdpilot.provenance.code_digest`).
 
 DQN sees the same information as the tabular state: ``cell`` as ``Discrete(W*H)`` (SB3
 one-hot encodes it) and ``cell_heading_lidar`` factored as
@@ -42,6 +43,7 @@ import gymnasium as gym
 import numpy as np
 from numpy.typing import NDArray
 
+from crowdpilot.cli import MAX_SEED
 from crowdpilot.envs import resolve_env_id
 from crowdpilot.envs.grid import ACTION_MODES, GridNavEnv, decode_state
 from crowdpilot.files import read_json_object, write_atomic
@@ -162,6 +164,22 @@ class GridTrainConfig:
             raise ValueError(
                 f"dqn_exploration_steps must be >= 1, got {self.dqn_exploration_steps}"
             )
+        if self.checkpoint_every < 1:
+            raise ValueError(f"checkpoint_every must be >= 1, got {self.checkpoint_every}")
+        if not 0 <= self.seed <= MAX_SEED:
+            raise ValueError(f"seed must be in [0, {MAX_SEED}], got {self.seed}")
+        self.q_config()  # the Q-learning hyper-parameters' ranges (named)
+
+    def q_config(self) -> QLearningConfig:
+        """The tabular learner's settings (validated: ValueError naming the field)."""
+        return QLearningConfig(
+            episodes=self.episodes,
+            lr=self.lr,
+            final_lr=self.final_lr,
+            gamma=self.gamma,
+            epsilon_decay=self.epsilon_decay,
+            seed=self.seed,
+        )
 
     def env_kwargs(self) -> dict[str, Any]:
         """Keyword arguments for ``gym.make`` on top of the registered ones."""
@@ -207,6 +225,8 @@ def train_grid(
             "train into another --out"
         )
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"{out}: is a file, not a run directory (--out)")
     held = [
         n
         for n in ("checkpoint.npz", "qtable.npz", "model.zip", "metrics.json")
@@ -215,7 +235,6 @@ def train_grid(
     if held and not resume:
         how = "use another --out" if config.algo == "dqn" else "use --resume or another --out"
         raise ValueError(f"{out} already holds a run ({held[0]}); {how}")
-    out.mkdir(parents=True, exist_ok=True)
     env_kwargs = config.env_kwargs()
     cfg_json = {**asdict(config), "task": env_id, "env_kwargs": env_kwargs}
     if resume and (out / "config.json").exists():
@@ -225,8 +244,18 @@ def train_grid(
             f"{out / 'config.json'}: missing, so the run's config cannot be checked for "
             f"--resume ({held[0]} is there); train into another --out"
         )
+    elif resume:
+        raise ValueError(
+            f"{out}: no run to resume (no config.json there); train without --resume to start one"
+        )
+    if resume and "metrics.json" in held and not {"checkpoint.npz", "qtable.npz"} & set(held):
+        raise ValueError(
+            f"{out / 'qtable.npz'}: missing beside metrics.json (the finished run's table); "
+            "train into another --out"
+        )
     env = make_grid_env(env_id, env_kwargs, config.algo)
     start = _resume_point(config, env, env_id, out) if resume else None
+    out.mkdir(parents=True, exist_ok=True)
     code = stamp_run(out, continues=start is not None)
     _write_json(out / "config.json", cfg_json)
     if config.algo == "qlearning":
@@ -332,14 +361,7 @@ def _train_q(
 ) -> dict[str, Any]:
     from tqdm import tqdm
 
-    qcfg = QLearningConfig(
-        episodes=config.episodes,
-        lr=config.lr,
-        final_lr=config.final_lr,
-        gamma=config.gamma,
-        epsilon_decay=config.epsilon_decay,
-        seed=config.seed,
-    )
+    qcfg = config.q_config()
     start, q0 = 0, None
     prev = QLearningResult(q=np.zeros(0))
     ckpt = out / "checkpoint.npz"
@@ -511,7 +533,12 @@ def evaluate_run(run: str | Path, episodes: int = 200, seed: int = 10_000) -> di
             f"{cfg_path}: corrupt run config: task must be a string, algo one of {ALGOS} and "
             f"env_kwargs an object, got {env_id!r}, {algo!r}, {env_kwargs!r}"
         )
-    env = make_grid_env(env_id, env_kwargs, algo)
+    try:
+        env = make_grid_env(env_id, env_kwargs, algo)
+    except (TypeError, ValueError, gym.error.Error) as exc:
+        raise ValueError(
+            f"{cfg_path}: corrupt run config: task {env_id!r}, env_kwargs: {exc}"
+        ) from exc
     rng = np.random.default_rng(seed)
     if algo == "qlearning":
         q, _ = load_qtable(run / "qtable.npz", env_id=env_id, env=env)
@@ -568,6 +595,7 @@ def play_greedy(env: gym.Env[Any, Any], act: Any, episodes: int, seed: int) -> d
         returns.append(total)
     return {
         "episodes": episodes,
+        "seed": seed,
         "success_rate": float(np.mean(succ)),
         "collision_rate": float(np.mean(coll)),
         "timeout_rate": float(np.mean(timeout)),

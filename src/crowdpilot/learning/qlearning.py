@@ -65,8 +65,10 @@ class QLearningConfig:
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {v}")
-        if self.epsilon_decay < 0:
-            raise ValueError(f"epsilon_decay must be >= 0, got {self.epsilon_decay}")
+        if not 0.0 <= self.epsilon_decay < float("inf"):
+            raise ValueError(
+                f"epsilon_decay must be a finite number >= 0, got {self.epsilon_decay}"
+            )
 
 
 @dataclass

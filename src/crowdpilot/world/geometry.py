@@ -85,6 +85,42 @@ class Circle:
         return (x - r, y - r, x + r, y + r)
 
 
+def _crossing_edges(v: FloatArray) -> tuple[int, int] | None:
+    """The first two non-adjacent edges of the closed polygon ``v`` ``(N, 2)`` that meet.
+
+    ``None`` for a simple polygon. O(N^2): for the few vertices of a map obstacle.
+    """
+    n = len(v)
+    a, b = v, np.roll(v, -1, axis=0)
+
+    def orient(p: FloatArray, q: FloatArray, r: FloatArray) -> FloatArray:
+        return np.sign((q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1])
+                       - (q[..., 1] - p[..., 1]) * (r[..., 0] - p[..., 0]))  # fmt: skip
+
+    for i in range(n):
+        j = np.arange(i + 2, n)
+        if i == 0:
+            j = j[j != n - 1]  # the last edge shares vertex 0 with the first
+        if not j.size:
+            continue
+        o1 = orient(a[i], b[i], a[j])
+        o2 = orient(a[i], b[i], b[j])
+        o3 = orient(a[j], b[j], a[i][None])
+        o4 = orient(a[j], b[j], b[i][None])
+        hits = (o1 * o2 <= 0) & (o3 * o4 <= 0)
+        # collinear edges only touch if their extents overlap
+        collinear = (o1 == 0) & (o2 == 0)
+        if collinear.any():
+            lo = np.minimum(a[j], b[j])
+            hi = np.maximum(a[j], b[j])
+            seg_lo, seg_hi = np.minimum(a[i], b[i]), np.maximum(a[i], b[i])
+            overlap = np.all((lo <= seg_hi) & (seg_lo <= hi), axis=-1)
+            hits = np.where(collinear, overlap, hits)
+        if hits.any():
+            return i, int(j[np.argmax(hits)])
+    return None
+
+
 @dataclass(frozen=True)
 class Polygon:
     """Simple polygon (convex or not) given by its vertices in order, metres."""
@@ -100,6 +136,14 @@ class Polygon:
         area = 0.5 * abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
         if area <= 1e-12:
             raise ValueError("polygon has zero area")
+        crossing = _crossing_edges(v)
+        if crossing is not None:
+            i, j = crossing
+            raise ValueError(
+                f"polygon is not simple: edge {i} ({list(self.vertices[i])} to "
+                f"{list(self.vertices[(i + 1) % len(v)])}) crosses edge {j} "
+                f"({list(self.vertices[j])} to {list(self.vertices[(j + 1) % len(v)])})"
+            )
 
     def signed_distance(self, points: FloatArray) -> FloatArray:
         """Signed distance to the polygon boundary (even-odd rule for inside), metres."""

@@ -261,6 +261,12 @@ class _Parser:
         name = data["name"]
         if not isinstance(name, str) or not name:
             raise self.fail("name", "must be a non-empty string")
+        if any(c in name for c in "/\\\0") or name in (".", ".."):
+            raise self.fail(
+                "name",
+                f"{name!r} cannot name files (results are written as e.g. "
+                "eval_<name>_seed<S>.npz): no '/', '\\' or NUL, not '.' or '..'",
+            )
         desc = data.get("description", "")
         if not isinstance(desc, str):
             raise self.fail("description", "must be a string")
@@ -274,6 +280,15 @@ class _Parser:
             raise self.fail("obstacles", "must be an array of tables [[obstacles]]")
         obstacles = tuple(self.obstacle(o, f"obstacles[{i}]") for i, o in enumerate(obstacles_raw))
         world = Map(width=width, height=height, origin=origin, obstacles=obstacles)
+        x0, y0, x1, y1 = world.bounds
+        for i, shape in enumerate(obstacles):
+            bx0, by0, bx1, by1 = shape.bounding_box()
+            if bx1 <= x0 or bx0 >= x1 or by1 <= y0 or by0 >= y1:
+                raise self.fail(
+                    f"obstacles[{i}]",
+                    f"lies entirely outside the map [{x0}, {x1}] x [{y0}, {y1}] "
+                    f"(its bounding box is [{bx0}, {bx1}] x [{by0}, {by1}])",
+                )
         groups_raw = data["groups"]
         if not isinstance(groups_raw, list) or not groups_raw:
             raise self.fail("groups", "must be a non-empty array of tables [[groups]]")
@@ -386,6 +401,12 @@ class _Parser:
         goal = self.region(g["goal"], f"{field}.goal", world)
         if spawn == goal:
             raise self.fail(f"{field}.goal", "is the same region as spawn")
+        if all(goal.lo[k] <= spawn.lo[k] and spawn.hi[k] <= goal.hi[k] for k in (0, 1)):
+            raise self.fail(
+                f"{field}.goal",
+                f"region {list(goal.lo)}-{list(goal.hi)} holds the whole spawn region "
+                f"{list(spawn.lo)}-{list(spawn.hi)}: every agent would exit as it spawns",
+            )
         radius = self.range(g.get("radius", 0.25), f"{field}.radius")
         room = float(np.max(world.clearance(_cells_in(spawn))))
         if room < radius[0]:
