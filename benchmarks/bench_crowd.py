@@ -19,7 +19,7 @@ import json
 import time
 
 import numpy as np
-from bench_args import positive_int
+from bench_args import non_negative_int, positive_int
 
 from crowdpilot.crowd.registry import MODEL_NAMES, make_model
 from crowdpilot.world import Region, Scenario, load_scenario
@@ -79,7 +79,10 @@ def main() -> None:
     ap.add_argument("--steps", type=positive_int, default=200)
     ap.add_argument("--agents", type=positive_int, nargs="+", default=[20, 80, 500])
     ap.add_argument(
-        "--batch", type=positive_int, default=1024, help="batch size for batched models (1: none)"
+        "--batch",
+        type=non_negative_int,
+        default=1024,
+        help="batch size for batched models (0 or 1: no batched record)",
     )
     ap.add_argument("--models", nargs="+", choices=MODEL_NAMES, default=list(MODEL_NAMES))
     args = ap.parse_args()

@@ -17,7 +17,7 @@ import json
 import time
 
 import numpy as np
-from bench_args import positive_int
+from bench_args import non_negative_int, positive_int
 
 from crowdpilot.crowd.gremlin_fit import CircleIdentifier
 from crowdpilot.navigation.env import NavigationVectorEnv
@@ -28,7 +28,9 @@ CASES = [("Goal2", {}), ("Goal3", {}), ("Goal3", {"num_pedestrians": 80})]
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--steps", type=positive_int, default=150, help="env steps observed")
-    p.add_argument("--warmup", type=positive_int, default=40, help="steps before the timing starts")
+    p.add_argument(
+        "--warmup", type=non_negative_int, default=40, help="steps before the timing starts"
+    )
     p.add_argument("--num-envs", type=positive_int, default=16, help="worlds")
     args = p.parse_args()
     out = []

@@ -340,3 +340,10 @@ def test_running_out_of_memory_is_a_one_line_error(monkeypatch, capsys):
     err = capsys.readouterr().err
     assert err.startswith("crowdpilot: error: out of memory (Unable to allocate 1.31 TiB")
     assert "Traceback" not in err
+
+    def bare(_args):
+        raise MemoryError
+
+    parser._subparsers._group_actions[0].choices["scenarios"].set_defaults(func=bare)
+    assert cli_module.main(["scenarios"]) == 1
+    assert "out of memory (allocation failed)" in capsys.readouterr().err

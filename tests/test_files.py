@@ -120,7 +120,10 @@ def test_a_damaged_store_is_an_error_not_a_silent_recomputation(tmp_path):
 
 
 @pytest.mark.parametrize(("umask", "mode"), [(0o022, 0o644), (0o077, 0o600), (0o002, 0o664)])
-def test_an_atomic_write_gets_the_mode_a_plain_open_would(tmp_path, umask, mode):
+def test_an_atomic_write_gets_the_mode_a_plain_open_would(tmp_path, monkeypatch, umask, mode):
+    import crowdpilot.files
+
+    monkeypatch.setattr(crowdpilot.files, "_UMASK", umask)  # the mask read at import
     old = os.umask(umask)
     try:
         write_json_atomic(tmp_path / "r.json", {"a": 1})

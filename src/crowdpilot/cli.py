@@ -175,7 +175,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except MemoryError as exc:
         # e.g. a scenario map or crowd capacity far beyond this machine (numpy names the size)
         print(
-            f"crowdpilot: error: out of memory ({exc or 'allocation failed'}): the input asks "
+            f"crowdpilot: error: out of memory ({str(exc) or 'allocation failed'}): the input asks "
             "for more than this machine has (a larger cell size, map or fewer agents?)",
             file=sys.stderr,
         )

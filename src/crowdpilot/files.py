@@ -21,6 +21,7 @@ Design:
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import tempfile
@@ -36,16 +37,17 @@ def write_atomic(path: str | Path, write: Callable[[IO[Any]], object], mode: str
     """Call ``write(f)`` on a temporary sibling of ``path`` opened with ``mode``, then rename.
 
     ``mode`` is ``"w"`` (UTF-8 text) or ``"wb"``. On any exception the temporary file is
-    removed and ``path`` is left as it was. The file gets the permissions a plain ``open``
-    would give it (``0666`` less the umask), not the temporary file's private ``0600``.
+    removed and ``path`` is left as it was. The file gets the permissions of a new file
+    (``0666`` less the umask at import), not the temporary file's private ``0600``.
     """
     if mode not in ("w", "wb"):
         raise ValueError(f"mode must be 'w' or 'wb', got {mode!r}")
     path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
     try:
-        # mkstemp makes the file private (0600); a result gets the mode open() would give it
-        os.fchmod(fd, 0o666 & ~_umask())
+        # mkstemp makes the file private (0600); a result gets a new file's mode instead
+        with contextlib.suppress(OSError):  # file systems without modes (vfat, SMB) keep theirs
+            os.fchmod(fd, 0o666 & ~_UMASK)
         if mode == "w":
             with os.fdopen(fd, mode, encoding="utf-8") as f:
                 write(f)
@@ -58,11 +60,14 @@ def write_atomic(path: str | Path, write: Callable[[IO[Any]], object], mode: str
         raise
 
 
-def _umask() -> int:
-    """The process's file-creation mask (read by setting it and restoring it)."""
+def _read_umask() -> int:
+    """The process's file-creation mask (read once, at import: reading it means setting it)."""
     mask = os.umask(0o022)
     os.umask(mask)
     return mask
+
+
+_UMASK = _read_umask()
 
 
 def write_text_atomic(path: str | Path, text: str) -> None:

@@ -85,3 +85,47 @@ def test_evaluate_names_a_corrupt_env_in_the_run_config(tmp_path, capsys, field,
     assert main(["evaluate", str(out), "--episodes", "2"]) == 2
     err = capsys.readouterr().err
     assert "config.json: corrupt run config" in err and "Traceback" not in err
+
+
+def test_evaluate_refuses_a_config_that_disagrees_with_its_q_table(tmp_path, capsys):
+    out = tmp_path / "g"
+    assert _train(out, "--episodes", "5") == 0
+    cfg = json.loads((out / "config.json").read_text())
+    cfg["env_kwargs"]["action_mode"] = "relative"  # edited: the table learnt turn-in-place
+    (out / "config.json").write_text(json.dumps(cfg))
+    assert main(["evaluate", str(out), "--episodes", "2"]) == 2
+    assert "Q-table was trained with env settings" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "problem"),
+    [
+        ("seed", 2.5, "seed must be an integer, got 2.5"),
+        ("episodes", "50", "episodes must be an integer, got '50'"),
+        ("state", 3, "state must be a string, got 3"),
+    ],
+)
+def test_resume_names_a_corrupt_recorded_value_before_writing(
+    tmp_path, capsys, field, value, problem
+):
+    out = tmp_path / "g"
+    assert _train(out, "--episodes", "20") == 0
+    cfg = json.loads((out / "config.json").read_text())
+    cfg[field] = value
+    (out / "config.json").write_text(json.dumps(cfg))
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    flags = [] if field == "episodes" else ["--episodes", "40"]
+    assert _train(out, "--resume", *flags) == 2
+    err = capsys.readouterr().err
+    assert "config.json: corrupt run config" in err and problem in err
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+
+
+def test_resume_fills_the_state_and_time_limit_and_dqn_keeps_its_own_message(tmp_path, capsys):
+    out = tmp_path / "g"
+    assert _train(out, "--episodes", "10", "--state", "cell_lidar", "--gamma", "0.5") == 0
+    assert _train(out, "--resume", "--episodes", "15") == 0
+    cfg = json.loads((out / "config.json").read_text())
+    assert (cfg["state"], cfg["gamma"], cfg["episodes"]) == ("cell_lidar", 0.5, 15)
+    assert _train(out, "--resume", "--episodes", "20", "--algo", "dqn") == 2
+    assert "--resume is not supported for --algo dqn" in capsys.readouterr().err

@@ -45,11 +45,36 @@ def test_circle_distance_is_euclidean(cx, cy, r, px, py):
         (lambda: Polygon(((0, 0), (1, 1))), "3 vertices"),
         (lambda: Polygon(((0, 0), (1, 1), (2, 2))), "zero area"),
         (lambda: Map(width=-1.0, height=2.0), "> 0"),
+        (lambda: Polygon(((4, 1), (6, 4), (6, 1), (4, 2))), "edge 0 .* meets edge 2"),
+        (lambda: Polygon(((0, 0), (3, 0), (3, 3), (2, 0), (1, 3))), "edge 0 .* meets edge 2"),
+        (lambda: Polygon(((0, 0), (4, 0), (4, 2), (2, 2), (3, 0), (1, 0), (0, 2))), "meets"),
+        (lambda: Polygon(((8, 8), (12, 8), (12, 12), (8, 12), (8, 8))), "repeats vertex"),
     ],
 )
 def test_invalid_shapes_raise(bad, match):
     with pytest.raises(ValueError, match=match):
         bad()
+
+
+def _star(k: int) -> tuple[float, float]:
+    r = 1.0 if k % 2 == 0 else 0.4
+    return (r * np.cos(k * np.pi / 6), r * np.sin(k * np.pi / 6))
+
+
+@pytest.mark.parametrize(
+    "points",
+    [
+        ((0, 0), (1, 0), (1, 1), (0, 1)),  # square, counter-clockwise
+        ((0, 1), (1, 1), (1, 0), (0, 0)),  # clockwise
+        ((0, 0), (2, 0), (2, 1), (1, 1), (1, 2), (0, 2)),  # L shape
+        ((0, 0), (1, 0), (2, 0), (2, 2), (0, 2)),  # collinear consecutive vertices
+        ((0, 0), (2, 0), (2, 2), (1, 0.5), (0, 2)),  # concave
+        tuple((np.cos(a), np.sin(a)) for a in np.linspace(0, 2 * np.pi, 64, endpoint=False)),
+        tuple(_star(k) for k in range(12)),  # concave at every other vertex
+    ],
+)
+def test_simple_polygons_are_accepted(points):
+    assert Polygon(tuple(tuple(float(c) for c in p) for p in points)).bounding_box()
 
 
 def test_rasterize_centre_rule_and_shape():

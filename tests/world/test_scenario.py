@@ -131,7 +131,7 @@ def _replace(old: str, new: str) -> str:
                 'type = "rect"\nmin = [4.0, 0.0]\nmax = [5.0, 2.0]',
                 'type = "polygon"\npoints = [[4.0, 1.0], [6.0, 4.0], [6.0, 1.0], [4.0, 2.0]]',
             ),
-            r"obstacles\[0\]: polygon is not simple: edge 0 .* crosses edge 2",
+            r"obstacles\[0\]: polygon is not simple: edge 0 .* meets edge 2",
         ),
     ],
 )

@@ -160,6 +160,12 @@ def _recorded_config(out: Path) -> dict[str, Any]:
 #: given (argparse dest = config key); the tabular ones only from a Q-learning run.
 _GRID_RECORDED = ("algo", "state", "reward", "action_mode", "max_episode_steps", "episodes")
 _GRID_TABULAR = ("lr", "final_lr", "gamma")
+#: What each of them must be in ``config.json`` (types, and how to say it).
+_RECORDED_TYPES: dict[str, tuple[type | tuple[type, ...], str]] = {
+    **{k: (str, "a string") for k in ("algo", "state", "reward", "action_mode")},
+    **{k: (int, "an integer") for k in ("episodes", "max_episode_steps", "seed")},
+    **{k: ((int, float), "a number") for k in _GRID_TABULAR},
+}
 
 
 def _fill_from_recorded_grid_run(args: argparse.Namespace) -> None:
@@ -180,11 +186,18 @@ def _fill_from_recorded_grid_run(args: argparse.Namespace) -> None:
     if recorded.get("kind") == "continuous":
         return  # another kind of run: training names what does not fit
     keys: tuple[str, ...] = (*_GRID_RECORDED, "seed")
-    if recorded.get("algo") == "qlearning":
+    if (args.algo or recorded.get("algo")) == "qlearning":
         keys += _GRID_TABULAR
     for key in keys:
-        if getattr(args, key) is None and recorded.get(key) is not None:
-            setattr(args, key, recorded[key])
+        value = recorded.get(key)
+        if getattr(args, key) is not None or value is None:
+            continue
+        if isinstance(value, bool) or not isinstance(value, _RECORDED_TYPES[key][0]):
+            raise ValueError(
+                f"{path}: corrupt run config: {key} must be {_RECORDED_TYPES[key][1]}, "
+                f"got {value!r}"
+            )
+        setattr(args, key, value)
 
 
 def _cmd_train(args: argparse.Namespace) -> int:

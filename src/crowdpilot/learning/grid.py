@@ -146,6 +146,14 @@ class GridTrainConfig:
 
     def __post_init__(self) -> None:
         """Validate choices, raising ValueError naming the field."""
+        counts = ["episodes", "seed", "checkpoint_every", "dqn_exploration_steps"]
+        counts += ["dqn_select_every", "dqn_select_episodes"]
+        if self.max_episode_steps is not None:
+            counts.append("max_episode_steps")
+        for name in counts:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+                raise ValueError(f"{name} must be an integer, got {v!r}")
         if self.algo not in ALGOS:
             raise ValueError(f"algo must be one of {ALGOS} for grid tasks, got {self.algo!r}")
         if self.state not in STATES:
@@ -280,7 +288,7 @@ def _resume_point(
     src = ckpt if ckpt.exists() else out / "qtable.npz"
     if not src.exists():
         return None
-    q, header = load_qtable(src, env_id=env_id, env=env)
+    q, header = load_qtable(src, env_id=env_id, env=env, env_kwargs=config.env_kwargs())
     done = header.get("episodes_done")
     if not isinstance(done, int) or isinstance(done, bool) or done < 0:
         raise ValueError(
@@ -541,7 +549,7 @@ def evaluate_run(run: str | Path, episodes: int = 200, seed: int = 10_000) -> di
         ) from exc
     rng = np.random.default_rng(seed)
     if algo == "qlearning":
-        q, _ = load_qtable(run / "qtable.npz", env_id=env_id, env=env)
+        q, _ = load_qtable(run / "qtable.npz", env_id=env_id, env=env, env_kwargs=env_kwargs)
 
         def act(obs: Any) -> int:
             return greedy_action(q[int(obs)], rng)

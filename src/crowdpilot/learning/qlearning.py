@@ -174,13 +174,19 @@ def save_qtable(
 
 
 def load_qtable(
-    path: str | Path, env_id: str | None = None, env: gym.Env[Any, Any] | None = None
+    path: str | Path,
+    env_id: str | None = None,
+    env: gym.Env[Any, Any] | None = None,
+    env_kwargs: dict[str, Any] | None = None,
 ) -> tuple[NDArray[np.float64], dict[str, Any]]:
     """Load a Q-table; check its header and, if given, that it fits ``env_id`` / ``env``.
 
+    ``env_kwargs`` (the run config's: state, reward, actions, time limit), if given, must be
+    what the table was trained with.
+
     Raises:
-        ValueError: missing or corrupt file, unknown format, other env id, or a table whose
-            shape does not match the env's spaces.
+        ValueError: missing or corrupt file, unknown format, other env id or env kwargs, or
+            a table whose shape does not match the env's spaces.
     """
     path = Path(path)
     arrays = load_npz(path, "Q-table file")
@@ -197,6 +203,11 @@ def load_qtable(
         raise ValueError(f"{path}: Q-table must be a finite 2-D array, got shape {q.shape}")
     if env_id is not None and header.get("env_id") != env_id:
         raise ValueError(f"{path}: Q-table was trained on {header.get('env_id')!r}, not {env_id!r}")
+    if env_kwargs is not None and "env_kwargs" in header and header["env_kwargs"] != env_kwargs:
+        raise ValueError(
+            f"{path}: Q-table was trained with env settings {header['env_kwargs']!r}, not the "
+            f"run config's {env_kwargs!r}"
+        )
     if env is not None:
         n_s = getattr(env.observation_space, "n", None)
         n_a = getattr(env.action_space, "n", None)

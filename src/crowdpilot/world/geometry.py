@@ -136,12 +136,19 @@ class Polygon:
         area = 0.5 * abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
         if area <= 1e-12:
             raise ValueError("polygon has zero area")
+        same = np.flatnonzero(np.all(v == np.roll(v, -1, axis=0), axis=1))
+        if same.size:
+            k = int(same[0])
+            raise ValueError(
+                f"polygon repeats vertex {list(self.vertices[k])} (vertices {k} and "
+                f"{(k + 1) % len(v)}; a closed ring lists its first vertex once)"
+            )
         crossing = _crossing_edges(v)
         if crossing is not None:
             i, j = crossing
             raise ValueError(
                 f"polygon is not simple: edge {i} ({list(self.vertices[i])} to "
-                f"{list(self.vertices[(i + 1) % len(v)])}) crosses edge {j} "
+                f"{list(self.vertices[(i + 1) % len(v)])}) meets edge {j} "
                 f"({list(self.vertices[j])} to {list(self.vertices[(j + 1) % len(v)])})"
             )
 
