@@ -35,6 +35,7 @@ from numpy.typing import NDArray
 
 from crowdpilot.crowd.state import CrowdState
 from crowdpilot.files import write_atomic
+from crowdpilot.values import is_real
 
 SCHEMA_VERSION = 1
 _COLUMNS: dict[str, type] = {
@@ -170,9 +171,7 @@ def load_trajectories(path: str | Path) -> Trajectories:
     if not isinstance(meta, dict):
         raise TrajectoryFileError(f"{path}: 'meta' must be a JSON object")
     dt = meta.get("dt")
-    if dt is not None and (
-        isinstance(dt, bool) or not isinstance(dt, (int, float)) or not 0 < dt < math.inf
-    ):
+    if dt is not None and (not is_real(dt) or not 0 < dt < math.inf):
         raise TrajectoryFileError(f"{path}: meta.dt must be a number > 0 (seconds), got {dt!r}")
     if meta.get("schema_version") != SCHEMA_VERSION:
         raise TrajectoryFileError(

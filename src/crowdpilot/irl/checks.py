@@ -12,7 +12,7 @@ import math
 from collections.abc import Sequence
 from typing import Any
 
-import numpy as np
+from crowdpilot.values import is_int, is_real
 
 #: Largest lattice grid (``ny * nx`` cells) the IRL commands build. The lattice holds
 #: ``8 ny nx`` states with sparse tables and per-state features (about 1 kB per cell), so
@@ -24,16 +24,6 @@ MAX_RADIUS = 1e6
 
 #: Turns a lattice accepts (units of 45 degrees, see :class:`~crowdpilot.irl.lattice.Lattice`).
 TURN_RANGE = (-3, 4)
-
-
-def is_int(value: Any) -> bool:
-    """Whether ``value`` is an integer (Python or NumPy), not a bool."""
-    return isinstance(value, int | np.integer) and not isinstance(value, bool | np.bool_)
-
-
-def is_real(value: Any) -> bool:
-    """Whether ``value`` is a real number (Python or NumPy int/float), not a bool."""
-    return is_int(value) or isinstance(value, float | np.floating)
 
 
 def check_int(value: Any, name: str, lo: int | None = None, hi: int | None = None) -> int:

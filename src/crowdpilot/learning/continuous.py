@@ -100,6 +100,7 @@ from crowdpilot.learning.common import (
 )
 from crowdpilot.navigation.config import OBS_DIM, OBS_SLICES
 from crowdpilot.provenance import stamp_run
+from crowdpilot.values import is_int, is_real
 
 ALGOS = ("reinforce", "ppo", "sac", "ppo-lag")
 CURRICULUM = ("Goal0", "Goal1", "Goal2", "Goal3")
@@ -209,7 +210,7 @@ class ContinuousTrainConfig:
         if self.lagrangian not in ("plain", "pid"):
             raise ValueError(f"lagrangian must be 'plain' or 'pid', got {self.lagrangian!r}")
         if not isinstance(self.net_arch, (list, tuple)) or not all(
-            _is_int(w) and w >= 1 for w in self.net_arch
+            is_int(w) and w >= 1 for w in self.net_arch
         ):
             raise ValueError(
                 f"net_arch must be a list of layer widths (integers >= 1), got {self.net_arch!r}"
@@ -270,7 +271,7 @@ def _check_numbers(cfg: ContinuousTrainConfig) -> None:
     """Type and range of the numeric fields; ValueError naming the field."""
     for name, least in _INT_FIELDS.items():
         n = getattr(cfg, name)
-        if not _is_int(n):
+        if not is_int(n):
             raise ValueError(f"{name} must be an integer, got {n!r}")
         if n < least and not (name == "sac_gradient_steps" and n == -1):
             raise ValueError(f"{name} must be >= {least}, got {n}")
@@ -280,20 +281,12 @@ def _check_numbers(cfg: ContinuousTrainConfig) -> None:
         v = getattr(cfg, name)
         if v is None and name in ("target_kl", "max_wall_s"):
             continue
-        if not _is_real(v) or not np.isfinite(v):
+        if not is_real(v) or not np.isfinite(v):
             raise ValueError(f"{name} must be a finite number, got {v!r}")
         if (v <= low if low_open else v < low) or (high is not None and v > high):
             lo = f"> {low:g}" if low_open else f">= {low:g}"
             hi = "" if high is None else f" and <= {high:g}"
             raise ValueError(f"{name} must be {lo}{hi}, got {v}")
-
-
-def _is_int(v: Any) -> bool:
-    return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
-
-
-def _is_real(v: Any) -> bool:
-    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
 
 
 def config_keys() -> tuple[str, ...]:
@@ -779,16 +772,16 @@ def _read_state(path: Path, n_stages: int) -> dict[str, Any]:
         return ValueError(f"{path}: corrupt training state: {problem}")
 
     n, wall, stage, curve = (state[k] for k in ("num_timesteps", "wall_time_s", "stage", "curve"))
-    if not _is_int(n) or n < 0:
+    if not is_int(n) or n < 0:
         raise bad(f"num_timesteps must be an integer >= 0, got {n!r}")
-    if not _is_real(wall) or not np.isfinite(wall) or wall < 0:
+    if not is_real(wall) or not np.isfinite(wall) or wall < 0:
         raise bad(f"wall_time_s must be a finite number >= 0, got {wall!r}")
-    if not _is_int(stage) or not 0 <= stage < n_stages:
+    if not is_int(stage) or not 0 <= stage < n_stages:
         raise bad(f"stage must be an integer in [0, {n_stages - 1}] for this run, got {stage!r}")
     if not isinstance(curve, list):
         raise bad(f"curve must be a list of rows, got {type(curve).__name__}")
     for i, row in enumerate(curve):
-        if not isinstance(row, dict) or not _is_int(row.get("steps")):
+        if not isinstance(row, dict) or not is_int(row.get("steps")):
             raise bad(f"curve[{i}] must be an object with an integer 'steps', got {row!r}")
     return state
 
@@ -1008,7 +1001,7 @@ def _check_resumed_steps(
             f"{cfg.max_wall_s:g}); give a larger --max-wall-s to continue it"
         )
     recorded: Any = read_json_object(out / "config.json", "run config").get("steps")
-    if from_checkpoint and done > cfg.steps and _is_int(recorded) and cfg.steps < recorded:
+    if from_checkpoint and done > cfg.steps and is_int(recorded) and cfg.steps < recorded:
         raise ValueError(
             f"{out}: its checkpoint already holds {done} steps, more than steps {cfg.steps}; "
             f"resume with steps >= {done}, or train into another --out"
@@ -1134,7 +1127,7 @@ def read_run_config(run: str | Path) -> dict[str, Any]:
     try:
         # every field as training checks it (types, ranges, the task's env_options)
         values = {k: cfg[k] for k in config_keys() if k in cfg}
-        if _is_int(values.get("seed")) and values["seed"] > MAX_SEED:
+        if is_int(values.get("seed")) and values["seed"] > MAX_SEED:
             # runs of code before the bound stay readable: only new runs are held to it
             values["seed"] = MAX_SEED
         recorded = ContinuousTrainConfig(**values)

@@ -61,6 +61,7 @@ from crowdpilot.learning.qlearning import (
     train_qlearning,
 )
 from crowdpilot.provenance import code_digest, stamp_run
+from crowdpilot.values import is_int
 
 ALGOS = ("qlearning", "dqn")
 #: First seed of the DQN model-selection episodes (evaluation uses 10000+).
@@ -152,7 +153,7 @@ class GridTrainConfig:
             counts.append("max_episode_steps")
         for name in counts:
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+            if not is_int(v):
                 raise ValueError(f"{name} must be an integer, got {v!r}")
         if self.algo not in ALGOS:
             raise ValueError(f"algo must be one of {ALGOS} for grid tasks, got {self.algo!r}")
