@@ -4,9 +4,10 @@
 * ``crowdpilot simulate SCENARIO --model continuum|gremlins|social-force --steps N --seed S
   --out DIR`` runs a crowd and writes ``trajectories.npz`` (see :mod:`crowdpilot.trajectories`),
   ``simulation.gif`` and ``summary.json`` (keys in :mod:`crowdpilot.simulation`) into ``DIR``.
-* ``crowdpilot render --task TASK --policy random --gif OUT.gif [--seed S] [--steps N]`` runs
-  one episode of a continuous navigation task (``Goal0`` .. ``Goal3``, ``Crowd``) and writes
-  a top-down GIF (policies: :mod:`crowdpilot.navigation.policies`; trained runs later).
+* ``crowdpilot render --task TASK --policy random|DIR --gif OUT.gif [--seed S] [--steps N]``
+  runs one episode of a continuous navigation task (``Goal0`` .. ``Goal3``, ``Crowd``) and
+  writes a top-down GIF (scripted policies: :mod:`crowdpilot.navigation.policies`; ``DIR``: a
+  trained run, loaded by :mod:`crowdpilot.learning.cli`).
 
 Agents of a scenario group that never entered the run (still pending at the end, or due
 after it) are reported as ``crowdpilot: warning: group ...`` lines on stderr.

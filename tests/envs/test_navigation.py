@@ -280,21 +280,41 @@ def test_goal_reward_and_arrival():
     assert r == pytest.approx(moved + 1.0)
 
 
-def test_reward_telescopes_and_respawn():
+def test_reward_telescopes():
     env = unwrapped("crowdpilot/Goal0-v0", goal_respawn=True)
     _obs, info = env.reset(seed=4)
     d0 = info["goal_distance"]
-    total, goals = 0.0, 0
+    total = 0.0
     rng = np.random.default_rng(0)
     for _ in range(300):
         _, r, term, _trunc, info = env.step(rng.uniform(-1, 1, 2))
-        assert not term
+        assert not term and not info["goal_met"]  # this walk never arrives
         total += r
-        if info["goal_met"]:
-            goals += 1
-            break
-    if goals == 0:
-        assert total == pytest.approx(d0 - info["goal_distance"], abs=1e-9)
+    assert total == pytest.approx(d0 - info["goal_distance"], abs=1e-9)
+    assert abs(total) > 0.01  # the robot did move relative to the goal
+
+
+def test_goal_respawn_moves_the_goal_and_the_reward_follows_it():
+    env = unwrapped("crowdpilot/Goal0-v0", goal_respawn=True)
+    env.reset(seed=4)
+    e = env.engine
+    e.goal[0] = (0.31, 0.0)
+    set_robot(env, 0.0, 0.0)
+    e.robot[0, 9] = 0.31
+    e.robot[0, 3] = 0.5  # moving forward at 0.5 m/s
+    _, r, term, trunc, info = env.step(np.ones(2))
+    assert info["goal_met"] and info["is_success"] and not term and not trunc
+    robot = e.robot[0, :2].copy()
+    moved = 0.31 - np.hypot(*(robot - (0.31, 0.0)))
+    assert r == pytest.approx(moved + 1.0)  # progress to the old goal, then its reward
+    goal = e.goal[0].copy()
+    assert np.hypot(*(goal - (0.31, 0.0))) > 0.3  # a new goal, away from the old one
+    assert info["goal_distance"] == pytest.approx(np.hypot(*(goal - robot)))
+    assert info["goal_distance"] > env.config.goal_size  # not met again at once
+    d = info["goal_distance"]
+    _, r, term, _trunc, info = env.step(np.ones(2))
+    assert not term and not info["goal_met"]
+    assert r == pytest.approx(d - info["goal_distance"])  # telescopes to the new goal
 
 
 # --- determinism, vector env ------------------------------------------------------------

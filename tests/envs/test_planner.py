@@ -336,6 +336,9 @@ def test_planner_reaches_goals_around_hazards_deterministically():
 def test_planner_commands_do_not_depend_on_the_thread_count():
     import numba
 
+    if numba.config.NUMBA_NUM_THREADS < 2:
+        pytest.skip("numba has one thread here (NUMBA_NUM_THREADS): nothing to compare")
+
     def drive(threads):
         v = NavigationVectorEnv(num_envs=4, task="Goal3")
         v.reset(seed=2)
@@ -352,7 +355,7 @@ def test_planner_commands_do_not_depend_on_the_thread_count():
             numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
         return np.array(out), planner.planned_contacts
 
-    one, two = drive(1), drive(min(2, numba.config.NUMBA_NUM_THREADS))
+    one, two = drive(1), drive(2)
     np.testing.assert_array_equal(one[0], two[0])
     assert one[1] == two[1]
     assert np.abs(one[0]).sum() > 0  # the robots were driven

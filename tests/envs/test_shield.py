@@ -65,6 +65,19 @@ def test_steady_targets_match_the_robot_model(u0, u1):
     np.testing.assert_allclose(steady_targets(np.array([u0, u1])), steady_state(u0, u1))
 
 
+@pytest.mark.parametrize("cmd", [(1.0, 1.0), (1.0, -1.0), (0.5, 0.2), (-0.3, 0.8), (0.0, 0.0)])
+def test_steady_targets_are_where_the_engine_settles(cmd):
+    # the shield's prediction of a held command against the engine driven by it for 4 s
+    import gymnasium as gym
+
+    env = gym.make("crowdpilot/Goal0-v0", goal_respawn=True).unwrapped
+    env.reset(seed=0)
+    for _ in range(100):
+        env.step(np.array(cmd))
+    settled = env.engine.robot[0, 3:5]  # forward speed m/s, yaw rate rad/s
+    np.testing.assert_allclose(steady_targets(np.array(cmd)), settled, atol=0.01)
+
+
 def _robot(v=0.78):
     return np.array([[0.0, 0.0, 0.0, v, 0.0]])  # at the origin, heading +x
 

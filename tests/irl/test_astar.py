@@ -75,15 +75,12 @@ def test_tie_break_prefers_the_straight_line_at_equal_cost(goal):
     assert dev[iy, ix].mean() <= 0.36
 
 
-@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("seed", [0, 1, 3, 4])  # worlds whose goal is reachable (2 is not)
 def test_tie_break_costs_at_most_its_bound(seed):
     lat, cost, theta_d = _world(seed)
     start = int(lat.state_index(0, 0, 0))
     goal = (lat.shape[0] - 1, lat.shape[1] - 1)
-    try:
-        ref = dijkstra(lat, cost, start, goal, tie_break=0.0)
-    except UnreachableGoalError:
-        return
+    ref = dijkstra(lat, cost, start, goal, tie_break=0.0)
     plan = astar(lat, cost, start, goal, heuristic_weight=theta_d, tie_break=1e-3)
     acts = lat.actions_of(plan.states)
     assert plan.cost == pytest.approx(cost[plan.states[:-1], acts].sum(), rel=1e-12)

@@ -276,6 +276,46 @@ def test_curriculum_promotes_through_stages(tmp_path):
     assert np.isfinite(m["wall_time_s"])
 
 
+def test_curriculum_promotes_early_when_the_window_meets_the_rule(tmp_path):
+    # A goal disc wider than the layout: every episode succeeds on its first step, so each
+    # stage is left once its window (1 episode) is full, long before its budget of
+    # steps * (k + 1) / 3 env steps.
+    from stable_baselines3 import PPO
+
+    cfg = _cfg(
+        task="Goal2",
+        algo="ppo",
+        steps=3 * 512,
+        curriculum=True,
+        promote_window=1,
+        cost_limit=1e6,
+        env_options={"max_episode_steps": 60, "goal_size": 3.0},
+    )
+    m = train_continuous(cfg, tmp_path, progress=False)
+    ends = [PPO.load(tmp_path / f"stage_{k}.zip", device="cpu").num_timesteps for k in (0, 1)]
+    assert 0 < ends[0] <= 8 and ends[0] < ends[1] <= ends[0] + 8  # a step or two of 4 worlds
+    assert m["stages"] == ["Goal0", "Goal1", "Goal2"]
+    assert m["steps"] >= 3 * 512  # the last stage trains the steps the others left
+
+
+def test_curriculum_stage_waits_for_its_success_threshold(tmp_path):
+    # a success threshold the untrained policy cannot meet: each stage runs to its budget
+    cfg = _cfg(
+        task="Goal1",
+        algo="ppo",
+        steps=2 * 512,
+        curriculum=True,
+        promote_window=4,
+        promote_success=1.0,
+        cost_limit=1e6,
+    )
+    train_continuous(cfg, tmp_path, progress=False)
+    rows = json.loads((tmp_path / "curve.json").read_text())
+    goal1 = [r["steps"] for r in rows if r["task"] == "Goal1"]
+    last_goal0 = max(r["steps"] for r in rows if r["task"] == "Goal0")
+    assert last_goal0 >= 512 - 64 and min(goal1) > 512
+
+
 @pytest.mark.parametrize("algo", ["ppo", "reinforce"])
 def test_wall_time_budget_stops_training_before_the_step_budget(tmp_path, algo):
     m = train_continuous(_cfg(algo=algo, steps=10**9, max_wall_s=2.0), tmp_path, progress=False)
@@ -287,9 +327,17 @@ def test_wall_time_budget_stops_training_before_the_step_budget(tmp_path, algo):
         _cfg(max_wall_s=0.0)
 
 
-def test_shielded_training_and_its_evaluation(tmp_path, capsys):
+def test_shielded_training_and_its_evaluation(tmp_path, capsys, monkeypatch):
+    import crowdpilot.learning.continuous as continuous
+
+    made = []
+    real = continuous.make_shield
+    monkeypatch.setattr(continuous, "make_shield", lambda o: made.append(real(o)) or made[-1])
     cfg = _cfg(algo="ppo", steps=256, task="Goal2", shield=True, shield_options={"horizon_s": 1.0})
     train_continuous(cfg, tmp_path, progress=False)
+    # the training env's shield filtered every command of every world
+    assert len(made) == 1 and made[0].steps >= 256 and made[0].config.horizon_s == 1.0
+    monkeypatch.undo()
     saved = json.loads((tmp_path / "config.json").read_text())
     assert saved["shield"] is True and saved["shield_options"] == {"horizon_s": 1.0}
     r = evaluate_continuous_run(tmp_path, episodes=2, seed=5)

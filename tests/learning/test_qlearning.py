@@ -230,6 +230,38 @@ def test_dqn_keeps_the_best_validated_parameters(tmp_path):
     assert evaluate_run(tmp_path, episodes=2)["episodes"] == 2
 
 
+@pytest.mark.parametrize("best_first", [True, False])
+def test_dqn_model_is_the_validation_best(tmp_path, monkeypatch, best_first):
+    # Validation scripted: success 1 at the first check and 0 after it (best_first), or
+    # rising with every check, the final model's last; the saved model is the best validated.
+    from stable_baselines3 import DQN
+
+    import crowdpilot.learning.grid as grid
+
+    calls = []
+
+    def scripted(env, act, episodes, seed):
+        calls.append(seed)
+        if best_first:
+            return {"success_rate": 1.0 if len(calls) == 1 else 0.0}
+        return {"success_rate": len(calls) / 1000}
+
+    monkeypatch.setattr(grid, "play_greedy", scripted)
+    cfg = _dqn_config(
+        episodes=6, dqn_exploration_steps=50, dqn_select_every=40, dqn_select_episodes=2
+    )
+    m = train_grid(cfg, tmp_path, progress=False)
+    monkeypatch.undo()
+    assert len(calls) >= 3  # two checks in training and the final one: selection had a choice
+    saved = DQN.load(tmp_path / "model.zip", device="cpu").num_timesteps
+    assert saved == m["selected_at_step"]
+    if best_first:
+        assert 40 <= saved < m["timesteps"] and m["validation_success"] == 1.0
+    else:
+        assert saved == m["timesteps"] and m["validation_success"] == len(calls) / 1000
+    assert not (tmp_path / "best.zip").exists()
+
+
 @pytest.mark.parametrize(("action_mode", "solves"), [("turn", False), ("relative", True)])
 def test_cell_table_solves_gridgoal0_only_when_every_action_moves(action_mode, solves):
     # The seed's 400-state table, scaled down: the goal is the far corner. With turn-in-place

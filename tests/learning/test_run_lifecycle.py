@@ -253,10 +253,11 @@ def test_config_file_task_and_yaml_duplicates(tmp_path, capsys):
     assert "key 'steps' given twice (line 3)" in capsys.readouterr().err
 
 
-def test_every_algorithm_logs_its_learning_curve_to_tensorboard(tmp_path):
+@pytest.mark.parametrize("algo", ["reinforce", "ppo", "ppo-lag", "sac"])
+def test_every_algorithm_logs_its_learning_curve_to_tensorboard(tmp_path, algo):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    cfg = _cfg(algo="reinforce", steps=640, tensorboard=True)
+    cfg = _cfg(algo=algo, steps=300 if algo == "sac" else 640, tensorboard=True)
     train_continuous(cfg, tmp_path, progress=False)
     acc = EventAccumulator(str(tmp_path / "tb" / "curve"))
     acc.Reload()

@@ -1,8 +1,9 @@
 """``crowdpilot train`` and ``crowdpilot evaluate``: the learning sub-commands.
 
-* ``crowdpilot train TASK --algo qlearning|dqn --state cell|cell_heading_lidar --episodes N
-  --seed S --out DIR`` trains on a grid task (``GridGoal0/1/2``) and writes a run directory
-  (see :mod:`crowdpilot.learning.grid`); ``--reward seed|progress`` picks the reward,
+* ``crowdpilot train TASK --algo qlearning|dqn --state cell|cell_lidar|cell_heading_lidar|
+  goal_lidar_memory --episodes N --seed S --out DIR`` trains on a grid task (``GridGoal0/1/2``)
+  and writes a run directory (see :mod:`crowdpilot.learning.grid`); ``--reward
+  default|sparse|seed|progress`` picks the reward,
   ``--resume`` continues a Q-learning run from its last checkpoint or, once finished, up to a
   larger ``--episodes`` (DQN runs cannot be resumed).
 * ``crowdpilot evaluate DIR --episodes 200 --json`` plays the greedy policy of a run and
@@ -16,14 +17,15 @@ Continuous tasks (``Goal0``-``Goal3``, ``Crowd``; :mod:`crowdpilot.learning.cont
   the TOML/YAML config file, which overrides the defaults; unknown config keys are errors.
   ``--resume`` of a finished run continues from its final model up to the new ``--steps``;
   ``--resume`` starts from the run's recorded config (flags and ``--config`` override it, and
-  a change other than ``steps`` is refused), so ``train TASK --resume --out DIR`` continues a
-  killed run as it was started. A ``task`` key in the config file must name TASK.
+  a change other than ``steps`` or ``max_wall_s`` is refused), so ``train TASK --resume --out
+  DIR`` continues a killed run as it was started. A ``task`` key in the config file must name TASK.
 
 Flags of the other task family (``--lr`` for ``Goal1``, ``--steps`` for ``GridGoal1``, ...)
 are errors naming them; an existing run in ``--out`` is never overwritten without ``--resume``.
 * ``crowdpilot evaluate DIR [--task TASK] --episodes N --seed S --json``: the metrics of
   :mod:`crowdpilot.evaluation.metrics` (``success_rate``, ``cost_per_episode``, ... each with
-  ``_ci95`` and ``_n``), also saved as ``DIR/eval.json``.
+  ``_ci95`` and ``_n``), also saved as ``DIR/eval.json`` (``eval_shield.json`` behind a
+  shield, ``eval_planner_filter.json`` behind the planner filter).
 * ``crowdpilot render --task TASK --policy DIR --gif out.gif`` plays a trained run (the loader
   is registered by :func:`add_learning_parsers`).
 """

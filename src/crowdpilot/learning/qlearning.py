@@ -9,8 +9,9 @@ Watkins' Q-learning on a ``Discrete`` observation space (the grid envs' flat enc
    (time limit) bootstraps, termination does not.
 4. After each episode ``epsilon = max(epsilon - epsilon_decay, min_epsilon)``; once epsilon
    reaches 0 the learning rate drops to ``final_lr`` (the FrozenLake loop the seed's numbers
-   come from: lr 0.9, gamma 0.9, epsilon 1.0, decay 1e-4; see
-   ``docs/algorithms.md`` section 6.2 in the shared docs).
+   come from, a widely copied ``FrozenLake-v1`` tutorial loop such as
+   ``johnnycode8/gym_solutions``: lr 0.9, gamma 0.9, epsilon 1.0, decay 1e-4, lr 1e-4 once
+   greedy).
 
 Saved tables (:func:`save_qtable`) are ``.npz`` files holding the table and a JSON header with
 the env id, its kwargs and the observation encoding; :func:`load_qtable` checks both and names
