@@ -276,21 +276,19 @@ def test_curriculum_promotes_through_stages(tmp_path):
     assert np.isfinite(m["wall_time_s"])
 
 
+def _curriculum(task, steps, **kw):
+    """A PPO curriculum run up to ``task`` whose cost never blocks a promotion."""
+    return _cfg(task=task, algo="ppo", steps=steps, curriculum=True, cost_limit=1e6, **kw)
+
+
 def test_curriculum_promotes_early_when_the_window_meets_the_rule(tmp_path):
     # A goal disc wider than the layout: every episode succeeds on its first step, so each
     # stage is left once its window (1 episode) is full, long before its budget of
     # steps * (k + 1) / 3 env steps.
     from stable_baselines3 import PPO
 
-    cfg = _cfg(
-        task="Goal2",
-        algo="ppo",
-        steps=3 * 512,
-        curriculum=True,
-        promote_window=1,
-        cost_limit=1e6,
-        env_options={"max_episode_steps": 60, "goal_size": 3.0},
-    )
+    goal_everywhere = {"max_episode_steps": 60, "goal_size": 3.0}
+    cfg = _curriculum("Goal2", 3 * 512, promote_window=1, env_options=goal_everywhere)
     m = train_continuous(cfg, tmp_path, progress=False)
     ends = [PPO.load(tmp_path / f"stage_{k}.zip", device="cpu").num_timesteps for k in (0, 1)]
     assert 0 < ends[0] <= 8 and ends[0] < ends[1] <= ends[0] + 8  # a step or two of 4 worlds
@@ -300,15 +298,7 @@ def test_curriculum_promotes_early_when_the_window_meets_the_rule(tmp_path):
 
 def test_curriculum_stage_waits_for_its_success_threshold(tmp_path):
     # a success threshold the untrained policy cannot meet: each stage runs to its budget
-    cfg = _cfg(
-        task="Goal1",
-        algo="ppo",
-        steps=2 * 512,
-        curriculum=True,
-        promote_window=4,
-        promote_success=1.0,
-        cost_limit=1e6,
-    )
+    cfg = _curriculum("Goal1", 2 * 512, promote_window=4, promote_success=1.0)
     train_continuous(cfg, tmp_path, progress=False)
     rows = json.loads((tmp_path / "curve.json").read_text())
     goal1 = [r["steps"] for r in rows if r["task"] == "Goal1"]
