@@ -24,6 +24,7 @@ def test_known_answer_changed_added_and_ignored_keys():
 def test_the_diff_is_exactly_the_keys_whose_values_differ(old, new):
     diff = config_diff(old, new)
     assert diff == sorted(diff) == config_diff(new, old)
+    assert all(old.get(k) != new.get(k) for k in diff)  # only keys that differ are listed
     assert config_diff(old, old) == []
     merged = {**old, **{k: new.get(k) for k in diff}}
     assert config_diff(merged, new) == []  # copying the listed keys makes them equal

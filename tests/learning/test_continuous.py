@@ -33,7 +33,8 @@ def _cfg(**kw):
 @pytest.mark.parametrize("algo", ["ppo", "ppo-lag", "sac", "reinforce"])
 def test_each_algorithm_trains_saves_and_evaluates(tmp_path, algo):
     steps = 300 if algo == "sac" else 512
-    m = train_continuous(_cfg(algo=algo, steps=steps), tmp_path, progress=False)
+    extra = {"lambda_init": 0.5} if algo == "ppo-lag" else {}
+    m = train_continuous(_cfg(algo=algo, steps=steps, **extra), tmp_path, progress=False)
     assert m["steps"] >= steps
     for name in ("config.json", "metrics.json", "curve.json"):
         assert (tmp_path / name).is_file()
@@ -52,8 +53,8 @@ def test_each_algorithm_trains_saves_and_evaluates(tmp_path, algo):
     ):
         assert key in r1
     assert r1["episodes"] == 3
-    if algo == "ppo-lag":
-        assert m["lagrange_multiplier"] is not None
+    if algo == "ppo-lag":  # Goal0 has no cost: below the limit, the multiplier falls
+        assert 0.0 <= m["lagrange_multiplier"] < 0.5
 
 
 def test_resume_after_interruption_continues_step_count(tmp_path, monkeypatch):
