@@ -1,6 +1,6 @@
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from crowdpilot.evaluation.runner import evaluate_policy
@@ -185,9 +185,9 @@ def test_continuations_only_ever_keep_more_commands(peds, vels, cmd):
     vels = vels[: len(peds)]
     held = _filter(PredictiveShield(), list(cmd), peds=peds, vels=vels)
     switching = _filter(PredictiveShield(ShieldConfig(switch_s=0.24)), list(cmd), peds, vels)
-    if np.array_equal(held, [cmd]):
-        np.testing.assert_array_equal(switching, [cmd])
     assert np.all(np.abs(switching) <= 1.0)
+    assume(np.array_equal(held, [cmd]))  # the property is about the commands held kept
+    np.testing.assert_array_equal(switching, [cmd])
 
 
 def test_steering_to_a_point_overrides_the_policy_aim():
