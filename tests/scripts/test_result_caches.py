@@ -443,3 +443,62 @@ def test_safe_rl_results_trains_extra_seeds_in_their_own_directories(tmp_path, m
     assert (tmp_path / "Goal0_reinforce" / "metrics.json").is_file()
     seed_rows = [{**row, "curve": []}]
     assert m._analysis([], [], seed_rows) is None  # the page's own rows are missing
+
+
+def _summary_row(label, algo, success, cost, seed=0, wall=None):
+    curve = [{"steps": 10, "success": 1.0, "cost": 0.0, "wall_time_s": wall}] if wall else []
+    ev = {"success_rate": success, "cost_per_episode": cost, "return_per_episode": 20.0 + seed}
+    train = {"code_digest": "abc123abc123"}
+    return {"label": label, "algo": algo, "seed": seed, "eval": ev, "curve": curve,
+            "train": train}  # fmt: skip
+
+
+def test_safe_rl_results_readme_summary_names_the_policies_that_meet_both_targets(monkeypatch):
+    m = _load("safe_rl_results")
+    import crowdpilot.provenance as provenance
+
+    monkeypatch.setattr(provenance, "code_digest", lambda: "abc123abc123")
+    table = [
+        _summary_row("Goal0", "ppo", 1.0, 0.0, wall=6.0),
+        _summary_row("Goal0", "reinforce", 0.21, 0.0),
+        _summary_row("Goal3-80", "ppo", 0.99, 40.0),
+        _summary_row("Goal3-80", m.IDENT_SHIELD_ROW, 0.92, 0.9),  # 0.9 is Goal3-80's target
+        _summary_row("Goal1-respawn", "ppo-lag", 0.0, 19.0),
+    ]
+    seeds = [
+        _summary_row("Goal0", "ppo", 1.0, 0.0, seed=1, wall=8.0),
+        _summary_row("Goal0", "ppo", 0.9, 0.0, seed=2, wall=9.0),
+        _summary_row("Goal1-respawn", "ppo-lag", 0.0, 21.0, seed=1),
+    ]
+    args = _args(Path("."), max_wall_s=300.0, episodes=100)
+    lines = m.readme_summary(table, seeds, args, m._digests([*table, *seeds]))
+    assert lines[0] == m.README_BEGIN and lines[-1] == m.README_END
+    words = " ".join(" ".join(lines).split())
+    assert "code digest abc123abc123)" in words
+    assert all(len(line) <= 94 for line in lines if not line.startswith("|"))
+    assert "| task | REINFORCE | PPO | PPO + identification shield | meets both targets |" in lines
+    assert "| Goal0 | 0.21 / 0.00 | 1.00 / 0.00 | - | PPO (6 s, 2 of 3 seeds) |" in lines
+    assert "| Goal3-80 | - | 0.99 / 40.00 | 0.92 / 0.90 | PPO + identification shield |" in lines
+    assert "mean of 2 training seeds, reward 20.50 and cost 20.00" in words
+    assert "13.27 and 21.72 after 10M steps" in words
+
+
+def test_safe_rl_results_writes_the_readme_summary_between_its_markers(tmp_path):
+    m = _load("safe_rl_results")
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# x\n\nbefore\n{m.README_BEGIN}\nold\nlines\n{m.README_END}\nafter\n")
+    m.write_readme_summary(readme, [m.README_BEGIN, "new", m.README_END])
+    assert readme.read_text() == f"# x\n\nbefore\n{m.README_BEGIN}\nnew\n{m.README_END}\nafter\n"
+    for broken in (f"{m.README_BEGIN}\nno end\n", f"{m.README_END}\n{m.README_BEGIN}\n", "none\n"):
+        readme.write_text(broken)
+        with pytest.raises(SystemExit, match="--readme '' skips it"):
+            m.write_readme_summary(readme, [m.README_BEGIN, m.README_END])
+        assert readme.read_text() == broken  # left as it was
+
+
+def test_safe_rl_results_wraps_readme_text_without_markdown_line_starts():
+    m = _load("safe_rl_results")
+    text = "success " + "x" * 80 + " >= 0.95 and then - 1 and 2. more words"
+    lines = m._wrapped(text, width=90)
+    assert " ".join(lines) == text
+    assert not any(line.startswith((">", "-", "2. ")) for line in lines)
