@@ -1337,13 +1337,17 @@ def _digests(rows: list[dict]) -> list[str]:
     return sorted(trained | {code_digest()})
 
 
-def write_readme_summary(path: Path, lines: list[str]) -> None:
-    """Replace the lines from :data:`README_BEGIN` to :data:`README_END` of ``path``.
+def readme_block(path: Path) -> tuple[list[str], int, int]:
+    """``path``'s lines and the indices of its :data:`README_BEGIN` and :data:`README_END`.
 
     Raises:
-        SystemExit: ``path`` does not hold each marker once, the begin before the end (named).
+        SystemExit: ``path`` cannot be read or does not hold each marker once, the begin
+            before the end (named; the script checks this before it trains anything).
     """
-    text = path.read_text(encoding="utf-8").split("\n")
+    try:
+        text = path.read_text(encoding="utf-8").split("\n")
+    except OSError as exc:
+        raise SystemExit(f"{path}: cannot read the README ({exc}); --readme '' skips it") from exc
     begin = [i for i, line in enumerate(text) if line == README_BEGIN]
     end = [i for i, line in enumerate(text) if line == README_END]
     if len(begin) != 1 or len(end) != 1 or begin[0] > end[0]:
@@ -1351,7 +1355,17 @@ def write_readme_summary(path: Path, lines: list[str]) -> None:
             f"{path}: needs one line {README_BEGIN!r} and after it one line {README_END!r} to "
             f"write the summary between (found {len(begin)} and {len(end)}); --readme '' skips it"
         )
-    write_text_atomic(path, "\n".join([*text[: begin[0]], *lines, *text[end[0] + 1 :]]))
+    return text, begin[0], end[0]
+
+
+def write_readme_summary(path: Path, lines: list[str]) -> None:
+    """Replace the lines from :data:`README_BEGIN` to :data:`README_END` of ``path``.
+
+    Raises:
+        SystemExit: as :func:`readme_block`.
+    """
+    text, begin, end = readme_block(path)
+    write_text_atomic(path, "\n".join([*text[:begin], *lines, *text[end + 1 :]]))
 
 
 def _job(item: tuple[str, str, argparse.Namespace, int]) -> list[dict]:
@@ -1435,6 +1449,8 @@ def main() -> None:
     p.add_argument("--machine-note", default="", help="how loaded the machine was (for the doc)")
     args = p.parse_args()
     docs = Path(args.docs)
+    if args.readme:
+        readme_block(Path(args.readme))  # where the summary goes, checked before training
     docs.mkdir(parents=True, exist_ok=True)
     items = (
         [

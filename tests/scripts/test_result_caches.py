@@ -494,6 +494,8 @@ def test_safe_rl_results_writes_the_readme_summary_between_its_markers(tmp_path)
         with pytest.raises(SystemExit, match="--readme '' skips it"):
             m.write_readme_summary(readme, [m.README_BEGIN, m.README_END])
         assert readme.read_text() == broken  # left as it was
+    with pytest.raises(SystemExit, match="cannot read the README"):
+        m.readme_block(tmp_path / "missing.md")
 
 
 def test_safe_rl_results_wraps_readme_text_without_markdown_line_starts():
