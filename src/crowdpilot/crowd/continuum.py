@@ -82,8 +82,8 @@ __all__ = [
 class ContinuumConfig:
     """Parameters of Continuum Crowds (metric units; the paper's symbols in brackets).
 
-    The paper's own numeric settings are not reproduced (see docs/algorithms.md 3.10); the
-    defaults are the metric setting of that section: one cell about one person, ``rho_bar = 0.5``
+    The paper's own numeric settings are not reproduced (we could not re-read them); the
+    defaults are a consistent metric setting: one cell about one person, ``rho_bar = 0.5``
     (``lambda = 1``), ``rho_min = 0.6``, ``rho_max = 1.0`` people-weights per cell and unit
     weights ``alpha = beta = gamma = 1``.
 

@@ -1,8 +1,8 @@
 """Maximum-entropy IRL (Ziebart et al., AAAI 2008) in cost form on the lattice.
 
 Model: ``P(path) ~ exp(-theta . f_path)`` over paths from the start that enter the goal cell
-within a fixed horizon ``T`` (variant (a) of ``docs/algorithms.md`` section 1.3). The goal
-cell's 8 states absorb (value 0, no outgoing moves). Time index = steps taken.
+within a fixed horizon ``T`` (the finite-horizon form of Ziebart et al.'s backward pass).
+The goal cell's 8 states absorb (value 0, no outgoing moves). Time index = steps taken.
 
 Backward pass (soft value iteration, log space): ``V_T = 0`` on the goal, ``-inf`` elsewhere;
 ``V_t(s) = logsumexp_a(-c(s, a) + V_{t+1}(nxt(s, a)))``; ``log Z = V_0(s_0)``;

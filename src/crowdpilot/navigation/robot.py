@@ -12,8 +12,9 @@ Every physics step of ``h = physics_dt`` seconds (``frame_skip`` of them per env
 2. **Traction** of the wheels on the floor, including the caster's scrub, calibrated: the
    traction force and yaw moment are ``F = c_v v*(w)``, ``M = c_w omega*(w)``, where
    ``(v*, omega*)`` is the bilinear interpolation of :data:`CAR_TABLE`, the steady state of
-   Safety-Gymnasium's Car measured on a 5 x 5 grid of commands (``algorithms.md`` 5.3; the
-   command 1 here is its saturated torque 0.02, so the whole range ``[-1, 1]`` is useful).
+   Safety-Gymnasium's Car measured on a 5 x 5 grid of commands (our measurement of its
+   ``car.xml`` in MuJoCo; the command 1 here is its saturated torque 0.02, so the whole range
+   ``[-1, 1]`` is useful).
    A kinematic model cannot be used: it would predict 7.9 rad/s instead of the measured 1.4.
 3. **Chassis** with mass ``m`` and yaw inertia ``I`` against viscous floor friction ``c_v v``,
    ``c_w omega``: ``m dv/dt = F - c_v v``, ``I domega/dt = M - c_w omega``, integrated exactly
@@ -45,7 +46,7 @@ from crowdpilot.navigation.fastmath import sincos
 CAR_GRID = np.array([-1.0, -0.5, 0.0, 0.5, 1.0])
 
 #: Steady state ``(v [m/s], omega [rad/s])`` of Safety-Gymnasium's Car; ``[i, j]`` is for the
-#: commands ``(CAR_GRID[i], CAR_GRID[j])`` (wheel 0, wheel 1). Measured, ``algorithms.md`` 5.3.
+#: commands ``(CAR_GRID[i], CAR_GRID[j])`` (wheel 0, wheel 1). Measured in Safety-Gymnasium.
 CAR_TABLE = np.array(
     [
         [[-0.75, 0.00], [-0.46, -0.37], [-0.16, -0.77], [-0.08, -1.12], [-0.02, -1.34]],
