@@ -1368,6 +1368,37 @@ def write_readme_summary(path: Path, lines: list[str]) -> None:
     write_text_atomic(path, "\n".join([*text[:begin], *lines, *text[end + 1 :]]))
 
 
+#: Time limit of the oracle's space-time lattice, in its 0.12 s steps.
+ORACLE_STEPS = 300
+
+
+def _oracle(args: argparse.Namespace) -> list[dict]:
+    """``gremlin_oracle.oracle_table`` of the page's tasks, stored in ``<out>/oracle.json``.
+
+    Reused when the tasks, episodes, code and the oracle script's own code made it (the
+    table is a deterministic function of those).
+    """
+    if args.oracle_episodes <= 0:
+        return []
+    import gremlin_oracle as go  # a sibling script (scripts/ is on sys.path when run)
+
+    from crowdpilot.provenance import code_digest, script_digest
+
+    labels = [t for t in args.tasks if t in go.TASKS]
+    if not labels:
+        return []
+    key = {"tasks": labels, "episodes": args.oracle_episodes, "steps": ORACLE_STEPS,
+           "seed": EVAL_SEED, "code_digest": code_digest(),
+           "script_digest": script_digest(go.__file__)}  # fmt: skip
+    path = Path(args.out) / "oracle.json"
+    stored = stored_result(path, key, "oracle table")
+    if stored is not None:
+        return list(stored["rows"])
+    rows = go.oracle_table(labels, args.oracle_episodes, ORACLE_STEPS, EVAL_SEED)
+    store_result(path, key, {"rows": rows})
+    return rows
+
+
 def _job(item: tuple[str, str, argparse.Namespace, int]) -> list[dict]:
     return _run(*item)
 
@@ -1479,13 +1510,7 @@ def main() -> None:
         [r for r in results if r["label"] != "Goal1-respawn" and r["algo"] not in EVAL_ONLY_ROWS],
         docs,
     )
-    oracle: list[dict] = []
-    if args.oracle_episodes > 0:
-        from gremlin_oracle import TASKS as ORACLE_TASKS
-        from gremlin_oracle import oracle_table
-
-        labels = [t for t in args.tasks if t in ORACLE_TASKS]
-        oracle = oracle_table(labels, args.oracle_episodes, 300, EVAL_SEED) if labels else []
+    oracle = _oracle(args)
     page = _markdown(results, pngs, args, oracle, seed_rows)
     if "## Reading the table" in page:
         for claim in contradicted_claims(results, seed_rows):

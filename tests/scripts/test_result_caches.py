@@ -504,3 +504,23 @@ def test_safe_rl_results_wraps_readme_text_without_markdown_line_starts():
     lines = m._wrapped(text, width=90)
     assert " ".join(lines) == text
     assert not any(line.startswith((">", "-", "2. ")) for line in lines)
+
+
+def test_safe_rl_results_stores_the_oracle_table_and_reuses_it(tmp_path, monkeypatch):
+    m = _load("safe_rl_results")
+    import gremlin_oracle
+
+    calls = []
+
+    def table(labels, episodes, steps, seed):
+        calls.append((labels, episodes))
+        return [{"task": t, "episodes": episodes} for t in labels]
+
+    monkeypatch.setattr(gremlin_oracle, "oracle_table", table)
+    args = _args(tmp_path, oracle_episodes=3, tasks=["Goal0", "Goal3", "Goal3-80"])
+    first = m._oracle(args)
+    assert m._oracle(args) == first and len(calls) == 1  # stored in <out>/oracle.json
+    assert [r["task"] for r in first] == ["Goal3", "Goal3-80"]  # the oracle's tasks only
+    m._oracle(_args(tmp_path, oracle_episodes=4, tasks=args.tasks))
+    assert calls[-1] == (["Goal3", "Goal3-80"], 4) and len(calls) == 2  # other inputs: again
+    assert m._oracle(_args(tmp_path, oracle_episodes=0, tasks=args.tasks)) == []
