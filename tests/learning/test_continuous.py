@@ -326,8 +326,8 @@ def test_shielded_training_and_its_evaluation(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(continuous, "make_shield", lambda o: made.append(real(o)) or made[-1])
     cfg = _cfg(algo="ppo", steps=256, task="Goal2", shield=True, shield_options={"horizon_s": 1.0})
     train_continuous(cfg, tmp_path, progress=False)
-    # the training env's shield filtered every command of every world
-    assert len(made) == 1 and made[0].steps >= 256 and made[0].config.horizon_s == 1.0
+    # the training env's shield (the config check builds one too) filtered every command
+    assert max(s.steps for s in made) >= 256 and all(s.config.horizon_s == 1.0 for s in made)
     monkeypatch.undo()
     saved = json.loads((tmp_path / "config.json").read_text())
     assert saved["shield"] is True and saved["shield_options"] == {"horizon_s": 1.0}
