@@ -349,6 +349,10 @@ def _named_rows(results: list[dict], seed_rows: list[dict] | None) -> dict[tuple
     return named
 
 
+#: The algorithms the page's analysis quotes with every training seed (``--seed-algos``).
+SEEDED_ALGOS = ("reinforce", "ppo", "ppo-shield")
+
+
 def _seeds(algo: str, extra: tuple[int, ...] = (1, 2)) -> list[str]:
     """The row names of ``algo`` for the table's seed and the ``extra`` training seeds."""
     return [algo, *(f"{algo}@{s}" for s in extra)]
@@ -454,6 +458,20 @@ CLAIMS: tuple[tuple[str, Any], ...] = (
         lambda q: all(q(t, a, "cost") > 1.0 for t in TABLE_TASKS[1:] for a in _seeds("ppo")),
     ),
     (
+        "Goal1 and Goal2 behind the shield: success intervals below 0.95; Goal2's cost interval"
+        " above 1.0 added at evaluation and, trained behind it, with exactly one of the three"
+        " training seeds",
+        lambda q: (
+            all(
+                q(t, a, "success_lower") < 0.95
+                for t in ("Goal1", "Goal2")
+                for a in ("ppo-shield", EVAL_SHIELD_ROW)
+            )
+            and q("Goal2", EVAL_SHIELD_ROW, "cost_upper") > 1.0
+            and sum(q("Goal2", a, "cost_upper") > 1.0 for a in _seeds("ppo-shield")) == 1
+        ),
+    ),
+    (
         "Goal2 behind the shield, trained with it or added at evaluation: both targets in the"
         " mean with every training seed",
         lambda q: all(
@@ -483,10 +501,14 @@ CLAIMS: tuple[tuple[str, Any], ...] = (
     ),
     (
         "PPO + identification shield: on Goal2 the success target and the cost limit over its"
-        " whole interval (no other row of the table's) and on Goal3 both targets in the mean,"
-        " with every training seed; with 80 Gremlins neither target",
+        " whole interval with every training seed (no other row of the table's) and on Goal3"
+        " both targets in the mean, with every training seed; with 80 Gremlins neither target",
         lambda q: (
-            not any(q("Goal2", a, "cost_upper") <= 1.0 for a in (*ALGOS, EVAL_SHIELD_ROW))
+            not any(
+                all(q("Goal2", a, "cost_upper") <= 1.0 for a in _seeds(algo))
+                for algo in (*SEEDED_ALGOS, EVAL_SHIELD_ROW)
+            )
+            and q("Goal2", "ppo-lag", "cost_upper") > 1.0
             and all(
                 q("Goal2", a, "success") >= 0.95 and q("Goal2", a, "cost_upper") <= 1.0
                 for a in _seeds(IDENT_SHIELD_ROW)
@@ -672,12 +694,17 @@ ANALYSIS = """
   targets in the mean either way (session 20, digest
   ae7313b604c2: Goal1 0.98 / 0.00 after 29 s and 0.95 / 0.00, Goal2 0.98 / 0.95 after 248 s
   and 0.95 / 0.58; session 12: Goal2 0.97 / 0.89 after 232 s and 0.99 / 0.57). With 100
-  episodes the confidence intervals still reach below 0.95 success and, on Goal2, above 1.0
-  cost; so does the cost's interval of a Goal2 run trained for 15 minutes, over 300 episodes
-  (0.91 [0.66, 1.23], see the note below). On Goal3 the shield makes things worse, and with 80
-  Gremlins it freezes the robot. The shield reads pedestrian positions and velocities directly
-  (what a tracker on the lidar would provide, limited to the lidar's range), not the Gremlins'
-  circles or noise field.
+  episodes the success intervals still reach below 0.95 (Goal1 {{Goal1|ppo-shield|success_ci}}
+  and {{Goal1|ppo + shield at evaluation|success_ci}}, Goal2 {{Goal2|ppo-shield|success_ci}}
+  and {{Goal2|ppo + shield at evaluation|success_ci}}). On Goal2 the cost interval of the
+  shield added at evaluation reaches above 1.0 ({{Goal2|ppo + shield at evaluation|cost_ci}}),
+  and so does that of the policy trained behind it with one of the three training seeds
+  (this seed's {{Goal2|ppo-shield|cost_ci}}, seed 1's {{Goal2|ppo-shield@1|cost_ci}}, seed
+  2's {{Goal2|ppo-shield@2|cost_ci}}), and that of a Goal2 run trained for 15 minutes, over
+  300 episodes (0.91 [0.66, 1.23], see the note below). On Goal3 the shield makes things
+  worse, and with 80 Gremlins it freezes the robot. The shield reads pedestrian positions and
+  velocities directly (what a tracker on the lidar would provide, limited to the lidar's
+  range), not the Gremlins' circles or noise field.
 * **Goal3 fails on prediction: the shield's tracker cannot give what the limit needs**
   ([prediction_sensitivity.md](prediction_sensitivity.md),
   `scripts/prediction_sensitivity.py`; session 21, on PPO runs trained as the table's,
@@ -890,7 +917,7 @@ ANALYSIS = """
   {{Goal3-80|ppo + identification shield@1|success}} / {{Goal3-80|ppo + identification
   shield@1|cost}} and {{Goal3-80|ppo + identification shield@2|success}} / {{Goal3-80|ppo +
   identification shield@2|cost}}. So on Goal2 this is the one row of the table whose cost
-  interval stays under the limit, with every training seed, at the success target (seed 0's
+  interval stays under the limit with every training seed, at the success target (seed 0's
   success interval starts at 0.945); on Goal3 it meets
   both in the mean with every seed, its cost intervals reaching past the limit; with 80
   Gremlins it holds the robot until the time limit in most episodes. It is a safety layer more

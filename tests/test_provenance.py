@@ -100,8 +100,22 @@ def test_bad_sources_are_named(tmp_path):
         source_digest(tmp_path / "missing")
 
 
-def test_code_digest_is_the_installed_packages():
-    assert code_digest() == source_digest(Path(crowdpilot.__file__).parent)
+def test_code_digest_is_the_same_in_any_clone_and_follows_its_code(tmp_path):
+    """A run trained in one clone is reused in another (CI's, a user's): paths do not count."""
+    import shutil
+
+    here = Path(crowdpilot.__file__).resolve().parent
+    clone = tmp_path / "elsewhere" / "crowdpilot"
+    shutil.copytree(here, clone, ignore=shutil.ignore_patterns("__pycache__"))
+    assert source_digest(clone) == code_digest()
+    (clone / "__pycache__").mkdir(exist_ok=True)
+    (clone / "__pycache__" / "x.cpython-311.pyc").write_bytes(b"\0")  # compiled: skipped
+    assert source_digest(clone) == code_digest()
+    provenance = clone / "provenance.py"
+    text = provenance.read_text(encoding="utf-8")
+    assert "DIGEST_CHARS = 12" in text
+    provenance.write_text(text.replace("DIGEST_CHARS = 12", "DIGEST_CHARS = 13"), "utf-8")
+    assert source_digest(clone) != code_digest()
 
 
 def test_runs_record_every_code_that_trained_them(tmp_path):

@@ -180,13 +180,53 @@ def test_greedy_start_drives_the_sequences_first_then_the_planner_and_caches(tmp
         replayed += float(e.costs[0, eng.C_COST])
     venv.close()
     assert got["first"] == [replayed] and replayed >= 3.0
-    assert got["success"][0] in (True, False) and got["next"][0] >= 0 and got["rest"][0] >= 0
+    assert isinstance(got["success"][0], bool) and got["next"][0] >= 0 and got["rest"][0] >= 0
 
     def unused(*args, **kwargs):
         raise AssertionError("a cached result was evaluated again")
 
     monkeypatch.setattr(planner, "SpaceTimePlanner", unused)
     assert m.greedy_start(floor, tmp_path) == got
+
+
+def test_greedy_start_splits_the_cost_at_the_handover_and_stops_at_the_episode_end(
+    tmp_path, monkeypatch
+):
+    import gymnasium as gym
+
+    import crowdpilot.navigation.engine as eng
+    import crowdpilot.navigation.planner as planner
+
+    m = _load()
+
+    class Still:  # the planner after the handover: wheels at zero, so the episode times out
+        def __init__(self, config):
+            pass
+
+        def filter_engine(self, engine):
+            return np.zeros((engine.num_envs, 2))
+
+    monkeypatch.setattr(planner, "SpaceTimePlanner", Still)
+    seed, steps = 10_007, m.FLOOR_STEPS
+    commands = np.random.default_rng(1).uniform(-1.0, 1.0, (1, steps, 2))
+    floor = {"key": {"episodes": 1, "seed": seed}, "sequences": commands.tolist()}
+    got = m.greedy_start(floor, tmp_path)
+    venv = gym.make_vec("crowdpilot/Goal3-v0", num_envs=1,
+                        vectorization_mode="vector_entry_point", num_pedestrians=80)  # fmt: skip
+    venv.reset(seed=[seed])
+    e = venv.unwrapped.engine
+    per_step = []
+    while not per_step or not e.done[0]:
+        t = len(per_step)
+        e.step(commands[:, t] if t < steps else np.zeros((1, 2)))
+        per_step.append(float(e.costs[0, eng.C_COST]))
+        assert not e.flags[0, eng.F_GOAL]
+    venv.close()
+    assert len(per_step) > 2 * steps  # the episode outlasts both seconds
+    assert got["first"] == [sum(per_step[:steps])]
+    assert got["next"] == [sum(per_step[steps : 2 * steps])]
+    assert got["rest"] == [sum(per_step[2 * steps :])]
+    assert got["success"] == [False]
 
 
 def _searched(per_episode):
