@@ -37,7 +37,7 @@ def _train(item: tuple[str, argparse.Namespace]) -> dict[str, Any]:
         args = argparse.Namespace(
             **{**vars(args), "episodes": min(args.episodes, args.episodes_80)}
         )
-    plain, shielded = srl._run(label, "ppo", args)
+    plain, shielded, *_ = srl._run(label, "ppo", args)  # then the identification shield's
     return {
         "label": label,
         "train": plain["train"],

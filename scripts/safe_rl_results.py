@@ -1281,9 +1281,7 @@ def readme_summary(
     for r in [*results, *seed_rows]:
         runs.setdefault((r["label"], r["algo"]), []).append(r)
     names = {algo: h for h, algo in SUMMARY_COLUMNS}
-    header = [
-        h for h, algo in SUMMARY_COLUMNS if any(k == (t, algo) for t in TABLE_TASKS for k in rows)
-    ]
+    header = [h for h, algo in SUMMARY_COLUMNS if any((t, algo) in rows for t in TABLE_TASKS)]
     lines = [
         README_BEGIN,
         "Safe navigation at a glance, from [docs/results.md](docs/results.md) (written with it "
@@ -1304,9 +1302,7 @@ def readme_summary(
     ]
     for label in (t for t in TABLE_TASKS if any(k[0] == t for k in rows)):
         cells, met = [], []
-        for name, algo in SUMMARY_COLUMNS:
-            if name not in header:
-                continue
+        for algo in (algo for name, algo in SUMMARY_COLUMNS if name in header):
             r = rows.get((label, algo))
             if r is None:
                 cells.append("-")

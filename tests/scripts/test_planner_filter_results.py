@@ -59,3 +59,25 @@ def test_page_has_a_row_per_policy_with_its_own_numbers():
     ]
     assert "--tasks Goal3 --episodes 4 --episodes-80 32 --tolerance 0.05 --stall-s 4.0" in text
     assert "Code: crowdpilot digest abc123def456 (" in text  # one digest, named once
+
+
+def test_the_smoke_command_trains_evaluates_and_writes_the_page(tmp_path):
+    """The docstring's smoke command, end to end: every row of the page is from its run."""
+    import json
+    import subprocess
+    import sys
+
+    from script_loader import SCRIPTS
+
+    out, docs = tmp_path / "runs", tmp_path / "docs"
+    cmd = [sys.executable, str(SCRIPTS / "planner_filter_results.py"), "--tasks", "Goal0",
+           "--steps", "2048", "--max-wall-s", "20", "--num-envs", "8", "--episodes", "2",
+           "--out", str(out), "--docs", str(docs), "--quiet"]  # fmt: skip
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    rows = json.loads((out / "planner_filter.json").read_text())
+    assert [r["label"] for r in rows] == ["Goal0"]
+    assert all(rows[0][k]["episodes"] == 2 for k in ("ppo", "shield", "filter"))
+    page = (docs / "planner_filter.md").read_text()
+    assert "| Goal0 | ppo + planner filter | 2 |" in page
+    assert (out / "Goal0_ppo" / "eval_planner_filter.json").is_file()

@@ -289,10 +289,11 @@ def test_safe_rl_results_names_the_analysis_claims_a_table_contradicts():
         return [*out, {"label": "Goal1-respawn", "algo": "ppo-lag", "eval": ev}]
 
     def seed_rows(**changed):
-        """The ppo / ppo-shield rows again for seeds 1 and 2 (Goal1's added shield at 0.92)."""
+        """The ppo / ppo-shield rows again for seeds 1 and 2 (Goal1's added shield at 0.92,
+        Goal2's trained shield with its cost interval under 1.0)."""
         out = []
         for seed in (1, 2):
-            keep = {f"Goal1 {m.EVAL_SHIELD_ROW}": (0.92, 0.0)}
+            keep = {f"Goal1 {m.EVAL_SHIELD_ROW}": (0.92, 0.0), "Goal2 ppo-shield": (0.97, 0.3)}
             keep.update(
                 {k[: -len(f"@{seed}")]: v for k, v in changed.items() if k.endswith(f"@{seed}")}
             )
@@ -314,10 +315,17 @@ def test_safe_rl_results_names_the_analysis_claims_a_table_contradicts():
     ]
     # Claims about the other training seeds are checked only when the page has their rows.
     assert m.contradicted_claims(rows(), seed_rows()) == []
-    wrong = m.contradicted_claims(rows(), seed_rows(**{"Goal2 ppo-shield@2": (0.9, 0.6)}))
+    wrong = m.contradicted_claims(rows(), seed_rows(**{"Goal2 ppo-shield@2": (0.9, 0.3)}))
     assert wrong == [
         "Goal2 behind the shield, trained with it or added at evaluation: both targets in the"
         " mean with every training seed"
+    ]
+    # The trained shield's Goal2 cost interval reaches above 1.0 with exactly one seed.
+    wrong = m.contradicted_claims(rows(), seed_rows(**{"Goal2 ppo-shield@1": (0.97, 0.6)}))
+    assert wrong == [
+        "Goal1 and Goal2 behind the shield: success intervals below 0.95; Goal2's cost interval"
+        " above 1.0 added at evaluation and, trained behind it, with exactly one of the three"
+        " training seeds"
     ]
     # A few percent less contact than PPO's is still "not reduced"; 10 % less is.
     assert m.contradicted_claims(rows(**{"Goal2 ppo-lag": (0.7, 10.5)})) == []
