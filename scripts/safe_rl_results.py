@@ -707,16 +707,18 @@ ANALYSIS = """
   range), not the Gremlins' circles or noise field.
 * **Goal3 fails on prediction: the shield's tracker cannot give what the limit needs**
   ([prediction_sensitivity.md](prediction_sensitivity.md),
-  `scripts/prediction_sensitivity.py`; session 21, on PPO runs trained as the table's,
-  2.6-3.5M steps). Fed the Gremlins' true future, the same shield in front of the same PPO
-  policy meets the limit on Goal3 in the mean (success 0.98, cost 0.64 [0.35, 1.08] per
-  episode) as on Goal2 (0.98, 0.39). Displacing that future by a smooth error of 0.1 / 0.2 /
-  0.3 m one second ahead gives Goal3 costs of 1.70 / 4.23 / 9.16 (Goal2 1.07 / 4.11 / 9.31):
-  the limit needs a predictor good to better than 0.1 m at 1 s. The tracker is exact on
-  Goal2's circles, but on Goal3 its error one second ahead is 0.70 m (median; p90 1.68 m).
-  Even a predictor that knew every Gremlin's circle exactly (rows `circles +- s m`: only the
-  0.2 m Perlin offset, eqs. 3-5, left to guess) leaves the shield at cost 3.08 (success 0.74)
-  or 3.97 (0.85) (session 12's runs: 0.57, 1.14 / 3.42 / 8.16, 2.01 and 3.64): the offset's
+  `scripts/prediction_sensitivity.py`; sessions 37-38, on the table's `ppo` runs, code digest
+  fe9a1b5c6942). Fed the Gremlins' true future, the same shield in front of the same PPO
+  policy meets the limit on Goal3 over its whole interval (success 0.96, cost 0.43 [0.20,
+  0.85] per episode) as on Goal2 (0.99, 0.28 [0.11, 0.63]). Displacing that future by a smooth
+  error of 0.1 / 0.2 / 0.3 m one second ahead gives Goal3 costs of 1.66 / 4.38 / 10.92 (Goal2
+  1.32 / 3.82 / 9.47): the limit needs a predictor good to better than 0.1 m at 1 s. The
+  tracker is exact on Goal2's circles, but on Goal3 its error one second ahead is 0.70 m
+  (median; p90 1.68 m). Even a predictor that knew every Gremlin's circle exactly (rows
+  `circles +- s m`: only the 0.2 m Perlin offset, eqs. 3-5, left to guess) leaves the shield
+  at cost 2.24 (success 0.70) or 4.29 (0.82) (session 21's runs, 2.6-3.5M steps: 0.64, 1.70
+  / 4.23 / 9.16, 3.08 and 3.97; session 12's: 0.57, 1.14 / 3.42 / 8.16, 2.01 and 3.64): the
+  offset's
   direction is read from the noise field at the Gremlin's previous position and turns at a
   median 2 rad/s but p90 8.7 and p99 53 rad/s (one step flips it), so beyond ~0.2 s it is
   unpredictable without the episode's noise field (which the planner below learns online). The
@@ -773,8 +775,8 @@ ANALYSIS = """
   5's earlier notes put a holonomic receding-horizon planner on the known circles at 1.7-1.9
   per episode: that was its 3 m window and 4.8 s horizon; with 4.5 m and 7.2 s it paid 0.04 in
   a scratch check whose code was not kept.) With 80 Gremlins even the true future is not
-  enough for the shield's rule (success 0.31, cost 5.91, no safe command in 12 % of the
-  steps).
+  enough for the shield's rule (success 0.29, cost 5.96, no safe command in 11 % of the
+  steps: prediction_sensitivity.md, sessions 37-38; earlier 0.31 / 5.91 and 12 %).
 * **Identifying the noise field itself: the planner meets the 80-Gremlin success target and
   Goal3's limit over its whole interval.** The field of eq. 3 is Perlin noise on a 3 m lattice
   with a random sub-lattice shift and one of eight gradients per lattice corner
