@@ -20,6 +20,8 @@ def _train(out, *flags):
         ("--gamma", "1.01", "gamma must be in [0, 1], got 1.01"),
         ("--gamma", "-1", "gamma must be in [0, 1], got -1"),
         ("--final-lr", "inf", "final_lr must be in [0, 1], got inf"),
+        ("--epsilon-decay", "nan", "epsilon_decay"),
+        ("--epsilon-decay", "-0.1", "epsilon_decay"),
     ],
 )
 def test_bad_hyper_parameters_are_refused_before_anything_is_written(

@@ -31,6 +31,7 @@ def _weights(run):
         ["--lr", "0.5", "--gamma", "0.1", "--state", "cell_lidar"],
         ["--episodes", "20"],
         ["--final-lr", "0.1"],
+        ["--epsilon-decay", "0.001"],
         ["--reward", "progress"],
         ["--action-mode", "relative"],
         ["--max-episode-steps", "9"],

@@ -166,13 +166,20 @@ def test_cli_tabular_hyperparameters_reach_the_run_config(tmp_path):
         "0.2",
         "--gamma",
         "0.95",
+        "--epsilon-decay",
+        "4e-4",
         "--out",
         str(run),
         "--quiet",
     ]
     assert main(args) == 0
     cfg = json.loads((run / "config.json").read_text())
-    assert (cfg["lr"], cfg["final_lr"], cfg["gamma"]) == (0.2, 0.2, 0.95)
+    assert (cfg["lr"], cfg["final_lr"], cfg["gamma"], cfg["epsilon_decay"]) == (
+        0.2,
+        0.2,
+        0.95,
+        4e-4,
+    )
     assert (
         main(
             [

@@ -78,6 +78,7 @@ _GRID_ONLY = {
     "lr": "--lr",
     "final_lr": "--final-lr",
     "gamma": "--gamma",
+    "epsilon_decay": "--epsilon-decay",
 }
 #: Documented defaults of the grid-only flags (applied when not given).
 _GRID_DEFAULTS = {"state": "cell", "reward": "default", "action_mode": "turn", "episodes": 15_000}
@@ -161,7 +162,7 @@ def _recorded_config(out: Path) -> dict[str, Any]:
 #: ``train`` flags of a grid run that ``--resume`` takes from its ``config.json`` when not
 #: given (argparse dest = config key); the tabular ones only from a Q-learning run.
 _GRID_RECORDED = ("algo", "state", "reward", "action_mode", "max_episode_steps", "episodes")
-_GRID_TABULAR = ("lr", "final_lr", "gamma")
+_GRID_TABULAR = ("lr", "final_lr", "gamma", "epsilon_decay")
 #: What each of them must be in ``config.json`` (types, and how to say it).
 _RECORDED_TYPES: dict[str, tuple[type | tuple[type, ...], str]] = {
     **{k: (str, "a string") for k in ("algo", "state", "reward", "action_mode")},
@@ -226,13 +227,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
         if getattr(args, dest) is None:
             setattr(args, dest, default)
 
-    tabular = {
-        k: v
-        for k, v in (("lr", args.lr), ("final_lr", args.final_lr), ("gamma", args.gamma))
-        if v is not None
-    }
+    tabular = {k: getattr(args, k) for k in _GRID_TABULAR if getattr(args, k) is not None}
     if tabular and args.algo != "qlearning":
-        raise ValueError("--lr/--final-lr/--gamma apply to --algo qlearning only")
+        raise ValueError("--lr/--final-lr/--gamma/--epsilon-decay apply to --algo qlearning only")
     config = GridTrainConfig(
         task=args.task,
         algo=args.algo,
@@ -376,6 +373,12 @@ def add_learning_parsers(sub: Any) -> None:
     )
     p.add_argument(
         "--gamma", type=float, default=None, help="Q-learning discount (grid; default 0.9)"
+    )
+    p.add_argument(
+        "--epsilon-decay",
+        type=float,
+        default=None,
+        help="Q-learning epsilon decrease per episode (grid; default the seed's 1e-4)",
     )
     p.add_argument("--steps", type=int, default=None, help="env steps (continuous)")
     p.add_argument(
