@@ -279,3 +279,18 @@ def test_plan_out_is_checked_before_the_evaluation(tmp_path, capsys):
     out = tmp_path / "new" / "p.json"
     assert main(["plan", "Goal0", "--episodes", "1", "--num-envs", "1", "--out", str(out)]) == 0
     assert json.loads(out.read_text())["episodes"] == 1
+
+
+def test_evaluate_out_keeps_the_runs_own_result(tmp_path, capsys):
+    run = tmp_path / "g"
+    assert main(["train", "GridGoal0", "--episodes", "5", "--out", str(run), "--quiet"]) == 0
+    argv = ["evaluate", str(run), "--episodes", "2"]
+    assert main([*argv, "--json"]) == 0
+    first = json.loads((run / "eval.json").read_text())
+    out = tmp_path / "evals" / "seed7.json"
+    assert main([*argv, "--seed", "7", "--out", str(out), "--json"]) == 0
+    assert json.loads(out.read_text())["seed"] == 7
+    assert json.loads((run / "eval.json").read_text()) == first  # not overwritten
+    capsys.readouterr()
+    assert main([*argv, "--out", str(tmp_path)]) == 2  # a directory: refused before evaluating
+    assert "is a directory" in capsys.readouterr().err

@@ -25,7 +25,7 @@ are errors naming them; an existing run in ``--out`` is never overwritten withou
 * ``crowdpilot evaluate DIR [--task TASK] --episodes N --seed S --json``: the metrics of
   :mod:`crowdpilot.evaluation.metrics` (``success_rate``, ``cost_per_episode``, ... each with
   ``_ci95`` and ``_n``), also saved as ``DIR/eval.json`` (``eval_shield.json`` behind a
-  shield, ``eval_planner_filter.json`` behind the planner filter).
+  shield, ``eval_planner_filter.json`` behind the planner filter), or to ``--out FILE``.
 * ``crowdpilot render --task TASK --policy DIR --gif out.gif`` plays a trained run (the loader
   is registered by :func:`add_learning_parsers`).
 """
@@ -269,6 +269,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     )
     if shielded and filtered:
         raise ValueError("--shield and --planner-filter are alternatives: give one")
+    if args.out:
+        _check_writable(Path(args.out))  # before the evaluation, not after it
     if is_continuous_run(args.run):
         shield: Any = None
         if shielded:
@@ -305,7 +307,9 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         episodes = args.episodes if args.episodes is not None else 200
         result = evaluate_run(args.run, episodes=episodes, seed=args.seed)
     name = "eval_shield.json" if shielded else "eval_planner_filter.json" if filtered else None
-    write_json_atomic(Path(args.run) / (name or "eval.json"), result)
+    out = Path(args.out) if args.out else Path(args.run) / (name or "eval.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out, result)
     _print_result(result, args.json)
     return 0
 
@@ -448,6 +452,11 @@ def add_learning_parsers(sub: Any) -> None:
         help="evaluation episodes (default 200 grid, 100 continuous)",
     )
     p.add_argument("--seed", type=seed_int, default=10_000, help="seed of the first episode")
+    p.add_argument(
+        "--out",
+        default=None,
+        help="write the JSON result to this file (atomically) instead of the run's eval*.json",
+    )
     p.add_argument(
         "--shield",
         action="store_true",
