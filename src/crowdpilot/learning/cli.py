@@ -25,7 +25,7 @@ are errors naming them; an existing run in ``--out`` is never overwritten withou
 * ``crowdpilot evaluate DIR [--task TASK] --episodes N --seed S --json``: the metrics of
   :mod:`crowdpilot.evaluation.metrics` (``success_rate``, ``cost_per_episode``, ... each with
   ``_ci95`` and ``_n``), also saved as ``DIR/eval.json`` (``eval_shield.json`` behind a
-  shield, ``eval_planner_filter.json`` behind the planner filter).
+  shield, ``eval_planner_filter.json`` behind the planner filter), or to ``--out FILE``.
 * ``crowdpilot render --task TASK --policy DIR --gif out.gif`` plays a trained run (the loader
   is registered by :func:`add_learning_parsers`).
 """
@@ -78,6 +78,7 @@ _GRID_ONLY = {
     "lr": "--lr",
     "final_lr": "--final-lr",
     "gamma": "--gamma",
+    "epsilon_decay": "--epsilon-decay",
 }
 #: Documented defaults of the grid-only flags (applied when not given).
 _GRID_DEFAULTS = {"state": "cell", "reward": "default", "action_mode": "turn", "episodes": 15_000}
@@ -161,7 +162,7 @@ def _recorded_config(out: Path) -> dict[str, Any]:
 #: ``train`` flags of a grid run that ``--resume`` takes from its ``config.json`` when not
 #: given (argparse dest = config key); the tabular ones only from a Q-learning run.
 _GRID_RECORDED = ("algo", "state", "reward", "action_mode", "max_episode_steps", "episodes")
-_GRID_TABULAR = ("lr", "final_lr", "gamma")
+_GRID_TABULAR = ("lr", "final_lr", "gamma", "epsilon_decay")
 #: What each of them must be in ``config.json`` (types, and how to say it).
 _RECORDED_TYPES: dict[str, tuple[type | tuple[type, ...], str]] = {
     **{k: (str, "a string") for k in ("algo", "state", "reward", "action_mode")},
@@ -226,13 +227,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
         if getattr(args, dest) is None:
             setattr(args, dest, default)
 
-    tabular = {
-        k: v
-        for k, v in (("lr", args.lr), ("final_lr", args.final_lr), ("gamma", args.gamma))
-        if v is not None
-    }
+    tabular = {k: getattr(args, k) for k in _GRID_TABULAR if getattr(args, k) is not None}
     if tabular and args.algo != "qlearning":
-        raise ValueError("--lr/--final-lr/--gamma apply to --algo qlearning only")
+        raise ValueError("--lr/--final-lr/--gamma/--epsilon-decay apply to --algo qlearning only")
     config = GridTrainConfig(
         task=args.task,
         algo=args.algo,
@@ -272,6 +269,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     )
     if shielded and filtered:
         raise ValueError("--shield and --planner-filter are alternatives: give one")
+    if args.out:
+        _check_writable(Path(args.out))  # before the evaluation, not after it
     if is_continuous_run(args.run):
         shield: Any = None
         if shielded:
@@ -308,7 +307,9 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         episodes = args.episodes if args.episodes is not None else 200
         result = evaluate_run(args.run, episodes=episodes, seed=args.seed)
     name = "eval_shield.json" if shielded else "eval_planner_filter.json" if filtered else None
-    write_json_atomic(Path(args.run) / (name or "eval.json"), result)
+    out = Path(args.out) if args.out else Path(args.run) / (name or "eval.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out, result)
     _print_result(result, args.json)
     return 0
 
@@ -376,6 +377,12 @@ def add_learning_parsers(sub: Any) -> None:
     )
     p.add_argument(
         "--gamma", type=float, default=None, help="Q-learning discount (grid; default 0.9)"
+    )
+    p.add_argument(
+        "--epsilon-decay",
+        type=float,
+        default=None,
+        help="Q-learning epsilon decrease per episode (grid; default the seed's 1e-4)",
     )
     p.add_argument("--steps", type=int, default=None, help="env steps (continuous)")
     p.add_argument(
@@ -445,6 +452,11 @@ def add_learning_parsers(sub: Any) -> None:
         help="evaluation episodes (default 200 grid, 100 continuous)",
     )
     p.add_argument("--seed", type=seed_int, default=10_000, help="seed of the first episode")
+    p.add_argument(
+        "--out",
+        default=None,
+        help="write the JSON result to this file (atomically) instead of the run's eval*.json",
+    )
     p.add_argument(
         "--shield",
         action="store_true",
