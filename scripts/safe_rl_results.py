@@ -808,19 +808,17 @@ ANALYSIS = """
   the lattice without the closed-form circles 0.91 / 2.50, the lattice 0.97 / 1.44, and the
   exact future 0.94 / 1.13. The rows before this one that quote the planner are the map alone
   (`--field learn`, digest df7aa5216a09), and so is the next bullet (the planner_filter.md of
-  sessions 12-13). planner_filter.md itself was rerun with the lattice at the current code in
-  session 19 (`python scripts/planner_filter_results.py --tasks Goal3 Goal3-80 --episodes 100
-  --episodes-80 100 --jobs 2`, digest ae7313b604c2, with its own freshly trained PPO runs:
-  2.49M and 2.41M steps in the 5 minutes, on a day when the machine ran at about half the
-  speed that gave session 15's 6.21M and 5.64M; alone 1.00 / 11.45 and 1.00 / 34.89): behind
-  the filter, Goal3 1.00 [0.96, 1.00] / 0.60 [0.33, 1.04] with 31 % of the episodes handed
-  over (27 % of the commands replaced), the success target over its whole interval and the
-  cost limit in the mean (session 15, digest 1e0224f9d8a8: 0.47 [0.23, 0.91], 29 % handed
-  over); Goal3-80 over 100 episodes 0.98 [0.93, 0.99] / 1.39 [0.88, 2.11] with 70 % handed
-  over (session 15: 0.97 / 1.59, 67 %), the success target over its interval, not the cost
-  limit. Those two runs were the table's Goal3 and Goal3-80 `ppo` rows in session 20. (On the
-  table's earlier `ppo` runs, trained in session 10, digest ac4be9ab2639: 1.00 / 0.53 and,
-  over 32 episodes, 1.00 / 2.00.)
+  sessions 12-13). planner_filter.md itself was last rerun in session 38 on this table's
+  `ppo` runs (`python scripts/planner_filter_results.py --tasks Goal3 Goal3-80 --episodes 100
+  --episodes-80 100`, digest fe9a1b5c6942): behind the filter, Goal3 1.00 [0.96, 1.00] / 0.63
+  [0.33, 1.16] with 34 % of the episodes handed over (28 % of the commands replaced), the
+  success target over its whole interval and the cost limit in the mean (session 19, digest
+  ae7313b604c2, on its own 2.49M-step run: 0.60 [0.33, 1.04], 31 % handed over; session 15,
+  digest 1e0224f9d8a8: 0.47 [0.23, 0.91], 29 %); Goal3-80 over 100 episodes 0.99 [0.95, 1.00]
+  / 1.78 [1.16, 2.68] with 67 % handed over (session 19: 0.98 / 1.39, 70 %; session 15: 0.97
+  / 1.59, 67 %), the success target over its interval, not the cost limit. (On the table's
+  earlier `ppo` runs, trained in session 10, digest ac4be9ab2639: 1.00 / 0.53 and, over 32
+  episodes, 1.00 / 2.00.)
 * **A learned policy behind the planner filter (sessions 12-13, the map-only planner) met both
   Goal3 targets, with the planner taking over half of the episodes.** The planner can also
   guard a learned policy instead of replacing it (`crowdpilot.navigation.planner_filter`,

@@ -136,8 +136,34 @@ def test_save_load_keeps_multiplier_and_cost_critic(tmp_path):
 
 
 @pytest.mark.slow
-def test_bandit_cmdp_converges_to_tie():
+def test_bandit_cmdp_holds_the_limit_on_average_around_the_tie():
     # Arm 1 reward 1 cost 1; with d = 2.5 per 10 pulls the optimum pulls arm 1 a quarter of
-    # the time; lambda -> 1 where both arms tie.
-    model = _run(cost_limit=2.5, steps=200_000, ent_coef=0.0)
-    assert model.last_episode_cost == pytest.approx(2.5, abs=1.0)
+    # the time, where both arms tie at lambda = 1. Plain gradient ascent on lambda does not
+    # settle there: policy and multiplier circle the tie (pulls about 0.5-4 per episode,
+    # lambda 0-2.7 with these rates), and what primal-dual methods promise is the time
+    # average: the mean episode cost over the second half of training is the limit.
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class Trace(BaseCallback):
+        def __init__(self):
+            super().__init__()
+            self.costs, self.lambdas = [], []
+
+        def _on_step(self):
+            return True
+
+        def _on_rollout_end(self):
+            if self.model.last_episode_cost is not None:
+                self.costs.append(self.model.last_episode_cost)
+                self.lambdas.append(self.model.lagrange_multiplier)
+
+    trace = Trace()
+    model = PPOLagrangian("MlpPolicy", BanditVecEnv(), cost_limit=2.5, lambda_init=1.0,
+                          lambda_lr=0.05, n_steps=64, batch_size=128, n_epochs=2, seed=0,
+                          device="cpu", ent_coef=0.0)  # fmt: skip
+    model.learn(200_000, callback=trace)
+    half = len(trace.costs) // 2
+    assert np.mean(trace.costs[half:]) == pytest.approx(2.5, abs=0.4)
+    late = np.asarray(trace.lambdas[half:])
+    assert late.min() < 1.0 < late.max()  # the multiplier moves on both sides of the tie
+    assert 0.5 < late.mean() < 2.0
