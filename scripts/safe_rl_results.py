@@ -123,7 +123,7 @@ def run_dir(out: Path, label: str, algo: str, seed: int, table_seed: int) -> Pat
 def _run(label: str, algo: str, args: argparse.Namespace, seed: int | None = None) -> list[dict]:
     """Train (or reuse) and evaluate one run; its table rows (``seed`` default ``--seed``)."""
     from crowdpilot.learning.continuous import ContinuousTrainConfig, train_continuous
-    from crowdpilot.provenance import code_digest, set_aside
+    from crowdpilot.provenance import set_aside
 
     seed = args.seed if seed is None else seed
     task, options = TASKS[label]
@@ -151,7 +151,7 @@ def _run(label: str, algo: str, args: argparse.Namespace, seed: int | None = Non
     train = (
         json.loads((out / "metrics.json").read_text()) if (out / "metrics.json").is_file() else {}
     )
-    if train and train.get("code_digest") != code_digest():
+    if train and train.get("code_digest") not in current_digests(args):
         aside = set_aside(out)
         print(f"{out}: trained by other code ({train.get('code_digest')}); moved to {aside}")
         train = {}
@@ -162,15 +162,16 @@ def _run(label: str, algo: str, args: argparse.Namespace, seed: int | None = Non
     if not train:
         resume = (out / "config.json").is_file()
         train = train_continuous(cfg, out, resume=resume, progress=not args.quiet)
-    ev = _evaluated(out, train, args.episodes)
+    accepted = current_digests(args)
+    ev = _evaluated(out, train, args.episodes, accepted=accepted)
     curve = json.loads((out / "curve.json").read_text())
     row = {"label": label, "algo": algo, "seed": seed, "train": train, "eval": ev, "curve": curve}
     rows = [{**row, "wall_s": time.perf_counter() - t0}]
     if algo == "ppo" and label != "Goal1-respawn":
-        shielded = _evaluated(out, train, args.episodes, shield={})
+        shielded = _evaluated(out, train, args.episodes, shield={}, accepted=accepted)
         rows.append({**row, "algo": EVAL_SHIELD_ROW, "eval": shielded, "wall_s": 0.0})
     if algo == "ppo" and label in IDENT_SHIELD:
-        ident = _evaluated(out, train, args.episodes, shield=IDENT_SHIELD[label])
+        ident = _evaluated(out, train, args.episodes, shield=IDENT_SHIELD[label], accepted=accepted)
         rows.append({**row, "algo": IDENT_SHIELD_ROW, "eval": ident, "wall_s": 0.0})
     return rows
 
@@ -191,14 +192,21 @@ def _config_changes(run: Path, cfg: Any) -> list[str]:
     return config_diff(read_json_object(run / "config.json", "run config"), config_json(cfg))
 
 
-def _evaluated(run: Path, train: dict, episodes: int, shield: dict | None = None) -> dict:
+def _evaluated(
+    run: Path,
+    train: dict,
+    episodes: int,
+    shield: dict | None = None,
+    accepted: list[str] | None = None,
+) -> dict:
     """The table's evaluation of ``run``, behind a shield of options ``shield`` if given.
 
     ``shield``: ``ShieldConfig`` fields, ``{}`` for the default shield. Stored in the run
     (``table_eval.json``; ``table_eval_shield.json`` behind the default shield,
     ``table_eval_ident.json`` behind any other) and reused from there when the same episodes,
-    seed, shield options, code (``code_digest``) and training (the steps and digest of the
-    run's ``metrics.json``, ``train``) made it.
+    seed, shield options, code (``code_digest``, or one of ``accepted``: see
+    :func:`current_digests`) and training (the steps and digest of the run's
+    ``metrics.json``, ``train``) made it.
     """
     from crowdpilot.learning.continuous import evaluate_continuous_run, make_shield
     from crowdpilot.provenance import code_digest
@@ -217,13 +225,26 @@ def _evaluated(run: Path, train: dict, episodes: int, shield: dict | None = None
     else:
         path = run / "table_eval_ident.json"
         key["shield"] = dict(sorted(shield.items()))
-    stored = stored_result(path, key, "table evaluation")
-    if stored is not None:
-        return dict(stored["eval"])
+    for digest in accepted or [code_digest()]:
+        stored = stored_result(path, {**key, "code_digest": digest}, "table evaluation")
+        if stored is not None:
+            return dict(stored["eval"])
     made = None if shield is None else make_shield(shield)
     ev = evaluate_continuous_run(run, episodes=episodes, seed=EVAL_SEED, shield=made)
     store_result(path, key, {"eval": ev})
     return ev
+
+
+def current_digests(args: argparse.Namespace) -> list[str]:
+    """The code digests whose runs and evaluations count as current: this code's first.
+
+    ``--accept-code D ...`` adds others, for rewriting the page from runs an earlier code
+    made after a change that docs/history.md shows leaves their results as they were (the
+    page's header names every digest its rows come from). Without it only this code's count.
+    """
+    from crowdpilot.provenance import code_digest
+
+    return [code_digest(), *getattr(args, "accept_code", [])]
 
 
 def _ci(e: dict, key: str) -> str:
@@ -1157,7 +1178,13 @@ def _markdown(
             if "Goal1-respawn" in args.tasks
             else ""
         )
+        + (
+            f" --accept-code {' '.join(args.accept_code)}"
+            if getattr(args, "accept_code", None)
+            else ""
+        )
     )
+    writer = current_digests(args)[0]
     lines = [
         "# Safe navigation results",
         "",
@@ -1169,7 +1196,8 @@ def _markdown(
         + (f"; {args.jobs} runs trained at a time, one core each." if args.jobs > 1 else "."),
         f"PPO-Lagrangian: {', '.join(f'{k} {v}' for k, v in PPO_LAG.items())}.",
         f"Code: crowdpilot digest {' and '.join(code)} (`crowdpilot.provenance`; training "
-        "and evaluation).",
+        "and evaluation)"
+        + ("." if writer in code else f"; page written by digest {writer} (`--accept-code`)."),
         *([f"Machine: {args.machine_note}"] if args.machine_note else []),
         "Evaluation: deterministic policy, episodes seeded 10000 + i, 95% CIs "
         "(Wilson for rates, BCa bootstrap for costs, Student t for the other means, cut at 0 "
@@ -1353,11 +1381,9 @@ def _wrapped(text: str, width: int = 94) -> list[str]:
 
 
 def _digests(rows: list[dict]) -> list[str]:
-    """The code digests that trained the ``rows`` and evaluated them (this code), sorted."""
-    from crowdpilot.provenance import code_digest
-
+    """The code digests that trained the ``rows`` and evaluated them, sorted."""
     trained = {str(r["train"].get("code_digest")) for r in rows}
-    return sorted(trained | {code_digest()})
+    return sorted(trained | {str(r["eval"].get("code_digest", "unknown")) for r in rows})
 
 
 def readme_block(path: Path) -> tuple[list[str], int, int]:
@@ -1414,9 +1440,10 @@ def _oracle(args: argparse.Namespace) -> list[dict]:
            "seed": EVAL_SEED, "code_digest": code_digest(),
            "script_digest": script_digest(go.__file__)}  # fmt: skip
     path = Path(args.out) / "oracle.json"
-    stored = stored_result(path, key, "oracle table")
-    if stored is not None:
-        return list(stored["rows"])
+    for digest in current_digests(args):
+        stored = stored_result(path, {**key, "code_digest": digest}, "oracle table")
+        if stored is not None:
+            return list(stored["rows"])
     rows = go.oracle_table(labels, args.oracle_episodes, ORACLE_STEPS, EVAL_SEED)
     store_result(path, key, {"rows": rows})
     return rows
@@ -1501,7 +1528,18 @@ def main() -> None:
         "--oracle-episodes", type=int, default=100, help="episodes of the contact bound (0: skip)"
     )
     p.add_argument("--machine-note", default="", help="how loaded the machine was (for the doc)")
+    p.add_argument(
+        "--accept-code",
+        nargs="+",
+        default=[],
+        metavar="DIGEST",
+        help="runs and evaluations these code digests made count as this code's (only after "
+        "docs/history.md shows the change between them leaves the results unchanged)",
+    )
     args = p.parse_args()
+    bad = [d for d in args.accept_code if not re.fullmatch(r"[0-9a-f]{12}", d)]
+    if bad:
+        p.error(f"--accept-code: {', '.join(bad)} is not a 12-hex-digit code digest")
     docs = Path(args.docs)
     if args.readme:
         readme_block(Path(args.readme))  # where the summary goes, checked before training

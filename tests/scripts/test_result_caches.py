@@ -2,10 +2,13 @@
 
 import argparse
 import json
+import subprocess
+import sys
 from dataclasses import asdict
 from pathlib import Path
 
 import pytest
+from script_loader import SCRIPTS
 from script_loader import load_script as _load
 
 import crowdpilot.learning.continuous as continuous
@@ -67,6 +70,30 @@ def test_safe_rl_results_sets_aside_a_run_of_other_code(tmp_path, monkeypatch):
     assert len(trained) == 2  # other code: trained again ...
     old = json.loads((tmp_path / "Goal0_reinforce.stale1" / "metrics.json").read_text())
     assert old["code_digest"] == "0123456789ab"  # ... and the old run kept
+
+
+def test_safe_rl_results_accepts_runs_and_evaluations_of_the_digests_it_is_given(
+    tmp_path, monkeypatch
+):
+    m = _load("safe_rl_results")
+    trained = _fake_training(monkeypatch)
+    m._run("Goal0", "reinforce", _args(tmp_path))
+    run = tmp_path / "Goal0_reinforce"
+    metrics = json.loads((run / "metrics.json").read_text())
+    _write(run / "metrics.json", {**metrics, "code_digest": "0123456789ab"})
+    stored = json.loads((run / "table_eval.json").read_text())
+    key = {**stored["key"], "code_digest": "0123456789ab", "train_code_digest": "0123456789ab"}
+    _write(run / "table_eval.json", {**stored, "key": key})
+    accepted = argparse.Namespace(**{**vars(_args(tmp_path)), "accept_code": ["0123456789ab"]})
+    assert m.current_digests(accepted) == [code_digest(), "0123456789ab"]
+    rows = m._run("Goal0", "reinforce", accepted)
+    assert len(trained) == 1 and rows[0]["eval"] == stored["eval"]  # reused, not redone
+    assert not (tmp_path / "Goal0_reinforce.stale1").exists()
+    m._run("Goal0", "reinforce", _args(tmp_path))  # without the flag: trained again
+    assert len(trained) == 2 and (tmp_path / "Goal0_reinforce.stale1").is_dir()
+    cmd = [sys.executable, str(SCRIPTS / "safe_rl_results.py"), "--accept-code", "abc"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and "abc is not a 12-hex-digit code digest" in done.stderr
 
 
 def test_safe_rl_results_trains_the_respawn_row_with_its_own_budget(tmp_path, monkeypatch):
@@ -455,17 +482,15 @@ def test_safe_rl_results_trains_extra_seeds_in_their_own_directories(tmp_path, m
 
 def _summary_row(label, algo, success, cost, seed=0, wall=None):
     curve = [{"steps": 10, "success": 1.0, "cost": 0.0, "wall_time_s": wall}] if wall else []
-    ev = {"success_rate": success, "cost_per_episode": cost, "return_per_episode": 20.0 + seed}
+    ev = {"success_rate": success, "cost_per_episode": cost, "return_per_episode": 20.0 + seed,
+          "code_digest": "abc123abc123"}  # fmt: skip
     train = {"code_digest": "abc123abc123"}
     return {"label": label, "algo": algo, "seed": seed, "eval": ev, "curve": curve,
             "train": train}  # fmt: skip
 
 
-def test_safe_rl_results_readme_summary_names_the_policies_that_meet_both_targets(monkeypatch):
+def test_safe_rl_results_readme_summary_names_the_policies_that_meet_both_targets():
     m = _load("safe_rl_results")
-    import crowdpilot.provenance as provenance
-
-    monkeypatch.setattr(provenance, "code_digest", lambda: "abc123abc123")
     table = [
         _summary_row("Goal0", "ppo", 1.0, 0.0, wall=6.0),
         _summary_row("Goal0", "reinforce", 0.21, 0.0),
