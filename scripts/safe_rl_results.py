@@ -247,6 +247,13 @@ def current_digests(args: argparse.Namespace) -> list[str]:
     return [code_digest(), *getattr(args, "accept_code", [])]
 
 
+def check_accepted_digests(parser: argparse.ArgumentParser, digests: list[str]) -> None:
+    """Exit through ``parser`` naming any of ``--accept-code``'s ``digests`` that is not one."""
+    bad = [d for d in digests if not re.fullmatch(r"[0-9a-f]{12}", d)]
+    if bad:
+        parser.error(f"--accept-code: {', '.join(bad)} is not a 12-hex-digit code digest")
+
+
 def _ci(e: dict, key: str) -> str:
     """``value [lo, hi]`` of metric ``key`` of an evaluation (``-`` when undefined)."""
     v, c = e[key], e[f"{key}_ci95"]
@@ -1537,9 +1544,7 @@ def main() -> None:
         "docs/history.md shows the change between them leaves the results unchanged)",
     )
     args = p.parse_args()
-    bad = [d for d in args.accept_code if not re.fullmatch(r"[0-9a-f]{12}", d)]
-    if bad:
-        p.error(f"--accept-code: {', '.join(bad)} is not a 12-hex-digit code digest")
+    check_accepted_digests(p, args.accept_code)
     docs = Path(args.docs)
     if args.readme:
         readme_block(Path(args.readme))  # where the summary goes, checked before training

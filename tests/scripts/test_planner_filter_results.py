@@ -57,7 +57,10 @@ def test_page_has_a_row_per_policy_with_its_own_numbers():
         "| Goal3 | ppo + planner filter | 4 | 1.00 [0.90, 1.00] | 0.50 [0.25, 1.00] | 0.00 | 1.5 "
         "| 0.125 | 0.50 | 4096 | 12 | 42 |",
     ]
-    assert "--tasks Goal3 --episodes 4 --episodes-80 32 --tolerance 0.05 --stall-s 4.0" in text
+    assert "--tasks Goal3 --episodes 4 --episodes-80 32 --tolerance 0.05 --stall-s 4.0`" in text
+    args.accept_code = ["0123456789ab", "ba9876543210"]
+    again = m.page([row], args)
+    assert "--stall-s 4.0 --accept-code 0123456789ab ba9876543210`" in again
     assert "Code: crowdpilot digest abc123def456 (" in text  # one digest, named once
 
 

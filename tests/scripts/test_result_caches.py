@@ -187,6 +187,9 @@ def test_planner_filter_results_evaluates_again_for_other_code(tmp_path, monkeyp
     _write(run / "eval_planner_filter.json", {**stored, "code_digest": "0123456789ab"})
     with pytest.raises(Evaluated):
         m._filtered("Goal3", args)
+    accepted = argparse.Namespace(**{**vars(args), "accept_code": ["0123456789ab"]})
+    res, _ = m._filtered("Goal3", accepted)  # --accept-code: that code's result is reused
+    assert res["code_digest"] == "0123456789ab"
 
 
 def test_safe_rl_results_reuses_a_rows_evaluation_only_from_the_same_code_and_run(
