@@ -161,16 +161,8 @@ def main() -> None:
     p.add_argument("--out", default="runs/safe_rl")
     p.add_argument("--docs", default="docs")
     p.add_argument("--quiet", action="store_true")
-    p.add_argument(
-        "--accept-code",
-        nargs="+",
-        default=[],
-        metavar="DIGEST",
-        help="runs and evaluations these code digests made count as this code's (as in "
-        "safe_rl_results.py)",
-    )
+    srl.add_accept_code(p)
     args = p.parse_args()
-    srl.check_accepted_digests(p, args.accept_code)
     args.fresh = False
     rows = srl.parallel_map(_train, [(t, args) for t in args.tasks], args.jobs)
     docs = Path(args.docs)

@@ -151,7 +151,8 @@ def _run(label: str, algo: str, args: argparse.Namespace, seed: int | None = Non
     train = (
         json.loads((out / "metrics.json").read_text()) if (out / "metrics.json").is_file() else {}
     )
-    if train and train.get("code_digest") not in current_digests(args):
+    accepted = current_digests(args)
+    if train and train.get("code_digest") not in accepted:
         aside = set_aside(out)
         print(f"{out}: trained by other code ({train.get('code_digest')}); moved to {aside}")
         train = {}
@@ -162,7 +163,6 @@ def _run(label: str, algo: str, args: argparse.Namespace, seed: int | None = Non
     if not train:
         resume = (out / "config.json").is_file()
         train = train_continuous(cfg, out, resume=resume, progress=not args.quiet)
-    accepted = current_digests(args)
     ev = _evaluated(out, train, args.episodes, accepted=accepted)
     curve = json.loads((out / "curve.json").read_text())
     row = {"label": label, "algo": algo, "seed": seed, "train": train, "eval": ev, "curve": curve}
@@ -247,11 +247,23 @@ def current_digests(args: argparse.Namespace) -> list[str]:
     return [code_digest(), *getattr(args, "accept_code", [])]
 
 
-def check_accepted_digests(parser: argparse.ArgumentParser, digests: list[str]) -> None:
-    """Exit through ``parser`` naming any of ``--accept-code``'s ``digests`` that is not one."""
-    bad = [d for d in digests if not re.fullmatch(r"[0-9a-f]{12}", d)]
-    if bad:
-        parser.error(f"--accept-code: {', '.join(bad)} is not a 12-hex-digit code digest")
+def add_accept_code(parser: argparse.ArgumentParser) -> None:
+    """The ``--accept-code DIGEST ...`` option of the result scripts (:func:`current_digests`)."""
+
+    def digest(text: str) -> str:
+        if not re.fullmatch(r"[0-9a-f]{12}", text):
+            raise argparse.ArgumentTypeError(f"{text} is not a 12-hex-digit code digest")
+        return text
+
+    parser.add_argument(
+        "--accept-code",
+        nargs="+",
+        type=digest,
+        default=[],
+        metavar="DIGEST",
+        help="runs and evaluations these code digests made count as this code's (only after "
+        "docs/history.md shows the change between them leaves the results unchanged)",
+    )
 
 
 def _ci(e: dict, key: str) -> str:
@@ -746,8 +758,7 @@ ANALYSIS = """
   `circles +- s m`: only the 0.2 m Perlin offset, eqs. 3-5, left to guess) leaves the shield
   at cost 2.24 (success 0.70) or 4.29 (0.82) (session 21's runs, 2.6-3.5M steps: 0.64, 1.70
   / 4.23 / 9.16, 3.08 and 3.97; session 12's: 0.57, 1.14 / 3.42 / 8.16, 2.01 and 3.64): the
-  offset's
-  direction is read from the noise field at the Gremlin's previous position and turns at a
+  offset's direction is read from the noise field at the Gremlin's previous position and turns at a
   median 2 rad/s but p90 8.7 and p99 53 rad/s (one step flips it), so beyond ~0.2 s it is
   unpredictable without the episode's noise field (which the planner below learns online). The
   oracle table's `known circles` column shows what planning can still do with that knowledge:
@@ -1535,16 +1546,8 @@ def main() -> None:
         "--oracle-episodes", type=int, default=100, help="episodes of the contact bound (0: skip)"
     )
     p.add_argument("--machine-note", default="", help="how loaded the machine was (for the doc)")
-    p.add_argument(
-        "--accept-code",
-        nargs="+",
-        default=[],
-        metavar="DIGEST",
-        help="runs and evaluations these code digests made count as this code's (only after "
-        "docs/history.md shows the change between them leaves the results unchanged)",
-    )
+    add_accept_code(p)
     args = p.parse_args()
-    check_accepted_digests(p, args.accept_code)
     docs = Path(args.docs)
     if args.readme:
         readme_block(Path(args.readme))  # where the summary goes, checked before training
