@@ -29,7 +29,9 @@ It also reports the tracker's own error one second ahead (median and 90th percen
 the Gremlins of the evaluation episodes' first worlds), to place it on that scale. Prints JSON
 and writes ``docs/prediction_sensitivity.md``. Each row is stored in its policy's run
 directory (``sensitivity_*.json``, with its inputs and code digest) as soon as it is
-evaluated and reused while they match, so an interrupted run resumes. The clairvoyant rows
+evaluated and reused while they match, so an interrupted run resumes (``--accept-code
+DIGEST``: rows an earlier code made count too, as in ``safe_rl_results.py``; the page's header
+names the digests its rows come from and the one that wrote it). The clairvoyant rows
 are an analysis, not a method: no causal robot has them.
 
     python scripts/prediction_sensitivity.py --tasks Goal2 Goal3 Goal3-80 --episodes 100 --jobs 2
@@ -173,13 +175,16 @@ def _stored_name(prediction: str) -> str:
     return f"sensitivity_{slug}.json"
 
 
-def rows(label: str, run: Path, episodes: int, seed: int) -> list[dict]:
+def rows(
+    label: str, run: Path, episodes: int, seed: int, accepted: list[str] | None = None
+) -> list[dict]:
     """Evaluate ``run``'s policy on ``label`` with every prediction of the module docstring.
 
     Each row is stored in the run directory (:func:`_stored_name`) with its inputs, the policy's
     training and the digests of the evaluating code and of this script (its shields are its own
-    code) as soon as it is evaluated, and reused when they match, so an interrupted run of this
-    script evaluates only what is left.
+    code) as soon as it is evaluated, and reused when they match (the code digest: this code's
+    or one of ``accepted``, ``safe_rl_results.current_digests``), so an interrupted run of this
+    script evaluates only what is left. Each returned row names its ``code_digest``.
     """
     task, options = TASKS[label]
     policy = load_policy(run, f"crowdpilot/{task}-v0")
@@ -189,13 +194,18 @@ def rows(label: str, run: Path, episodes: int, seed: int) -> list[dict]:
     if task == "Goal3":
         variants += [(f"circles +- {s:g} m", CircleShield(s)) for s in SPREADS]
     out = []
-    made_by = {"trained": trained(run), "code_digest": code_digest(),
-               "script_digest": script_digest(__file__)}  # fmt: skip
+    made_by = {"trained": trained(run), "script_digest": script_digest(__file__)}
     for name, shield in variants:
         key = {"task": label, "prediction": name, "episodes": episodes, "seed": seed, **made_by}
         path = run / _stored_name(name)
-        row = stored_result(path, key, "prediction-sensitivity row")
+        row = None
+        for digest in accepted or [code_digest()]:
+            key["code_digest"] = digest
+            row = stored_result(path, key, "prediction-sensitivity row")
+            if row is not None:
+                break
         if row is None:
+            key["code_digest"] = code_digest()
             s = evaluate_policy(
                 f"crowdpilot/{task}-v0", policy, episodes, seed=seed, options=options,
                 shield=shield,
@@ -210,7 +220,8 @@ def rows(label: str, run: Path, episodes: int, seed: int) -> list[dict]:
                 "fallback_rate": (s.get("shield") or {}).get("fallback_rate"),
                 "episodes": s["episodes"],
             })  # fmt: skip
-        out.append({k: v for k, v in row.items() if k != STORED_KEY})
+        out.append({**{k: v for k, v in row.items() if k != STORED_KEY},
+                    "code_digest": row[STORED_KEY]["code_digest"]})  # fmt: skip
         print(json.dumps(out[-1]), flush=True)
     return out
 
@@ -226,16 +237,20 @@ def trained(run: Path) -> dict:
     return {"steps": int(m["steps"]), "code_digest": m.get("code_digest")}
 
 
-def _code_lines(runs: dict[str, dict]) -> list[str]:
-    """Which code evaluated the rows and which trained each policy."""
+def _code_lines(table: list[dict], runs: dict[str, dict]) -> list[str]:
+    """Which code evaluated the rows, which trained each policy and which wrote the page."""
     each = "; ".join(
         f"{label} {r['steps'] / 1e6:.2f}M steps, digest {r['code_digest']}"
         for label, r in runs.items()
     )
+    evaluated = sorted({r["code_digest"] for r in table})
+    writer = code_digest()
     return [
-        f"Code: evaluated by crowdpilot digest {code_digest()} (`crowdpilot.provenance`); "
-        f"the policies were trained by: {each}.",
-    ]
+        f"Code: evaluated by crowdpilot digest {', '.join(evaluated)} "
+        f"(`crowdpilot.provenance`); the policies were trained by: {each}"
+        + ("." if evaluated == [writer] else f"; page written by digest {writer} "
+           "(`--accept-code`)."),
+    ]  # fmt: skip
 
 
 def markdown(table: list[dict], errors: dict, args: argparse.Namespace, runs: dict) -> str:
@@ -245,7 +260,7 @@ def markdown(table: list[dict], errors: dict, args: argparse.Namespace, runs: di
         "",
         "Regenerated by `python scripts/prediction_sensitivity.py "
         f"--tasks {' '.join(args.tasks)} --episodes {args.episodes} --seed {args.seed} "
-        f"--algo {args.algo}`.",
+        f"--algo {args.algo}" + "".join(f" --accept-code {d}" for d in args.accept_code) + "`.",
         f"Policy: `runs/safe_rl/<task>_{args.algo}` (from `scripts/safe_rl_results.py`), "
         "deterministic, behind the default `PredictiveShield` (2 s horizon, 0.05 m margin) fed "
         "each prediction; evaluation episodes seeded "
@@ -253,7 +268,7 @@ def markdown(table: list[dict], errors: dict, args: argparse.Namespace, runs: di
         "ahead; `circles +- s m`: each Gremlin's circle known exactly, its 0.2 m Perlin offset "
         "not (the present one carried for ~0.5 s, the contact distance widened by up to s; "
         "see the script's docstring). Cost limit 1.0.",
-        *_code_lines(runs),
+        *_code_lines(table, runs),
         "",
         "| task | prediction | success [95% CI] | cost/episode [95% CI] | no safe command |",
         "|---|---|---|---|---|",
@@ -278,7 +293,8 @@ def _task(job: tuple[str, argparse.Namespace]) -> tuple[str, dict, list[dict], d
     label, args = job
     run = Path(args.runs) / f"{label}_{args.algo}"
     err = tracker_error(*TASKS[label], seed=args.seed)
-    return label, err, rows(label, run, args.episodes, args.seed), trained(run)
+    return (label, err, rows(label, run, args.episodes, args.seed, srl.current_digests(args)),
+            trained(run))  # fmt: skip
 
 
 def main() -> None:
@@ -290,6 +306,7 @@ def main() -> None:
     ap.add_argument("--runs", default="runs/safe_rl")
     ap.add_argument("--docs", default="docs")
     ap.add_argument("--jobs", type=int, default=1, help="tasks evaluated at the same time")
+    srl.add_accept_code(ap)
     args = ap.parse_args()
     done = srl.parallel_map(_task, [(label, args) for label in args.tasks], args.jobs)
     table = [r for _, _, task_rows, _ in done for r in task_rows]

@@ -104,12 +104,25 @@ def test_the_page_names_the_evaluating_code_and_each_policys_training(tmp_path):
     assert runs == {"Goal2": {"steps": 1_234_567, "code_digest": "0123456789ab"}}
     row = {"task": "Goal2", "prediction": "exact", "success_rate": 1.0,
            "success_rate_ci95": [0.9, 1.0], "cost_per_episode": 0.5,
-           "cost_per_episode_ci95": [0.1, 0.9], "fallback_rate": 0.01, "episodes": 4}  # fmt: skip
-    args = argparse.Namespace(tasks=["Goal2"], episodes=4, seed=10_000, algo="ppo")
-    page = sens.markdown([row], {"Goal2": {"median_m": 0.0, "p90_m": 0.0}}, args, runs)
-    assert f"evaluated by crowdpilot digest {code_digest()}" in page
-    assert "Goal2 1.23M steps, digest 0123456789ab" in page
+           "cost_per_episode_ci95": [0.1, 0.9], "fallback_rate": 0.01, "episodes": 4,
+           "code_digest": code_digest()}  # fmt: skip
+    args = argparse.Namespace(tasks=["Goal2"], episodes=4, seed=10_000, algo="ppo",
+                              accept_code=[])  # fmt: skip
+    errors = {"Goal2": {"median_m": 0.0, "p90_m": 0.0}}
+    page = sens.markdown([row], errors, args, runs)
+    assert "--seed 10000 --algo ppo`." in page
+    assert f"evaluated by crowdpilot digest {code_digest()} (`crowdpilot.provenance`)" in page
+    assert "Goal2 1.23M steps, digest 0123456789ab." in page and "page written" not in page
     assert "| Goal2 | exact | 1.00 [0.90, 1.00] | 0.50 [0.10, 0.90] | 0.010 |" in page
+    # rows an accepted earlier code evaluated: the page names their digest and the writer's
+    args.accept_code = ["ba9876543210"]
+    older = {**row, "code_digest": "ba9876543210"}
+    page = sens.markdown([older, row], errors, args, runs)
+    assert "--algo ppo --accept-code ba9876543210`." in page
+    assert f"evaluated by crowdpilot digest ba9876543210, {code_digest()} (" in page
+    assert f"page written by digest {code_digest()} (`--accept-code`)." in page
+    page = sens.markdown([older], errors, args, runs)
+    assert "evaluated by crowdpilot digest ba9876543210 (" in page
 
 
 def test_rows_are_stored_in_the_run_and_reused_until_inputs_or_code_change(tmp_path, monkeypatch):
@@ -135,13 +148,19 @@ def test_rows_are_stored_in_the_run_and_reused_until_inputs_or_code_change(tmp_p
     sens.rows("Goal2", tmp_path, 3, 10_000)  # other episodes: evaluated again
     assert len(calls) == 12
     monkeypatch.setattr(sens, "code_digest", lambda: "other")
-    sens.rows("Goal2", tmp_path, 3, 10_000)  # other code: evaluated again
-    assert len(calls) == 18
+    older = sens.rows("Goal2", tmp_path, 3, 10_000)  # other code: evaluated again
+    assert len(calls) == 18 and {r["code_digest"] for r in older} == {"other"}
+    monkeypatch.setattr(sens, "code_digest", lambda: "newer")
+    again = sens.rows("Goal2", tmp_path, 3, 10_000, ["newer", "other"])  # --accept-code other
+    assert len(calls) == 18 and again == older
+    newer = sens.rows("Goal2", tmp_path, 3, 10_000, ["newer"])  # only this code's: again
+    assert len(calls) == 24 and {r["code_digest"] for r in newer} == {"newer"}
+    assert sens.rows("Goal2", tmp_path, 3, 10_000, ["newer", "other"]) == newer  # its own first
     monkeypatch.setattr(sens, "script_digest", lambda *paths: "edited")
-    sens.rows("Goal2", tmp_path, 3, 10_000)  # this script edited: evaluated again
-    assert len(calls) == 24
+    sens.rows("Goal2", tmp_path, 3, 10_000, ["newer", "other"])  # script edited: evaluated again
+    assert len(calls) == 30
     (tmp_path / "metrics.json").write_text(json.dumps({"steps": 2000, "code_digest": "abc"}))
     sens.rows("Goal2", tmp_path, 3, 10_000)  # the policy trained on: evaluated again
-    assert len(calls) == 30
+    assert len(calls) == 36
     sens.rows("Goal2", tmp_path, 3, 10_000)
-    assert len(calls) == 30
+    assert len(calls) == 36
