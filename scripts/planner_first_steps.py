@@ -6,17 +6,20 @@ first steps (the planner's docstring quotes them, session 21):
 * ``switch A B K``: the Car is driven by planner ``A`` for the first ``K`` env steps and by
   planner ``B`` after; both observe every step (so ``B`` takes over with the history it
   would have had). ``A`` / ``B`` are ``ident`` (the default planner: circles and field
-  identified online), ``exact`` (circles and field read from the engine: the exact future)
-  or ``still`` (zero wheel commands; ``A`` only). Prints the mean cost per episode of each
-  second of the first ``--seconds`` and how far the Car had moved and turned when ``B``
-  took over (metres, radians; means over the episodes).
+  identified online), ``exact`` (circles and field read from the engine: the exact
+  future), ``velocity`` (``ident`` with one constant-velocity hypothesis more per Gremlin
+  in the first steps: :class:`VelocityHypothesisPlanner`, session 39) or ``still`` (zero
+  wheel commands; ``A`` only). Prints the mean cost per episode of each second of the
+  first ``--seconds`` and how far the Car had moved and turned when ``B`` took over
+  (metres, radians; means over the episodes).
 * ``coverage``: drives the default planner and, at each of the first ``--steps`` steps,
   compares its set-valued prediction (:meth:`~crowdpilot.navigation.planner.
   SpaceTimePlanner.predicted_obstacles`: every plausible circle, each with its spread) with
   the Gremlins' true future (:func:`~crowdpilot.navigation.planner.exact_future`). Of the
   Gremlins that pass within ``--near`` metres of the robot in the next second, the share
   whose true position 0.2 / 0.5 / 1.0 s ahead lies more than 0.03 m outside every
-  plausible prediction's disc (its spread), and the mean number of plausible predictions.
+  plausible prediction's disc (its spread), and the mean number of plausible predictions
+  (``--planner velocity``: of that planner's prediction).
 
 * ``commands``: the exact-future planner drives; at each of the first ``--steps`` steps, the
   share of episodes in which the identified planner (observing the same states) commands
@@ -25,6 +28,9 @@ first steps (the planner's docstring quotes them, session 21):
 
     python scripts/planner_first_steps.py switch exact ident 5 --episodes 32 --seed 30000
     python scripts/planner_first_steps.py coverage --episodes 16 --seed 30000
+    python scripts/planner_first_steps.py coverage --planner velocity --episodes 16 --seed 30000
+    python scripts/planner_first_steps.py switch still velocity 0 --episodes 32 --seed 30000 \
+        --seconds 40
 
 Validation seeds (30000+), not the evaluation episodes (10000+). Prints JSON lines.
 """
@@ -46,6 +52,14 @@ PLANNERS = {
     "ident": PlannerConfig(),
     "exact": PlannerConfig(circles="true", field="true"),
 }
+#: The ``velocity`` planner (:class:`VelocityHypothesisPlanner`): for an episode's first
+#: ``VELOCITY_STEPS`` env steps, one more hypothesis per Gremlin for the first
+#: ``VELOCITY_AHEAD_S`` s of the horizon, with a spread of ``VELOCITY_SPREAD_M +
+#: VELOCITY_ACCEL_M_S2 * t**2`` metres at look-ahead ``t`` s.
+VELOCITY_STEPS, VELOCITY_AHEAD_S = 6, 0.6
+VELOCITY_SPREAD_M, VELOCITY_ACCEL_M_S2 = 0.02, 1.0
+#: Where a hypothesis that does not apply is put, metres (out of every search's reach).
+FAR_M = 1.0e4
 #: Look-aheads of ``coverage``, env steps (0.2, 0.5 and 1.0 s at 0.04 s per step).
 AHEAD_STEPS = (5, 13, 25)
 #: Slack beyond a prediction's disc before a true position counts as outside it, metres.
@@ -54,6 +68,52 @@ SLACK_M = 0.03
 
 #: Task options unless a caller gives its own: Goal3 with 80 Gremlins.
 OPTIONS = {"num_pedestrians": 80}
+
+
+class VelocityHypothesisPlanner(SpaceTimePlanner):
+    """The planner with a constant-velocity hypothesis per Gremlin in an episode's first steps.
+
+    Each Gremlin's reported position and velocity extrapolated in a straight line, as one more
+    plausible obstacle beside the planner's circle hypotheses (a union: it adds to the chance
+    of contact like another Gremlin), while the circles are still ambiguous: see the
+    ``VELOCITY_*`` constants. A session-39 trial (the planner's module docstring).
+    """
+
+    def predicted_obstacles(
+        self, engine: Any, steps: int | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`SpaceTimePlanner.predicted_obstacles` with ``P + 1`` hypotheses per Gremlin."""
+        pts, reach, active, spread = super().predicted_obstacles(engine, steps)
+        b, h, k, _ = pts.shape
+        n = engine.ped_pos.shape[1]
+        early = np.asarray(engine.steps) < VELOCITY_STEPS
+        if n == 0 or not early.any():
+            return pts, reach, active, spread
+        p = k // n
+        t = np.arange(1, h + 1) * self.dt  # (H,) s
+        line = engine.ped_pos[:, None] + engine.ped_vel[:, None] * t[None, :, None, None]
+        line = np.where((t <= VELOCITY_AHEAD_S)[None, :, None, None], line, FAR_M)
+        wide = np.broadcast_to((VELOCITY_SPREAD_M + VELOCITY_ACCEL_M_S2 * t**2)[:, None], (b, h, n))
+        pts = np.concatenate([pts.reshape(b, h, n, p, 2), line[:, :, :, None]], 3)
+        spread = np.concatenate([spread.reshape(b, h, n, p), wide[..., None]], 3)
+        on = early[:, None] & np.asarray(engine.ped_active, dtype=bool)
+        active = np.concatenate([active.reshape(b, n, p), on[..., None]], 2)
+        reach = reach.reshape(b, n, p)
+        reach = np.concatenate([reach, reach[..., :1]], 2)
+        q = n * (p + 1)
+        return (np.ascontiguousarray(pts.reshape(b, h, q, 2)), reach.reshape(b, q),
+                active.reshape(b, q), np.ascontiguousarray(spread.reshape(b, h, q)))  # fmt: skip
+
+
+#: Planners ``switch`` can drive besides :data:`PLANNERS`' (the ``ident`` configuration).
+EXTRA = {"velocity": VelocityHypothesisPlanner}
+
+
+def _planner(name: str, configs: dict[str, PlannerConfig]) -> SpaceTimePlanner:
+    """Planner ``name`` of :data:`PLANNERS` or :data:`EXTRA`."""
+    if name in EXTRA:
+        return EXTRA[name](configs["ident"])
+    return SpaceTimePlanner(configs[name])
 
 
 def _engine(episodes: int, seed: int, options: dict[str, Any] | None) -> tuple[Any, Any]:
@@ -74,11 +134,12 @@ def switch(first: str, then: str, k: int, episodes: int, seed: int, seconds: int
     Gremlins); ``ident`` replaces the ``ident`` planner's configuration.
     """
     configs = {**PLANNERS, **({"ident": ident} if ident is not None else {})}
-    if first not in (*PLANNERS, "still") or then not in PLANNERS:
-        raise ValueError(f"planners are {(*PLANNERS, 'still')} (then: {tuple(PLANNERS)})")
+    names = (*PLANNERS, *EXTRA)
+    if first not in (*names, "still") or then not in names:
+        raise ValueError(f"planners are {(*names, 'still')} (then: {names})")
     venv, e = _engine(episodes, seed, options)
-    a = None if first == "still" else SpaceTimePlanner(configs[first])
-    b = SpaceTimePlanner(configs[then])
+    a = None if first == "still" else _planner(first, configs)
+    b = _planner(then, configs)
     per_s = round(1.0 / e.config.dt)
     cost = np.zeros((episodes, seconds))
     alive = np.ones(episodes, dtype=bool)
@@ -103,15 +164,19 @@ def switch(first: str, then: str, k: int, episodes: int, seed: int, seconds: int
 
 def coverage(episodes: int, seed: int, steps: int = 8, near_m: float = 2.5,
              options: dict[str, Any] | None = None,
-             config: PlannerConfig | None = None) -> list[dict[str, Any]]:  # fmt: skip
-    """Per step, how much of the true future the planner's prediction misses (module doc)."""
+             config: PlannerConfig | None = None,
+             planner: str = "ident") -> list[dict[str, Any]]:  # fmt: skip
+    """Per step, how much of the true future the planner's prediction misses (module doc).
+
+    ``planner``: ``ident`` or a name of :data:`EXTRA`, with ``config`` (default the default).
+    """
     venv, e = _engine(episodes, seed, options)
-    planner = SpaceTimePlanner(config or PlannerConfig())
+    model = _planner(planner, {"ident": config or PlannerConfig()})
     ahead = max(AHEAD_STEPS)
     rows = []
     for k in range(steps):
-        command = planner.filter_engine(e)
-        pts, _, active, spread = planner.predicted_obstacles(e, steps=ahead)
+        command = model.filter_engine(e)
+        pts, _, active, spread = model.predicted_obstacles(e, steps=ahead)
         b, n = e.ped_pos.shape[:2]
         p = pts.shape[2] // n
         times = (np.asarray(e.steps)[:, None] + np.arange(1, ahead + 1)[None]) * e.config.dt
@@ -161,14 +226,15 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="what", required=True)
     sw = sub.add_parser("switch", help="planner A for the first K steps, then planner B")
-    sw.add_argument("first", choices=[*PLANNERS, "still"])
-    sw.add_argument("then", choices=list(PLANNERS))
+    sw.add_argument("first", choices=[*PLANNERS, *EXTRA, "still"])
+    sw.add_argument("then", choices=[*PLANNERS, *EXTRA])
     sw.add_argument("k", type=int)
     sw.add_argument("--seconds", type=int, default=2)
     sw.add_argument("--early-replan-steps", type=int, default=None,
                     help="the ident planner's PlannerConfig.early_replan_steps")  # fmt: skip
     cov = sub.add_parser("coverage", help="the prediction's misses over the first steps")
     cov.add_argument("--near", type=float, default=2.5, help="metres")
+    cov.add_argument("--planner", choices=["ident", *EXTRA], default="ident")
     cmd = sub.add_parser(
         "commands", help="the identified planner's commands beside the exact one's"
     )
@@ -184,7 +250,8 @@ def main() -> None:
         print(json.dumps(switch(args.first, args.then, args.k, args.episodes, args.seed,
                                 args.seconds, ident=ident)))  # fmt: skip
     elif args.what == "coverage":
-        for row in coverage(args.episodes, args.seed, args.steps, args.near):
+        for row in coverage(args.episodes, args.seed, args.steps, args.near,
+                            planner=args.planner):  # fmt: skip
             print(json.dumps(row), flush=True)
     else:
         for row in commands(args.episodes, args.seed, args.steps):

@@ -55,3 +55,53 @@ def test_the_ident_planners_configuration_can_be_replaced():
                          ident=PlannerConfig(circles="true", field="true"))  # fmt: skip
     assert as_ident["cost_per_second"] == exact["cost_per_second"]
     assert as_ident["moved_m_at_k"] == exact["moved_m_at_k"] > 0.0
+
+
+def test_the_velocity_planner_adds_one_straight_line_hypothesis_in_the_first_steps():
+    import numpy as np
+
+    venv, e = fs._engine(2, 5, SMALL)
+    base, extra = fs.SpaceTimePlanner(PlannerConfig()), fs.VelocityHypothesisPlanner()
+    for step in range(fs.VELOCITY_STEPS + 1):
+        base.filter_engine(e)
+        extra.filter_engine(e)
+        pts0, reach0, act0, spread0 = base.predicted_obstacles(e)
+        pts, reach, act, spread = extra.predicted_obstacles(e)
+        b, h, k, _ = pts0.shape
+        n = e.ped_pos.shape[1]
+        if step == fs.VELOCITY_STEPS:  # afterwards: the planner's own prediction
+            for x, y in ((pts0, pts), (reach0, reach), (act0, act), (spread0, spread)):
+                np.testing.assert_array_equal(x, y)
+            break
+        p = k // n
+        assert pts.shape == (b, h, n * (p + 1), 2)
+        np.testing.assert_array_equal(pts.reshape(b, h, n, p + 1, 2)[..., :p, :],
+                                      pts0.reshape(b, h, n, p, 2))  # fmt: skip
+        np.testing.assert_array_equal(act.reshape(b, n, p + 1)[..., :p], act0.reshape(b, n, p))
+        assert act.reshape(b, n, p + 1)[..., p].all()
+        np.testing.assert_array_equal(reach.reshape(b, n, p + 1)[..., p], reach0[:, ::p])
+        t = np.arange(1, h + 1) * e.config.dt
+        line = pts.reshape(b, h, n, p + 1, 2)[..., p, :]
+        near = t <= fs.VELOCITY_AHEAD_S
+        np.testing.assert_allclose(
+            line[:, near], e.ped_pos[:, None] + e.ped_vel[:, None] * t[near, None, None]
+        )
+        assert (line[:, ~near] == fs.FAR_M).all() and (~near).any()
+        np.testing.assert_allclose(
+            spread.reshape(b, h, n, p + 1)[..., p],
+            np.broadcast_to((0.02 + 1.0 * t**2)[:, None], (b, h, n)),
+        )
+        e.step(np.zeros((b, 2)))
+    venv.close()
+
+
+def test_the_velocity_hypothesis_covers_more_of_the_first_steps_future():
+    ident = fs.coverage(4, 5, steps=1, near_m=3.0, options=SMALL)[0]
+    more = fs.coverage(4, 5, steps=1, near_m=3.0, options=SMALL, planner="velocity")[0]
+    assert more["near"] == ident["near"] > 0
+    assert more["predictions_per_gremlin"] == ident["predictions_per_gremlin"] + 1.0
+    for ahead in ("0.2s", "0.5s"):  # a union of the same hypotheses and one more
+        assert more["outside_share"][ahead] <= ident["outside_share"][ahead]
+    assert more["outside_share"]["0.2s"] < ident["outside_share"]["0.2s"]
+    ran = fs.switch("still", "velocity", 0, 2, 7, seconds=1, options=SMALL)
+    assert len(ran["cost_per_second"]) == 1
