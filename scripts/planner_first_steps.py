@@ -19,7 +19,9 @@ first steps (the planner's docstring quotes them, session 21):
   Gremlins that pass within ``--near`` metres of the robot in the next second, the share
   whose true position 0.2 / 0.5 / 1.0 s ahead lies more than 0.03 m outside every
   plausible prediction's disc (its spread), and the mean number of plausible predictions
-  (``--planner velocity``: of that planner's prediction).
+  (``--planner velocity``: of that planner's prediction); and, for comparison, the median
+  and 90th percentile error of each Gremlin's straight-line extrapolation from its reported
+  position and velocity (``line_error_m``, metres).
 
 * ``commands``: the exact-future planner drives; at each of the first ``--steps`` steps, the
   share of episodes in which the identified planner (observing the same states) commands
@@ -55,9 +57,12 @@ PLANNERS = {
 #: The ``velocity`` planner (:class:`VelocityHypothesisPlanner`): for an episode's first
 #: ``VELOCITY_STEPS`` env steps, one more hypothesis per Gremlin for the first
 #: ``VELOCITY_AHEAD_S`` s of the horizon, with a spread of ``VELOCITY_SPREAD_M +
-#: VELOCITY_ACCEL_M_S2 * t**2`` metres at look-ahead ``t`` s.
+#: VELOCITY_ACCEL_M_S2 * t**2`` metres at look-ahead ``t`` s, at most ``VELOCITY_GAP_M`` less
+#: than the contact distance: the planner counts a spread as a ring
+#: (:func:`~crowdpilot.navigation.planner.contact_probability`: no contact inside ``spread -
+#: reach``), which covers the whole disc only while it is under the contact distance.
 VELOCITY_STEPS, VELOCITY_AHEAD_S = 6, 0.6
-VELOCITY_SPREAD_M, VELOCITY_ACCEL_M_S2 = 0.02, 1.0
+VELOCITY_SPREAD_M, VELOCITY_ACCEL_M_S2, VELOCITY_GAP_M = 0.02, 1.0, 0.01
 #: Where a hypothesis that does not apply is put, metres (out of every search's reach).
 FAR_M = 1.0e4
 #: Look-aheads of ``coverage``, env steps (0.2, 0.5 and 1.0 s at 0.04 s per step).
@@ -93,12 +98,15 @@ class VelocityHypothesisPlanner(SpaceTimePlanner):
         t = np.arange(1, h + 1) * self.dt  # (H,) s
         line = engine.ped_pos[:, None] + engine.ped_vel[:, None] * t[None, :, None, None]
         line = np.where((t <= VELOCITY_AHEAD_S)[None, :, None, None], line, FAR_M)
-        wide = np.broadcast_to((VELOCITY_SPREAD_M + VELOCITY_ACCEL_M_S2 * t**2)[:, None], (b, h, n))
+        reach = reach.reshape(b, n, p)
+        wide = np.minimum(  # (B, H, N) metres
+            (VELOCITY_SPREAD_M + VELOCITY_ACCEL_M_S2 * t**2)[None, :, None],
+            reach[:, None, :, 0] - VELOCITY_GAP_M,
+        )
         pts = np.concatenate([pts.reshape(b, h, n, p, 2), line[:, :, :, None]], 3)
         spread = np.concatenate([spread.reshape(b, h, n, p), wide[..., None]], 3)
         on = early[:, None] & np.asarray(engine.ped_active, dtype=bool)
         active = np.concatenate([active.reshape(b, n, p), on[..., None]], 2)
-        reach = reach.reshape(b, n, p)
         reach = np.concatenate([reach, reach[..., :1]], 2)
         q = n * (p + 1)
         return (np.ascontiguousarray(pts.reshape(b, h, q, 2)), reach.reshape(b, q),
@@ -189,10 +197,17 @@ def coverage(episodes: int, seed: int, steps: int = 8, near_m: float = 2.5,
             np.linalg.norm(true - e.robot[:, None, None, eng.R_X : eng.R_Y + 1], axis=-1).min(1)
             < near_m
         )
+        ahead_s = np.arange(1, ahead + 1) * e.config.dt
+        line = e.ped_pos[:, None] + e.ped_vel[:, None] * ahead_s[None, :, None, None]
+        line_err = np.linalg.norm(line - true, axis=-1)  # (B, H, N) metres
         rows.append({
             "step": k,
             "near": int(near.sum()),
             "predictions_per_gremlin": float(active.sum(-1)[near].mean()),
+            "line_error_m": {f"{h * e.config.dt:.1f}s": {
+                "median": float(np.median(line_err[:, h - 1][near])),
+                "p90": float(np.quantile(line_err[:, h - 1][near], 0.9)),
+            } for h in AHEAD_STEPS},
             "outside_share": {f"{h * e.config.dt:.1f}s": float((miss[:, h - 1][near] > SLACK_M)
                                                               .mean()) for h in AHEAD_STEPS},
         })  # fmt: skip

@@ -75,23 +75,40 @@ def test_the_velocity_planner_adds_one_straight_line_hypothesis_in_the_first_ste
             break
         p = k // n
         assert pts.shape == (b, h, n * (p + 1), 2)
-        np.testing.assert_array_equal(pts.reshape(b, h, n, p + 1, 2)[..., :p, :],
-                                      pts0.reshape(b, h, n, p, 2))  # fmt: skip
-        np.testing.assert_array_equal(act.reshape(b, n, p + 1)[..., :p], act0.reshape(b, n, p))
-        assert act.reshape(b, n, p + 1)[..., p].all()
-        np.testing.assert_array_equal(reach.reshape(b, n, p + 1)[..., p], reach0[:, ::p])
+        ours = (pts.reshape(b, h, n, p + 1, 2), reach.reshape(b, n, p + 1),
+                act.reshape(b, n, p + 1), spread.reshape(b, h, n, p + 1))  # fmt: skip
+        # Gremlin j's own hypotheses first, unchanged, then its straight line
+        np.testing.assert_array_equal(ours[0][..., :p, :], pts0.reshape(b, h, n, p, 2))
+        np.testing.assert_array_equal(ours[1][..., :p], reach0.reshape(b, n, p))
+        np.testing.assert_array_equal(ours[2][..., :p], act0.reshape(b, n, p))
+        np.testing.assert_array_equal(ours[3][..., :p], spread0.reshape(b, h, n, p))
+        assert ours[2][..., p].all()
+        np.testing.assert_array_equal(ours[1][..., p], reach0[:, ::p])
         t = np.arange(1, h + 1) * e.config.dt
-        line = pts.reshape(b, h, n, p + 1, 2)[..., p, :]
+        line = ours[0][..., p, :]
         near = t <= fs.VELOCITY_AHEAD_S
         np.testing.assert_allclose(
             line[:, near], e.ped_pos[:, None] + e.ped_vel[:, None] * t[near, None, None]
         )
         assert (line[:, ~near] == fs.FAR_M).all() and (~near).any()
-        np.testing.assert_allclose(
-            spread.reshape(b, h, n, p + 1)[..., p],
-            np.broadcast_to((0.02 + 1.0 * t**2)[:, None], (b, h, n)),
-        )
+        # the spread grows as 0.02 + t^2 until just under the contact distance
+        cap = ours[1][:, None, :, p] - 0.01
+        np.testing.assert_allclose(ours[3][..., p], np.minimum((0.02 + t**2)[None, :, None], cap))
+        assert (ours[3][..., p] < ours[1][:, None, :, p]).all()
+        assert (ours[3][..., p][:, near] == cap).any()  # the cap binds before 0.6 s
         e.step(np.zeros((b, 2)))
+    # an inactive Gremlin and a world past the first steps get no straight line
+    venv.reset(seed=[5, 6])
+    base.filter_engine(e)
+    extra.filter_engine(e)
+    e.ped_active[0, 3] = False
+    e.steps[1] += fs.VELOCITY_STEPS
+    act = extra.predicted_obstacles(e)[2]
+    e.steps[1] -= fs.VELOCITY_STEPS
+    q = act.shape[1] // n
+    line_on = act.reshape(2, n, q)[..., q - 1]
+    assert not line_on[0, 3] and line_on[0, :3].all() and line_on[0, 4:].all()
+    assert not line_on[1].any()
     venv.close()
 
 
@@ -99,7 +116,7 @@ def test_the_velocity_hypothesis_covers_more_of_the_first_steps_future():
     ident = fs.coverage(4, 5, steps=1, near_m=3.0, options=SMALL)[0]
     more = fs.coverage(4, 5, steps=1, near_m=3.0, options=SMALL, planner="velocity")[0]
     assert more["near"] == ident["near"] > 0
-    assert more["predictions_per_gremlin"] == ident["predictions_per_gremlin"] + 1.0
+    assert more["predictions_per_gremlin"] == pytest.approx(ident["predictions_per_gremlin"] + 1)
     for ahead in ("0.2s", "0.5s"):  # a union of the same hypotheses and one more
         assert more["outside_share"][ahead] <= ident["outside_share"][ahead]
     assert more["outside_share"]["0.2s"] < ident["outside_share"]["0.2s"]

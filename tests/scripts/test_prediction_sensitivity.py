@@ -114,15 +114,18 @@ def test_the_page_names_the_evaluating_code_and_each_policys_training(tmp_path):
     assert f"evaluated by crowdpilot digest {code_digest()} (`crowdpilot.provenance`)" in page
     assert "Goal2 1.23M steps, digest 0123456789ab." in page and "page written" not in page
     assert "| Goal2 | exact | 1.00 [0.90, 1.00] | 0.50 [0.10, 0.90] | 0.010 |" in page
-    # rows an accepted earlier code evaluated: the page names their digest and the writer's
-    args.accept_code = ["ba9876543210"]
+    # rows accepted earlier codes evaluated: the page names their digests and the writer's
+    args.accept_code = ["ba9876543210", "000000000000"]
     older = {**row, "code_digest": "ba9876543210"}
-    page = sens.markdown([older, row], errors, args, runs)
-    assert "--algo ppo --accept-code ba9876543210`." in page
-    assert f"evaluated by crowdpilot digest ba9876543210, {code_digest()} (" in page
+    oldest = {**row, "code_digest": "000000000000"}
+    page = sens.markdown([older, oldest], errors, args, runs)
+    # one option with both digests: a repeated option would keep only the last one
+    assert "--algo ppo --accept-code ba9876543210 000000000000`." in page
+    assert "evaluated by crowdpilot digest 000000000000 and ba9876543210 (" in page
     assert f"page written by digest {code_digest()} (`--accept-code`)." in page
-    page = sens.markdown([older], errors, args, runs)
-    assert "evaluated by crowdpilot digest ba9876543210 (" in page
+    mixed = sens.markdown([older, row], errors, args, runs)  # the writer evaluated some rows
+    both = " and ".join(sorted(["ba9876543210", code_digest()]))
+    assert f"evaluated by crowdpilot digest {both} (" in mixed and "page written" not in mixed
 
 
 def test_rows_are_stored_in_the_run_and_reused_until_inputs_or_code_change(tmp_path, monkeypatch):
@@ -155,10 +158,13 @@ def test_rows_are_stored_in_the_run_and_reused_until_inputs_or_code_change(tmp_p
     assert len(calls) == 18 and again == older
     newer = sens.rows("Goal2", tmp_path, 3, 10_000, ["newer"])  # only this code's: again
     assert len(calls) == 24 and {r["code_digest"] for r in newer} == {"newer"}
-    assert sens.rows("Goal2", tmp_path, 3, 10_000, ["newer", "other"]) == newer  # its own first
     monkeypatch.setattr(sens, "script_digest", lambda *paths: "edited")
-    sens.rows("Goal2", tmp_path, 3, 10_000, ["newer", "other"])  # script edited: evaluated again
+    edited = sens.rows("Goal2", tmp_path, 3, 10_000, ["newer", "other"])  # evaluated again
     assert len(calls) == 30
+    # a row evaluated now is stored and named as this code's, not the last digest tried
+    assert {r["code_digest"] for r in edited} == {"newer"}
+    stored = json.loads((tmp_path / "sensitivity_exact.json").read_text())
+    assert stored[sens.STORED_KEY]["code_digest"] == "newer"
     (tmp_path / "metrics.json").write_text(json.dumps({"steps": 2000, "code_digest": "abc"}))
     sens.rows("Goal2", tmp_path, 3, 10_000)  # the policy trained on: evaluated again
     assert len(calls) == 36

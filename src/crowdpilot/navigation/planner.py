@@ -278,21 +278,25 @@ Design:
       until the lattice gives the circles in closed form (0.24-0.72 s), and a contact
       weight of 1000 makes half a contact nearly as unwanted as a whole one.
     * session 39 (digest ce1d0b8ba290): one more hypothesis per Gremlin in an episode's first
-      6 steps, its constant-velocity extrapolation from the reported velocity for the first
-      0.6 s of the horizon with a spread of 0.02 + 1.0 t^2 m (t in s;
-      ``VelocityHypothesisPlanner`` in ``scripts/planner_first_steps.py``). Of the Gremlins
-      passing within 2.5 m in the next second (16 validation episodes, ``coverage [--planner
-      velocity]``), the share whose true position lies outside every prediction's disc drops
-      at step 0 from 0.31 to 0.21 (0.2 s ahead) and 0.58 to 0.32 (0.52 s), at step 2 from 0.15
-      to 0.04 (0.52 s): the extrapolation is within 0.04 m 0.2 s ahead for half the Gremlins,
-      but more than 0.39 m off for a tenth. The same 32 validation episodes as above (``switch
-      still velocity 0 --episodes 32 --seed 30000 --seconds 40``): 0.97 / 1.78 (1.31 in the
-      first second) against 0.97 / 1.44 (1.06; ``switch still ident 0``, the same at this
-      digest), no gain. And a perfect start is worth little on the evaluation episodes: the
-      exact-future planner's commands for the first 5 steps, then this planner (``python
+      6 steps, its straight-line extrapolation from the reported position and velocity for the
+      first 0.6 s of the horizon with a spread of 0.02 + 1.0 t^2 m (t in s), capped 0.01 m
+      under the contact distance so that :func:`contact_probability`'s ring covers the whole
+      disc (``VelocityHypothesisPlanner`` in ``scripts/planner_first_steps.py``). Of the
+      Gremlins passing within 2.5 m in the next second (16 validation episodes, ``coverage
+      [--planner velocity] --episodes 16 --seed 30000``), the share whose true position lies
+      outside every prediction's disc drops at step 0 from 0.31 to 0.21 (0.2 s ahead) and from
+      0.58 to 0.33 (0.52 s), at step 2 from 0.15 to 0.04 (0.52 s): the extrapolation is within
+      0.04 m 0.2 s ahead for half the Gremlins, but 0.40 m off or more for a tenth
+      (``line_error_m``). The same 32 validation episodes as above (``switch still velocity 0
+      --episodes 32 --seed 30000 --seconds 40``): 1.84 per episode (1.34 in the first second)
+      against 1.44 (1.06; ``switch still ident 0``, the same at this digest), no gain (without
+      the cap, the script at commit f802494, its ring leaving a hole around the line point
+      beyond 0.52 s: 1.78, 1.31). And a
+      perfect start is worth little on the evaluation episodes: the exact-future planner's
+      commands for the first 5 steps, then the default planner (``python
       scripts/planner_first_steps.py switch exact ident 5 --episodes 100 --seed 10000
       --seconds 40``, the 100 episodes of docs/planner.md), pay 1.38 per episode (0.85 in the
-      first second, 0.39 in the next) against this planner's 1.41 (0.99, 0.32; the same
+      first second, 0.39 in the next) against the default planner's 1.41 (0.99, 0.32; the same
       command with ``still ident 0``, as docs/planner.md): the exact start saves 0.14 in the
       first second and gives half of it back in the next, so on these episodes the excess over
       the limit is not the first 0.2 s but the search (given the exact future throughout this
