@@ -87,7 +87,6 @@ def _digests(rows: list[dict[str, Any]]) -> list[str]:
 
 def page(rows: list[dict[str, Any]], args: argparse.Namespace) -> str:
     """The markdown page of ``rows`` (one per task, with its three evaluations)."""
-    codes = getattr(args, "accept_code", [])
     lines = [
         "# Learned policies behind the planner filter",
         "",
@@ -95,7 +94,7 @@ def page(rows: list[dict[str, Any]], args: argparse.Namespace) -> str:
         + " ".join(r["label"] for r in rows)
         + f" --episodes {args.episodes} --episodes-80 {args.episodes_80}"
         + f" --tolerance {args.tolerance} --stall-s {args.stall_s}"
-        + (f" --accept-code {' '.join(codes)}" if codes else "")
+        + srl.accept_code_flag(args)
         + "`. "
         "Policies: the PPO runs of `scripts/safe_rl_results.py` "
         f"(`{args.out}/<task>_ppo`: {args.num_envs} envs, {args.max_wall_s:g} s of wall time "

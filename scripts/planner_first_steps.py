@@ -48,6 +48,7 @@ import numpy as np
 
 import crowdpilot.navigation.engine as eng
 from crowdpilot.navigation.planner import PlannerConfig, SpaceTimePlanner, exact_future
+from crowdpilot.navigation.shield import predict_ctrv
 
 #: Planner configurations of ``switch`` by name.
 PLANNERS = {
@@ -75,6 +76,17 @@ SLACK_M = 0.03
 OPTIONS = {"num_pedestrians": 80}
 
 
+def _straight(engine: Any, t: np.ndarray) -> np.ndarray:
+    """Every Gremlin's reported position and velocity extrapolated in a straight line.
+
+    To look-aheads ``t`` ``(H,)`` s: ``(B, H, N, 2)`` metres (the shield's ``predict_ctrv``
+    with no turn).
+    """
+    pos = np.asarray(engine.ped_pos, dtype=np.float64)
+    return predict_ctrv(pos, np.asarray(engine.ped_vel, dtype=np.float64),
+                        np.zeros(pos.shape[:2]), t)  # fmt: skip
+
+
 class VelocityHypothesisPlanner(SpaceTimePlanner):
     """The planner with a constant-velocity hypothesis per Gremlin in an episode's first steps.
 
@@ -96,8 +108,7 @@ class VelocityHypothesisPlanner(SpaceTimePlanner):
             return pts, reach, active, spread
         p = k // n
         t = np.arange(1, h + 1) * self.dt  # (H,) s
-        line = engine.ped_pos[:, None] + engine.ped_vel[:, None] * t[None, :, None, None]
-        line = np.where((t <= VELOCITY_AHEAD_S)[None, :, None, None], line, FAR_M)
+        line = np.where((t <= VELOCITY_AHEAD_S)[None, :, None, None], _straight(engine, t), FAR_M)
         reach = reach.reshape(b, n, p)
         wide = np.minimum(  # (B, H, N) metres
             (VELOCITY_SPREAD_M + VELOCITY_ACCEL_M_S2 * t**2)[None, :, None],
@@ -197,8 +208,7 @@ def coverage(episodes: int, seed: int, steps: int = 8, near_m: float = 2.5,
             np.linalg.norm(true - e.robot[:, None, None, eng.R_X : eng.R_Y + 1], axis=-1).min(1)
             < near_m
         )
-        ahead_s = np.arange(1, ahead + 1) * e.config.dt
-        line = e.ped_pos[:, None] + e.ped_vel[:, None] * ahead_s[None, :, None, None]
+        line = _straight(e, np.arange(1, ahead + 1) * e.config.dt)
         line_err = np.linalg.norm(line - true, axis=-1)  # (B, H, N) metres
         rows.append({
             "step": k,

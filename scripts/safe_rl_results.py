@@ -266,6 +266,13 @@ def add_accept_code(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def accept_code_flag(args: argparse.Namespace) -> str:
+    """`` --accept-code D ...`` as a page's header command gives it (one option: argparse keeps
+    only the last of repeated ones), or ``""`` without accepted digests."""
+    codes = getattr(args, "accept_code", [])
+    return f" --accept-code {' '.join(codes)}" if codes else ""
+
+
 def _ci(e: dict, key: str) -> str:
     """``value [lo, hi]`` of metric ``key`` of an evaluation (``-`` when undefined)."""
     v, c = e[key], e[f"{key}_ci95"]
@@ -1196,11 +1203,7 @@ def _markdown(
             if "Goal1-respawn" in args.tasks
             else ""
         )
-        + (
-            f" --accept-code {' '.join(args.accept_code)}"
-            if getattr(args, "accept_code", None)
-            else ""
-        )
+        + accept_code_flag(args)
     )
     writer = current_digests(args)[0]
     lines = [
